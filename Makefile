@@ -1,0 +1,32 @@
+# Two entry points on a fresh machine with only Python 3: `make run` and `make test`.
+# Each creates the virtual environment when it is missing. torch comes first and pinned,
+# so that the CPU wheel is used and nothing later resolves a CUDA build.
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+SUITE ?= sota
+
+.PHONY: setup run test lint perf clean
+
+$(BIN)/bench: pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install -q --disable-pip-version-check torch==2.13.0
+	$(BIN)/pip install -q --disable-pip-version-check -e '.[dev]'
+	touch $(BIN)/bench
+
+setup: $(BIN)/bench
+
+run: setup
+	$(BIN)/bench run --suite $(SUITE)
+
+test: setup
+	MLFLOW_DISABLE_TELEMETRY=true $(BIN)/python -m pytest
+
+lint: setup
+	$(BIN)/ruff check .
+
+perf: setup
+	$(BIN)/bench perf env
+
+clean:
+	rm -rf $(VENV) build *.egg-info
