@@ -1,0 +1,1 @@
+"""Datasets of expert demonstrations: generation, storage, caching and training batches."""

@@ -1,0 +1,296 @@
+"""CraftWorld datasets on disk: config, manifest, atomic build, cache by config hash, loading.
+
+A dataset folder holds ``manifest.json`` and two ``.npz`` archives of plain arrays (loaded with
+``allow_pickle=False``): ``train.npz`` (six demonstrations per sample, see generate.ROLES) and
+``test_references.npz`` (20 n successful n-skill references for each n). Demonstrations are
+stored as initial state plus actions; frames are replayed through the batched core on load.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import multiprocessing
+import os
+import shutil
+import tempfile
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from benchmark.craftworld.env import ENV_VERSION
+from benchmark.craftworld.expert import EXPERT_STYLES
+from benchmark.data import generate
+from benchmark.data.generate import ROLES, DemoBlock
+from benchmark.errors import BenchError
+
+FORMAT_VERSION = 1
+MAX_LIST_LENGTH = 16
+TEST_LENGTHS = (1, 2, 4, 8, 16)
+_ARRAYS = ("initial", "skills", "actions", "offsets", "events")
+
+
+@dataclass(frozen=True)
+class DatasetConfig:
+    """Everything that decides a dataset's content (its hash names the cache folder)."""
+
+    num_samples: int = 50_000
+    """training samples kept (each with its reference and four partners)"""
+    min_skills: int = 1
+    """shortest skill list of a training demonstration"""
+    max_skills: int = 3
+    """longest skill list of a training demonstration"""
+    expert_style: str = "reference"
+    """'reference' (incidental events, as the paper's data) or 'clean'"""
+    validation_fraction: float = 0.05
+    """share of samples held out for validation (imitation accuracy, studies)"""
+    test_references_per_skill: int = 20
+    """the protocol keeps this many times n references of n skills"""
+    test_lengths: tuple[int, ...] = field(default=TEST_LENGTHS)
+    """list lengths n of the test references"""
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.num_samples < 1:
+            raise BenchError(f"num_samples must be a positive integer, got {self.num_samples}")
+        if not 1 <= self.min_skills <= self.max_skills <= MAX_LIST_LENGTH:
+            raise BenchError(
+                f"skill list lengths {self.min_skills}..{self.max_skills} out of range; "
+                f"allowed: 1 <= min_skills <= max_skills <= {MAX_LIST_LENGTH}"
+            )
+        if self.expert_style not in EXPERT_STYLES:
+            raise BenchError(f"unknown expert style {self.expert_style!r}; "
+                             f"allowed: {', '.join(EXPERT_STYLES)}")
+        if not 0.0 <= self.validation_fraction < 1.0:
+            raise BenchError(f"validation_fraction must be in [0, 1), got "
+                             f"{self.validation_fraction}")
+        if self.test_references_per_skill < 1:
+            raise BenchError("test_references_per_skill must be a positive integer, got "
+                             f"{self.test_references_per_skill}")
+        bad = [n for n in self.test_lengths if not 1 <= n <= MAX_LIST_LENGTH]
+        if bad or not self.test_lengths:
+            raise BenchError(f"test list length {bad[0] if bad else '(none)'} out of range; "
+                             f"allowed: 1..{MAX_LIST_LENGTH}")
+
+    def to_dict(self) -> dict:
+        values = asdict(self)
+        values["test_lengths"] = list(self.test_lengths)
+        return values
+
+    @classmethod
+    def from_dict(cls, values: dict) -> DatasetConfig:
+        values = dict(values)
+        if "test_lengths" in values:
+            values["test_lengths"] = tuple(values["test_lengths"])
+        return cls(**values)
+
+    def digest(self) -> str:
+        canonical = json.dumps({"format": FORMAT_VERSION, "env": ENV_VERSION, **self.to_dict()},
+                               sort_keys=True)
+        return hashlib.sha256(canonical.encode()).hexdigest()[:16]
+
+
+# --- building ------------------------------------------------------------------------------
+def _parallel(function, jobs: Iterator, workers: int):
+    if workers <= 1:
+        yield from map(function, jobs)
+        return
+    context = multiprocessing.get_context("fork" if os.name == "posix" else "spawn")
+    with context.Pool(workers) as pool:
+        yield from pool.imap(function, jobs)
+
+
+def _training_blocks(config: DatasetConfig, workers: int, progress: bool) -> dict[str, DemoBlock]:
+    def jobs() -> Iterator:
+        chunk = 0
+        while True:
+            yield (config.seed, chunk, config.min_skills, config.max_skills, config.expert_style)
+            chunk += 1
+
+    pieces: dict[str, list[DemoBlock]] = {role: [] for role in ROLES}
+    kept = 0
+    with tqdm(total=config.num_samples, desc="training samples", unit="sample",
+              disable=not progress) as bar:
+        for result in _parallel(generate.training_chunk, jobs(), workers):
+            for role in ROLES:
+                pieces[role].append(result[role])
+            got = len(result["current"].initial)
+            bar.update(min(got, config.num_samples - kept))
+            kept += got
+            if kept >= config.num_samples:
+                break
+    rows = np.arange(config.num_samples)
+    return {role: DemoBlock.concatenate(pieces[role]).take(rows) for role in ROLES}
+
+
+def _test_blocks(config: DatasetConfig, workers: int, progress: bool) -> dict[int, DemoBlock]:
+    blocks = {}
+    for n in tqdm(config.test_lengths, desc="test references", unit="length",
+                  disable=not progress):
+        wanted = config.test_references_per_skill * n
+        pieces, kept, chunk = [], 0, 0
+        while kept < wanted:
+            batch = [(config.seed, n, chunk + i, config.expert_style) for i in range(workers)]
+            for block in _parallel(generate.test_reference_chunk, iter(batch), workers):
+                pieces.append(block)
+                kept += len(block.initial)
+            chunk += workers
+        blocks[n] = DemoBlock.concatenate(pieces).take(np.arange(wanted))
+    return blocks
+
+
+def _validation_split(config: DatasetConfig) -> np.ndarray:
+    """True for validation samples: decided by a hash of (seed, sample index), so a sample's
+    split never depends on how many samples were asked for."""
+    keys = np.arange(config.num_samples, dtype=np.uint64)
+    mixed = (keys + np.uint64(config.seed) * np.uint64(0x9E3779B97F4A7C15)) * np.uint64(
+        0xBF58476D1CE4E5B9)
+    mixed ^= mixed >> np.uint64(31)
+    return (mixed % np.uint64(1_000_000)) < int(config.validation_fraction * 1_000_000)
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for piece in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(piece)
+    return digest.hexdigest()
+
+
+def _save_block_arrays(prefix: str, block: DemoBlock, arrays: dict[str, np.ndarray]) -> None:
+    for name in _ARRAYS:
+        arrays[f"{prefix}/{name}"] = getattr(block, name)
+
+
+def build_dataset(config: DatasetConfig, folder: Path, workers: int = 2,
+                  progress: bool = True) -> Path:
+    """Generate the dataset into ``folder`` atomically: written under a temporary name in the
+    same parent, then renamed. A failure leaves nothing behind."""
+    folder = Path(folder)
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    scratch = Path(tempfile.mkdtemp(prefix=f".{folder.name}.tmp-", dir=folder.parent))
+    try:
+        training = _training_blocks(config, workers, progress)
+        tests = _test_blocks(config, workers, progress)
+        train_arrays: dict[str, np.ndarray] = {"validation": _validation_split(config)}
+        for role, block in training.items():
+            _save_block_arrays(role, block, train_arrays)
+        test_arrays: dict[str, np.ndarray] = {}
+        for n, block in tests.items():
+            _save_block_arrays(f"n{n}", block, test_arrays)
+        np.savez(scratch / "train.npz", **train_arrays)
+        np.savez(scratch / "test_references.npz", **test_arrays)
+        validation = int(train_arrays["validation"].sum())
+        manifest = {
+            "format_version": FORMAT_VERSION,
+            "env_version": ENV_VERSION,
+            "config": config.to_dict(),
+            "config_hash": config.digest(),
+            "seed": config.seed,
+            "counts": {
+                "samples": config.num_samples,
+                "train": config.num_samples - validation,
+                "validation": validation,
+                "test_references": {str(n): len(b.initial) for n, b in tests.items()},
+                "demonstrations": config.num_samples * len(ROLES),
+                "frames": int(sum(b.lengths().sum() + len(b.initial) for b in training.values())),
+            },
+            "files": {name: _sha256(scratch / name)
+                      for name in ("train.npz", "test_references.npz")},
+        }
+        (scratch / "manifest.json").write_text(json.dumps(manifest, indent=2))
+        if folder.exists():
+            shutil.rmtree(folder)
+        os.rename(scratch, folder)
+    except BaseException:
+        shutil.rmtree(scratch, ignore_errors=True)
+        raise
+    return folder
+
+
+def dataset_folder(config: DatasetConfig, root: Path) -> Path:
+    return Path(root) / f"craftworld-{config.digest()}"
+
+
+def make_dataset(config: DatasetConfig, root: Path, workers: int = 2,
+                 progress: bool = True, force: bool = False) -> tuple[Path, bool]:
+    """The cached dataset of this config under ``root``, built if missing or broken.
+
+    Returns (folder, reused)."""
+    folder = dataset_folder(config, root)
+    if folder.exists() and not force:
+        try:
+            read_manifest(folder, verify=True)
+            return folder, True
+        except BenchError:
+            pass  # a broken cache entry is rebuilt below
+    return build_dataset(config, folder, workers, progress), False
+
+
+# --- loading -------------------------------------------------------------------------------
+def read_manifest(folder: Path, verify: bool = True) -> dict:
+    """The manifest of a dataset folder, checked against its files; BenchError when it does not
+    match (missing, another format, altered or truncated files)."""
+    folder = Path(folder)
+    path = folder / "manifest.json"
+    if not path.is_file():
+        raise BenchError(f"{folder} is not a dataset folder: no manifest.json")
+    try:
+        manifest = json.loads(path.read_text())
+    except json.JSONDecodeError as error:
+        raise BenchError(f"{path}: manifest is not valid JSON ({error.msg})") from None
+    if manifest.get("format_version") != FORMAT_VERSION:
+        raise BenchError(f"{path}: format_version {manifest.get('format_version')!r}; "
+                         f"this version reads {FORMAT_VERSION}")
+    try:
+        config = DatasetConfig.from_dict(manifest["config"])
+    except (KeyError, TypeError) as error:
+        raise BenchError(f"{path}: config does not match DatasetConfig ({error})") from None
+    if manifest.get("config_hash") != config.digest():
+        raise BenchError(f"{path}: config_hash does not match its config")
+    if verify:
+        for name, expected in manifest.get("files", {}).items():
+            file = folder / name
+            if not file.is_file():
+                raise BenchError(f"{folder}: {name} is missing")
+            if _sha256(file) != expected:
+                raise BenchError(f"{folder}: checksum of {name} does not match the manifest")
+    return manifest
+
+
+def _load_block(archive: np.lib.npyio.NpzFile, prefix: str) -> DemoBlock:
+    return DemoBlock(**{name: archive[f"{prefix}/{name}"] for name in _ARRAYS})
+
+
+@dataclass
+class CraftDataset:
+    """A loaded dataset: the six demonstration blocks, the split and the test references."""
+
+    folder: Path
+    manifest: dict
+    config: DatasetConfig
+    roles: dict[str, DemoBlock]
+    validation: np.ndarray
+    test_references: dict[int, DemoBlock]
+
+    @classmethod
+    def load(cls, folder: Path, verify: bool = True) -> CraftDataset:
+        manifest = read_manifest(folder, verify)
+        folder = Path(folder)
+        with np.load(folder / "train.npz", allow_pickle=False) as archive:
+            roles = {role: _load_block(archive, role) for role in ROLES}
+            validation = archive["validation"]
+        config = DatasetConfig.from_dict(manifest["config"])
+        with np.load(folder / "test_references.npz", allow_pickle=False) as archive:
+            tests = {n: _load_block(archive, f"n{n}") for n in config.test_lengths}
+        return cls(folder, manifest, config, roles, validation, tests)
+
+    def split_indices(self, split: str) -> np.ndarray:
+        if split == "train":
+            return np.nonzero(~self.validation)[0]
+        if split == "validation":
+            return np.nonzero(self.validation)[0]
+        raise BenchError(f"unknown split {split!r}; allowed: train, validation")
