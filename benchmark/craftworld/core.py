@@ -84,7 +84,7 @@ def _repeat_types(extra: np.ndarray) -> np.ndarray:
 class CraftWorldBatch:
     """B CraftWorlds stepping together; images are kept current by rewriting touched cells."""
 
-    def __init__(self, num_worlds: int) -> None:
+    def __init__(self, num_worlds: int, keep_images: bool = True) -> None:
         if num_worlds < 1:
             raise ValueError(f"num_worlds must be positive, got {num_worlds}")
         self.num_worlds = num_worlds
@@ -93,7 +93,11 @@ class CraftWorldBatch:
         self.holding = np.zeros(num_worlds, dtype=np.int8)
         self.hunger = np.ones(num_worlds, dtype=np.float32)
         self.steps = np.zeros(num_worlds, dtype=np.int32)
-        self.images = np.zeros((num_worlds, *render.IMAGE_SHAPE), dtype=np.uint8)
+        # Replaying stored demonstrations needs states only; skipping the images saves the
+        # memory and time of pictures nobody looks at.
+        self.keep_images = keep_images
+        self.images = np.zeros((num_worlds if keep_images else 0, *render.IMAGE_SHAPE),
+                               dtype=np.uint8)
         self._rows = np.arange(num_worlds)
 
     # --- state in and out -------------------------------------------------------------
@@ -116,9 +120,10 @@ class CraftWorldBatch:
         self.holding[worlds] = state["holding"]
         self.hunger[worlds] = state["hunger"]
         self.steps[worlds] = 0
-        self.images[worlds] = render.render_images(
-            self.grid[worlds], self.agent[worlds], self.holding[worlds], self.hunger[worlds]
-        )
+        if self.keep_images:
+            self.images[worlds] = render.render_images(
+                self.grid[worlds], self.agent[worlds], self.holding[worlds], self.hunger[worlds]
+            )
 
     def pack(self) -> np.ndarray:
         """Every world as a 103-byte row (see PACKED_SIZE)."""
@@ -162,7 +167,8 @@ class CraftWorldBatch:
         self.holding = np.where(picks, picked, np.where(drops, 0, self.holding)).astype(np.int8)
         self.steps += 1
 
-        self._redraw(before, target)
+        if self.keep_images:
+            self._redraw(before, target)
         changes = np.zeros((self.num_worlds, NUM_TYPES + 1), dtype=np.int8)
         changed = old_code != new_code
         np.subtract.at(changes, (rows[changed], old_code[changed]), 1)

@@ -1,0 +1,326 @@
+"""The agent interface, the agent registry and checkpoint files.
+
+An agent has two sides that the harness drives separately (as in robomimic):
+
+- training: ``train_step(batch)`` does one optimiser update and returns float metrics named like
+  ``losses/total`` or ``metrics/accuracy``;
+- acting (batched, no gradient, eval mode): ``encode_task`` turns a reference demonstration into a
+  plan vector, and ``action_logits`` scores the 6 actions. The harness composes tasks by summing plan
+  vectors and samples actions itself.
+
+Agents register under a name with ``@register_agent("cpv-full")``. The built-in ones live in
+``baselines`` and ``skill``; other installed packages add theirs through the entry-point group
+``skill_bench.agents`` (each entry point names a module whose import registers its agents).
+"""
+
+from __future__ import annotations
+
+import abc
+import dataclasses
+import importlib
+import importlib.metadata
+import os
+import tempfile
+import typing
+import warnings
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any, ClassVar, TypeVar
+
+import torch
+
+from benchmark.errors import BenchError
+
+ENTRY_POINT_GROUP = "skill_bench.agents"
+NUM_ACTIONS = 6
+
+AgentType = TypeVar("AgentType", bound="type[Agent]")
+
+
+class Agent(abc.ABC):
+    """One imitation learner: a network, its optimiser and its configuration.
+
+    A subclass sets ``self.model`` (every learnable weight in one ``torch.nn.Module``) and
+    ``self.optimizer`` in its ``__init__``; checkpoints are built from those two.
+    """
+
+    name: ClassVar[str]
+    """The registered name; ``register_agent`` sets it."""
+    Config: ClassVar[type]
+    """A dataclass of hyperparameters, every field with a default."""
+
+    model: torch.nn.Module
+    optimizer: torch.optim.Optimizer
+
+    def __init__(
+        self,
+        config: Any,
+        observation_shape: tuple[int, int, int],
+        device: torch.device | str = "cpu",
+        seed: int = 0,
+    ) -> None:
+        if not isinstance(config, self.Config):
+            raise TypeError(f"{self.name} expects a {self.Config.__name__}, got {type(config)!r}")
+        shape = tuple(observation_shape)
+        if len(shape) != 3 or not all(isinstance(size, int) and size > 0 for size in shape):
+            raise BenchError(
+                f"observation_shape must be (channels, height, width) positive ints, got {shape}"
+            )
+        self.config = config
+        self.observation_shape: tuple[int, int, int] = shape  # type: ignore[assignment]
+        self.device = torch.device(device)
+        self.seed = seed
+
+    # Training side.
+
+    @abc.abstractmethod
+    def train_step(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+        """One optimiser update on ``batch``; returns its losses and metrics as floats."""
+
+    # Acting side.
+
+    @abc.abstractmethod
+    def encode_task(self, ref_start: torch.Tensor, ref_end: torch.Tensor) -> torch.Tensor:
+        """Plan vectors (B, D) of reference demonstrations given by their first and last frames."""
+
+    @abc.abstractmethod
+    def action_logits(
+        self, task: torch.Tensor, start: torch.Tensor, current: torch.Tensor
+    ) -> torch.Tensor:
+        """Action logits (B, 6) for plan vectors ``task`` from episodes' first and current frames."""
+
+    # Checkpoints.
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to resume: weights, optimiser state, config and agent name.
+
+        Only tensors and plain Python values, so that ``torch.load(weights_only=True)`` reads it.
+        """
+        return {
+            "agent": self.name,
+            "config": dataclasses.asdict(self.config),
+            "observation_shape": list(self.observation_shape),
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+        }
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Restore ``state_dict()`` output; refuses one from another agent, config or shape."""
+        expected = ("agent", "config", "observation_shape", "model", "optimizer")
+        if not isinstance(state, Mapping) or any(key not in state for key in expected):
+            raise BenchError(f"not an agent checkpoint: expected the keys {', '.join(expected)}")
+        if state["agent"] != self.name:
+            raise BenchError(f"checkpoint is for agent {state['agent']!r}, not {self.name!r}")
+        own_config = dataclasses.asdict(self.config)
+        saved_config = dict(state["config"])
+        differing = sorted(
+            key
+            for key in own_config.keys() | saved_config.keys()
+            if own_config.get(key, "<missing>") != saved_config.get(key, "<missing>")
+        )
+        if differing:
+            details = ", ".join(
+                f"{key} (checkpoint {saved_config.get(key, '<missing>')!r}, "
+                f"agent {own_config.get(key, '<missing>')!r})"
+                for key in differing
+            )
+            raise BenchError(f"checkpoint config of {self.name} differs in {details}")
+        if tuple(state["observation_shape"]) != self.observation_shape:
+            raise BenchError(
+                f"checkpoint is for observations of shape {tuple(state['observation_shape'])}, "
+                f"not {self.observation_shape}"
+            )
+        try:
+            self.model.load_state_dict(state["model"])
+            self.optimizer.load_state_dict(state["optimizer"])
+        except (RuntimeError, ValueError, KeyError) as error:
+            first_line = str(error).strip().splitlines()[0] if str(error).strip() else repr(error)
+            raise BenchError(f"checkpoint weights do not fit {self.name}: {first_line}") from error
+
+
+def save_checkpoint(agent: Agent, path: str | os.PathLike[str]) -> None:
+    """Write ``agent.state_dict()`` to ``path`` atomically: a reader sees the old or the new file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(handle, "wb") as file:
+            torch.save(agent.state_dict(), file)
+            file.flush()
+            os.fsync(file.fileno())
+        os.replace(temporary, path)
+    except BaseException:
+        Path(temporary).unlink(missing_ok=True)
+        raise
+
+
+def load_checkpoint(agent: Agent, path: str | os.PathLike[str]) -> None:
+    """Restore ``agent`` from a file written by ``save_checkpoint`` (tensors onto its device)."""
+    path = Path(path)
+    if not path.is_file():
+        raise BenchError(f"no checkpoint file at {path}")
+    try:
+        state = torch.load(path, map_location=agent.device, weights_only=True)
+    except Exception as error:
+        first_line = str(error).strip().splitlines()[0] if str(error).strip() else repr(error)
+        raise BenchError(f"cannot read checkpoint {path}: {first_line}") from error
+    agent.load_state_dict(state)
+
+
+# Registry.
+
+_REGISTRY: dict[str, type[Agent]] = {}
+_discovered = False
+
+
+def register_agent(name: str) -> Callable[[AgentType], AgentType]:
+    """Class decorator: register an ``Agent`` subclass under ``name`` (and set its ``name``)."""
+
+    def decorate(cls: AgentType) -> AgentType:
+        if not (isinstance(cls, type) and issubclass(cls, Agent)):
+            raise TypeError(f"register_agent({name!r}) decorates Agent subclasses, got {cls!r}")
+        if not dataclasses.is_dataclass(getattr(cls, "Config", None)):
+            raise TypeError(f"agent {name!r} needs a dataclass Config")
+        if name in _REGISTRY:
+            raise ValueError(f"agent {name!r} is already registered by {_REGISTRY[name]!r}")
+        cls.name = name
+        _REGISTRY[name] = cls
+        return cls
+
+    return decorate
+
+
+def _discover_agents() -> None:
+    """Import the built-in agents and the plugins' entry points, once."""
+    global _discovered
+    if _discovered:
+        return
+    # Set first, so that a plugin asking for the registry while it is imported does not recurse.
+    _discovered = True
+    try:
+        importlib.import_module("baselines")
+    except BaseException:
+        _discovered = False
+        raise
+    try:
+        importlib.import_module("skill")
+    except ModuleNotFoundError as error:
+        if error.name != "skill":
+            warnings.warn(f"skill agents are unavailable: {error}", RuntimeWarning, stacklevel=3)
+    except Exception as error:
+        warnings.warn(f"skill agents are unavailable: {error!r}", RuntimeWarning, stacklevel=3)
+    for entry_point in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP):
+        try:
+            entry_point.load()
+        except Exception as error:
+            warnings.warn(
+                f"skipping agent plugin {entry_point.name!r} ({entry_point.value}): {error!r}",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+
+
+def available_agents() -> list[str]:
+    """The registered agent names, sorted."""
+    _discover_agents()
+    return sorted(_REGISTRY)
+
+
+def get_agent(name: str) -> type[Agent]:
+    """The agent class registered under ``name``."""
+    _discover_agents()
+    if name not in _REGISTRY:
+        raise BenchError(f"unknown agent {name!r}; allowed: {', '.join(sorted(_REGISTRY))}")
+    return _REGISTRY[name]
+
+
+def _config_types(config_class: type) -> dict[str, Any]:
+    """Field name -> resolved type (the modules use ``from __future__ import annotations``)."""
+    hints = typing.get_type_hints(config_class)
+    return {field.name: hints.get(field.name, field.type) for field in dataclasses.fields(config_class)}
+
+
+def _field_default(field: dataclasses.Field[Any]) -> Any:
+    if field.default is not dataclasses.MISSING:
+        return field.default
+    if field.default_factory is not dataclasses.MISSING:
+        return field.default_factory()
+    return dataclasses.MISSING
+
+
+def agent_config_fields(name: str) -> list[tuple[str, str, Any]]:
+    """(field name, type name, default) for each hyperparameter of agent ``name``."""
+    config_class = get_agent(name).Config
+    types = _config_types(config_class)
+    return [
+        (
+            field.name,
+            getattr(types[field.name], "__name__", str(types[field.name])),
+            _field_default(field),
+        )
+        for field in dataclasses.fields(config_class)
+    ]
+
+
+_TRUE_WORDS = frozenset({"true", "yes", "on", "1"})
+_FALSE_WORDS = frozenset({"false", "no", "off", "0"})
+
+
+def _coerce(agent_name: str, field_name: str, field_type: Any, value: Any) -> Any:
+    """Convert a TOML or command-line value to the field's type; BenchError when it cannot."""
+
+    def refuse() -> BenchError:
+        type_name = getattr(field_type, "__name__", str(field_type))
+        return BenchError(f"{agent_name} config field {field_name} needs a {type_name}, got {value!r}")
+
+    if field_type is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.strip().lower() in _TRUE_WORDS | _FALSE_WORDS:
+            return value.strip().lower() in _TRUE_WORDS
+        raise refuse()
+    if field_type is int:
+        if isinstance(value, bool):
+            raise refuse()
+        if isinstance(value, int):
+            return value
+        if isinstance(value, float) and value.is_integer():
+            return int(value)
+        if isinstance(value, str):
+            try:
+                return int(value.strip())
+            except ValueError:
+                raise refuse() from None
+        raise refuse()
+    if field_type is float:
+        if isinstance(value, bool):
+            raise refuse()
+        if isinstance(value, int | float):
+            return float(value)
+        if isinstance(value, str):
+            try:
+                return float(value.strip())
+            except ValueError:
+                raise refuse() from None
+        raise refuse()
+    if field_type is str:
+        if isinstance(value, str):
+            return value
+        raise refuse()
+    return value
+
+
+def make_config(name: str, overrides: Mapping[str, Any] | None = None) -> Any:
+    """Agent ``name``'s Config with ``overrides`` applied (values may be strings, as from a CLI)."""
+    config_class = get_agent(name).Config
+    types = _config_types(config_class)
+    overrides = dict(overrides or {})
+    unknown = sorted(set(overrides) - set(types))
+    if unknown:
+        raise BenchError(
+            f"unknown {name} config field {unknown[0]!r}; allowed: {', '.join(types)}"
+        )
+    coerced = {
+        key: _coerce(name, key, types[key], value) for key, value in overrides.items()
+    }
+    return config_class(**coerced)

@@ -1,0 +1,130 @@
+"""Training batches: sampled from a dataset as packed states, rendered on the training device.
+
+Sample construction follows the reference (spec 7): with probability 0.5 the reference and the
+demonstration swap roles; the current frame t is drawn uniformly among the frames that carry an
+expert action; the label is the expert action at t.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from benchmark.craftworld import render
+from benchmark.craftworld.core import PACKED_SIZE
+from benchmark.craftworld.rules import GRID_SIZE, NUM_CELLS, NUM_TYPES
+from benchmark.data.dataset import CraftDataset
+from benchmark.data.replay import replay_final, replay_frames
+
+FRAME_KEYS = ("ref_start", "ref_end", "start", "current", "end")
+
+
+def observation_shape(observation: str) -> tuple[int, int, int]:
+    """Channels-first shape of what networks see."""
+    if observation == "image":
+        height, width, channels = render.IMAGE_SHAPE
+    else:
+        height, width, channels = render.SYMBOLIC_SHAPE
+    return channels, height, width
+
+
+class TorchRenderer:
+    """Packed states (N, 103) uint8 -> observations (N, C, H, W) float32 in [0, 1], on a device.
+
+    The same patch table as the numpy renderer, so both give identical pictures."""
+
+    def __init__(self, observation: str, device: torch.device | str = "cpu") -> None:
+        self.observation = observation
+        self.device = torch.device(device)
+        self.patches = torch.as_tensor(render.PATCHES, device=self.device)
+        self.cells = torch.arange(NUM_CELLS, device=self.device)
+
+    def __call__(self, packed: np.ndarray | torch.Tensor) -> torch.Tensor:
+        packed = torch.as_tensor(packed, device=self.device).reshape(-1, PACKED_SIZE).long()
+        grid = packed[:, :NUM_CELLS]
+        agent = packed[:, NUM_CELLS]
+        holding = packed[:, NUM_CELLS + 1]
+        hunger = packed[:, NUM_CELLS + 2]
+        if self.observation == "image":
+            return self._images(grid, agent, holding, hunger)
+        return self._symbolic(grid, agent, holding, hunger)
+
+    def _images(self, grid, agent, holding, hunger) -> torch.Tensor:
+        count = grid.shape[0]
+        agent_here = (self.cells[None, :] == agent[:, None]).long()
+        held = holding[:, None] * agent_here
+        patches = self.patches[grid, agent_here, held]  # (N, 100, 3, 3, 3)
+        top = patches.reshape(count, GRID_SIZE, GRID_SIZE, 3, 3, 3).permute(0, 1, 3, 2, 4, 5)
+        top = top.reshape(count, 3 * GRID_SIZE, 3 * GRID_SIZE, 3)
+        status = torch.zeros(count, 3, 3 * GRID_SIZE, 3, dtype=torch.uint8, device=self.device)
+        status[:, :, 0:3, 0] = hunger.to(torch.uint8)[:, None, None]
+        status[:, :, 3:6, :] = ((holding > 0).to(torch.uint8) * 255)[:, None, None, None]
+        image = torch.cat([top, status], dim=1)
+        return image.permute(0, 3, 1, 2).float().div_(255.0)
+
+    def _symbolic(self, grid, agent, holding, hunger) -> torch.Tensor:
+        count = grid.shape[0]
+        planes = torch.nn.functional.one_hot(grid, NUM_TYPES + 1).float()
+        planes[..., 0] = 0.0  # plane 0 is the agent, not "empty"
+        rows = torch.arange(count, device=self.device)
+        planes[rows, agent, 0] = 1.0
+        holders = rows[holding > 0]
+        planes[holders, agent[holders], holding[holders]] = 1.0
+        top = planes.reshape(count, GRID_SIZE, GRID_SIZE, NUM_TYPES + 1)
+        status = torch.zeros(count, 1, GRID_SIZE, NUM_TYPES + 1, device=self.device)
+        status[:, 0, 0, 0] = (hunger > 127).float()
+        status[holders, 0, 1, 0] = 1.0
+        status[holders, 0, 2, holding[holders]] = 1.0
+        return torch.cat([top, status], dim=1).permute(0, 3, 1, 2).contiguous()
+
+
+class BatchSampler:
+    """Draws training batches of one split; everything random comes from ``seed``."""
+
+    def __init__(self, dataset: CraftDataset, split: str, observation: str,
+                 device: torch.device | str = "cpu") -> None:
+        self.indices = dataset.split_indices(split)
+        self.render = TorchRenderer(observation, device)
+        # Both sides can be the demonstration (the role swap), so both keep every frame.
+        self.frames = {}
+        self.actions = {}
+        for role in ("current", "reference"):
+            block = dataset.roles[role]
+            self.frames[role] = replay_frames(block)
+            self.actions[role] = (block.actions, block.offsets)
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def packed_batch(self, rng: np.random.Generator, size: int) -> dict[str, np.ndarray]:
+        samples = self.indices[rng.integers(0, len(self.indices), size=size)]
+        swap = rng.random(size) < 0.5
+        out = {key: np.empty((size, PACKED_SIZE), np.uint8) for key in FRAME_KEYS}
+        out["action"] = np.empty(size, np.int64)
+        draws = rng.random(size)
+        for demo_role, ref_role, rows in (("current", "reference", ~swap),
+                                          ("reference", "current", swap)):
+            picked = samples[rows]
+            frames, offsets = self.frames[demo_role]
+            ref_frames, ref_offsets = self.frames[ref_role]
+            actions, action_offsets = self.actions[demo_role]
+            lengths = offsets[picked + 1] - offsets[picked] - 1
+            t = np.minimum((draws[rows] * lengths).astype(np.int64), lengths - 1)
+            out["start"][rows] = frames[offsets[picked]]
+            out["current"][rows] = frames[offsets[picked] + t]
+            out["end"][rows] = frames[offsets[picked + 1] - 1]
+            out["ref_start"][rows] = ref_frames[ref_offsets[picked]]
+            out["ref_end"][rows] = ref_frames[ref_offsets[picked + 1] - 1]
+            out["action"][rows] = actions[action_offsets[picked] + t]
+        return out
+
+    def batch(self, rng: np.random.Generator, size: int) -> dict[str, torch.Tensor]:
+        packed = self.packed_batch(rng, size)
+        stacked = np.concatenate([packed[key] for key in FRAME_KEYS])
+        images = self.render(stacked).split(size)
+        batch = dict(zip(FRAME_KEYS, images, strict=True))
+        batch["action"] = torch.as_tensor(packed["action"], device=self.render.device)
+        return batch
+
+
+__all__ = ["FRAME_KEYS", "BatchSampler", "TorchRenderer", "observation_shape", "replay_final"]
