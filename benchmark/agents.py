@@ -4,9 +4,9 @@ An agent has two sides that the harness drives separately (as in robomimic):
 
 - training: ``train_step(batch)`` does one optimiser update and returns float metrics named like
   ``losses/total`` or ``metrics/accuracy``;
-- acting (batched, no gradient, eval mode): ``encode_task`` turns a reference demonstration into a
-  plan vector, and ``action_logits`` scores the 6 actions. The harness composes tasks by summing plan
-  vectors and samples actions itself.
+- acting (batched, no gradient, eval mode): ``encode_task`` turns a reference demonstration into
+  a plan vector, and ``action_logits`` scores the 6 actions. The harness composes tasks by summing
+  plan vectors and samples actions itself.
 
 Agents register under a name with ``@register_agent("cpv-full")``. The built-in ones live in
 ``baselines`` and ``skill``; other installed packages add theirs through the entry-point group
@@ -59,7 +59,7 @@ class Agent(abc.ABC):
         device: torch.device | str = "cpu",
         seed: int = 0,
     ) -> None:
-        if not isinstance(config, self.Config):
+        if type(config) is not self.Config:
             raise TypeError(f"{self.name} expects a {self.Config.__name__}, got {type(config)!r}")
         shape = tuple(observation_shape)
         if len(shape) != 3 or not all(isinstance(size, int) and size > 0 for size in shape):
@@ -87,7 +87,7 @@ class Agent(abc.ABC):
     def action_logits(
         self, task: torch.Tensor, start: torch.Tensor, current: torch.Tensor
     ) -> torch.Tensor:
-        """Action logits (B, 6) for plan vectors ``task`` from episodes' first and current frames."""
+        """Action logits (B, 6) for plan vectors ``task`` at episodes' first and current frames."""
 
     # Checkpoints.
 
@@ -134,18 +134,26 @@ class Agent(abc.ABC):
             self.model.load_state_dict(state["model"])
             self.optimizer.load_state_dict(state["optimizer"])
         except (RuntimeError, ValueError, KeyError) as error:
-            first_line = str(error).strip().splitlines()[0] if str(error).strip() else repr(error)
-            raise BenchError(f"checkpoint weights do not fit {self.name}: {first_line}") from error
+            raise BenchError(
+                f"checkpoint weights do not fit {self.name}: {_first_line(error)}"
+            ) from error
 
 
-def save_checkpoint(agent: Agent, path: str | os.PathLike[str]) -> None:
-    """Write ``agent.state_dict()`` to ``path`` atomically: a reader sees the old or the new file."""
+def save_checkpoint(
+    agent: Agent, path: str | os.PathLike[str], extra: Mapping[str, Any] | None = None
+) -> None:
+    """Write ``agent.state_dict()`` to ``path`` atomically: readers see the old or the new file.
+
+    ``extra`` (plain values, e.g. the training step) is stored beside it; ``load_checkpoint``
+    returns it.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    state = {**agent.state_dict(), "extra": dict(extra or {})}
     handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(handle, "wb") as file:
-            torch.save(agent.state_dict(), file)
+            torch.save(state, file)
             file.flush()
             os.fsync(file.fileno())
         os.replace(temporary, path)
@@ -154,17 +162,22 @@ def save_checkpoint(agent: Agent, path: str | os.PathLike[str]) -> None:
         raise
 
 
-def load_checkpoint(agent: Agent, path: str | os.PathLike[str]) -> None:
-    """Restore ``agent`` from a file written by ``save_checkpoint`` (tensors onto its device)."""
+def load_checkpoint(agent: Agent, path: str | os.PathLike[str]) -> dict[str, Any]:
+    """Restore ``agent`` from a ``save_checkpoint`` file (onto its device); returns the extra."""
     path = Path(path)
     if not path.is_file():
         raise BenchError(f"no checkpoint file at {path}")
     try:
         state = torch.load(path, map_location=agent.device, weights_only=True)
     except Exception as error:
-        first_line = str(error).strip().splitlines()[0] if str(error).strip() else repr(error)
-        raise BenchError(f"cannot read checkpoint {path}: {first_line}") from error
+        raise BenchError(f"cannot read checkpoint {path}: {_first_line(error)}") from error
     agent.load_state_dict(state)
+    return dict(state.get("extra", {}))
+
+
+def _first_line(error: BaseException) -> str:
+    text = str(error).strip()
+    return text.splitlines()[0] if text else repr(error)
 
 
 # Registry.
@@ -237,7 +250,9 @@ def get_agent(name: str) -> type[Agent]:
 def _config_types(config_class: type) -> dict[str, Any]:
     """Field name -> resolved type (the modules use ``from __future__ import annotations``)."""
     hints = typing.get_type_hints(config_class)
-    return {field.name: hints.get(field.name, field.type) for field in dataclasses.fields(config_class)}
+    return {
+        field.name: hints.get(field.name, field.type) for field in dataclasses.fields(config_class)
+    }
 
 
 def _field_default(field: dataclasses.Field[Any]) -> Any:
@@ -271,7 +286,9 @@ def _coerce(agent_name: str, field_name: str, field_type: Any, value: Any) -> An
 
     def refuse() -> BenchError:
         type_name = getattr(field_type, "__name__", str(field_type))
-        return BenchError(f"{agent_name} config field {field_name} needs a {type_name}, got {value!r}")
+        return BenchError(
+            f"{agent_name} config field {field_name} must be {type_name}, got {value!r}"
+        )
 
     if field_type is bool:
         if isinstance(value, bool):
@@ -317,10 +334,6 @@ def make_config(name: str, overrides: Mapping[str, Any] | None = None) -> Any:
     overrides = dict(overrides or {})
     unknown = sorted(set(overrides) - set(types))
     if unknown:
-        raise BenchError(
-            f"unknown {name} config field {unknown[0]!r}; allowed: {', '.join(types)}"
-        )
-    coerced = {
-        key: _coerce(name, key, types[key], value) for key, value in overrides.items()
-    }
+        raise BenchError(f"unknown {name} config field {unknown[0]!r}; allowed: {', '.join(types)}")
+    coerced = {key: _coerce(name, key, types[key], value) for key, value in overrides.items()}
     return config_class(**coerced)

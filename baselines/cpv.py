@@ -1,0 +1,240 @@
+"""CPV (compositional plan vectors): the baselines CPV-full and CPV-naive.
+
+A plan encoder g maps a pair of frames (first, last) to a plan vector; a state encoder f maps the
+current frame to a state vector. The policy sees f(s_t) and what is left to do,
+g(ref_0, ref_T) - g(s_0, s_t). CPV-full adds two triplet margin losses that make plan vectors
+additive; CPV-naive is the same network trained on cross-entropy only.
+
+Reads top to bottom: config, networks, losses, train step, acting side.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from benchmark.agents import NUM_ACTIONS, Agent, register_agent
+from benchmark.errors import BenchError
+
+
+@dataclass
+class CPVConfig:
+    learning_rate: float = 1e-3
+    """Adam learning rate (the reference's)."""
+    embedding_dim: int = 256
+    """Size of plan vectors g(.) and state vectors f(.)."""
+    hidden_dim: int = 256
+    """Width of the policy MLP's two hidden layers."""
+    pair_loss_weight: float = 1.0
+    """Weight of the pair loss: g(ref_0, ref_T) close to g(s_0, s_T) of the imitated trajectory."""
+    composition_loss_weight: float = 1.0
+    """Weight of the compositionality loss: g(s_0, s_t) + g(s_t, s_T) close to g(s_0, s_T)."""
+    margin: float = 1.0
+    """Margin of both triplet losses."""
+
+    def __post_init__(self) -> None:
+        positive = {
+            "learning_rate": self.learning_rate,
+            "embedding_dim": self.embedding_dim,
+            "hidden_dim": self.hidden_dim,
+        }
+        non_negative = {
+            "pair_loss_weight": self.pair_loss_weight,
+            "composition_loss_weight": self.composition_loss_weight,
+            "margin": self.margin,
+        }
+        for key, value in positive.items():
+            if not value > 0:
+                raise BenchError(f"CPV config field {key} must be > 0, got {value!r}")
+        for key, value in non_negative.items():
+            if not value >= 0:
+                raise BenchError(f"CPV config field {key} must be >= 0, got {value!r}")
+
+
+@dataclass
+class CPVNaiveConfig(CPVConfig):
+    pair_loss_weight: float = 0.0
+    """Off for CPV-naive; a loss term with weight 0 is neither computed nor reported."""
+    composition_loss_weight: float = 0.0
+    """Off for CPV-naive."""
+
+
+# Networks.
+
+# CraftWorld images have 3 x 3 pixels per cell, and the reference's first conv (k3 s3) turns each
+# cell into one position: 33 x 30 -> 11 x 10. A symbolic observation already is the 11 x 10 cell
+# grid, so there the first conv keeps its size (k3 s1 p1) and the rest of the network sees the
+# same 11 x 10 grid as with images. Frames with a side below this are treated as cell grids.
+PIXEL_FRAME_MIN_SIDE = 30
+
+
+class Encoder(nn.Module):
+    """The CPV CNN: 3 convs with ReLU, then a linear layer to ``embedding_dim`` (no activation)."""
+
+    def __init__(self, in_channels: int, height: int, width: int, embedding_dim: int) -> None:
+        super().__init__()
+        if min(height, width) >= PIXEL_FRAME_MIN_SIDE:
+            first = nn.Conv2d(in_channels, 16, kernel_size=3, stride=3)
+        else:
+            first = nn.Conv2d(in_channels, 16, kernel_size=3, stride=1, padding=1)
+        self.convs = nn.Sequential(
+            first,
+            nn.ReLU(),
+            nn.Conv2d(16, 32, kernel_size=5, stride=2, padding=2),
+            nn.ReLU(),
+            nn.Conv2d(32, 64, kernel_size=3, stride=2, padding=1),
+            nn.ReLU(),
+            nn.Flatten(),
+        )
+        with torch.no_grad():
+            flat_size = self.convs(torch.zeros(1, in_channels, height, width)).shape[1]
+        self.linear = nn.Linear(flat_size, embedding_dim)
+
+    def forward(self, frames: torch.Tensor) -> torch.Tensor:
+        return self.linear(self.convs(frames))
+
+
+class CPVNetwork(nn.Module):
+    """Plan encoder g over 2 frames on channels, state encoder f, policy MLP to 6 logits."""
+
+    def __init__(self, observation_shape: tuple[int, int, int], config: CPVConfig) -> None:
+        super().__init__()
+        channels, height, width = observation_shape
+        self.plan_encoder = Encoder(2 * channels, height, width, config.embedding_dim)
+        self.state_encoder = Encoder(channels, height, width, config.embedding_dim)
+        self.policy = nn.Sequential(
+            nn.Linear(2 * config.embedding_dim, config.hidden_dim),
+            nn.ReLU(),
+            nn.Linear(config.hidden_dim, config.hidden_dim),
+            nn.ReLU(),
+            nn.Linear(config.hidden_dim, NUM_ACTIONS),
+        )
+
+    def plan(self, first: torch.Tensor, last: torch.Tensor) -> torch.Tensor:
+        """g(first, last): the plan vector of going from frame ``first`` to frame ``last``."""
+        return self.plan_encoder(torch.cat([first, last], dim=1))
+
+    def act(
+        self, task: torch.Tensor, progress: torch.Tensor, current: torch.Tensor
+    ) -> torch.Tensor:
+        """Logits from what is left to do (``task - progress``) and the current frame."""
+        return self.policy(torch.cat([self.state_encoder(current), task - progress], dim=1))
+
+
+def kaiming_init(module: nn.Module, generator: torch.Generator) -> None:
+    """Kaiming-normal weights and zero biases for every conv and linear layer."""
+    for layer in module.modules():
+        if isinstance(layer, nn.Conv2d | nn.Linear):
+            nn.init.kaiming_normal_(layer.weight, nonlinearity="relu", generator=generator)
+            nn.init.zeros_(layer.bias)
+
+
+# Losses.
+
+
+def triplet_loss(anchor: torch.Tensor, positive: torch.Tensor, margin: float) -> torch.Tensor:
+    """Triplet margin loss (L2) whose negative for each sample is the next sample's positive."""
+    negative = torch.roll(positive, shifts=-1, dims=0)
+    return F.triplet_margin_loss(anchor, positive, negative, margin=margin, p=2)
+
+
+BATCH_KEYS = ("ref_start", "ref_end", "start", "current", "end", "action")
+
+
+@register_agent("cpv-full")
+class CPVAgent(Agent):
+    """CPV-full: cross-entropy plus the pair and compositionality losses."""
+
+    Config = CPVConfig
+
+    def __init__(
+        self,
+        config: CPVConfig,
+        observation_shape: tuple[int, int, int],
+        device: torch.device | str = "cpu",
+        seed: int = 0,
+    ) -> None:
+        super().__init__(config, observation_shape, device, seed)
+        generator = torch.Generator().manual_seed(seed)
+        # Every weight comes from ``generator``; fork_rng keeps the default initialisation that
+        # nn.Linear and nn.Conv2d run (and then overwritten) from disturbing the global RNG.
+        with torch.random.fork_rng(devices=[]):
+            model = CPVNetwork(self.observation_shape, config)
+        kaiming_init(model, generator)
+        self.model = model.to(self.device)
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.learning_rate)
+
+    # Training side.
+
+    def train_step(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+        missing = [key for key in BATCH_KEYS if key not in batch]
+        if missing:
+            raise BenchError(f"batch lacks {', '.join(missing)}; a CPV batch has {BATCH_KEYS}")
+        config = self.config
+        self.model.train()
+        size = batch["action"].shape[0]
+
+        # One pass of g over all the frame pairs the losses need.
+        pairs = [(batch["ref_start"], batch["ref_end"]), (batch["start"], batch["current"])]
+        if config.pair_loss_weight or config.composition_loss_weight:
+            pairs.append((batch["start"], batch["end"]))
+        if config.composition_loss_weight:
+            pairs.append((batch["current"], batch["end"]))
+        plans = self.model.plan(
+            torch.cat([first for first, _ in pairs]), torch.cat([last for _, last in pairs])
+        ).split(size)
+        reference_plan, progress_plan = plans[0], plans[1]
+
+        logits = self.model.act(reference_plan, progress_plan, batch["current"])
+        action_loss = F.cross_entropy(logits, batch["action"])
+        total = action_loss
+        metrics = {"losses/action": action_loss}
+        if config.pair_loss_weight:
+            pair_loss = triplet_loss(reference_plan, plans[2], config.margin)
+            total = total + config.pair_loss_weight * pair_loss
+            metrics["losses/pair"] = pair_loss
+        if config.composition_loss_weight:
+            composed_plan = progress_plan + plans[3]
+            composition_loss = triplet_loss(composed_plan, plans[2], config.margin)
+            total = total + config.composition_loss_weight * composition_loss
+            metrics["losses/composition"] = composition_loss
+        metrics["losses/total"] = total
+
+        self.optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        self.optimizer.step()
+
+        with torch.no_grad():
+            metrics["metrics/accuracy"] = (logits.argmax(dim=1) == batch["action"]).float().mean()
+            # One device-to-host copy for all the numbers.
+            values = torch.stack([value.detach().float() for value in metrics.values()]).tolist()
+        return dict(zip(metrics, values, strict=True))
+
+    # Acting side.
+
+    @torch.no_grad()
+    def encode_task(self, ref_start: torch.Tensor, ref_end: torch.Tensor) -> torch.Tensor:
+        self.model.eval()
+        return self.model.plan(ref_start.to(self.device), ref_end.to(self.device))
+
+    @torch.no_grad()
+    def action_logits(
+        self, task: torch.Tensor, start: torch.Tensor, current: torch.Tensor
+    ) -> torch.Tensor:
+        self.model.eval()
+        current = current.to(self.device)
+        progress = self.model.plan(start.to(self.device), current)
+        return self.model.act(task.to(self.device), progress, current)
+
+
+@register_agent("cpv-naive")
+class CPVNaiveAgent(CPVAgent):
+    """CPV-naive: the CPV network trained on cross-entropy only (the regulariser weights are 0)."""
+
+    Config = CPVNaiveConfig
+
+
+__all__ = ["CPVAgent", "CPVConfig", "CPVNaiveAgent", "CPVNaiveConfig"]

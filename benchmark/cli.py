@@ -1,0 +1,158 @@
+"""The `bench` command line. Bad input is one line on stderr and exit code 2, never a traceback."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from benchmark.errors import BenchError
+
+EXIT_BAD_INPUT = 2
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # argparse's own usage errors: one line, exit 2
+        raise BenchError(f"{self.prog}: {message}")
+
+
+def _csv(text: str) -> list[str]:
+    return [item.strip() for item in text.split(",") if item.strip()]
+
+
+def _int_csv(text: str) -> list[int]:
+    try:
+        return [int(item) for item in _csv(text)]
+    except ValueError:
+        raise BenchError(f"--seeds must be comma-separated integers, got {text!r}") from None
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="bench", description="SKILL-Bench: multi-task imitation learning.")
+    commands = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    run = commands.add_parser("run", help="train and evaluate a suite, tracked in MLflow")
+    run.add_argument("--suite", required=True, help="built-in suite name or a .toml file")
+    run.add_argument("--preset", help="smoke, cpu or paper (default: the suite's)")
+    run.add_argument("--agents", type=_csv, help="comma-separated subset of the suite's agents")
+    run.add_argument("--seeds", type=_int_csv, help="comma-separated seeds")
+    run.add_argument("--tracking-uri", help="MLflow store (default sqlite:///mlflow.db)")
+    run.add_argument("--work-dir", type=Path, default=Path(".bench"),
+                     help="datasets and checkpoints (default .bench)")
+    run.add_argument("--device", help="cpu or cuda (default: the preset's)")
+    run.add_argument("--force", action="store_true", help="rerun units already FINISHED")
+    run.add_argument("--no-progress", action="store_true")
+
+    commands.add_parser("agents", help="list registered agents and their config fields")
+    commands.add_parser("suites", help="list built-in suites, presets and protocols")
+
+    data = commands.add_parser("data", help="make or inspect datasets")
+    data_commands = data.add_subparsers(dest="data_command", required=True, parser_class=_Parser)
+    make = data_commands.add_parser("make", help="generate a dataset (cached by config hash)")
+    make.add_argument("--samples", type=int, default=50_000)
+    make.add_argument("--min-skills", type=int, default=1)
+    make.add_argument("--max-skills", type=int, default=3)
+    make.add_argument("--style", default="reference", help="expert style: reference or clean")
+    make.add_argument("--seed", type=int, default=0)
+    make.add_argument("--root", type=Path, default=Path(".bench/data"))
+    make.add_argument("--workers", type=int, default=2)
+    make.add_argument("--force", action="store_true", help="rebuild even when cached")
+    info = data_commands.add_parser("info", help="summarise a dataset folder")
+    info.add_argument("path", type=Path)
+    info.add_argument("--json", action="store_true")
+
+    perf = commands.add_parser("perf", help="benchmarks (speed and memory)")
+    perf_commands = perf.add_subparsers(dest="perf_command", required=True, parser_class=_Parser)
+    for name, text in (("env", "env steps/s, resets/s, expert and dataset speed"),
+                       ("train", "training samples/s vs a bare torch loop"),
+                       ("eval", "evaluation episodes/s of the six protocols")):
+        sub = perf_commands.add_parser(name, help=text)
+        sub.add_argument("--output", type=Path, default=Path(f"perf-results/{name}.json"))
+        sub.add_argument("--quick", action="store_true", help="smaller sizes, seconds")
+    return parser
+
+
+def _command_run(args: argparse.Namespace) -> None:
+    from benchmark.reporting import print_summary
+    from benchmark.runner import run_suite
+    from benchmark.suites import load_preset, load_suite
+
+    suite = load_suite(args.suite)
+    preset = load_preset(args.preset or suite.preset)
+    summary = run_suite(suite, preset, tracking_uri=args.tracking_uri, agents=args.agents,
+                        seeds=args.seeds, work_dir=args.work_dir, force=args.force,
+                        device=args.device, progress=not args.no_progress)
+    print_summary(summary, f"{suite.name} / {preset.name}")
+
+
+def _command_agents(_: argparse.Namespace) -> None:
+    from benchmark.agents import agent_config_fields, available_agents
+
+    for name in available_agents():
+        print(name)
+        for field_name, type_name, default in agent_config_fields(name):
+            print(f"  {field_name}: {type_name} = {default!r}")
+
+
+def _command_suites(_: argparse.Namespace) -> None:
+    from benchmark.protocols import PROTOCOLS
+    from benchmark.suites import builtin_presets, builtin_suites, load_preset, load_suite
+
+    for name in builtin_suites():
+        suite = load_suite(name)
+        print(f"suite {name}: agents {', '.join(suite.agents)}; seeds {list(suite.seeds)}; "
+              f"preset {suite.preset}")
+    for name in builtin_presets():
+        print(f"preset {name}: {load_preset(name).description}")
+    print("protocols: " + ", ".join(PROTOCOLS))
+
+
+def _command_data(args: argparse.Namespace) -> None:
+    from benchmark.data.dataset import DatasetConfig, make_dataset
+
+    if args.data_command == "make":
+        if args.workers < 1:
+            raise BenchError(f"--workers must be a positive integer, got {args.workers}")
+        config = DatasetConfig(num_samples=args.samples, min_skills=args.min_skills,
+                               max_skills=args.max_skills, expert_style=args.style,
+                               seed=args.seed)
+        folder, reused = make_dataset(config, args.root, workers=args.workers, force=args.force)
+        print(f"{'reused' if reused else 'built'} {folder}")
+        return
+    from benchmark.data.stats import dataset_summary, format_summary
+
+    summary = dataset_summary(args.path)
+    print(json.dumps(summary, indent=2) if args.json else format_summary(summary))
+
+
+def _command_perf(args: argparse.Namespace) -> None:
+    from benchmark import perf
+
+    if args.perf_command == "env":
+        perf.perf_env(args.output, quick=args.quick)
+    elif args.perf_command == "train":
+        perf.perf_train(args.output, quick=args.quick)
+    else:
+        perf.perf_eval(args.output, quick=args.quick)
+
+
+COMMANDS = {"run": _command_run, "agents": _command_agents, "suites": _command_suites,
+            "data": _command_data, "perf": _command_perf}
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        args = _build_parser().parse_args(argv)
+        COMMANDS[args.command](args)
+    except BenchError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,38 @@
+"""The summary table printed at the end of `bench run`."""
+
+from __future__ import annotations
+
+import pandas as pd
+from rich.console import Console
+from rich.table import Table
+
+
+def print_summary(summary: pd.DataFrame, title: str) -> None:
+    """Mean success (%) and episode length over seeds, one row per agent."""
+    console = Console()
+    if summary.empty:
+        console.print(f"{title}: no finished runs")
+        return
+    grouped = summary.groupby(["agent", "protocol"], sort=False)
+    means = grouped[["success_rate", "episode_length"]].mean()
+    seeds = grouped.size()
+    protocols = list(dict.fromkeys(summary["protocol"]))
+    table = Table(title=f"{title}: success % / mean episode length (mean over seeds)")
+    table.add_column("agent")
+    table.add_column("seeds")
+    for protocol in protocols:
+        table.add_column(protocol, justify="right")
+    table.add_column("imitation acc.", justify="right")
+    for agent in dict.fromkeys(summary["agent"]):
+        cells = []
+        for protocol in protocols:
+            if (agent, protocol) not in means.index:
+                cells.append("-")
+                continue
+            row = means.loc[(agent, protocol)]
+            length = "-" if pd.isna(row["episode_length"]) else f"{row['episode_length']:.1f}"
+            cells.append(f"{100 * row['success_rate']:.1f} / {length}")
+        accuracy = summary[summary["agent"] == agent]["imitation_accuracy"].mean()
+        count = int(seeds.loc[agent].max())
+        table.add_row(agent, str(count), *cells, f"{100 * accuracy:.1f}")
+    console.print(table)

@@ -1,0 +1,198 @@
+"""`bench run`: train and evaluate every (agent, seed) unit of a suite, tracked in MLflow.
+
+A unit is a pure function of its config (agent config, preset, protocols, seed, dataset), so a
+rerun skips units already FINISHED, and an interrupted unit resumes from its checkpoint.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import subprocess
+import tempfile
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+import torch
+
+import benchmark
+from benchmark.agents import get_agent, make_config, save_checkpoint
+from benchmark.craftworld.env import ENV_VERSION
+from benchmark.data.batches import BatchSampler, observation_shape
+from benchmark.data.dataset import CraftDataset, DatasetConfig, make_dataset
+from benchmark.errors import BenchError
+from benchmark.protocols import (
+    EvalSettings,
+    get_protocol,
+    imitation_accuracy,
+    run_protocol,
+    summarise,
+)
+from benchmark.suites import Preset, Suite
+from benchmark.tracking import UNIT_KEY_TAG, Tracker, flatten
+from benchmark.training import TrainSettings, train
+
+DEFAULT_WORK_DIR = Path(".bench")
+
+
+@dataclass(frozen=True)
+class Unit:
+    agent: str
+    seed: int
+    config: dict[str, Any]
+
+    def key(self, suite: Suite, preset: Preset, dataset_hash: str) -> str:
+        identity = {"agent": self.agent, "seed": self.seed, "config": self.config,
+                    "preset": preset.to_dict(), "protocols": list(suite.protocols),
+                    "dataset": dataset_hash, "env": ENV_VERSION}
+        return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:20]
+
+
+def resolve_device(requested: str) -> torch.device:
+    if requested == "cuda" and not torch.cuda.is_available():
+        return torch.device("cpu")  # the paper preset names cuda; a CPU machine still runs it
+    if requested not in ("cpu", "cuda") and not requested.startswith("cuda:"):
+        raise BenchError(f"unknown device {requested!r}; allowed: cpu, cuda, cuda:N")
+    return torch.device(requested)
+
+
+def git_commit() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                             cwd=Path(__file__).parent, timeout=5)
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def plan_units(suite: Suite, agents: list[str] | None, seeds: list[int] | None) -> list[Unit]:
+    chosen = agents or list(suite.agents)
+    units = []
+    for name in chosen:
+        get_agent(name)  # unknown agent: one-line error before anything starts
+        config = make_config(name, suite.agent_config.get(name, {}))
+        for seed in seeds or suite.seeds:
+            units.append(Unit(name, seed, asdict(config)))
+    return units
+
+
+def run_suite(suite: Suite, preset: Preset, tracking_uri: str | None = None,
+              agents: list[str] | None = None, seeds: list[int] | None = None,
+              work_dir: Path = DEFAULT_WORK_DIR, force: bool = False,
+              device: str | None = None, progress: bool = True) -> pd.DataFrame:
+    """Run a suite; returns the summary table (one row per unit and protocol)."""
+    units = plan_units(suite, agents, seeds)
+    for protocol in suite.protocols:
+        get_protocol(protocol)
+    torch_device = resolve_device(device or preset.device)
+    eval_settings = EvalSettings(**preset.eval)
+    train_fields = dict(preset.train)
+    TrainSettings(**train_fields)  # validate before touching the store
+    data_config = DatasetConfig(**preset.dataset)
+    tracker = Tracker(tracking_uri)
+    experiment_id = tracker.experiment(f"skill-bench/{suite.name}")
+
+    folder, reused = make_dataset(data_config, Path(work_dir) / "data", progress=progress)
+    dataset = CraftDataset.load(folder)
+    done = {} if force else tracker.finished_units(experiment_id)
+    todo = [u for u in units if u.key(suite, preset, data_config.digest()) not in done]
+    rows: list[dict[str, Any]] = []
+    tags = {"suite": suite.name, "preset": preset.name, "git_commit": git_commit(),
+            "env_version": ENV_VERSION, "package_version": benchmark.__version__}
+    if not todo:
+        return _summary_from_store(tracker, experiment_id)
+    with tracker.run(experiment_id, f"{suite.name}-{preset.name}",
+                     {**tags, "skill_bench.kind": "suite"}) as parent_id:
+        tracker.log_params(parent_id, {"agents": [u.agent for u in units],
+                                       "seeds": sorted({u.seed for u in units}),
+                                       "protocols": list(suite.protocols),
+                                       "dataset.folder": str(folder),
+                                       "dataset.reused": reused})
+        samplers = {split: BatchSampler(dataset, split, preset.observation, torch_device)
+                    for split in ("train", "validation")}
+        for unit in todo:
+            key = unit.key(suite, preset, data_config.digest())
+            rows += _run_unit(tracker, experiment_id, parent_id, unit, key, suite, preset,
+                              dataset, samplers, eval_settings, torch_device, tags,
+                              Path(work_dir), progress)
+    return _summary_from_store(tracker, experiment_id)
+
+
+def _run_unit(tracker: Tracker, experiment_id: str, parent_id: str, unit: Unit, key: str,
+              suite: Suite, preset: Preset, dataset: CraftDataset,
+              samplers: dict[str, BatchSampler], eval_settings: EvalSettings,
+              device: torch.device, tags: dict[str, str], work_dir: Path,
+              progress: bool) -> list[dict[str, Any]]:
+    agent_class = get_agent(unit.agent)
+    config = make_config(unit.agent, unit.config)
+    agent = agent_class(config, observation_shape(preset.observation), device, unit.seed)
+    settings = TrainSettings(**{**preset.train, "seed": unit.seed})
+    unit_eval = EvalSettings(**{**asdict(eval_settings), "seed": unit.seed})
+    checkpoint = work_dir / "checkpoints" / f"{key}.pt"
+    run_tags = {**tags, "agent": unit.agent, "seed": str(unit.seed), UNIT_KEY_TAG: key,
+                "device": str(device)}
+    with tracker.run(experiment_id, f"{unit.agent}-seed{unit.seed}", run_tags,
+                     parent_id=parent_id) as run_id:
+        params = {**flatten("agent", unit.config), **flatten("train", settings.to_dict()),
+                  **flatten("eval", unit_eval.to_dict()),
+                  **flatten("data", dataset.config.to_dict()),
+                  "observation": preset.observation, "protocols": list(suite.protocols)}
+        tracker.log_params(run_id, params)
+        started = time.perf_counter()
+        train(agent, samplers["train"], settings, checkpoint,
+              log=lambda metrics, step: tracker.log_metrics(run_id, metrics, step),
+              progress=progress)
+        train_seconds = time.perf_counter() - started
+        episodes, results = [], {}
+        for name in suite.protocols:
+            table = run_protocol(agent, dataset, get_protocol(name), unit_eval,
+                                 preset.observation, progress)
+            episodes.append(table)
+            results[name] = summarise(table)
+        accuracy = imitation_accuracy(agent, samplers["validation"], preset.imitation_samples,
+                                      unit.seed)
+        metrics = {f"eval/{get_protocol(name).slug}/{k}": v
+                   for name, r in results.items() for k, v in r.items()}
+        metrics.update({"eval/imitation_accuracy": accuracy,
+                        "time/train_seconds": train_seconds,
+                        "time/eval_seconds": time.perf_counter() - started - train_seconds})
+        tracker.log_metrics(run_id, metrics, settings.steps)
+        _log_artifacts(tracker, run_id, agent, unit, params, pd.concat(episodes))
+    return [{"agent": unit.agent, "seed": unit.seed, "protocol": n, **r}
+            for n, r in results.items()]
+
+
+def _log_artifacts(tracker: Tracker, run_id: str, agent, unit: Unit, params: dict,
+                   episodes: pd.DataFrame) -> None:
+    with tempfile.TemporaryDirectory() as scratch:
+        folder = Path(scratch)
+        (folder / "config.json").write_text(json.dumps(params, indent=2, sort_keys=True,
+                                                       default=str))
+        episodes.assign(agent=unit.agent, seed=unit.seed).to_csv(folder / "episodes.csv",
+                                                                 index=False)
+        save_checkpoint(agent, folder / "checkpoint.pt")
+        for name in ("config.json", "episodes.csv", "checkpoint.pt"):
+            tracker.log_artifact(run_id, folder / name)
+
+
+def _summary_from_store(tracker: Tracker, experiment_id: str) -> pd.DataFrame:
+    """Per (agent, protocol): mean over the seeds' FINISHED runs, read back from MLflow."""
+    runs = tracker.client.search_runs([experiment_id],
+                                      filter_string="attributes.status = 'FINISHED'")
+    rows = []
+    for run in runs:
+        if UNIT_KEY_TAG not in run.data.tags:
+            continue
+        metrics = run.data.metrics
+        protocols = {k.split("/")[1] for k in metrics if k.startswith("eval/") and
+                     k.count("/") == 2}
+        for protocol in protocols:
+            rows.append({"agent": run.data.tags.get("agent"), "seed": run.data.tags.get("seed"),
+                         "protocol": get_protocol(protocol).name,
+                         "success_rate": metrics.get(f"eval/{protocol}/success_rate"),
+                         "episode_length": metrics.get(f"eval/{protocol}/episode_length"),
+                         "imitation_accuracy": metrics.get("eval/imitation_accuracy")})
+    return pd.DataFrame(rows)

@@ -1,0 +1,131 @@
+"""Suites (what to run) and presets (how big), both declared in TOML files."""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from benchmark.errors import BenchError
+from benchmark.protocols import get_protocol
+
+SUITE_KEYS = {"name", "description", "agents", "protocols", "seeds", "preset", "agent_config"}
+PRESET_KEYS = {"description", "observation", "device", "imitation_samples", "dataset", "train",
+               "eval"}
+OBSERVATIONS = ("image", "symbolic")
+
+
+@dataclass(frozen=True)
+class Suite:
+    name: str
+    agents: tuple[str, ...]
+    protocols: tuple[str, ...]
+    seeds: tuple[int, ...]
+    preset: str
+    description: str = ""
+    agent_config: dict[str, dict[str, Any]] = field(default_factory=dict)
+    """per-agent config overrides, e.g. [agent_config.cpv-full] learning_rate = 3e-4"""
+
+
+@dataclass(frozen=True)
+class Preset:
+    name: str
+    observation: str
+    device: str
+    imitation_samples: int
+    dataset: dict[str, Any]
+    train: dict[str, Any]
+    eval: dict[str, Any]
+    description: str = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"observation": self.observation, "device": self.device,
+                "imitation_samples": self.imitation_samples, "dataset": self.dataset,
+                "train": self.train, "eval": self.eval}
+
+
+def _suite_folder() -> Path:
+    return Path(str(resources.files("benchmark") / "suites"))
+
+
+def builtin_suites() -> list[str]:
+    return sorted(p.stem for p in _suite_folder().glob("*.toml") if p.stem != "presets")
+
+
+def _read_toml(path: Path) -> dict[str, Any]:
+    try:
+        return tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as error:
+        raise BenchError(f"malformed suite file {path}: {error}") from None
+    except OSError as error:
+        raise BenchError(f"cannot read suite file {path}: {error.strerror}") from None
+
+
+def load_suite(name_or_path: str) -> Suite:
+    """A built-in suite by name, or a suite file by path."""
+    path = Path(name_or_path)
+    if not (path.suffix == ".toml" or path.exists()):
+        if name_or_path not in builtin_suites():
+            raise BenchError(f"unknown suite {name_or_path!r}; allowed: "
+                             f"{', '.join(builtin_suites())} or a path to a .toml file")
+        path = _suite_folder() / f"{name_or_path}.toml"
+    if not path.is_file():
+        raise BenchError(f"suite file {path} does not exist")
+    data = _read_toml(path)
+    unknown = set(data) - SUITE_KEYS
+    if unknown:
+        raise BenchError(f"suite file {path}: unknown key {sorted(unknown)[0]!r}; allowed: "
+                         f"{', '.join(sorted(SUITE_KEYS))}")
+    try:
+        suite = Suite(
+            name=str(data.get("name", path.stem)),
+            agents=tuple(_strings(data["agents"], "agents", path)),
+            protocols=tuple(_strings(data["protocols"], "protocols", path)),
+            seeds=tuple(_integers(data.get("seeds", [0]), path)),
+            preset=str(data.get("preset", "cpu")),
+            description=str(data.get("description", "")),
+            agent_config=dict(data.get("agent_config", {})),
+        )
+    except KeyError as error:
+        raise BenchError(f"suite file {path}: missing key {error.args[0]!r}") from None
+    for protocol in suite.protocols:
+        get_protocol(protocol)
+    return suite
+
+
+def _strings(value: Any, key: str, path: Path) -> list[str]:
+    if not isinstance(value, list) or not value or not all(isinstance(v, str) for v in value):
+        raise BenchError(f"suite file {path}: {key} must be a non-empty list of strings, "
+                         f"got {value!r}")
+    return value
+
+
+def _integers(value: Any, path: Path) -> list[int]:
+    if (not isinstance(value, list) or not value
+            or not all(isinstance(v, int) and not isinstance(v, bool) for v in value)):
+        raise BenchError(f"suite file {path}: seeds must be a non-empty list of integers, "
+                         f"got {value!r}")
+    return value
+
+
+def builtin_presets() -> list[str]:
+    return sorted(_read_toml(_suite_folder() / "presets.toml"))
+
+
+def load_preset(name: str) -> Preset:
+    presets = _read_toml(_suite_folder() / "presets.toml")
+    if name not in presets:
+        raise BenchError(f"unknown preset {name!r}; allowed: {', '.join(sorted(presets))}")
+    data = presets[name]
+    unknown = set(data) - PRESET_KEYS
+    if unknown:
+        raise BenchError(f"preset {name}: unknown key {sorted(unknown)[0]!r}")
+    if data.get("observation") not in OBSERVATIONS:
+        raise BenchError(f"preset {name}: observation {data.get('observation')!r}; allowed: "
+                         f"{', '.join(OBSERVATIONS)}")
+    return Preset(name=name, observation=data["observation"], device=data.get("device", "cpu"),
+                  imitation_samples=int(data.get("imitation_samples", 1024)),
+                  dataset=dict(data.get("dataset", {})), train=dict(data.get("train", {})),
+                  eval=dict(data.get("eval", {})), description=data.get("description", ""))

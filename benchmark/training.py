@@ -1,0 +1,86 @@
+"""Training one agent: seeded batches, Adam inside the agent, atomic checkpoints, exact resume.
+
+The batch of step k is drawn from ``default_rng([seed, k])`` and torch is reseeded the same way,
+so a run resumed from the checkpoint of step k continues with exactly the batches and noise an
+uninterrupted run would have used: the final weights and metrics are identical.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from benchmark.agents import Agent, load_checkpoint, save_checkpoint
+from benchmark.data.batches import BatchSampler
+from benchmark.errors import BenchError
+
+MetricSink = Callable[[dict[str, float], int], None]
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    steps: int = 1000
+    """optimiser updates"""
+    batch_size: int = 256
+    checkpoint_every: int = 500
+    """steps between checkpoints (one is always written at the end)"""
+    log_every: int = 50
+    """steps between logged training metrics"""
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "batch_size", "checkpoint_every", "log_every"):
+            if getattr(self, name) < 1:
+                raise BenchError(f"{name} must be a positive integer, got {getattr(self, name)}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _seed_step(seed: int, step: int) -> np.random.Generator:
+    torch.manual_seed(int(np.random.SeedSequence([seed, step, 1]).generate_state(1)[0]))
+    return np.random.default_rng([seed, step])
+
+
+def train(agent: Agent, sampler: BatchSampler, settings: TrainSettings,
+          checkpoint: Path, log: MetricSink | None = None, progress: bool = True,
+          stop_after: int | None = None) -> dict[str, float]:
+    """Train to ``settings.steps``, resuming from ``checkpoint`` when it exists.
+
+    ``stop_after`` ends the call early after that many steps (for tests of interruption).
+    Returns the last logged metrics plus throughput."""
+    start_step = 0
+    if checkpoint.exists():
+        start_step = int(load_checkpoint(agent, checkpoint).get("step", 0))
+    agent.model.train()
+    last: dict[str, float] = {}
+    window_samples, window_start = 0, time.perf_counter()
+    samples_per_second = float("nan")
+    end_step = settings.steps if stop_after is None else min(settings.steps,
+                                                             start_step + stop_after)
+    with tqdm(total=settings.steps, initial=start_step, desc=f"train {agent.name}",
+              unit="step", disable=not progress, leave=False) as bar:
+        for step in range(start_step, end_step):
+            rng = _seed_step(settings.seed, step)
+            metrics = agent.train_step(sampler.batch(rng, settings.batch_size))
+            window_samples += settings.batch_size
+            bar.update(1)
+            done = step + 1
+            if done % settings.log_every == 0 or done == settings.steps:
+                elapsed = time.perf_counter() - window_start
+                samples_per_second = window_samples / max(elapsed, 1e-9)
+                last = {**metrics, "throughput/samples_per_second": samples_per_second}
+                if log is not None:
+                    log(last, done)
+                window_samples, window_start = 0, time.perf_counter()
+                bar.set_postfix(loss=f"{metrics.get('losses/total', float('nan')):.3f}")
+            if done % settings.checkpoint_every == 0 or done == settings.steps:
+                save_checkpoint(agent, checkpoint, extra={"step": done})
+    agent.model.eval()
+    return last

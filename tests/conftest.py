@@ -1,0 +1,5 @@
+"""Test-wide settings: keep mlflow from phoning home while the suite runs."""
+
+import os
+
+os.environ["MLFLOW_DISABLE_TELEMETRY"] = "true"

@@ -1,0 +1,276 @@
+"""Every registered agent, tested through the registry (a new agent needs no new test)."""
+
+from __future__ import annotations
+
+import math
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+import torch
+
+from benchmark import agents
+from benchmark.agents import (
+    Agent,
+    agent_config_fields,
+    available_agents,
+    get_agent,
+    load_checkpoint,
+    make_config,
+    register_agent,
+    save_checkpoint,
+)
+from benchmark.errors import BenchError
+
+IMAGE_SHAPE = (3, 33, 30)
+SYMBOLIC_SHAPE = (9, 11, 10)
+SHAPES = [IMAGE_SHAPE, SYMBOLIC_SHAPE]
+FRAME_KEYS = ("ref_start", "ref_end", "start", "current", "end")
+AGENT_NAMES = available_agents()
+
+
+def random_batch(shape: tuple[int, int, int], size: int = 8, seed: int = 0) -> dict:
+    generator = torch.Generator().manual_seed(seed)
+    batch = {key: torch.rand((size, *shape), generator=generator) for key in FRAME_KEYS}
+    batch["action"] = torch.randint(0, agents.NUM_ACTIONS, (size,), generator=generator)
+    return batch
+
+
+def build(name: str, shape=IMAGE_SHAPE, seed: int = 0, **overrides) -> Agent:
+    return get_agent(name)(make_config(name, overrides), shape, device="cpu", seed=seed)
+
+
+def logits_of(agent: Agent, batch: dict) -> torch.Tensor:
+    task = agent.encode_task(batch["ref_start"], batch["ref_end"])
+    return agent.action_logits(task, batch["start"], batch["current"])
+
+
+def test_builtin_agents_are_registered():
+    assert {"cpv-full", "cpv-naive"} <= set(AGENT_NAMES)
+    assert sorted(AGENT_NAMES) == AGENT_NAMES
+
+
+@pytest.mark.parametrize("shape", SHAPES, ids=["image", "symbolic"])
+@pytest.mark.parametrize("name", AGENT_NAMES)
+def test_train_steps_change_weights_with_finite_losses(name, shape):
+    agent = build(name, shape)
+    before = [parameter.detach().clone() for parameter in agent.model.parameters()]
+    batch = random_batch(shape)
+    for _ in range(3):
+        metrics = agent.train_step(batch)
+        assert {"losses/total", "losses/action", "metrics/accuracy"} <= set(metrics)
+        assert all(isinstance(value, float) and math.isfinite(value) for value in metrics.values())
+        assert all(key.split("/")[0] in {"losses", "metrics"} for key in metrics)
+    after = list(agent.model.parameters())
+    assert any(not torch.equal(old, new) for old, new in zip(before, after, strict=True))
+
+
+@pytest.mark.parametrize("shape", SHAPES, ids=["image", "symbolic"])
+@pytest.mark.parametrize("name", AGENT_NAMES)
+def test_acting_side_shapes(name, shape):
+    agent = build(name, shape)
+    batch = random_batch(shape, size=5)
+    task = agent.encode_task(batch["ref_start"], batch["ref_end"])
+    assert task.ndim == 2 and task.shape[0] == 5
+    assert not task.requires_grad
+    # The harness composes two tasks by summing their plan vectors.
+    composed = task + agent.encode_task(batch["start"], batch["end"])
+    logits = agent.action_logits(composed, batch["start"], batch["current"])
+    assert logits.shape == (5, agents.NUM_ACTIONS)
+    assert torch.isfinite(logits).all() and not logits.requires_grad
+
+
+@pytest.mark.parametrize("name", AGENT_NAMES)
+def test_same_seed_gives_same_initial_logits(name):
+    batch = random_batch(IMAGE_SHAPE)
+    first = logits_of(build(name, seed=3), batch)
+    assert torch.equal(first, logits_of(build(name, seed=3), batch))
+    assert not torch.equal(first, logits_of(build(name, seed=4), batch))
+
+
+@pytest.mark.parametrize("shape", SHAPES, ids=["image", "symbolic"])
+@pytest.mark.parametrize("name", AGENT_NAMES)
+def test_checkpoint_round_trip_resumes_exactly(name, shape, tmp_path):
+    batch = random_batch(shape)
+    agent = build(name, shape, seed=0)
+    for _ in range(2):
+        agent.train_step(batch)
+    path = tmp_path / "checkpoints" / "agent.pt"
+    save_checkpoint(agent, path, extra={"step": 2})
+    assert [file.name for file in path.parent.iterdir()] == ["agent.pt"]
+
+    restored = build(name, shape, seed=1)
+    assert load_checkpoint(restored, path) == {"step": 2}
+    assert torch.equal(logits_of(agent, batch), logits_of(restored, batch))
+    # The optimiser state came back too: one more step stays identical.
+    assert agent.train_step(batch) == restored.train_step(batch)
+    assert torch.equal(logits_of(agent, batch), logits_of(restored, batch))
+
+
+@pytest.mark.parametrize("name", AGENT_NAMES)
+def test_checkpoint_refuses_another_agent(name, tmp_path):
+    others = [other for other in AGENT_NAMES if other != name]
+    if not others:
+        pytest.skip("only one agent registered")
+    path = tmp_path / "agent.pt"
+    save_checkpoint(build(others[0]), path)
+    with pytest.raises(BenchError, match=f"for agent '{others[0]}', not '{name}'"):
+        load_checkpoint(build(name), path)
+
+
+@pytest.mark.parametrize("name", AGENT_NAMES)
+def test_checkpoint_refuses_another_config_or_shape(name, tmp_path):
+    numeric = [(field, kind, default) for field, kind, default in agent_config_fields(name)]
+    field, kind, default = next(item for item in numeric if item[1] in {"float", "int"})
+    changed = default * 2 if kind == "float" and default else default + 1
+    path = tmp_path / "agent.pt"
+    save_checkpoint(build(name, **{field: changed}), path)
+    with pytest.raises(BenchError, match=f"differs in {field} ") as caught:
+        load_checkpoint(build(name), path)
+    assert "\n" not in str(caught.value)
+
+    save_checkpoint(build(name, SYMBOLIC_SHAPE), path)
+    with pytest.raises(BenchError, match="shape"):
+        load_checkpoint(build(name, IMAGE_SHAPE), path)
+
+
+def test_load_checkpoint_reports_missing_and_broken_files(tmp_path):
+    agent = build("cpv-full")
+    with pytest.raises(BenchError, match="no checkpoint file"):
+        load_checkpoint(agent, tmp_path / "absent.pt")
+    broken = tmp_path / "broken.pt"
+    broken.write_bytes(b"not a checkpoint")
+    with pytest.raises(BenchError, match="cannot read checkpoint"):
+        load_checkpoint(agent, broken)
+    with pytest.raises(BenchError, match="not an agent checkpoint"):
+        agent.load_state_dict({"weights": torch.zeros(1)})
+
+
+def test_unknown_agent_lists_the_available_ones():
+    with pytest.raises(BenchError, match="unknown agent 'no-such-agent'") as caught:
+        get_agent("no-such-agent")
+    assert all(name in str(caught.value) for name in AGENT_NAMES)
+
+
+def test_duplicate_registration_is_refused():
+    with pytest.raises(ValueError, match="already registered"):
+
+        @register_agent("cpv-full")
+        class Duplicate(get_agent("cpv-full")):
+            pass
+
+    assert get_agent("cpv-full").__name__ != "Duplicate"
+
+
+def test_make_config_rejects_unknown_fields_and_coerces_strings():
+    with pytest.raises(BenchError, match=r"'learning_rat'.*allowed: learning_rate"):
+        make_config("cpv-full", {"learning_rat": 0.1})
+    config = make_config("cpv-full", {"pair_loss_weight": "0.5", "embedding_dim": "64"})
+    assert config.pair_loss_weight == 0.5 and isinstance(config.pair_loss_weight, float)
+    assert config.embedding_dim == 64 and isinstance(config.embedding_dim, int)
+    assert make_config("cpv-full", {"margin": 2}).margin == 2.0
+    with pytest.raises(BenchError, match="embedding_dim must be int"):
+        make_config("cpv-full", {"embedding_dim": "wide"})
+    with pytest.raises(BenchError, match="learning_rate must be > 0"):
+        make_config("cpv-full", {"learning_rate": "-1"})
+
+
+def test_cpv_naive_trains_on_cross_entropy_only():
+    naive = dict((field, default) for field, _, default in agent_config_fields("cpv-naive"))
+    assert naive["pair_loss_weight"] == naive["composition_loss_weight"] == 0.0
+    metrics = build("cpv-naive").train_step(random_batch(IMAGE_SHAPE))
+    assert metrics["losses/total"] == pytest.approx(metrics["losses/action"])
+    full_metrics = build("cpv-full").train_step(random_batch(IMAGE_SHAPE))
+    assert {"losses/pair", "losses/composition"} <= set(full_metrics)
+
+
+def test_cpv_full_overfits_a_tiny_batch():
+    agent = build("cpv-full", IMAGE_SHAPE, seed=0)
+    batch = random_batch(IMAGE_SHAPE, size=32, seed=1)
+    first = agent.train_step(batch)["losses/action"]
+    for _ in range(149):
+        last = agent.train_step(batch)
+    assert last["losses/action"] < 0.5 * first, (first, last)
+
+
+PLUGIN_MODULE = "skill_bench_test_plugin"
+BROKEN_MODULE = "skill_bench_test_broken_plugin"
+
+
+@pytest.fixture
+def plugin_on_path(tmp_path, monkeypatch):
+    """A fake installed distribution with one working and one broken agent plugin."""
+    available_agents()  # register the built-in agents before copying the registry
+    monkeypatch.setattr(agents, "_REGISTRY", dict(agents._REGISTRY))
+    monkeypatch.setattr(agents, "_discovered", False)
+    (tmp_path / f"{PLUGIN_MODULE}.py").write_text(
+        textwrap.dedent(
+            """
+            from dataclasses import dataclass
+
+            import torch
+
+            from benchmark.agents import Agent, register_agent
+
+
+            @dataclass
+            class PluginConfig:
+                use_bias: bool = True
+                \"\"\"Whether the linear layer has a bias.\"\"\"
+                scale: float = 1.0
+                \"\"\"Nothing.\"\"\"
+
+
+            @register_agent("plugin-test-agent")
+            class PluginAgent(Agent):
+                Config = PluginConfig
+
+                def __init__(self, config, observation_shape, device="cpu", seed=0):
+                    super().__init__(config, observation_shape, device, seed)
+                    self.model = torch.nn.Linear(4, 6, bias=config.use_bias)
+                    self.optimizer = torch.optim.Adam(self.model.parameters())
+
+                def train_step(self, batch):
+                    return {"losses/total": 0.0}
+
+                def encode_task(self, ref_start, ref_end):
+                    return torch.zeros(ref_start.shape[0], 4)
+
+                def action_logits(self, task, start, current):
+                    return self.model(task)
+            """
+        )
+    )
+    (tmp_path / f"{BROKEN_MODULE}.py").write_text("raise RuntimeError('plugin is broken')\n")
+    dist_info = tmp_path / "skill_bench_test_plugin-0.1.dist-info"
+    dist_info.mkdir()
+    (dist_info / "METADATA").write_text(
+        "Metadata-Version: 2.1\nName: skill-bench-test-plugin\nVersion: 0.1\n"
+    )
+    (dist_info / "entry_points.txt").write_text(
+        f"[skill_bench.agents]\nplugin = {PLUGIN_MODULE}\nbroken = {BROKEN_MODULE}\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    yield tmp_path
+    for module in (PLUGIN_MODULE, BROKEN_MODULE):
+        sys.modules.pop(module, None)
+
+
+def test_entry_point_plugins_are_discovered(plugin_on_path: Path):
+    with pytest.warns(RuntimeWarning, match=r"skipping agent plugin 'broken'.*plugin is broken"):
+        names = available_agents()
+    assert "plugin-test-agent" in names
+    assert set(AGENT_NAMES) <= set(names)
+    config = make_config("plugin-test-agent", {"use_bias": "false", "scale": "3"})
+    assert config.use_bias is False and config.scale == 3.0
+    assert agent_config_fields("plugin-test-agent") == [
+        ("use_bias", "bool", True),
+        ("scale", "float", 1.0),
+    ]
+    agent = get_agent("plugin-test-agent")(config, SYMBOLIC_SHAPE)
+    assert agent.model.bias is None
+
+
+def test_plugin_is_gone_after_its_test():
+    assert "plugin-test-agent" not in available_agents()
