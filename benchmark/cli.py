@@ -127,14 +127,14 @@ def _command_data(args: argparse.Namespace) -> None:
 
 
 def _command_perf(args: argparse.Namespace) -> None:
-    from benchmark import perf
-
     if args.perf_command == "env":
-        perf.perf_env(args.output, quick=args.quick)
-    elif args.perf_command == "train":
-        perf.perf_train(args.output, quick=args.quick)
-    else:
-        perf.perf_eval(args.output, quick=args.quick)
+        from benchmark.perf import perf_env
+
+        perf_env(args.output, quick=args.quick)
+        return
+    from benchmark.perf_harness import perf_eval, perf_train
+
+    (perf_train if args.perf_command == "train" else perf_eval)(args.output, quick=args.quick)
 
 
 COMMANDS = {"run": _command_run, "agents": _command_agents, "suites": _command_suites,

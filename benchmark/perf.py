@@ -25,8 +25,12 @@ import benchmark  # noqa: F401  (registers the gymnasium ids)
 from benchmark.craftworld.core import CraftWorldBatch
 from benchmark.data.dataset import DatasetConfig, build_dataset
 from benchmark.data.generate import ROLES
-from benchmark.data.stats import EXPERT_LENGTHS, expert_statistics, format_table
-from benchmark.data.stats import pool_expert_statistics as pool_runs
+from benchmark.data.stats import (
+    EXPERT_LENGTHS,
+    expert_statistics,
+    format_table,
+    pool_expert_statistics,
+)
 
 ENV_ID = "SkillBench/CraftWorld-v0"
 BATCH_SIZES = (1, 4, 16, 64, 256, 1024, 4096)
@@ -153,7 +157,7 @@ def _expert(episodes: int, repeats: int) -> tuple[list[dict], dict[str, list[dic
     for style in EXPERT_STYLES:
         runs = [expert_statistics(style, EXPERT_LENGTHS, episodes, seed)
                 for seed in range(repeats)]
-        table[style] = pool_runs(runs)
+        table[style] = pool_expert_statistics(runs)
         for pooled, *per_run in zip(table[style], *runs, strict=True):
             if pooled["skills"] in EXPERT_TIMED_LENGTHS:
                 rows.append(_row(

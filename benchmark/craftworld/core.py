@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from benchmark.craftworld import render
+from benchmark.errors import BenchError
 from benchmark.craftworld.rules import (
     AGENT_ENTERS,
     CELL_AFTER_ENTRY,
@@ -59,8 +60,12 @@ def random_worlds(
         np.add.at(have, (np.arange(num_worlds)[:, None], codes), 1)
         extra = np.maximum(np.broadcast_to(min_counts, (num_worlds, NUM_TYPES)) - have[:, 1:], 0)
         codes = np.concatenate([codes, _repeat_types(extra)], axis=1)
-    if codes.shape[1] >= NUM_CELLS:
-        raise ValueError("min_counts asks for more objects than a 10 x 10 world holds")
+    if int((codes > 0).sum(axis=1).max()) >= NUM_CELLS:
+        raise BenchError("min_counts asks for more objects than a 10 x 10 world holds "
+                         f"(at most {NUM_CELLS - 1} besides the agent)")
+    # Padding zeros go last, so that every real object finds one of the 99 free cells.
+    codes = np.take_along_axis(codes, np.argsort(codes == 0, axis=1, kind="stable"), axis=1)
+    codes = codes[:, : NUM_CELLS - 1]
     cells = np.argsort(rng.random((num_worlds, NUM_CELLS)), axis=1)
     grid = np.zeros((num_worlds, NUM_CELLS), dtype=np.int8)
     np.put_along_axis(grid, cells[:, 1 : 1 + codes.shape[1]], codes.astype(np.int8), axis=1)
@@ -212,4 +217,6 @@ def render_packed(packed: np.ndarray, observation: str = "image") -> np.ndarray:
     state = unpack_states(packed)
     if observation == "image":
         return render.render_images(**state)
-    return render.render_symbolic(**state)
+    if observation == "symbolic":
+        return render.render_symbolic(**state)
+    raise BenchError(f"unknown observation {observation!r}; allowed: image, symbolic")

@@ -122,6 +122,8 @@ class CraftWorldVectorEnv(VectorEnv):
             self.single_observation_space, num_envs
         )
         self.action_space = gym.vector.utils.batch_space(self.single_action_space, num_envs)
+        if render_mode not in (None, "rgb_array"):
+            raise BenchError(f"unknown render_mode {render_mode!r}; allowed: rgb_array")
         self.render_mode = render_mode
         self.task = _Task(skills)
         self.max_episode_steps = max_episode_steps
@@ -129,6 +131,7 @@ class CraftWorldVectorEnv(VectorEnv):
         self.world = CraftWorldBatch(num_envs)
         self._needs_reset = np.zeros(num_envs, dtype=bool)
         self._rng = np.random.default_rng()
+        self._check = OrderedSkillCheck([self.task.skills] * num_envs, self.world.counts())
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -139,6 +142,7 @@ class CraftWorldVectorEnv(VectorEnv):
             self.task = _Task(options["skills"])
         self.world.reset(self._rng, self.task.min_counts())
         self._needs_reset[:] = False
+        self._check = OrderedSkillCheck([self.task.skills] * self.num_envs, self.world.counts())
         return self._observe(), {}
 
     def step(
@@ -147,16 +151,22 @@ class CraftWorldVectorEnv(VectorEnv):
         actions = np.asarray(actions)
         resetting = np.nonzero(self._needs_reset)[0]
         changes = self.world.step(np.where(self._needs_reset, -1, actions))
+        done_before = self._check.done.copy()
+        counts = self.world.counts()
+        self._check.update(counts)
+        rewards = (self._check.done - done_before).astype(np.float32)
         if len(resetting):
             self.world.reset(self._rng, self.task.min_counts(), worlds=resetting)
             changes[resetting] = 0
+            rewards[resetting] = 0.0
+            self._check.done[resetting] = 0
+            self._check.start_counts[resetting] = self.world.counts()[resetting]
             self._needs_reset[:] = False
         truncated = np.zeros(self.num_envs, dtype=bool)
         if self.max_episode_steps is not None:
             truncated = self.world.steps >= self.max_episode_steps
             self._needs_reset = truncated.copy()
         terminated = np.zeros(self.num_envs, dtype=bool)
-        rewards = np.zeros(self.num_envs, dtype=np.float32)
         return self._observe(), rewards, terminated, truncated, {"count_changes": changes}
 
     def render(self) -> tuple[np.ndarray, ...] | None:

@@ -14,6 +14,7 @@ import multiprocessing
 import os
 import shutil
 import tempfile
+import zipfile
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -31,6 +32,7 @@ FORMAT_VERSION = 1
 MAX_LIST_LENGTH = 16
 TEST_LENGTHS = (1, 2, 4, 8, 16)
 _ARRAYS = ("initial", "skills", "actions", "offsets", "events")
+DATA_FILES = ("train.npz", "test_references.npz")
 
 
 @dataclass(frozen=True)
@@ -198,17 +200,28 @@ def build_dataset(config: DatasetConfig, folder: Path, workers: int = 2,
                 "demonstrations": config.num_samples * len(ROLES),
                 "frames": int(sum(b.lengths().sum() + len(b.initial) for b in training.values())),
             },
-            "files": {name: _sha256(scratch / name)
-                      for name in ("train.npz", "test_references.npz")},
+            "files": {name: _sha256(scratch / name) for name in DATA_FILES},
         }
         (scratch / "manifest.json").write_text(json.dumps(manifest, indent=2))
-        if folder.exists():
-            shutil.rmtree(folder)
-        os.rename(scratch, folder)
+        _replace_folder(scratch, folder)
     except BaseException:
         shutil.rmtree(scratch, ignore_errors=True)
         raise
     return folder
+
+
+def _replace_folder(new: Path, folder: Path) -> None:
+    """Move a finished build into place; an old dataset there is moved aside first and removed
+    only once the new one is in. Anything else in the way is refused, never deleted."""
+    if not folder.exists():
+        os.rename(new, folder)
+        return
+    if not (folder / "manifest.json").is_file():
+        raise BenchError(f"{folder} exists and is not a dataset folder; refusing to replace it")
+    old = Path(tempfile.mkdtemp(prefix=f".{folder.name}.old-", dir=folder.parent))
+    os.rename(folder, old / folder.name)
+    os.rename(new, folder)
+    shutil.rmtree(old, ignore_errors=True)
 
 
 def dataset_folder(config: DatasetConfig, root: Path) -> Path:
@@ -251,8 +264,12 @@ def read_manifest(folder: Path, verify: bool = True) -> dict:
         raise BenchError(f"{path}: config does not match DatasetConfig ({error})") from None
     if manifest.get("config_hash") != config.digest():
         raise BenchError(f"{path}: config_hash does not match its config")
+    files = manifest.get("files", {})
+    missing = [name for name in DATA_FILES if name not in files]
+    if missing:
+        raise BenchError(f"{path}: no checksum for {missing[0]}")
     if verify:
-        for name, expected in manifest.get("files", {}).items():
+        for name, expected in files.items():
             file = folder / name
             if not file.is_file():
                 raise BenchError(f"{folder}: {name} is missing")
@@ -263,6 +280,22 @@ def read_manifest(folder: Path, verify: bool = True) -> dict:
 
 def _load_block(archive: np.lib.npyio.NpzFile, prefix: str) -> DemoBlock:
     return DemoBlock(**{name: archive[f"{prefix}/{name}"] for name in _ARRAYS})
+
+
+def _check_counts(folder: Path, counts: dict, roles: dict[str, DemoBlock],
+                  validation: np.ndarray, tests: dict[int, DemoBlock]) -> None:
+    found = {"samples": len(validation), "validation": int(validation.sum()),
+             "train": int((~validation).sum())}
+    found.update({f"test_references.{n}": len(b.initial) for n, b in tests.items()})
+    stated = {key: counts.get(key) for key in ("samples", "validation", "train")}
+    stated.update({f"test_references.{n}": counts.get("test_references", {}).get(str(n))
+                   for n in tests})
+    for key, value in found.items():
+        if stated[key] != value:
+            raise BenchError(f"{folder}: manifest says {key} = {stated[key]}, the files hold "
+                             f"{value}")
+    if any(len(block.initial) != len(validation) for block in roles.values()):
+        raise BenchError(f"{folder}: demonstration blocks and split have different lengths")
 
 
 @dataclass
@@ -280,12 +313,17 @@ class CraftDataset:
     def load(cls, folder: Path, verify: bool = True) -> CraftDataset:
         manifest = read_manifest(folder, verify)
         folder = Path(folder)
-        with np.load(folder / "train.npz", allow_pickle=False) as archive:
-            roles = {role: _load_block(archive, role) for role in ROLES}
-            validation = archive["validation"]
         config = DatasetConfig.from_dict(manifest["config"])
-        with np.load(folder / "test_references.npz", allow_pickle=False) as archive:
-            tests = {n: _load_block(archive, f"n{n}") for n in config.test_lengths}
+        try:
+            with np.load(folder / "train.npz", allow_pickle=False) as archive:
+                roles = {role: _load_block(archive, role) for role in ROLES}
+                validation = archive["validation"]
+            with np.load(folder / "test_references.npz", allow_pickle=False) as archive:
+                tests = {n: _load_block(archive, f"n{n}") for n in config.test_lengths}
+        except (OSError, KeyError, ValueError, zipfile.BadZipFile) as error:
+            raise BenchError(f"{folder}: cannot read the dataset files "
+                             f"({str(error).splitlines()[0][:120]})") from None
+        _check_counts(folder, manifest["counts"], roles, validation, tests)
         return cls(folder, manifest, config, roles, validation, tests)
 
     def split_indices(self, split: str) -> np.ndarray:
