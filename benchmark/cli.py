@@ -42,6 +42,9 @@ def _build_parser() -> argparse.ArgumentParser:
                      help="datasets and checkpoints (default .bench)")
     run.add_argument("--device", help="cpu or cuda (default: the preset's)")
     run.add_argument("--force", action="store_true", help="rerun units already FINISHED")
+    run.add_argument("--observation", help="image or symbolic (default: suite, then preset)")
+    run.add_argument("--threads", type=int,
+                     help="torch CPU threads (default: torch's; 1 when sharing the machine)")
     run.add_argument("--no-progress", action="store_true")
 
     commands.add_parser("agents", help="list registered agents and their config fields")
@@ -76,10 +79,16 @@ def _build_parser() -> argparse.ArgumentParser:
 def _command_run(args: argparse.Namespace) -> None:
     from benchmark.reporting import print_summary
     from benchmark.runner import run_suite
-    from benchmark.suites import load_preset, load_suite
+    from benchmark.suites import load_suite, preset_for
 
+    if args.threads is not None:
+        if args.threads < 1:
+            raise BenchError(f"--threads must be a positive integer, got {args.threads}")
+        import torch
+
+        torch.set_num_threads(args.threads)
     suite = load_suite(args.suite)
-    preset = load_preset(args.preset or suite.preset)
+    preset = preset_for(suite, args.preset, args.observation)
     summary = run_suite(suite, preset, tracking_uri=args.tracking_uri, agents=args.agents,
                         seeds=args.seeds, work_dir=args.work_dir, force=args.force,
                         device=args.device, progress=not args.no_progress)

@@ -52,6 +52,9 @@ class Protocol:
 PROTOCOLS: dict[str, Protocol] = {
     p.name: p
     for p in (
+        # Not in the paper's tables; the prototype's learning check reports 1 and 2 skills.
+        Protocol("1-skills", 1, 1, 20),
+        Protocol("2-skills", 1, 2, 40),
         Protocol("4-skills", 1, 4, 80),
         Protocol("8-skills", 1, 8, 160),
         Protocol("16-skills", 1, 16, 320),
@@ -82,6 +85,8 @@ class EvalSettings:
     """which success criterion ends an episode: 'inclusion' (reference events) or 'ordered'"""
     step_caps: tuple[tuple[int, int], ...] = tuple(STEP_CAPS.items())
     """(total skills, step cap) pairs"""
+    episode_counts: tuple[tuple[str, int], ...] = ()
+    """(protocol, episodes) pairs that replace the scaled reference counts"""
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -99,11 +104,30 @@ class EvalSettings:
         return caps[total_skills]
 
     def episodes(self, protocol: Protocol) -> int:
+        fixed = dict(self.episode_counts)
+        if protocol.name in fixed:
+            return int(fixed[protocol.name])
         return max(1, round(protocol.episodes * self.episodes_scale))
+
+    @classmethod
+    def from_mapping(cls, values: dict) -> EvalSettings:
+        """From a preset's [eval] table, where caps and counts are TOML tables."""
+        values = dict(values)
+        if isinstance(values.get("step_caps"), dict):
+            values["step_caps"] = tuple((int(k), int(v)) for k, v in values["step_caps"].items())
+        if isinstance(values.get("episode_counts"), dict):
+            for name in values["episode_counts"]:
+                get_protocol(name)
+            values["episode_counts"] = tuple(values["episode_counts"].items())
+        try:
+            return cls(**values)
+        except TypeError as error:
+            raise BenchError(f"bad eval settings: {error}") from None
 
     def to_dict(self) -> dict:
         values = asdict(self)
-        values["step_caps"] = dict(self.step_caps)
+        values["step_caps"] = {str(k): v for k, v in self.step_caps}
+        values["episode_counts"] = dict(self.episode_counts)
         return values
 
 

@@ -6,6 +6,8 @@ import pandas as pd
 from rich.console import Console
 from rich.table import Table
 
+from benchmark.protocols import PROTOCOLS
+
 
 def print_summary(summary: pd.DataFrame, title: str) -> None:
     """Mean success (%) and episode length over seeds, one row per agent."""
@@ -16,7 +18,8 @@ def print_summary(summary: pd.DataFrame, title: str) -> None:
     grouped = summary.groupby(["agent", "protocol"], sort=False)
     means = grouped[["success_rate", "episode_length"]].mean()
     seeds = grouped.size()
-    protocols = list(dict.fromkeys(summary["protocol"]))
+    order = list(PROTOCOLS)
+    protocols = sorted(dict.fromkeys(summary["protocol"]), key=order.index)
     table = Table(title=f"{title}: success % / mean episode length (mean over seeds)")
     table.add_column("agent")
     table.add_column("seeds")

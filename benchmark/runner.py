@@ -6,6 +6,7 @@ rerun skips units already FINISHED, and an interrupted unit resumes from its che
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import subprocess
@@ -88,7 +89,7 @@ def run_suite(suite: Suite, preset: Preset, tracking_uri: str | None = None,
     for protocol in suite.protocols:
         get_protocol(protocol)
     torch_device = resolve_device(device or preset.device)
-    eval_settings = EvalSettings(**preset.eval)
+    eval_settings = EvalSettings.from_mapping(preset.eval)
     train_fields = dict(preset.train)
     TrainSettings(**train_fields)  # validate before touching the store
     data_config = DatasetConfig(**preset.dataset)
@@ -130,7 +131,7 @@ def _run_unit(tracker: Tracker, experiment_id: str, parent_id: str, unit: Unit, 
     config = make_config(unit.agent, unit.config)
     agent = agent_class(config, observation_shape(preset.observation), device, unit.seed)
     settings = TrainSettings(**{**preset.train, "seed": unit.seed})
-    unit_eval = EvalSettings(**{**asdict(eval_settings), "seed": unit.seed})
+    unit_eval = dataclasses.replace(eval_settings, seed=unit.seed)
     checkpoint = work_dir / "checkpoints" / f"{key}.pt"
     run_tags = {**tags, "agent": unit.agent, "seed": str(unit.seed), UNIT_KEY_TAG: key,
                 "device": str(device)}

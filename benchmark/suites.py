@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
@@ -11,7 +12,8 @@ from typing import Any
 from benchmark.errors import BenchError
 from benchmark.protocols import get_protocol
 
-SUITE_KEYS = {"name", "description", "agents", "protocols", "seeds", "preset", "agent_config"}
+SUITE_KEYS = {"name", "description", "agents", "protocols", "seeds", "preset", "agent_config",
+              "observation"}
 PRESET_KEYS = {"description", "observation", "device", "imitation_samples", "dataset", "train",
                "eval"}
 OBSERVATIONS = ("image", "symbolic")
@@ -27,6 +29,8 @@ class Suite:
     description: str = ""
     agent_config: dict[str, dict[str, Any]] = field(default_factory=dict)
     """per-agent config overrides, e.g. [agent_config.cpv-full] learning_rate = 3e-4"""
+    observation: str | None = None
+    """'image' or 'symbolic' to override the preset's observation"""
 
 
 @dataclass(frozen=True)
@@ -87,11 +91,15 @@ def load_suite(name_or_path: str) -> Suite:
             preset=str(data.get("preset", "cpu")),
             description=str(data.get("description", "")),
             agent_config=dict(data.get("agent_config", {})),
+            observation=data.get("observation"),
         )
     except KeyError as error:
         raise BenchError(f"suite file {path}: missing key {error.args[0]!r}") from None
     for protocol in suite.protocols:
         get_protocol(protocol)
+    if suite.observation is not None and suite.observation not in OBSERVATIONS:
+        raise BenchError(f"suite file {path}: observation {suite.observation!r}; allowed: "
+                         f"{', '.join(OBSERVATIONS)}")
     return suite
 
 
@@ -129,3 +137,16 @@ def load_preset(name: str) -> Preset:
                   imitation_samples=int(data.get("imitation_samples", 1024)),
                   dataset=dict(data.get("dataset", {})), train=dict(data.get("train", {})),
                   eval=dict(data.get("eval", {})), description=data.get("description", ""))
+
+
+def preset_for(suite: Suite, preset_name: str | None = None,
+               observation: str | None = None) -> Preset:
+    """The preset a run uses: named (or the suite's), observation overridden by the suite file
+    and then by the command line."""
+    preset = load_preset(preset_name or suite.preset)
+    chosen = observation or suite.observation
+    if chosen is None:
+        return preset
+    if chosen not in OBSERVATIONS:
+        raise BenchError(f"unknown observation {chosen!r}; allowed: {', '.join(OBSERVATIONS)}")
+    return dataclasses.replace(preset, observation=chosen)
