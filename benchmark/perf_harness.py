@@ -22,6 +22,9 @@ from benchmark.data.dataset import CraftDataset, DatasetConfig, make_dataset
 from benchmark.protocols import PROTOCOLS, EvalSettings, run_protocol
 from benchmark.training import _seed_step
 
+PAPER_PROTOCOLS = [PROTOCOLS[name] for name in ("4-skills", "8-skills", "16-skills", "1,1", "2,2",
+                                               "4,4")]
+
 
 def _median_rate(work, units: int, repeats: int) -> float:
     rates = []
@@ -89,7 +92,7 @@ def perf_eval(output: Path | None, quick: bool = False) -> dict:
             agent.model.eval()
             settings = EvalSettings(episodes_scale=0.1 if quick else 1.0)
             total_episodes, started = 0, time.perf_counter()
-            for protocol in PROTOCOLS.values():
+            for protocol in PAPER_PROTOCOLS:
                 t0 = time.perf_counter()
                 table = run_protocol(agent, dataset, protocol, settings, observation)
                 seconds = time.perf_counter() - t0
@@ -97,12 +100,11 @@ def perf_eval(output: Path | None, quick: bool = False) -> dict:
                 results.append({"observation": observation, "protocol": protocol.name,
                                 "episodes": len(table), "steps": int(table["length"].sum()),
                                 "seconds": seconds, "episodes_per_second": len(table) / seconds})
+            seconds = time.perf_counter() - started
+            steps = sum(r["steps"] for r in results if r["observation"] == observation)
             results.append({"observation": observation, "protocol": "all six",
-                            "episodes": total_episodes,
-                            "steps": int(sum(r["steps"] for r in results
-                                             if r["observation"] == observation)),
-                            "seconds": time.perf_counter() - started,
-                            "episodes_per_second": total_episodes / (time.perf_counter() - started)})
+                            "episodes": total_episodes, "steps": int(steps), "seconds": seconds,
+                            "episodes_per_second": total_episodes / seconds})
     report = {"benchmark": "eval", "quick": quick, "agent": "cpv-full (untrained)",
               "results": results}
     _table("bench perf eval", results)

@@ -12,7 +12,6 @@ from __future__ import annotations
 import numpy as np
 
 from benchmark.craftworld import render
-from benchmark.errors import BenchError
 from benchmark.craftworld.rules import (
     AGENT_ENTERS,
     CELL_AFTER_ENTRY,
@@ -29,6 +28,7 @@ from benchmark.craftworld.rules import (
     PICKUP,
     PICKUPABLE,
 )
+from benchmark.errors import BenchError
 
 # A packed state is 103 bytes: 100 cell codes, the agent's cell, the held code, hunger x 255.
 PACKED_SIZE = NUM_CELLS + 3
@@ -152,9 +152,8 @@ class CraftWorldBatch:
         row, col = before // GRID_SIZE, before % GRID_SIZE
         safe = np.clip(actions, 0, 6)
         new_row, new_col = row + _MOVE_ROW[safe], col + _MOVE_COL[safe]
-        moving = (actions >= 0) & (actions < 4) & (new_row >= 0) & (new_row < GRID_SIZE) & (new_col >= 0) & (
-            new_col < GRID_SIZE
-        )
+        inside = (new_row >= 0) & (new_row < GRID_SIZE) & (new_col >= 0) & (new_col < GRID_SIZE)
+        moving = (actions >= 0) & (actions < 4) & inside
         target = np.where(moving, new_row * GRID_SIZE + new_col, before)
         old_code = grid[rows, target]
         kind = HOLDER_KIND[self.holding]

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -43,7 +43,7 @@ class CraftWorldEnv(gym.Env):
     ``options={"skills": [...]}`` at reset sets the task for that episode.
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 8}
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 8}
 
     def __init__(
         self,
@@ -101,7 +101,9 @@ class CraftWorldVectorEnv(VectorEnv):
     (next-step autoreset); without it episodes run until the caller resets.
     """
 
-    metadata = {"render_modes": ["rgb_array"], "autoreset_mode": AutoresetMode.NEXT_STEP}
+    metadata: ClassVar[dict[str, Any]] = {
+        "render_modes": ["rgb_array"], "autoreset_mode": AutoresetMode.NEXT_STEP,
+    }
 
     def __init__(
         self,

@@ -68,6 +68,11 @@ def _neighbour_table() -> list[list[tuple[int, int]]]:
 
 
 _NEIGHBOURS = _neighbour_table()
+# _MOVE_TARGET[cell][action]: the cell a move leads to, -1 off the grid.
+_MOVE_TARGET = [[-1] * 4 for _ in range(NUM_CELLS)]
+for _cell, _moves in enumerate(_NEIGHBOURS):
+    for _action, _target in _moves:
+        _MOVE_TARGET[_cell][_action] = _target
 # Cell codes whose entry changes a count, per holder kind (what the clean style avoids).
 _EVENTFUL = [
     [code != _AFTER[code][kind] for code in range(NUM_TYPES + 1)] for kind in range(3)
@@ -95,10 +100,8 @@ class _World:
     def step(self, action: int) -> None:
         grid = self.grid
         if action < 4:
-            for move, target in _NEIGHBOURS[self.agent]:
-                if move == action:
-                    break
-            else:
+            target = _MOVE_TARGET[self.agent][action]
+            if target < 0:
                 return  # off the grid
             code = grid[target]
             kind = _KIND[self.holding]

@@ -73,7 +73,9 @@ def render_images(
 
 
 def image_cells(image: np.ndarray) -> np.ndarray:
-    """A (B, 11, 3, 10, 3, 3) view of (B, 33, 30, 3) images: [cell row, pixel row, cell col, ...]."""
+    """A (B, 11, 3, 10, 3, 3) view of (B, 33, 30, 3) images.
+
+    Axes: cell row, pixel row, cell column, pixel column, channel."""
     batch = image.shape[0]
     return image.reshape(batch, GRID_SIZE + 1, CELL_PIXELS, GRID_SIZE, CELL_PIXELS, 3)
 

@@ -15,7 +15,7 @@ NUM_EVENT_KINDS = 2 * NUM_TYPES
 
 
 def event_counts(changes: np.ndarray) -> np.ndarray:
-    """Per-step count changes (..., 8) -> event counts (..., 16): [fell of type i, rose of type i]."""
+    """Per-step count changes (..., 8) -> event counts (..., 16): [type i fell, type i rose]."""
     changes = np.asarray(changes, dtype=np.int16)
     fell = np.maximum(-changes, 0)
     rose = np.maximum(changes, 0)
