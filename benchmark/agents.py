@@ -48,6 +48,9 @@ class Agent(abc.ABC):
     """The registered name; ``register_agent`` sets it."""
     Config: ClassVar[type]
     """A dataclass of hyperparameters, every field with a default."""
+    needs_partners: ClassVar[bool] = False
+    """Whether training batches carry the skill and knowledge partners' reconstruction targets
+    (``BatchSampler(..., partners=True)``)."""
 
     model: torch.nn.Module
     optimizer: torch.optim.Optimizer
@@ -88,6 +91,9 @@ class Agent(abc.ABC):
         self, task: torch.Tensor, start: torch.Tensor, current: torch.Tensor
     ) -> torch.Tensor:
         """Action logits (B, 6) for plan vectors ``task`` at episodes' first and current frames."""
+
+    def seed_acting(self, seed: int) -> None:  # noqa: B027 (a hook: most agents act greedily)
+        """Reset any randomness of the acting side (a protocol calls this before its rollouts)."""
 
     # Checkpoints.
 

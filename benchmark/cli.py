@@ -25,7 +25,9 @@ def _int_csv(text: str) -> list[int]:
     try:
         return [int(item) for item in _csv(text)]
     except ValueError:
-        raise BenchError(f"--seeds must be comma-separated integers, got {text!r}") from None
+        # ArgumentTypeError keeps this message; a plain ValueError would be replaced by argparse.
+        raise argparse.ArgumentTypeError(
+            f"must be comma-separated integers, got {text!r}") from None
 
 
 def _build_parser() -> argparse.ArgumentParser:

@@ -139,7 +139,10 @@ def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[f
     denominator = 1 + z * z / trials
     centre = (p + z * z / (2 * trials)) / denominator
     half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denominator
-    return (max(0.0, centre - half), min(1.0, centre + half))
+    # At 0 or n successes the bound is exactly 0 or 1; rounding would put it off by 1e-16.
+    low = 0.0 if successes == 0 else max(0.0, centre - half)
+    high = 1.0 if successes == trials else min(1.0, centre + half)
+    return (low, high)
 
 
 def _episode_references(dataset: CraftDataset, protocol: Protocol, count: int,
@@ -164,6 +167,7 @@ def run_protocol(agent: Agent, dataset: CraftDataset, protocol: Protocol,
                          f"(protocol {protocol.name})")
     rng = np.random.default_rng([settings.seed, sum(map(ord, protocol.name))])
     torch_rng = torch.Generator(device="cpu").manual_seed(int(rng.integers(2**31)))
+    agent.seed_acting(int(rng.integers(2**31)))
     device = next(agent.model.parameters()).device
     render = TorchRenderer(observation, device)
     count = settings.episodes(protocol)

@@ -100,7 +100,6 @@ def run_suite(suite: Suite, preset: Preset, tracking_uri: str | None = None,
     dataset = CraftDataset.load(folder)
     done = {} if force else tracker.finished_units(experiment_id)
     todo = [u for u in units if u.key(suite, preset, data_config.digest()) not in done]
-    rows: list[dict[str, Any]] = []
     tags = {"suite": suite.name, "preset": preset.name, "git_commit": git_commit(),
             "env_version": ENV_VERSION, "package_version": benchmark.__version__}
     if not todo:
@@ -112,13 +111,16 @@ def run_suite(suite: Suite, preset: Preset, tracking_uri: str | None = None,
                                        "protocols": list(suite.protocols),
                                        "dataset.folder": str(folder),
                                        "dataset.reused": reused})
-        samplers = {split: BatchSampler(dataset, split, preset.observation, torch_device)
-                    for split in ("train", "validation")}
+        partners = any(get_agent(unit.agent).needs_partners for unit in todo)
+        samplers = {"train": BatchSampler(dataset, "train", preset.observation, torch_device,
+                                          partners=partners),
+                    "validation": BatchSampler(dataset, "validation", preset.observation,
+                                               torch_device)}
         for unit in todo:
             key = unit.key(suite, preset, data_config.digest())
-            rows += _run_unit(tracker, experiment_id, parent_id, unit, key, suite, preset,
-                              dataset, samplers, eval_settings, torch_device, tags,
-                              Path(work_dir), progress)
+            _run_unit(tracker, experiment_id, parent_id, unit, key, suite, preset, dataset,
+                      samplers, eval_settings, torch_device, tags, Path(work_dir), progress,
+                      force)
     return _summary_from_store(tracker, experiment_id)
 
 
@@ -126,13 +128,15 @@ def _run_unit(tracker: Tracker, experiment_id: str, parent_id: str, unit: Unit, 
               suite: Suite, preset: Preset, dataset: CraftDataset,
               samplers: dict[str, BatchSampler], eval_settings: EvalSettings,
               device: torch.device, tags: dict[str, str], work_dir: Path,
-              progress: bool) -> list[dict[str, Any]]:
+              progress: bool, force: bool) -> None:
     agent_class = get_agent(unit.agent)
     config = make_config(unit.agent, unit.config)
     agent = agent_class(config, observation_shape(preset.observation), device, unit.seed)
     settings = TrainSettings(**{**preset.train, "seed": unit.seed})
     unit_eval = dataclasses.replace(eval_settings, seed=unit.seed)
     checkpoint = work_dir / "checkpoints" / f"{key}.pt"
+    if force:
+        checkpoint.unlink(missing_ok=True)  # --force trains again, it does not resume
     run_tags = {**tags, "agent": unit.agent, "seed": str(unit.seed), UNIT_KEY_TAG: key,
                 "device": str(device)}
     with tracker.run(experiment_id, f"{unit.agent}-seed{unit.seed}", run_tags,
@@ -162,8 +166,6 @@ def _run_unit(tracker: Tracker, experiment_id: str, parent_id: str, unit: Unit, 
                         "time/eval_seconds": time.perf_counter() - started - train_seconds})
         tracker.log_metrics(run_id, metrics, settings.steps)
         _log_artifacts(tracker, run_id, agent, unit, params, pd.concat(episodes))
-    return [{"agent": unit.agent, "seed": unit.seed, "protocol": n, **r}
-            for n, r in results.items()]
 
 
 def _log_artifacts(tracker: Tracker, run_id: str, agent, unit: Unit, params: dict,
@@ -180,13 +182,17 @@ def _log_artifacts(tracker: Tracker, run_id: str, agent, unit: Unit, params: dic
 
 
 def _summary_from_store(tracker: Tracker, experiment_id: str) -> pd.DataFrame:
-    """Per (agent, protocol): mean over the seeds' FINISHED runs, read back from MLflow."""
+    """One row per (unit, protocol) from the latest FINISHED run of each unit, read back
+    from MLflow (a --force rerun replaces its unit, it does not add a seed)."""
     runs = tracker.client.search_runs([experiment_id],
-                                      filter_string="attributes.status = 'FINISHED'")
-    rows = []
+                                      filter_string="attributes.status = 'FINISHED'",
+                                      order_by=["attributes.start_time DESC"])
+    rows, seen = [], set()
     for run in runs:
-        if UNIT_KEY_TAG not in run.data.tags:
+        key = run.data.tags.get(UNIT_KEY_TAG)
+        if key is None or key in seen:
             continue
+        seen.add(key)
         metrics = run.data.metrics
         protocols = {k.split("/")[1] for k in metrics if k.startswith("eval/") and
                      k.count("/") == 2}

@@ -21,12 +21,15 @@ from benchmark.agents import (
     register_agent,
     save_checkpoint,
 )
+from benchmark.data.batches import FRAME_KEYS as BATCH_FRAME_KEYS
+from benchmark.data.batches import MODES, PARTNER_KEYS
 from benchmark.errors import BenchError
 
 IMAGE_SHAPE = (3, 33, 30)
 SYMBOLIC_SHAPE = (9, 11, 10)
 SHAPES = [IMAGE_SHAPE, SYMBOLIC_SHAPE]
-FRAME_KEYS = ("ref_start", "ref_end", "start", "current", "end")
+# Every key a training batch can carry: agents that need no partners ignore the partner targets.
+FRAME_KEYS = BATCH_FRAME_KEYS + PARTNER_KEYS
 AGENT_NAMES = available_agents()
 
 
@@ -34,6 +37,7 @@ def random_batch(shape: tuple[int, int, int], size: int = 8, seed: int = 0) -> d
     generator = torch.Generator().manual_seed(seed)
     batch = {key: torch.rand((size, *shape), generator=generator) for key in FRAME_KEYS}
     batch["action"] = torch.randint(0, agents.NUM_ACTIONS, (size,), generator=generator)
+    batch["mode"] = torch.randint(0, len(MODES), (size,), generator=generator)
     return batch
 
 
@@ -42,6 +46,7 @@ def build(name: str, shape=IMAGE_SHAPE, seed: int = 0, **overrides) -> Agent:
 
 
 def logits_of(agent: Agent, batch: dict) -> torch.Tensor:
+    agent.seed_acting(0)  # what a protocol does before its rollouts
     task = agent.encode_task(batch["ref_start"], batch["ref_end"])
     return agent.action_logits(task, batch["start"], batch["current"])
 
@@ -103,8 +108,12 @@ def test_checkpoint_round_trip_resumes_exactly(name, shape, tmp_path):
     restored = build(name, shape, seed=1)
     assert load_checkpoint(restored, path) == {"step": 2}
     assert torch.equal(logits_of(agent, batch), logits_of(restored, batch))
-    # The optimiser state came back too: one more step stays identical.
-    assert agent.train_step(batch) == restored.train_step(batch)
+    # The optimiser state came back too: one more step stays identical (the training loop seeds
+    # torch before every step, which fixes the latent noise of sampling agents).
+    torch.manual_seed(5)
+    after_original = agent.train_step(batch)
+    torch.manual_seed(5)
+    assert after_original == restored.train_step(batch)
     assert torch.equal(logits_of(agent, batch), logits_of(restored, batch))
 
 

@@ -14,9 +14,14 @@ from benchmark.craftworld import render
 from benchmark.craftworld.core import PACKED_SIZE
 from benchmark.craftworld.rules import GRID_SIZE, NUM_CELLS, NUM_TYPES
 from benchmark.data.dataset import CraftDataset
+from benchmark.data.generate import ROLES
 from benchmark.data.replay import replay_final, replay_frames
 
 FRAME_KEYS = ("ref_start", "ref_end", "start", "current", "end")
+# Reconstruction targets of the gated VAEs (SKILL): a frame pair for each branch, taken from the
+# sample itself (mode 0), its skill partner (mode 1) or its knowledge partner (mode 2).
+PARTNER_KEYS = ("ref_target_start", "ref_target_end", "target_start", "target_current")
+MODES = ("original", "skill", "knowledge")
 
 
 def observation_shape(observation: str) -> tuple[int, int, int]:
@@ -82,16 +87,16 @@ class BatchSampler:
     """Draws training batches of one split; everything random comes from ``seed``."""
 
     def __init__(self, dataset: CraftDataset, split: str, observation: str,
-                 device: torch.device | str = "cpu") -> None:
+                 device: torch.device | str = "cpu", partners: bool = False) -> None:
         self.indices = dataset.split_indices(split)
         self.render = TorchRenderer(observation, device)
-        # Both sides can be the demonstration (the role swap), so both keep every frame.
-        self.frames = {}
-        self.actions = {}
-        for role in ("current", "reference"):
-            block = dataset.roles[role]
-            self.frames[role] = replay_frames(block)
-            self.actions[role] = (block.actions, block.offsets)
+        self.partners = partners
+        # Both sides can be the demonstration (the role swap), so both keep every frame; the
+        # partners' frames are only replayed for agents that reconstruct them.
+        roles = ROLES if partners else ("current", "reference")
+        self.frames = {role: replay_frames(dataset.roles[role]) for role in roles}
+        self.actions = {role: (dataset.roles[role].actions, dataset.roles[role].offsets)
+                        for role in ("current", "reference")}
 
     def __len__(self) -> int:
         return len(self.indices)
@@ -99,9 +104,11 @@ class BatchSampler:
     def packed_batch(self, rng: np.random.Generator, size: int) -> dict[str, np.ndarray]:
         samples = self.indices[rng.integers(0, len(self.indices), size=size)]
         swap = rng.random(size) < 0.5
-        out = {key: np.empty((size, PACKED_SIZE), np.uint8) for key in FRAME_KEYS}
+        keys = FRAME_KEYS + (PARTNER_KEYS if self.partners else ())
+        out = {key: np.empty((size, PACKED_SIZE), np.uint8) for key in keys}
         out["action"] = np.empty(size, np.int64)
         draws = rng.random(size)
+        modes = rng.integers(0, len(MODES), size=size) if self.partners else None
         for demo_role, ref_role, rows in (("current", "reference", ~swap),
                                           ("reference", "current", swap)):
             picked = samples[rows]
@@ -116,15 +123,42 @@ class BatchSampler:
             out["ref_start"][rows] = ref_frames[ref_offsets[picked]]
             out["ref_end"][rows] = ref_frames[ref_offsets[picked + 1] - 1]
             out["action"][rows] = actions[action_offsets[picked] + t]
+            if self.partners:
+                self._targets(out, rows, picked, demo_role, ref_role, t / lengths, modes[rows])
+        if self.partners:
+            out["mode"] = modes
         return out
+
+    def _targets(self, out: dict[str, np.ndarray], rows: np.ndarray, picked: np.ndarray,
+                 demo_role: str, ref_role: str, share: np.ndarray, modes: np.ndarray) -> None:
+        """Reconstruction targets: a partner's frame at the same share of its demonstration
+        stands in for the current frame t (partners differ in length)."""
+        row_ids = np.nonzero(rows)[0]
+        for mode, suffix in enumerate(("", "_skill", "_knowledge")):
+            chosen = modes == mode
+            if not chosen.any():
+                continue
+            where, samples = row_ids[chosen], picked[chosen]
+            frames, offsets = self.frames[demo_role + suffix]
+            first, last = offsets[samples], offsets[samples + 1] - 1
+            # Mode 0 reads its own demonstration, where share * length is t again.
+            current = first + np.rint(share[chosen] * (last - first)).astype(np.int64)
+            out["target_start"][where] = frames[first]
+            out["target_current"][where] = frames[current]
+            ref_frames, ref_offsets = self.frames[ref_role + suffix]
+            out["ref_target_start"][where] = ref_frames[ref_offsets[samples]]
+            out["ref_target_end"][where] = ref_frames[ref_offsets[samples + 1] - 1]
 
     def batch(self, rng: np.random.Generator, size: int) -> dict[str, torch.Tensor]:
         packed = self.packed_batch(rng, size)
-        stacked = np.concatenate([packed[key] for key in FRAME_KEYS])
-        images = self.render(stacked).split(size)
-        batch = dict(zip(FRAME_KEYS, images, strict=True))
-        batch["action"] = torch.as_tensor(packed["action"], device=self.render.device)
+        keys = FRAME_KEYS + (PARTNER_KEYS if self.partners else ())
+        images = self.render(np.concatenate([packed[key] for key in keys])).split(size)
+        batch = dict(zip(keys, images, strict=True))
+        for key in ("action", "mode"):
+            if key in packed:
+                batch[key] = torch.as_tensor(packed[key], device=self.render.device)
         return batch
 
 
-__all__ = ["FRAME_KEYS", "BatchSampler", "TorchRenderer", "observation_shape", "replay_final"]
+__all__ = ["FRAME_KEYS", "MODES", "PARTNER_KEYS", "BatchSampler", "TorchRenderer",
+           "observation_shape", "replay_final"]

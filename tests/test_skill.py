@@ -1,0 +1,137 @@
+"""SKILL: the gradient gating of the gated VAEs, the dynamic loss and bad configurations."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from benchmark.agents import available_agents, get_agent, make_config
+from benchmark.data.batches import FRAME_KEYS, PARTNER_KEYS
+from benchmark.errors import BenchError
+from skill.agent import (
+    MODE_KNOWLEDGE,
+    MODE_ORIGINAL,
+    MODE_SKILL,
+    SkillConfig,
+    gate,
+    mode_weights,
+    partition_mask,
+)
+
+SHAPE = (9, 11, 10)
+SKILL_AGENTS = [name for name in available_agents() if name.startswith("skill")]
+
+
+def batch_of(mode: int, size: int = 6, seed: int = 0) -> dict[str, torch.Tensor]:
+    generator = torch.Generator().manual_seed(seed)
+    batch = {key: (torch.rand((size, *SHAPE), generator=generator) > 0.7).float()
+             for key in FRAME_KEYS + PARTNER_KEYS}
+    batch["action"] = torch.randint(0, 6, (size,), generator=generator)
+    batch["mode"] = torch.full((size,), mode, dtype=torch.int64)
+    return batch
+
+
+def latent_gradients(name: str, mode: int, loss: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """Gradient norms of one loss on the encoder rows that produce u_s and u_k (mean and
+    log-variance rows alike): the weights that only produce one part of the latent."""
+    agent = get_agent(name)(make_config(name), SHAPE, seed=0)
+    agent.model.train()
+    torch.manual_seed(0)
+    agent.losses(batch_of(mode))[loss].backward()
+    config = agent.config
+    rows = agent.model.plan_encoder.linear.weight.grad
+    skill_rows = torch.cat([rows[: config.skill_size],
+                            rows[config.latent_dim : config.latent_dim + config.skill_size]])
+    knowledge_rows = torch.cat([rows[config.skill_size : config.latent_dim],
+                                rows[config.latent_dim + config.skill_size :]])
+    return skill_rows.abs().sum(), knowledge_rows.abs().sum()
+
+
+@pytest.mark.parametrize("name", ["skill", "skill-fs", "skill-fs-kl"])
+def test_reconstruction_of_a_skill_pair_reaches_only_the_skill_part(name):
+    skill, knowledge = latent_gradients(name, MODE_SKILL, "losses/reconstruction")
+    assert skill > 0
+    assert knowledge == 0
+
+
+@pytest.mark.parametrize("name", ["skill", "skill-fs", "skill-fs-sl"])
+def test_reconstruction_of_a_knowledge_pair_reaches_only_the_knowledge_part(name):
+    skill, knowledge = latent_gradients(name, MODE_KNOWLEDGE, "losses/reconstruction")
+    assert skill == 0
+    assert knowledge > 0
+
+
+@pytest.mark.parametrize("name", ["skill", "skill-fs"])
+def test_reconstruction_of_an_original_pair_reaches_both_parts(name):
+    skill, knowledge = latent_gradients(name, MODE_ORIGINAL, "losses/reconstruction")
+    assert skill > 0 and knowledge > 0
+
+
+@pytest.mark.parametrize("mode", [MODE_ORIGINAL, MODE_SKILL, MODE_KNOWLEDGE])
+def test_policy_loss_always_reaches_both_parts(mode):
+    skill, knowledge = latent_gradients("skill-fs", mode, "losses/action")
+    assert skill > 0 and knowledge > 0
+
+
+def test_gate_mixes_modes_per_sample_inside_one_batch():
+    latent = torch.randn(3, 4, requires_grad=True)
+    mask = partition_mask(torch.tensor([MODE_ORIGINAL, MODE_SKILL, MODE_KNOWLEDGE]), 4, 1)
+    gated = gate(latent, mask)
+    assert torch.equal(gated, latent)  # same values: only the gradient is masked
+    gated.sum().backward()
+    expected = torch.tensor([[1.0, 1, 1, 1], [1, 0, 0, 0], [0, 1, 1, 1]])
+    assert torch.equal(latent.grad, expected)
+
+
+def test_dynamic_loss_readings():
+    modes = torch.tensor([MODE_ORIGINAL, MODE_SKILL, MODE_KNOWLEDGE])
+    config = SkillConfig(dynamic_loss=True, epsilon=0.1, action_weight=2.0,
+                         reconstruction_weight=3.0)
+    alpha, beta = mode_weights(modes, config)
+    assert torch.allclose(alpha, torch.tensor([2.0, 0.2, 2.0]))  # equation 8: eps*alpha on S
+    assert torch.allclose(beta, torch.tensor([3.0, 3.0, 0.3]))  # and eps*beta on K
+    prose = SkillConfig(dynamic_loss=True, dynamic_loss_reading="prose", epsilon=0.1)
+    alpha, beta = mode_weights(modes, prose)
+    assert torch.allclose(alpha, torch.tensor([1.0, 1.0, 0.1]))
+    assert torch.allclose(beta, torch.tensor([1.0, 0.1, 1.0]))
+    alpha, beta = mode_weights(modes, SkillConfig(dynamic_loss=False))
+    assert torch.equal(alpha, torch.ones(3)) and torch.equal(beta, torch.ones(3))
+
+
+def test_variants_differ_where_the_spec_says():
+    configs = {name: make_config(name) for name in SKILL_AGENTS}
+    assert set(configs) == {"skill", "skill-no-ot", "skill-fs", "skill-fs-dl", "skill-fs-kl",
+                            "skill-fs-sl"}
+    assert configs["skill"].sample_latent and not configs["skill-fs"].sample_latent
+    assert not configs["skill-no-ot"].use_current_state
+    assert configs["skill-fs-dl"].dynamic_loss and not configs["skill-fs"].dynamic_loss
+    assert configs["skill-fs-kl"].skill_ratio == 0.25
+    assert configs["skill-fs-sl"].skill_ratio == 0.75
+
+
+@pytest.mark.parametrize("overrides", [
+    {"skill_ratio": 0.0}, {"skill_ratio": 1.0}, {"skill_ratio": 1.5},
+    {"skill_ratio": 0.001}, {"skill_ratio": 0.999}, {"epsilon": -0.1},
+    {"kl_weight": -1.0}, {"reconstruction_weight": -2}, {"dynamic_loss_reading": "both"},
+])
+def test_bad_configs_are_one_line_errors(overrides):
+    with pytest.raises(BenchError) as error:
+        make_config("skill", overrides)
+    message = str(error.value)
+    assert "\n" not in message
+    assert str(next(iter(overrides.values()))) in message
+
+
+def test_sampling_agent_acts_reproducibly_after_seeding():
+    agent = get_agent("skill")(make_config("skill"), SHAPE, seed=0)
+    batch = batch_of(MODE_ORIGINAL)
+
+    def logits() -> torch.Tensor:
+        task = agent.encode_task(batch["ref_start"], batch["ref_end"])
+        return agent.action_logits(task, batch["start"], batch["current"])
+
+    agent.seed_acting(4)
+    first = logits()
+    agent.seed_acting(4)
+    assert torch.equal(first, logits())
+    assert not torch.equal(first, logits())  # a new draw without reseeding
