@@ -95,6 +95,12 @@ class Agent(abc.ABC):
     def seed_acting(self, seed: int) -> None:  # noqa: B027 (a hook: most agents act greedily)
         """Reset any randomness of the acting side (a protocol calls this before its rollouts)."""
 
+    def analyse(self, observation: str, settings: Mapping[str, Any]) -> (
+            tuple[dict[str, float], dict[str, Any]] | None):
+        """An agent's own analysis after evaluation: (metrics, {file name: matplotlib figure}),
+        or None when it has none (SKILL runs its disentanglement analysis here)."""
+        return None
+
     # Checkpoints.
 
     def state_dict(self) -> dict[str, Any]:

@@ -67,6 +67,15 @@ def _build_parser() -> argparse.ArgumentParser:
     info.add_argument("path", type=Path)
     info.add_argument("--json", action="store_true")
 
+    analyze = commands.add_parser("analyze", help="analyses of tracked runs")
+    analyses = analyze.add_subparsers(dest="analysis", required=True, parser_class=_Parser)
+    disentangle = analyses.add_parser(
+        "disentanglement", help="probe and decoder tests of a SKILL run's latent parts")
+    disentangle.add_argument("--run", required=True, help="MLflow run id of a SKILL unit")
+    disentangle.add_argument("--tracking-uri", help="MLflow store (default sqlite:///mlflow.db)")
+    disentangle.add_argument("--demonstrations", type=int, default=2500)
+    disentangle.add_argument("--held-out", type=int, default=500)
+
     perf = commands.add_parser("perf", help="benchmarks (speed and memory)")
     perf_commands = perf.add_subparsers(dest="perf_command", required=True, parser_class=_Parser)
     for name, text in (("env", "env steps/s, resets/s, expert and dataset speed"),
@@ -148,8 +157,20 @@ def _command_perf(args: argparse.Namespace) -> None:
     (perf_train if args.perf_command == "train" else perf_eval)(args.output, quick=args.quick)
 
 
-COMMANDS = {"run": _command_run, "agents": _command_agents, "suites": _command_suites,
-            "data": _command_data, "perf": _command_perf}
+def _command_analyze(args: argparse.Namespace) -> None:
+    from benchmark.runner import analyse_run
+
+    if args.demonstrations < 10 or not 0 < args.held_out < args.demonstrations:
+        raise BenchError(f"--held-out {args.held_out} must be positive and below "
+                         f"--demonstrations {args.demonstrations} (at least 10)")
+    metrics = analyse_run(args.run, args.tracking_uri,
+                          {"demonstrations": args.demonstrations, "held_out": args.held_out})
+    for key, value in metrics.items():
+        print(f"{key}: {value:.4g}")
+
+
+COMMANDS = {"analyze": _command_analyze, "run": _command_run, "agents": _command_agents,
+            "suites": _command_suites, "data": _command_data, "perf": _command_perf}
 
 
 def main(argv: list[str] | None = None) -> int:

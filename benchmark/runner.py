@@ -166,6 +166,24 @@ def _run_unit(tracker: Tracker, experiment_id: str, parent_id: str, unit: Unit, 
                         "time/eval_seconds": time.perf_counter() - started - train_seconds})
         tracker.log_metrics(run_id, metrics, settings.steps)
         _log_artifacts(tracker, run_id, agent, unit, params, pd.concat(episodes))
+        log_analysis(tracker, run_id, agent, preset.observation,
+                     {**preset.analysis, "seed": unit.seed})
+
+
+def log_analysis(tracker: Tracker, run_id: str, agent, observation: str,
+                 settings: dict[str, Any]) -> dict[str, float] | None:
+    """Run the agent's own analysis (if it has one) and log it into the run."""
+    result = agent.analyse(observation, settings)
+    if result is None:
+        return None
+    metrics, figures = result
+    tracker.log_metrics(run_id, metrics)
+    for name, figure in figures.items():
+        tracker.client.log_figure(run_id, figure, name)
+        import matplotlib.pyplot as plt
+
+        plt.close(figure)
+    return metrics
 
 
 def _log_artifacts(tracker: Tracker, run_id: str, agent, unit: Unit, params: dict,
@@ -203,3 +221,38 @@ def _summary_from_store(tracker: Tracker, experiment_id: str) -> pd.DataFrame:
                          "episode_length": metrics.get(f"eval/{protocol}/episode_length"),
                          "imitation_accuracy": metrics.get("eval/imitation_accuracy")})
     return pd.DataFrame(rows)
+
+
+def analyse_run(run_id: str, tracking_uri: str | None = None,
+                settings: dict[str, Any] | None = None) -> dict[str, float]:
+    """`bench analyze disentanglement`: rebuild a tracked run's agent from its checkpoint
+    artifact, run the agent's analysis and log it into that run."""
+    from mlflow.exceptions import MlflowException
+
+    from benchmark.agents import Agent, load_checkpoint
+
+    tracker = Tracker(tracking_uri)
+    try:
+        run = tracker.client.get_run(run_id)
+    except MlflowException:
+        raise BenchError(f"no run {run_id!r} in {tracker.uri}") from None
+    name = run.data.tags.get("agent")
+    if name is None:
+        raise BenchError(f"run {run_id} is not an agent run of a suite (no agent tag)")
+    agent_class = get_agent(name)
+    if agent_class.analyse is Agent.analyse:
+        raise BenchError(f"run {run_id} is a {name} run; the disentanglement analysis needs a "
+                         "SKILL run (skill, skill-no-ot, skill-fs, ...)")
+    with tempfile.TemporaryDirectory() as scratch:
+        try:
+            path = tracker.client.download_artifacts(run_id, "checkpoint.pt", scratch)
+        except (MlflowException, OSError):
+            raise BenchError(f"run {run_id} has no checkpoint.pt artifact") from None
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        config = make_config(name, state["config"])
+        agent = agent_class(config, tuple(state["observation_shape"]), "cpu")
+        load_checkpoint(agent, path)
+    observation = run.data.params.get("observation", "image")
+    settings = {**(settings or {}), "seed": int(run.data.tags.get("seed", 0))}
+    metrics = log_analysis(tracker, run_id, agent, observation, settings)
+    return metrics or {}

@@ -15,7 +15,7 @@ from benchmark.protocols import get_protocol
 SUITE_KEYS = {"name", "description", "agents", "protocols", "seeds", "preset", "agent_config",
               "observation"}
 PRESET_KEYS = {"description", "observation", "device", "imitation_samples", "dataset", "train",
-               "eval"}
+               "eval", "analysis"}
 OBSERVATIONS = ("image", "symbolic")
 
 
@@ -43,11 +43,13 @@ class Preset:
     train: dict[str, Any]
     eval: dict[str, Any]
     description: str = ""
+    analysis: dict[str, Any] = field(default_factory=dict)
+    """settings of an agent's own analysis (SKILL: skill.analysis.AnalysisSettings)"""
 
     def to_dict(self) -> dict[str, Any]:
         return {"observation": self.observation, "device": self.device,
                 "imitation_samples": self.imitation_samples, "dataset": self.dataset,
-                "train": self.train, "eval": self.eval}
+                "train": self.train, "eval": self.eval, "analysis": self.analysis}
 
 
 def _suite_folder() -> Path:
@@ -136,7 +138,8 @@ def load_preset(name: str) -> Preset:
     return Preset(name=name, observation=data["observation"], device=data.get("device", "cpu"),
                   imitation_samples=int(data.get("imitation_samples", 1024)),
                   dataset=dict(data.get("dataset", {})), train=dict(data.get("train", {})),
-                  eval=dict(data.get("eval", {})), description=data.get("description", ""))
+                  eval=dict(data.get("eval", {})), description=data.get("description", ""),
+                  analysis=dict(data.get("analysis", {})))
 
 
 def preset_for(suite: Suite, preset_name: str | None = None,

@@ -13,8 +13,9 @@ Reads top to bottom: config, networks, gating and losses, train step, acting sid
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import torch
 import torch.nn.functional as F
@@ -335,6 +336,17 @@ class SkillAgent(Agent):
         current = current.to(self.device)
         progress = self._latent(*self.model.encode(start.to(self.device), current))
         return self.model.act(task.to(self.device) - progress, current)
+
+    def analyse(self, observation: str, settings: Mapping[str, Any]) -> tuple[
+            dict[str, float], dict[str, Any]]:
+        from skill.analysis import AnalysisSettings, disentanglement
+
+        try:
+            chosen = AnalysisSettings(**settings)
+        except TypeError as error:
+            raise BenchError(f"bad analysis settings: {error}") from None
+        metrics, figure = disentanglement(self, observation, chosen)
+        return metrics, {"disentanglement.png": figure}
 
     @torch.no_grad()
     def embed(self, first: torch.Tensor, last: torch.Tensor) -> torch.Tensor:
