@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 from pathlib import Path
 
@@ -173,7 +174,13 @@ COMMANDS = {"analyze": _command_analyze, "run": _command_run, "agents": _command
             "suites": _command_suites, "data": _command_data, "perf": _command_perf}
 
 
+def _exit_on_sigterm(signum: int, _frame: object) -> None:
+    # SystemExit unwinds like Ctrl-C: MLflow runs end KILLED, temporary folders are removed.
+    raise SystemExit(128 + signum)
+
+
 def main(argv: list[str] | None = None) -> int:
+    signal.signal(signal.SIGTERM, _exit_on_sigterm)
     try:
         args = _build_parser().parse_args(argv)
         COMMANDS[args.command](args)

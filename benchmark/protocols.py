@@ -153,7 +153,9 @@ def _episode_references(dataset: CraftDataset, protocol: Protocol, count: int,
     first = np.arange(count) % available
     columns = [first]
     for _ in range(protocol.parts - 1):
-        columns.append(rng.permutation(available)[first])
+        # A shift of 1..available-1: the partner is always another reference.
+        shift = rng.integers(1, available, size=count) if available > 1 else 0
+        columns.append((first + shift) % available)
     return np.stack(columns, axis=1)
 
 
@@ -249,6 +251,10 @@ def imitation_accuracy(agent: Agent, sampler: BatchSampler, samples: int = 2048,
                        seed: int = 0, batch_size: int = 512) -> float:
     """Share of held-out expert actions that the policy's argmax reproduces."""
     rng = np.random.default_rng([seed, 7])
+    agent.seed_acting(seed)
+    if samples < 1 or len(sampler) == 0:
+        raise BenchError(f"imitation accuracy needs held-out samples (asked {samples}, "
+                         f"split holds {len(sampler)})")
     correct = 0
     for start in range(0, samples, batch_size):
         batch = sampler.batch(rng, min(batch_size, samples - start))

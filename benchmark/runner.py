@@ -12,6 +12,7 @@ import json
 import subprocess
 import tempfile
 import time
+import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -53,10 +54,17 @@ class Unit:
 
 
 def resolve_device(requested: str) -> torch.device:
-    if requested == "cuda" and not torch.cuda.is_available():
-        return torch.device("cpu")  # the paper preset names cuda; a CPU machine still runs it
-    if requested not in ("cpu", "cuda") and not requested.startswith("cuda:"):
+    """cpu, cuda or cuda:N. The paper preset names cuda; on a machine without a GPU it runs on
+    the CPU (with a warning) rather than refusing."""
+    if requested != "cpu" and requested != "cuda" and not (
+            requested.startswith("cuda:") and requested[5:].isdigit()):
         raise BenchError(f"unknown device {requested!r}; allowed: cpu, cuda, cuda:N")
+    if requested.startswith("cuda") and not torch.cuda.is_available():
+        warnings.warn(f"device {requested} asked for but no GPU is present: using the CPU",
+                      RuntimeWarning, stacklevel=2)
+        return torch.device("cpu")
+    if requested.startswith("cuda:") and int(requested[5:]) >= torch.cuda.device_count():
+        raise BenchError(f"device {requested}: only {torch.cuda.device_count()} GPU(s) here")
     return torch.device(requested)
 
 
@@ -71,6 +79,9 @@ def git_commit() -> str:
 
 def plan_units(suite: Suite, agents: list[str] | None, seeds: list[int] | None) -> list[Unit]:
     chosen = agents or list(suite.agents)
+    bad_seeds = [seed for seed in seeds or () if seed < 0]
+    if bad_seeds:
+        raise BenchError(f"seed {bad_seeds[0]} is negative; seeds are non-negative integers")
     units = []
     for name in chosen:
         get_agent(name)  # unknown agent: one-line error before anything starts
@@ -93,17 +104,21 @@ def run_suite(suite: Suite, preset: Preset, tracking_uri: str | None = None,
     train_fields = dict(preset.train)
     TrainSettings(**train_fields)  # validate before touching the store
     data_config = DatasetConfig(**preset.dataset)
+    if data_config.validation_fraction <= 0:
+        raise BenchError("the preset's dataset needs a validation split (validation_fraction "
+                         "> 0) for imitation accuracy")
     tracker = Tracker(tracking_uri)
     experiment_id = tracker.experiment(f"skill-bench/{suite.name}")
 
     folder, reused = make_dataset(data_config, Path(work_dir) / "data", progress=progress)
     dataset = CraftDataset.load(folder)
     done = {} if force else tracker.finished_units(experiment_id)
+    keys = {u.key(suite, preset, data_config.digest()) for u in units}
     todo = [u for u in units if u.key(suite, preset, data_config.digest()) not in done]
     tags = {"suite": suite.name, "preset": preset.name, "git_commit": git_commit(),
             "env_version": ENV_VERSION, "package_version": benchmark.__version__}
     if not todo:
-        return _summary_from_store(tracker, experiment_id)
+        return _summary_from_store(tracker, experiment_id, keys)
     with tracker.run(experiment_id, f"{suite.name}-{preset.name}",
                      {**tags, "skill_bench.kind": "suite"}) as parent_id:
         tracker.log_params(parent_id, {"agents": [u.agent for u in units],
@@ -121,7 +136,7 @@ def run_suite(suite: Suite, preset: Preset, tracking_uri: str | None = None,
             _run_unit(tracker, experiment_id, parent_id, unit, key, suite, preset, dataset,
                       samplers, eval_settings, torch_device, tags, Path(work_dir), progress,
                       force)
-    return _summary_from_store(tracker, experiment_id)
+    return _summary_from_store(tracker, experiment_id, keys)
 
 
 def _run_unit(tracker: Tracker, experiment_id: str, parent_id: str, unit: Unit, key: str,
@@ -199,16 +214,15 @@ def _log_artifacts(tracker: Tracker, run_id: str, agent, unit: Unit, params: dic
             tracker.log_artifact(run_id, folder / name)
 
 
-def _summary_from_store(tracker: Tracker, experiment_id: str) -> pd.DataFrame:
-    """One row per (unit, protocol) from the latest FINISHED run of each unit, read back
-    from MLflow (a --force rerun replaces its unit, it does not add a seed)."""
-    runs = tracker.client.search_runs([experiment_id],
-                                      filter_string="attributes.status = 'FINISHED'",
-                                      order_by=["attributes.start_time DESC"])
+def _summary_from_store(tracker: Tracker, experiment_id: str, keys: set[str]) -> pd.DataFrame:
+    """One row per (unit, protocol) of this invocation's units, from the latest FINISHED run
+    of each, read back from MLflow (a --force rerun replaces its unit, it does not add a seed;
+    runs of other presets or configs in the same experiment stay out)."""
+    runs = tracker.finished_runs(experiment_id)
     rows, seen = [], set()
     for run in runs:
         key = run.data.tags.get(UNIT_KEY_TAG)
-        if key is None or key in seen:
+        if key is None or key in seen or key not in keys:
             continue
         seen.add(key)
         metrics = run.data.metrics
@@ -248,9 +262,12 @@ def analyse_run(run_id: str, tracking_uri: str | None = None,
             path = tracker.client.download_artifacts(run_id, "checkpoint.pt", scratch)
         except (MlflowException, OSError):
             raise BenchError(f"run {run_id} has no checkpoint.pt artifact") from None
-        state = torch.load(path, map_location="cpu", weights_only=True)
-        config = make_config(name, state["config"])
-        agent = agent_class(config, tuple(state["observation_shape"]), "cpu")
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=True)
+            config, shape = state["config"], tuple(state["observation_shape"])
+        except Exception as error:
+            raise BenchError(f"run {run_id}: unreadable checkpoint ({error!r:.120})") from None
+        agent = agent_class(make_config(name, config), shape, "cpu")
         load_checkpoint(agent, path)
     observation = run.data.params.get("observation", "image")
     settings = {**(settings or {}), "seed": int(run.data.tags.get("seed", 0))}

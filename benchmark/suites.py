@@ -114,9 +114,10 @@ def _strings(value: Any, key: str, path: Path) -> list[str]:
 
 def _integers(value: Any, path: Path) -> list[int]:
     if (not isinstance(value, list) or not value
-            or not all(isinstance(v, int) and not isinstance(v, bool) for v in value)):
-        raise BenchError(f"suite file {path}: seeds must be a non-empty list of integers, "
-                         f"got {value!r}")
+            or not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0
+                       for v in value)):
+        raise BenchError(f"suite file {path}: seeds must be a non-empty list of non-negative "
+                         f"integers, got {value!r}")
     return value
 
 
@@ -135,6 +136,8 @@ def load_preset(name: str) -> Preset:
     if data.get("observation") not in OBSERVATIONS:
         raise BenchError(f"preset {name}: observation {data.get('observation')!r}; allowed: "
                          f"{', '.join(OBSERVATIONS)}")
+    if int(data.get("imitation_samples", 1024)) < 1:
+        raise BenchError(f"preset {name}: imitation_samples must be positive")
     return Preset(name=name, observation=data["observation"], device=data.get("device", "cpu"),
                   imitation_samples=int(data.get("imitation_samples", 1024)),
                   dataset=dict(data.get("dataset", {})), train=dict(data.get("train", {})),

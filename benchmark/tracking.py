@@ -72,13 +72,22 @@ class Tracker:
         location = f"{root}/{name}" if root else None
         return self.client.create_experiment(name, artifact_location=location)
 
+    def finished_runs(self, experiment_id: str) -> list:
+        """Every FINISHED run of the experiment, newest first (all pages)."""
+        runs, token = [], None
+        while True:
+            page = self.client.search_runs(
+                [experiment_id], filter_string="attributes.status = 'FINISHED'",
+                order_by=["attributes.start_time DESC"], max_results=1000, page_token=token)
+            runs.extend(page)
+            token = page.token
+            if not token:
+                return runs
+
     def finished_units(self, experiment_id: str) -> dict[str, str]:
         """unit key -> run id of every FINISHED child run of the experiment."""
-        runs = self.client.search_runs(
-            [experiment_id], filter_string="attributes.status = 'FINISHED'", max_results=50_000
-        )
         return {run.data.tags[UNIT_KEY_TAG]: run.info.run_id
-                for run in runs if UNIT_KEY_TAG in run.data.tags}
+                for run in self.finished_runs(experiment_id) if UNIT_KEY_TAG in run.data.tags}
 
     @contextmanager
     def run(self, experiment_id: str, name: str, tags: Mapping[str, str],

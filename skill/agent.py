@@ -26,6 +26,7 @@ from benchmark.agents import NUM_ACTIONS, Agent, register_agent
 from benchmark.errors import BenchError
 
 DL_READINGS = ("equation", "prose")
+COMPOSITION_FORMS = ("reference", "demonstration")
 MODE_ORIGINAL, MODE_SKILL, MODE_KNOWLEDGE = 0, 1, 2
 
 
@@ -59,7 +60,11 @@ class SkillConfig:
     pair_loss_weight: float = 1.0
     """L_P: g(O_0:T) close to g(O^ref_0:T) (triplet margin, as CPV)."""
     composition_loss_weight: float = 1.0
-    """L_C: g(O_0:t) + g(O_t:T) close to g(O_0:T) (triplet margin, as CPV)."""
+    """Weight of L_C (triplet margin, as CPV)."""
+    composition_form: str = "reference"
+    """L_C's form: 'reference' as the paper writes it, g(O_0:t) + g(O^ref_t:T) close to
+    g(O^ref_0:T) (the reference frame at the same share of its length stands in for t);
+    'demonstration' as CPV, g(O_0:t) + g(O_t:T) close to g(O_0:T)."""
     margin: float = 1.0
     """Margin of both triplet losses."""
     empty_pixel_weight: float = 0.1
@@ -75,6 +80,9 @@ class SkillConfig:
             raise BenchError(f"skill_ratio {self.skill_ratio!r} with latent_dim "
                              f"{self.latent_dim} leaves a part empty; allowed: 0 < ratio < 1 "
                              "with both parts at least one dimension")
+        if self.composition_form not in COMPOSITION_FORMS:
+            raise BenchError(f"unknown composition_form {self.composition_form!r}; allowed: "
+                             f"{', '.join(COMPOSITION_FORMS)}")
         if self.dynamic_loss_reading not in DL_READINGS:
             raise BenchError(f"unknown dynamic_loss_reading {self.dynamic_loss_reading!r}; "
                              f"allowed: {', '.join(DL_READINGS)}")
@@ -227,8 +235,9 @@ def kl_to_standard_normal(mean: torch.Tensor, log_variance: torch.Tensor) -> tor
     return 0.5 * (mean.pow(2) + log_variance.exp() - 1.0 - log_variance).sum(1).mean()
 
 
-BATCH_KEYS = ("ref_start", "ref_end", "start", "current", "end", "action", "mode",
-              "ref_target_start", "ref_target_end", "target_start", "target_current")
+BATCH_KEYS = ("ref_start", "ref_end", "start", "current", "end", "action", "mode", "ref_mode",
+              "ref_target_start", "ref_target_end", "target_start", "target_current",
+              "ref_current")
 
 
 @register_agent("skill")
@@ -273,8 +282,12 @@ class SkillAgent(Agent):
                              "targets (BatchSampler(..., partners=True))")
         config, model = self.config, self.model
         size = batch["action"].shape[0]
-        firsts = torch.cat([batch["ref_start"], batch["start"], batch["start"], batch["current"]])
-        lasts = torch.cat([batch["ref_end"], batch["current"], batch["end"], batch["end"]])
+        # The rest of the task for L_C: from the reference (the paper's form) or, as CPV, from
+        # the demonstration itself.
+        rest_from = (batch["ref_current"], batch["ref_end"]) if (
+            config.composition_form == "reference") else (batch["current"], batch["end"])
+        firsts = torch.cat([batch["ref_start"], batch["start"], batch["start"], rest_from[0]])
+        lasts = torch.cat([batch["ref_end"], batch["current"], batch["end"], rest_from[1]])
         means, log_variances = model.encode(firsts, lasts)
         mean_ref, mean_progress, mean_full, mean_rest = means.split(size)
         logvar_ref, logvar_progress = log_variances.split(size)[:2]
@@ -284,23 +297,29 @@ class SkillAgent(Agent):
         logits = model.act(latent_ref - latent_progress, batch["current"])
         action_loss = F.cross_entropy(logits, batch["action"], reduction="none")
 
-        modes = batch["mode"]
-        mask = partition_mask(modes, config.latent_dim, config.skill_size)
+        # Each branch is gated by its own pair type (the grouping is per branch).
+        modes, ref_modes = batch["mode"], batch["ref_mode"]
         reference_rec = masked_l1(
-            model.reference_decoder(gate(latent_ref, mask)),
+            model.reference_decoder(gate(latent_ref, partition_mask(
+                ref_modes, config.latent_dim, config.skill_size))),
             torch.cat([batch["ref_target_start"], batch["ref_target_end"]], 1),
             config.empty_pixel_weight)
         current_rec = masked_l1(
-            model.current_decoder(gate(latent_progress, mask)),
+            model.current_decoder(gate(latent_progress, partition_mask(
+                modes, config.latent_dim, config.skill_size))),
             torch.cat([batch["target_start"], batch["target_current"]], 1),
             config.empty_pixel_weight)
         reconstruction = reference_rec + current_rec
+        # L_G: beta by each branch's mode; alpha by the current branch's, whose trajectory the
+        # policy continues.
         alpha, beta = mode_weights(modes, config)
-        weighted = (alpha * action_loss + beta * reconstruction).mean()
+        _, beta_ref = mode_weights(ref_modes, config)
+        weighted = (alpha * action_loss + beta_ref * reference_rec + beta * current_rec).mean()
 
         # Regularisers on the means (CPV's margin losses).
         pair = triplet_loss(mean_ref, mean_full, config.margin)
-        composition = triplet_loss(mean_progress + mean_rest, mean_full, config.margin)
+        composition_target = mean_ref if config.composition_form == "reference" else mean_full
+        composition = triplet_loss(mean_progress + mean_rest, composition_target, config.margin)
         kl = kl_to_standard_normal(mean_ref, logvar_ref) + kl_to_standard_normal(
             mean_progress, logvar_progress)
         total = (weighted + config.pair_loss_weight * pair

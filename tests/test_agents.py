@@ -38,6 +38,7 @@ def random_batch(shape: tuple[int, int, int], size: int = 8, seed: int = 0) -> d
     batch = {key: torch.rand((size, *shape), generator=generator) for key in FRAME_KEYS}
     batch["action"] = torch.randint(0, agents.NUM_ACTIONS, (size,), generator=generator)
     batch["mode"] = torch.randint(0, len(MODES), (size,), generator=generator)
+    batch["ref_mode"] = torch.randint(0, len(MODES), (size,), generator=generator)
     return batch
 
 

@@ -22,22 +22,26 @@ SHAPE = (9, 11, 10)
 SKILL_AGENTS = [name for name in available_agents() if name.startswith("skill")]
 
 
-def batch_of(mode: int, size: int = 6, seed: int = 0) -> dict[str, torch.Tensor]:
+def batch_of(mode: int, size: int = 6, seed: int = 0,
+             ref_mode: int | None = None) -> dict[str, torch.Tensor]:
     generator = torch.Generator().manual_seed(seed)
     batch = {key: (torch.rand((size, *SHAPE), generator=generator) > 0.7).float()
              for key in FRAME_KEYS + PARTNER_KEYS}
     batch["action"] = torch.randint(0, 6, (size,), generator=generator)
     batch["mode"] = torch.full((size,), mode, dtype=torch.int64)
+    batch["ref_mode"] = torch.full((size,), mode if ref_mode is None else ref_mode,
+                                   dtype=torch.int64)
     return batch
 
 
-def latent_gradients(name: str, mode: int, loss: str) -> tuple[torch.Tensor, torch.Tensor]:
+def latent_gradients(name: str, mode: int, loss: str,
+                     ref_mode: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Gradient norms of one loss on the encoder rows that produce u_s and u_k (mean and
     log-variance rows alike): the weights that only produce one part of the latent."""
     agent = get_agent(name)(make_config(name), SHAPE, seed=0)
     agent.model.train()
     torch.manual_seed(0)
-    agent.losses(batch_of(mode))[loss].backward()
+    agent.losses(batch_of(mode, ref_mode=ref_mode))[loss].backward()
     config = agent.config
     rows = agent.model.plan_encoder.linear.weight.grad
     skill_rows = torch.cat([rows[: config.skill_size],
@@ -65,6 +69,16 @@ def test_reconstruction_of_a_knowledge_pair_reaches_only_the_knowledge_part(name
 def test_reconstruction_of_an_original_pair_reaches_both_parts(name):
     skill, knowledge = latent_gradients(name, MODE_ORIGINAL, "losses/reconstruction")
     assert skill > 0 and knowledge > 0
+
+
+def test_each_branch_is_gated_by_its_own_pair_type():
+    # Reference branch: a skill pair; current branch: a knowledge pair, in the same samples.
+    skill, knowledge = latent_gradients("skill-fs", MODE_KNOWLEDGE,
+                                        "losses/reconstruction_reference", MODE_SKILL)
+    assert skill > 0 and knowledge == 0
+    skill, knowledge = latent_gradients("skill-fs", MODE_KNOWLEDGE,
+                                        "losses/reconstruction_current", MODE_SKILL)
+    assert skill == 0 and knowledge > 0
 
 
 @pytest.mark.parametrize("mode", [MODE_ORIGINAL, MODE_SKILL, MODE_KNOWLEDGE])

@@ -19,8 +19,11 @@ from benchmark.data.replay import replay_final, replay_frames
 
 FRAME_KEYS = ("ref_start", "ref_end", "start", "current", "end")
 # Reconstruction targets of the gated VAEs (SKILL): a frame pair for each branch, taken from the
-# sample itself (mode 0), its skill partner (mode 1) or its knowledge partner (mode 2).
-PARTNER_KEYS = ("ref_target_start", "ref_target_end", "target_start", "target_current")
+# sample itself (mode 0), its skill partner (mode 1) or its knowledge partner (mode 2); the
+# mode is drawn separately for the reference branch ("ref_mode") and the current one ("mode").
+# "ref_current" is the reference's frame at the same share of its length as t (for L_C).
+PARTNER_KEYS = ("ref_target_start", "ref_target_end", "target_start", "target_current",
+                "ref_current")
 MODES = ("original", "skill", "knowledge")
 
 
@@ -108,7 +111,7 @@ class BatchSampler:
         out = {key: np.empty((size, PACKED_SIZE), np.uint8) for key in keys}
         out["action"] = np.empty(size, np.int64)
         draws = rng.random(size)
-        modes = rng.integers(0, len(MODES), size=size) if self.partners else None
+        modes = rng.integers(0, len(MODES), size=(2, size)) if self.partners else None
         for demo_role, ref_role, rows in (("current", "reference", ~swap),
                                           ("reference", "current", swap)):
             picked = samples[rows]
@@ -116,7 +119,10 @@ class BatchSampler:
             ref_frames, ref_offsets = self.frames[ref_role]
             actions, action_offsets = self.actions[demo_role]
             lengths = offsets[picked + 1] - offsets[picked] - 1
-            t = np.minimum((draws[rows] * lengths).astype(np.int64), lengths - 1)
+            # The reference draws t from 0..len-3 of its frames (exit frame included): every
+            # action but the last one, which in its style is the random closing move.
+            choices = np.maximum(lengths - 1, 1)
+            t = np.minimum((draws[rows] * choices).astype(np.int64), choices - 1)
             out["start"][rows] = frames[offsets[picked]]
             out["current"][rows] = frames[offsets[picked] + t]
             out["end"][rows] = frames[offsets[picked + 1] - 1]
@@ -124,37 +130,41 @@ class BatchSampler:
             out["ref_end"][rows] = ref_frames[ref_offsets[picked + 1] - 1]
             out["action"][rows] = actions[action_offsets[picked] + t]
             if self.partners:
-                self._targets(out, rows, picked, demo_role, ref_role, t / lengths, modes[rows])
+                share = t / lengths
+                ref_t = np.rint(share * (ref_offsets[picked + 1] - 1 - ref_offsets[picked]))
+                out["ref_current"][rows] = ref_frames[ref_offsets[picked] + ref_t.astype(int)]
+                self._targets(out, rows, picked, demo_role, share, modes[1][rows], "target")
+                self._targets(out, rows, picked, ref_role, share, modes[0][rows], "ref_target")
         if self.partners:
-            out["mode"] = modes
+            out["ref_mode"], out["mode"] = modes
         return out
 
     def _targets(self, out: dict[str, np.ndarray], rows: np.ndarray, picked: np.ndarray,
-                 demo_role: str, ref_role: str, share: np.ndarray, modes: np.ndarray) -> None:
-        """Reconstruction targets: a partner's frame at the same share of its demonstration
-        stands in for the current frame t (partners differ in length)."""
+                 role: str, share: np.ndarray, modes: np.ndarray, prefix: str) -> None:
+        """One branch's reconstruction targets. The current branch (prefix "target") wants
+        (first frame, frame t): a partner's frame at the same share of its own length stands in
+        for t (partners differ in length). The reference branch wants (first, last)."""
         row_ids = np.nonzero(rows)[0]
         for mode, suffix in enumerate(("", "_skill", "_knowledge")):
             chosen = modes == mode
             if not chosen.any():
                 continue
             where, samples = row_ids[chosen], picked[chosen]
-            frames, offsets = self.frames[demo_role + suffix]
+            frames, offsets = self.frames[role + suffix]
             first, last = offsets[samples], offsets[samples + 1] - 1
-            # Mode 0 reads its own demonstration, where share * length is t again.
-            current = first + np.rint(share[chosen] * (last - first)).astype(np.int64)
-            out["target_start"][where] = frames[first]
-            out["target_current"][where] = frames[current]
-            ref_frames, ref_offsets = self.frames[ref_role + suffix]
-            out["ref_target_start"][where] = ref_frames[ref_offsets[samples]]
-            out["ref_target_end"][where] = ref_frames[ref_offsets[samples + 1] - 1]
+            out[f"{prefix}_start"][where] = frames[first]
+            if prefix == "ref_target":
+                out["ref_target_end"][where] = frames[last]
+            else:  # mode 0 reads its own demonstration, where share * length is t again
+                current = first + np.rint(share[chosen] * (last - first)).astype(np.int64)
+                out["target_current"][where] = frames[current]
 
     def batch(self, rng: np.random.Generator, size: int) -> dict[str, torch.Tensor]:
         packed = self.packed_batch(rng, size)
         keys = FRAME_KEYS + (PARTNER_KEYS if self.partners else ())
         images = self.render(np.concatenate([packed[key] for key in keys])).split(size)
         batch = dict(zip(keys, images, strict=True))
-        for key in ("action", "mode"):
+        for key in ("action", "mode", "ref_mode"):
             if key in packed:
                 batch[key] = torch.as_tensor(packed[key], device=self.render.device)
         return batch

@@ -66,6 +66,8 @@ class DatasetConfig:
         if self.expert_style not in EXPERT_STYLES:
             raise BenchError(f"unknown expert style {self.expert_style!r}; "
                              f"allowed: {', '.join(EXPERT_STYLES)}")
+        if self.seed < 0:
+            raise BenchError(f"seed must be a non-negative integer, got {self.seed}")
         if not 0.0 <= self.validation_fraction < 1.0:
             raise BenchError(f"validation_fraction must be in [0, 1), got "
                              f"{self.validation_fraction}")

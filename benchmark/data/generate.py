@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from benchmark.craftworld.core import pack_states, random_worlds
+from benchmark.craftworld.core import count_types, pack_states, random_worlds
 from benchmark.craftworld.expert import demonstrate
 from benchmark.craftworld.rules import NUM_SKILLS, required_counts
 
@@ -66,14 +66,21 @@ def _draw_lists(rng: np.random.Generator, count: int, low: int, high: int) -> np
     return skills
 
 
-def _other_lists(rng: np.random.Generator, lists: np.ndarray, low: int, high: int) -> np.ndarray:
-    """Lists that differ from the given ones row by row (knowledge partners need another task)."""
+def _knowledge_lists(rng: np.random.Generator, lists: np.ndarray, counts: np.ndarray,
+                     low: int, high: int, attempts: int = 32) -> tuple[np.ndarray, np.ndarray]:
+    """Knowledge partners' lists: another task that the very same world can host.
+
+    The world was reset for the sample's own list only (as evaluation worlds are), so the
+    partner's list is redrawn until it differs and its min_obj needs fit the world's counts.
+    Returns (lists, found); samples without a fitting list after ``attempts`` are dropped."""
     others = _draw_lists(rng, len(lists), low, high)
-    same = np.all(others == lists, axis=1)
-    while same.any():
-        others[same] = _draw_lists(rng, int(same.sum()), low, high)
-        same = np.all(others == lists, axis=1)
-    return others
+    for _ in range(attempts):
+        bad = np.all(others == lists, axis=1) | np.any(_needs(others) > counts, axis=1)
+        if not bad.any():
+            break
+        others[bad] = _draw_lists(rng, int(bad.sum()), low, high)
+    found = ~(np.all(others == lists, axis=1) | np.any(_needs(others) > counts, axis=1))
+    return others, found
 
 
 def _needs(lists: np.ndarray) -> np.ndarray:
@@ -110,26 +117,20 @@ def training_chunk(args: tuple[int, int, int, int, str]) -> dict[str, DemoBlock]
     seed, chunk, low, high, style = args
     rng = np.random.default_rng([seed, _TRAIN_PURPOSE, chunk])
     lists = _draw_lists(rng, CHUNK_SIZE, low, high)
-    partner_lists = {
-        "current_knowledge": _other_lists(rng, lists, low, high),
-        "reference_knowledge": _other_lists(rng, lists, low, high),
-    }
     need = _needs(lists)
-    # A knowledge partner starts from the very same world, so that world must hold what both
-    # skill lists consume.
-    worlds = {
-        "current": random_worlds(rng, CHUNK_SIZE,
-                                 np.maximum(need, _needs(partner_lists["current_knowledge"]))),
-        "reference": random_worlds(rng, CHUNK_SIZE,
-                                   np.maximum(need, _needs(partner_lists["reference_knowledge"]))),
-        "current_skill": random_worlds(rng, CHUNK_SIZE, need),
-        "reference_skill": random_worlds(rng, CHUNK_SIZE, need),
-    }
-    worlds["current_knowledge"] = worlds["current"]
-    worlds["reference_knowledge"] = worlds["reference"]
+    worlds = {role: random_worlds(rng, CHUNK_SIZE, need)
+              for role in ("current", "reference", "current_skill", "reference_skill")}
+    keep = np.ones(CHUNK_SIZE, dtype=bool)
+    partner_lists = {}
+    for side in ("current", "reference"):
+        # A knowledge partner starts from the very same world as its demonstration.
+        worlds[f"{side}_knowledge"] = worlds[side]
+        counts = count_types(worlds[side]["grid"], worlds[side]["holding"])
+        partner_lists[f"{side}_knowledge"], found = _knowledge_lists(rng, lists, counts, low,
+                                                                     high)
+        keep &= found
     role_lists = {role: partner_lists.get(role, lists) for role in ROLES}
     results = {}
-    keep = np.ones(CHUNK_SIZE, dtype=bool)
     for role in ROLES:
         seeds = rng.integers(0, 2**31 - 1, size=CHUNK_SIZE)
         results[role] = _run_expert(worlds[role], role_lists[role], style, seeds)
