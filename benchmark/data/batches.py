@@ -94,6 +94,7 @@ class BatchSampler:
         self.indices = dataset.split_indices(split)
         self.render = TorchRenderer(observation, device)
         self.partners = partners
+        self.skip_last = int(dataset.config.expert_style == "reference")
         # Both sides can be the demonstration (the role swap), so both keep every frame; the
         # partners' frames are only replayed for agents that reconstruct them.
         roles = ROLES if partners else ("current", "reference")
@@ -120,8 +121,9 @@ class BatchSampler:
             actions, action_offsets = self.actions[demo_role]
             lengths = offsets[picked + 1] - offsets[picked] - 1
             # The reference draws t from 0..len-3 of its frames (exit frame included): every
-            # action but the last one, which in its style is the random closing move.
-            choices = np.maximum(lengths - 1, 1)
+            # action but the last one, its expert's random closing move. The clean expert makes
+            # no such move, so there every action is a label.
+            choices = np.maximum(lengths - self.skip_last, 1)
             t = np.minimum((draws[rows] * choices).astype(np.int64), choices - 1)
             out["start"][rows] = frames[offsets[picked]]
             out["current"][rows] = frames[offsets[picked] + t]
