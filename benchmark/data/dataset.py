@@ -29,6 +29,8 @@ from benchmark.data.generate import ROLES, DemoBlock
 from benchmark.errors import BenchError
 
 FORMAT_VERSION = 1
+# Bumped whenever generation changes what a config produces, so that old caches are not reused.
+GENERATOR_VERSION = 2
 MAX_LIST_LENGTH = 16
 TEST_LENGTHS = (1, 2, 4, 8, 16)
 _ARRAYS = ("initial", "skills", "actions", "offsets", "events")
@@ -92,8 +94,8 @@ class DatasetConfig:
         return cls(**values)
 
     def digest(self) -> str:
-        canonical = json.dumps({"format": FORMAT_VERSION, "env": ENV_VERSION, **self.to_dict()},
-                               sort_keys=True)
+        canonical = json.dumps({"format": FORMAT_VERSION, "generator": GENERATOR_VERSION,
+                                "env": ENV_VERSION, **self.to_dict()}, sort_keys=True)
         return hashlib.sha256(canonical.encode()).hexdigest()[:16]
 
 
