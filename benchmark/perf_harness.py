@@ -17,7 +17,13 @@ from rich.console import Console
 from rich.table import Table
 
 from benchmark.agents import available_agents, get_agent, make_config
-from benchmark.data.batches import FRAME_KEYS, BatchSampler, observation_shape
+from benchmark.data.batches import (
+    FRAME_KEYS,
+    MODES,
+    PARTNER_KEYS,
+    BatchSampler,
+    observation_shape,
+)
 from benchmark.data.dataset import CraftDataset, DatasetConfig, make_dataset
 from benchmark.protocols import PROTOCOLS, EvalSettings, run_protocol
 from benchmark.training import _seed_step
@@ -47,12 +53,16 @@ def perf_train(output: Path | None, quick: bool = False) -> dict:
     with tempfile.TemporaryDirectory() as scratch:
         dataset = _small_dataset(Path(scratch), 2000 if quick else 10_000)
         for observation in ("symbolic", "image"):
-            sampler = BatchSampler(dataset, "train", observation)
+            samplers = {partners: BatchSampler(dataset, "train", observation, partners=partners)
+                        for partners in (False, True)}
             shape = observation_shape(observation)
             for name in available_agents():
                 agent = get_agent(name)(make_config(name), shape)
-                fixed = {key: torch.rand(batch_size, *shape) for key in FRAME_KEYS}
+                sampler = samplers[agent.needs_partners]
+                keys = FRAME_KEYS + (PARTNER_KEYS if agent.needs_partners else ())
+                fixed = {key: torch.rand(batch_size, *shape) for key in keys}
                 fixed["action"] = torch.randint(0, 6, (batch_size,))
+                fixed["mode"] = fixed["ref_mode"] = torch.randint(0, len(MODES), (batch_size,))
                 counter = iter(range(10**9))
 
                 def harness_steps(agent=agent, sampler=sampler, counter=counter) -> None:
