@@ -46,8 +46,10 @@ def _small_dataset(root: Path, samples: int) -> CraftDataset:
     return CraftDataset.load(folder)
 
 
-def perf_train(output: Path | None, quick: bool = False) -> dict:
-    """Training samples/s of every agent: inside the harness vs a bare torch loop."""
+def perf_train(output: Path | None, quick: bool = False,
+               agents: list[str] | None = None) -> dict:
+    """Training samples/s of every agent (or the listed ones): inside the harness vs a bare
+    torch loop."""
     batch_size, steps, repeats = (64, 5, 3) if quick else (256, 20, 5)
     results = []
     with tempfile.TemporaryDirectory() as scratch:
@@ -56,7 +58,7 @@ def perf_train(output: Path | None, quick: bool = False) -> dict:
             samplers = {partners: BatchSampler(dataset, "train", observation, partners=partners)
                         for partners in (False, True)}
             shape = observation_shape(observation)
-            for name in available_agents():
+            for name in agents or available_agents():
                 agent = get_agent(name)(make_config(name), shape)
                 sampler = samplers[agent.needs_partners]
                 keys = FRAME_KEYS + (PARTNER_KEYS if agent.needs_partners else ())
