@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import sys
+
 import pandas as pd
 from rich.console import Console
 from rich.table import Table
@@ -11,7 +13,8 @@ from benchmark.protocols import PROTOCOLS
 
 def print_summary(summary: pd.DataFrame, title: str) -> None:
     """Mean success (%) and episode length over seeds, one row per agent."""
-    console = Console()
+    # A log file or pipe gets the whole table instead of rich's 80-column wrap.
+    console = Console() if sys.stdout.isatty() else Console(width=200)
     if summary.empty:
         console.print(f"{title}: no finished runs")
         return
