@@ -85,6 +85,8 @@ def _build_parser() -> argparse.ArgumentParser:
         sub = perf_commands.add_parser(name, help=text)
         sub.add_argument("--output", type=Path, default=Path(f"perf-results/{name}.json"))
         sub.add_argument("--quick", action="store_true", help="smaller sizes, seconds")
+        if name == "train":
+            sub.add_argument("--agents", type=_csv, help="comma-separated agents (default all)")
     return parser
 
 
@@ -155,7 +157,15 @@ def _command_perf(args: argparse.Namespace) -> None:
         return
     from benchmark.perf_harness import perf_eval, perf_train
 
-    (perf_train if args.perf_command == "train" else perf_eval)(args.output, quick=args.quick)
+    if args.perf_command == "train":
+        if args.agents:
+            from benchmark.agents import get_agent
+
+            for name in args.agents:
+                get_agent(name)  # an unknown name is a one-line error before any timing
+        perf_train(args.output, quick=args.quick, agents=args.agents)
+    else:
+        perf_eval(args.output, quick=args.quick)
 
 
 def _command_analyze(args: argparse.Namespace) -> None:
