@@ -113,7 +113,10 @@ def run_suite(suite: Suite, preset: Preset, tracking_uri: str | None = None,
     folder, reused = make_dataset(data_config, Path(work_dir) / "data", progress=progress)
     dataset = CraftDataset.load(folder)
     done = {} if force else tracker.finished_units(experiment_id)
-    keys = {u.key(suite, preset, data_config.digest()) for u in units}
+    # The summary covers the whole suite at this preset (not only a --agents/--seeds subset),
+    # and nothing of other presets or configs that share the experiment.
+    keys = {u.key(suite, preset, data_config.digest())
+            for u in units + plan_units(suite, None, None)}
     todo = [u for u in units if u.key(suite, preset, data_config.digest()) not in done]
     tags = {"suite": suite.name, "preset": preset.name, "git_commit": git_commit(),
             "env_version": ENV_VERSION, "package_version": benchmark.__version__}
