@@ -104,7 +104,10 @@ def _parallel(function, jobs: Iterator, workers: int):
     if workers <= 1:
         yield from map(function, jobs)
         return
-    context = multiprocessing.get_context("fork" if os.name == "posix" else "spawn")
+    # Not "fork": forking a process whose torch or BLAS threads hold a lock can deadlock the
+    # child (seen here in the test suite). A fork server starts clean and forks from there.
+    method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
+    context = multiprocessing.get_context(method)
     with context.Pool(workers) as pool:
         yield from pool.imap(function, jobs)
 
