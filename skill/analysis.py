@@ -25,7 +25,7 @@ from benchmark.craftworld import render
 from benchmark.craftworld.core import random_worlds
 from benchmark.craftworld.rules import NUM_SKILLS, SKILL_NAMES, required_counts
 from benchmark.data.batches import TorchRenderer
-from benchmark.data.generate import _block, _run_expert
+from benchmark.data.generate import demo_block, run_expert
 from benchmark.data.replay import replay_final
 from skill.agent import Decoder, SkillAgent, masked_l1
 
@@ -49,11 +49,11 @@ def _single_skill_frames(settings: AnalysisSettings) -> tuple[np.ndarray, np.nda
     lists = np.repeat(np.arange(NUM_SKILLS, dtype=np.int8), per_skill)[:, None]
     worlds = random_worlds(rng, len(lists), np.stack([required_counts(row) for row in lists]))
     seeds = rng.integers(0, 2**31 - 1, size=len(lists))
-    actions, success, events = _run_expert(worlds, lists, settings.expert_style, seeds)
+    actions, success, events = run_expert(worlds, lists, settings.expert_style, seeds)
     rows = np.concatenate([np.nonzero(success & (lists[:, 0] == skill))[0][
         : settings.demonstrations // NUM_SKILLS] for skill in range(NUM_SKILLS)])
     rows = rng.permutation(rows)
-    block = _block(worlds, lists, actions, events, rows)
+    block = demo_block(worlds, lists, actions, events, rows)
     return block.initial, replay_final(block), lists[rows, 0].astype(np.int64)
 
 

@@ -87,8 +87,9 @@ def _needs(lists: np.ndarray) -> np.ndarray:
     return np.stack([required_counts(row[row >= 0]) for row in lists])
 
 
-def _run_expert(worlds: dict[str, np.ndarray], lists: np.ndarray, style: str,
+def run_expert(worlds: dict[str, np.ndarray], lists: np.ndarray, style: str,
                 seeds: np.ndarray) -> tuple[list[list[int]], np.ndarray, np.ndarray]:
+    """The expert on each world row: (actions per demonstration, success, events)."""
     actions, success, events = [], np.zeros(len(lists), bool), np.zeros((len(lists), 16), np.int16)
     for row in range(len(lists)):
         state = {key: value[row] for key, value in worlds.items()}
@@ -99,8 +100,9 @@ def _run_expert(worlds: dict[str, np.ndarray], lists: np.ndarray, style: str,
     return actions, success, events
 
 
-def _block(worlds: dict[str, np.ndarray], lists: np.ndarray, actions: list[list[int]],
+def demo_block(worlds: dict[str, np.ndarray], lists: np.ndarray, actions: list[list[int]],
            events: np.ndarray, rows: np.ndarray) -> DemoBlock:
+    """The listed rows as a DemoBlock (initial states packed, actions concatenated)."""
     kept = [actions[r] for r in rows]
     lengths = np.array([len(a) for a in kept], dtype=np.int64)
     return DemoBlock(
@@ -133,11 +135,11 @@ def training_chunk(args: tuple[int, int, int, int, str]) -> dict[str, DemoBlock]
     results = {}
     for role in ROLES:
         seeds = rng.integers(0, 2**31 - 1, size=CHUNK_SIZE)
-        results[role] = _run_expert(worlds[role], role_lists[role], style, seeds)
+        results[role] = run_expert(worlds[role], role_lists[role], style, seeds)
         keep &= results[role][1]
     rows = np.nonzero(keep)[0]
     return {
-        role: _block(worlds[role], role_lists[role], results[role][0], results[role][2], rows)
+        role: demo_block(worlds[role], role_lists[role], results[role][0], results[role][2], rows)
         for role in ROLES
     }
 
@@ -149,5 +151,5 @@ def test_reference_chunk(args: tuple[int, int, int, str]) -> DemoBlock:
     lists = _draw_lists(rng, CHUNK_SIZE, num_skills, num_skills)
     worlds = random_worlds(rng, CHUNK_SIZE, _needs(lists))
     seeds = rng.integers(0, 2**31 - 1, size=CHUNK_SIZE)
-    actions, success, events = _run_expert(worlds, lists, style, seeds)
-    return _block(worlds, lists, actions, events, np.nonzero(success)[0])
+    actions, success, events = run_expert(worlds, lists, style, seeds)
+    return demo_block(worlds, lists, actions, events, np.nonzero(success)[0])
