@@ -88,7 +88,7 @@ def _needs(lists: np.ndarray) -> np.ndarray:
 
 
 def run_expert(worlds: dict[str, np.ndarray], lists: np.ndarray, style: str,
-                seeds: np.ndarray) -> tuple[list[list[int]], np.ndarray, np.ndarray]:
+               seeds: np.ndarray) -> tuple[list[list[int]], np.ndarray, np.ndarray]:
     """The expert on each world row: (actions per demonstration, success, events)."""
     actions, success, events = [], np.zeros(len(lists), bool), np.zeros((len(lists), 16), np.int16)
     for row in range(len(lists)):
@@ -101,7 +101,7 @@ def run_expert(worlds: dict[str, np.ndarray], lists: np.ndarray, style: str,
 
 
 def demo_block(worlds: dict[str, np.ndarray], lists: np.ndarray, actions: list[list[int]],
-           events: np.ndarray, rows: np.ndarray) -> DemoBlock:
+               events: np.ndarray, rows: np.ndarray) -> DemoBlock:
     """The listed rows as a DemoBlock (initial states packed, actions concatenated)."""
     kept = [actions[r] for r in rows]
     lengths = np.array([len(a) for a in kept], dtype=np.int64)
