@@ -149,3 +149,23 @@ def test_sampling_agent_acts_reproducibly_after_seeding():
     agent.seed_acting(4)
     assert torch.equal(first, logits())
     assert not torch.equal(first, logits())  # a new draw without reseeding
+
+
+def test_disentanglement_analysis_reports_both_parts(tmp_path):
+    from skill.analysis import AnalysisSettings, disentanglement
+
+    agent = get_agent("skill-fs")(make_config("skill-fs"), SHAPE, seed=0)
+    settings = AnalysisSettings(demonstrations=60, held_out=20, probe_steps=5, decoder_steps=2,
+                                batch_size=16)
+    metrics, figure = disentanglement(agent, "symbolic", settings)
+    for part in ("skill", "knowledge"):
+        assert 0.0 <= metrics[f"analysis/probe_accuracy_{part}"] <= 1.0
+        assert metrics[f"analysis/reconstruction_loss_{part}"] > 0
+    assert metrics["analysis/reconstruction_ratio_skill_to_knowledge"] == pytest.approx(
+        metrics["analysis/reconstruction_loss_skill"]
+        / metrics["analysis/reconstruction_loss_knowledge"])
+    figure.savefig(tmp_path / "grid.png")
+    assert (tmp_path / "grid.png").stat().st_size > 0
+    # The same seed gives the same analysis.
+    again, _ = disentanglement(agent, "symbolic", settings)
+    assert again == metrics
