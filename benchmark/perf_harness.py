@@ -26,7 +26,7 @@ from benchmark.data.batches import (
 )
 from benchmark.data.dataset import CraftDataset, DatasetConfig, make_dataset
 from benchmark.protocols import PROTOCOLS, EvalSettings, run_protocol
-from benchmark.training import _seed_step
+from benchmark.training import step_rng
 
 PAPER_PROTOCOLS = [PROTOCOLS[name] for name in ("4-skills", "8-skills", "16-skills", "1,1", "2,2",
                                                "4,4")]
@@ -69,7 +69,7 @@ def perf_train(output: Path | None, quick: bool = False,
 
                 def harness_steps(agent=agent, sampler=sampler, counter=counter) -> None:
                     for _ in range(steps):
-                        agent.train_step(sampler.batch(_seed_step(0, next(counter)), batch_size))
+                        agent.train_step(sampler.batch(step_rng(0, next(counter)), batch_size))
 
                 def bare_steps(agent=agent, fixed=fixed) -> None:
                     for _ in range(steps):

@@ -101,8 +101,7 @@ def run_suite(suite: Suite, preset: Preset, tracking_uri: str | None = None,
         get_protocol(protocol)
     torch_device = resolve_device(device or preset.device)
     eval_settings = EvalSettings.from_mapping(preset.eval)
-    train_fields = dict(preset.train)
-    TrainSettings(**train_fields)  # validate before touching the store
+    TrainSettings(**preset.train)  # validate before touching the store
     data_config = DatasetConfig(**preset.dataset)
     if data_config.validation_fraction <= 0:
         raise BenchError("the preset's dataset needs a validation split (validation_fraction "
@@ -115,9 +114,9 @@ def run_suite(suite: Suite, preset: Preset, tracking_uri: str | None = None,
     done = {} if force else tracker.finished_units(experiment_id)
     # The summary covers the whole suite at this preset (not only a --agents/--seeds subset),
     # and nothing of other presets or configs that share the experiment.
-    keys = {u.key(suite, preset, data_config.digest())
-            for u in units + plan_units(suite, None, None)}
-    todo = [u for u in units if u.key(suite, preset, data_config.digest()) not in done]
+    digest = data_config.digest()
+    keys = {u.key(suite, preset, digest) for u in units + plan_units(suite, None, None)}
+    todo = [(u, key) for u in units if (key := u.key(suite, preset, digest)) not in done]
     tags = {"suite": suite.name, "preset": preset.name, "git_commit": git_commit(),
             "env_version": ENV_VERSION, "package_version": benchmark.__version__}
     if not todo:
@@ -129,13 +128,12 @@ def run_suite(suite: Suite, preset: Preset, tracking_uri: str | None = None,
                                        "protocols": list(suite.protocols),
                                        "dataset.folder": str(folder),
                                        "dataset.reused": reused})
-        partners = any(get_agent(unit.agent).needs_partners for unit in todo)
+        partners = any(get_agent(unit.agent).needs_partners for unit, _ in todo)
         samplers = {"train": BatchSampler(dataset, "train", preset.observation, torch_device,
                                           partners=partners),
                     "validation": BatchSampler(dataset, "validation", preset.observation,
                                                torch_device)}
-        for unit in todo:
-            key = unit.key(suite, preset, data_config.digest())
+        for unit, key in todo:
             _run_unit(tracker, experiment_id, parent_id, unit, key, suite, preset, dataset,
                       samplers, eval_settings, torch_device, tags, Path(work_dir), progress,
                       force)

@@ -43,7 +43,9 @@ class TrainSettings:
         return asdict(self)
 
 
-def _seed_step(seed: int, step: int) -> np.random.Generator:
+def step_rng(seed: int, step: int) -> np.random.Generator:
+    """The batch generator of training step ``step`` (torch reseeded alike): what makes a
+    resumed run repeat an uninterrupted one."""
     torch.manual_seed(int(np.random.SeedSequence([seed, step, 1]).generate_state(1)[0]))
     return np.random.default_rng([seed, step])
 
@@ -67,7 +69,7 @@ def train(agent: Agent, sampler: BatchSampler, settings: TrainSettings,
     with tqdm(total=settings.steps, initial=start_step, desc=f"train {agent.name}",
               unit="step", disable=not progress, leave=False) as bar:
         for step in range(start_step, end_step):
-            rng = _seed_step(settings.seed, step)
+            rng = step_rng(settings.seed, step)
             metrics = agent.train_step(sampler.batch(rng, settings.batch_size))
             window_samples += settings.batch_size
             bar.update(1)
