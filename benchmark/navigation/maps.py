@@ -1,0 +1,213 @@
+"""ROS map_server maps: a YAML file next to a PGM or PNG image -> free / occupied / unknown cells.
+
+The rules are map_server's (ROS 1 ``map_server`` and Nav2 ``map_io``): a pixel's grey level v
+(colour channels averaged; ``v -> 255 - v`` when ``negate``) gives the occupancy probability
+p = (255 - v) / 255. In ``trinary`` mode a pixel is occupied when p > ``occupied_thresh``, free when
+p < ``free_thresh`` and unknown otherwise; ``scale`` mode keeps the probability in between (and
+makes transparent pixels unknown); ``raw`` mode takes the grey level as the occupancy value.
+Array row 0 is the image's top row (largest y); ``origin`` is the world pose of the bottom-left
+pixel.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from benchmark.errors import BenchError
+
+FREE, OCCUPIED, UNKNOWN = 0, 1, 2
+CLASS_NAMES = ("free", "occupied", "unknown")
+MODES = ("trinary", "scale", "raw")
+IMAGE_FORMATS = {"PNG": "PNG", "PPM": "PGM"}  # Pillow's format name -> what users call it
+# map_server's two-argument form (`map_server image.pgm resolution`) uses these defaults; a YAML
+# that leaves them out gets the same.
+DEFAULTS: dict[str, Any] = {"origin": [0.0, 0.0, 0.0], "negate": 0, "occupied_thresh": 0.65,
+                            "free_thresh": 0.196, "mode": "trinary"}
+YAML_KEYS = {"image", "resolution", *DEFAULTS}
+
+
+@dataclass(frozen=True)
+class OccupancyMap:
+    """One map: a class per pixel plus the geometry to go between metres and pixels."""
+
+    name: str
+    classes: np.ndarray
+    """(H, W) uint8: FREE, OCCUPIED or UNKNOWN"""
+    occupancy: np.ndarray
+    """(H, W) int8: the OccupancyGrid values map_server would publish (0..100, -1 unknown)"""
+    resolution: float
+    """metres per pixel"""
+    origin: tuple[float, float, float]
+    """(x, y, yaw) of the bottom-left pixel in the world"""
+    source: str = ""
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.classes.shape  # type: ignore[return-value]
+
+    def fractions(self) -> dict[str, float]:
+        counts = np.bincount(self.classes.ravel(), minlength=3) / self.classes.size
+        return {name: float(counts[i]) for i, name in enumerate(CLASS_NAMES)}
+
+    def world_to_pixel(self, x: float, y: float) -> tuple[int, int]:
+        """(row, col) of the pixel holding world point (x, y); may lie outside the image."""
+        ox, oy, yaw = self.origin
+        # The origin yaw turns the map in the world; many ROS consumers ignore it, we do not.
+        dx, dy = x - ox, y - oy
+        mx = math.cos(yaw) * dx + math.sin(yaw) * dy
+        my = -math.sin(yaw) * dx + math.cos(yaw) * dy
+        col = math.floor(mx / self.resolution)
+        row = self.shape[0] - 1 - math.floor(my / self.resolution)
+        return row, col
+
+    def pixel_to_world(self, row: float, col: float) -> tuple[float, float]:
+        """World (x, y) of a pixel's centre (fractional rows and columns allowed)."""
+        ox, oy, yaw = self.origin
+        mx = (col + 0.5) * self.resolution
+        my = (self.shape[0] - 1 - row + 0.5) * self.resolution
+        return (ox + math.cos(yaw) * mx - math.sin(yaw) * my,
+                oy + math.sin(yaw) * mx + math.cos(yaw) * my)
+
+
+def read_yaml(path: Path) -> dict[str, Any]:
+    """The map YAML with map_server's defaults filled in, every value checked."""
+    import yaml
+
+    path = Path(path)
+    if not path.is_file():
+        raise BenchError(f"map file {path} does not exist")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except (yaml.YAMLError, UnicodeDecodeError) as error:
+        raise BenchError(f"map file {path} is not valid YAML ({_first_line(error)})") from None
+    if not isinstance(data, dict):
+        raise BenchError(f"map file {path}: expected a YAML mapping with image and resolution")
+    for key in ("image", "resolution"):
+        if key not in data:
+            raise BenchError(f"map file {path}: missing key {key!r} (a map_server YAML needs "
+                             "image and resolution)")
+    values = {**DEFAULTS, **{k: v for k, v in data.items() if k in YAML_KEYS}}
+    return _checked(values, path)
+
+
+def _checked(values: dict[str, Any], path: Path) -> dict[str, Any]:
+    def number(key: str) -> float:
+        value = values[key]
+        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(
+                value):
+            raise BenchError(f"map file {path}: {key} must be a number, got {value!r}")
+        return float(value)
+
+    if not isinstance(values["image"], str) or not values["image"]:
+        raise BenchError(f"map file {path}: image must be a file name, got {values['image']!r}")
+    resolution = number("resolution")
+    if resolution <= 0:
+        raise BenchError(f"map file {path}: resolution must be positive, got {resolution}")
+    origin = values["origin"]
+    if (not isinstance(origin, list) or len(origin) != 3
+            or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in origin)):
+        raise BenchError(f"map file {path}: origin must be [x, y, yaw], got {origin!r}")
+    free, occupied = number("free_thresh"), number("occupied_thresh")
+    if not 0 <= free <= occupied <= 1:
+        raise BenchError(f"map file {path}: thresholds must satisfy 0 <= free_thresh "
+                         f"({free}) <= occupied_thresh ({occupied}) <= 1")
+    if values["negate"] not in (0, 1, True, False):
+        raise BenchError(f"map file {path}: negate must be 0 or 1, got {values['negate']!r}")
+    if values["mode"] not in MODES:
+        raise BenchError(f"map file {path}: mode {values['mode']!r}; allowed: "
+                         f"{', '.join(MODES)}")
+    image = Path(values["image"])
+    return {"image": image if image.is_absolute() else path.parent / image,
+            "resolution": resolution, "origin": tuple(float(v) for v in origin),
+            "negate": bool(values["negate"]), "free_thresh": free, "occupied_thresh": occupied,
+            "mode": values["mode"]}
+
+
+def read_image(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    """(grey levels (H, W) float64 with colour channels averaged, alpha (H, W) or None)."""
+    from PIL import Image, UnidentifiedImageError
+
+    path = Path(path)
+    if not path.is_file():
+        raise BenchError(f"map image {path} does not exist")
+    try:
+        with Image.open(path) as image:
+            if image.format not in IMAGE_FORMATS:
+                raise BenchError(f"map image {path} is {image.format or 'unknown'}; allowed: "
+                                 "PGM, PNG")
+            image.load()
+            return _grey_and_alpha(image)
+    except (UnidentifiedImageError, OSError, SyntaxError) as error:
+        raise BenchError(f"map image {path} is not a readable PGM or PNG "
+                         f"({_first_line(error)})") from None
+
+
+def _grey_and_alpha(image) -> tuple[np.ndarray, np.ndarray | None]:
+    if image.mode in ("I;16", "I;16B", "I"):  # 16-bit PGM: scale to map_server's 0..255
+        pixels = np.asarray(image, dtype=np.float64)
+        top = 65535.0 if pixels.max() > 255 else 255.0
+        return pixels * (255.0 / top), None
+    if image.mode == "P":
+        image = image.convert("RGBA" if "transparency" in image.info else "RGB")
+    has_alpha = image.mode in ("LA", "RGBA", "PA")
+    pixels = np.asarray(image.convert("RGBA" if has_alpha else "RGB"), dtype=np.float64)
+    grey = pixels[..., :3].mean(axis=2)
+    return grey, (pixels[..., 3] if has_alpha else None)
+
+
+def classify(grey: np.ndarray, alpha: np.ndarray | None, settings: dict[str, Any]
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """(classes, OccupancyGrid values) of an image under the YAML's settings."""
+    free_thresh, occupied_thresh = settings["free_thresh"], settings["occupied_thresh"]
+    if settings["mode"] == "raw":
+        values = np.rint(grey).astype(np.int16)
+        # Raw values are occupancy percentages; 255 is int8 -1, the unknown value.
+        unknown = values > 100
+        share = values / 100.0
+        classes = np.where(share > occupied_thresh, OCCUPIED,
+                           np.where(share < free_thresh, FREE, UNKNOWN))
+        classes[unknown] = UNKNOWN
+        return classes.astype(np.uint8), np.where(unknown, -1, values).astype(np.int8)
+    level = 255.0 - grey if settings["negate"] else grey
+    probability = (255.0 - level) / 255.0
+    occupied = probability > occupied_thresh
+    free = probability < free_thresh
+    classes = np.full(grey.shape, UNKNOWN, dtype=np.uint8)
+    classes[occupied], classes[free] = OCCUPIED, FREE
+    values = np.full(grey.shape, -1, dtype=np.int8)
+    values[occupied], values[free] = 100, 0
+    if settings["mode"] == "scale":
+        between = ~(occupied | free)
+        span = max(occupied_thresh - free_thresh, 1e-9)
+        scaled = np.rint(99.0 * (probability - free_thresh) / span).astype(np.int8)
+        values[between] = scaled[between]
+        if alpha is not None:  # scale mode: a transparent pixel is unknown
+            transparent = alpha < 255
+            values[transparent] = -1
+            classes[transparent] = UNKNOWN
+    return classes, values
+
+
+def load_map(path: str | Path) -> OccupancyMap:
+    """Load a map_server map from its YAML file."""
+    path = Path(path)
+    settings = read_yaml(path)
+    grey, alpha = read_image(settings["image"])
+    classes, values = classify(grey, alpha, settings)
+    return OccupancyMap(name=path.stem, classes=classes, occupancy=values,
+                        resolution=settings["resolution"], origin=settings["origin"],
+                        source=str(path))
+
+
+def _first_line(error: BaseException) -> str:
+    text = str(error).strip()
+    return text.splitlines()[0][:160] if text else type(error).__name__
+
+
+__all__ = ["CLASS_NAMES", "FREE", "OCCUPIED", "UNKNOWN", "OccupancyMap", "classify",
+           "load_map", "read_image", "read_yaml"]

@@ -1,0 +1,159 @@
+"""The map_server loader on the seven real maps, quantisation and the procedural generator."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from benchmark.errors import BenchError
+from benchmark.navigation.grid import GridSettings, largest_region, quantise
+from benchmark.navigation.maps import FREE, OCCUPIED, UNKNOWN, load_map
+from benchmark.navigation.procedural import procedural_grids, procedural_map
+
+MAPS = Path(__file__).resolve().parents[2] / "shared" / "maps"
+if not MAPS.is_dir():
+    MAPS = Path("/work/shared/maps")
+needs_maps = pytest.mark.skipif(not MAPS.is_dir(), reason=f"real maps folder {MAPS} is absent")
+
+# The README of the map folder: (free, occupied, unknown) fractions under map_server's rules.
+README_FRACTIONS = {
+    "willow-2010-02-18-0.10": (0.317, 0.002, 0.681),
+    "willow-full-0.05": (0.499, 0.012, 0.489),
+    "stata_basement": (0.138, 0.008, 0.854),
+    "building_31": (0.960, 0.039, 0.001),
+    "turtlebot3_world": (0.054, 0.005, 0.941),
+    "depot": (0.968, 0.032, 0.000),
+    "warehouse": (0.845, 0.018, 0.137),
+}
+README_SHAPES = {"willow-2010-02-18-0.10": (608, 566), "willow-full-0.05": (945, 1165),
+                 "stata_basement": (1300, 1730), "building_31": (648, 693),
+                 "turtlebot3_world": (384, 384), "depot": (307, 604), "warehouse": (1674, 1006)}
+
+
+@needs_maps
+def test_the_folder_holds_the_seven_maps() -> None:
+    assert sorted(p.stem for p in MAPS.glob("*.yaml")) == sorted(README_FRACTIONS)
+
+
+@needs_maps
+@pytest.mark.parametrize("name", sorted(README_FRACTIONS))
+def test_real_map_fractions_match_the_readme(name: str) -> None:
+    occupancy = load_map(MAPS / f"{name}.yaml")
+    assert occupancy.shape == README_SHAPES[name]
+    fractions = occupancy.fractions()
+    for key, expected in zip(("free", "occupied", "unknown"), README_FRACTIONS[name],
+                             strict=True):
+        assert fractions[key] == pytest.approx(expected, abs=0.005), key
+
+
+@needs_maps
+@pytest.mark.parametrize("name", sorted(README_FRACTIONS))
+def test_real_maps_quantise_to_one_connected_region(name: str) -> None:
+    grid = quantise(load_map(MAPS / f"{name}.yaml"))
+    assert grid.free.sum() >= 20
+    assert np.array_equal(largest_region(grid.free), grid.free)
+
+
+@needs_maps
+def test_world_and_pixel_coordinates_round_trip_with_yaw() -> None:
+    stata = load_map(MAPS / "stata_basement.yaml")  # origin yaw 3.14
+    for row, col in ((0, 0), (100, 1500), (1299, 1729)):
+        x, y = stata.pixel_to_world(row, col)
+        assert stata.world_to_pixel(x, y) == (row, col)
+    depot = load_map(MAPS / "depot.yaml")  # origin (0, 0): the bottom-left pixel is at (0, 0)
+    assert depot.world_to_pixel(0.01, 0.01) == (depot.shape[0] - 1, 0)
+
+
+def _write_map(folder: Path, pixels: np.ndarray, yaml_text: str, image: str = "m.pgm") -> Path:
+    Image.fromarray(pixels.astype(np.uint8)).save(folder / image)
+    path = folder / "m.yaml"
+    path.write_text(yaml_text)
+    return path
+
+
+def test_thresholds_negate_and_defaults(tmp_path: Path) -> None:
+    pixels = np.array([[0, 254, 205, 100]])
+    path = _write_map(tmp_path, pixels, "image: m.pgm\nresolution: 0.1\n")
+    classes = load_map(path).classes[0].tolist()
+    assert classes == [OCCUPIED, FREE, UNKNOWN, UNKNOWN]  # 100 -> p = 0.61: between
+    path = _write_map(tmp_path, pixels, "image: m.pgm\nresolution: 0.1\nnegate: 1\n")
+    # negate: 205 -> 50, p = 0.80 (occupied); 100 -> 155, p = 0.39 (between)
+    assert load_map(path).classes[0].tolist() == [FREE, OCCUPIED, OCCUPIED, UNKNOWN]
+
+
+def test_scale_and_raw_modes(tmp_path: Path) -> None:
+    pixels = np.array([[0, 254, 128, 255]])
+    scale = _write_map(tmp_path, pixels, "image: m.pgm\nresolution: 0.1\nmode: scale\n")
+    values = load_map(scale).occupancy[0].tolist()
+    assert values[:2] == [100, 0] and 0 < values[2] < 100
+    raw = _write_map(tmp_path, np.array([[0, 254, 128, 255]]),
+                     "image: m.pgm\nresolution: 0.1\nmode: raw\n")
+    loaded = load_map(raw)
+    assert loaded.occupancy[0].tolist() == [0, -1, -1, -1]  # raw values above 100: unknown
+    assert loaded.classes[0].tolist() == [FREE, UNKNOWN, UNKNOWN, UNKNOWN]
+
+
+@pytest.mark.parametrize(("text", "message"), [
+    ("resolution: 0.05\n", "missing key 'image'"),
+    ("image: m.pgm\n", "missing key 'resolution'"),
+    ("image: m.pgm\nresolution: -1\n", "resolution must be positive"),
+    ("image: m.pgm\nresolution: 0.1\nmode: fancy\n", "mode 'fancy'"),
+    ("- just\n- a list\n", "YAML mapping"),
+])
+def test_bad_yaml_is_a_one_line_error(tmp_path: Path, text: str, message: str) -> None:
+    path = _write_map(tmp_path, np.zeros((4, 4)), text)
+    with pytest.raises(BenchError, match=message) as caught:
+        load_map(path)
+    assert "\n" not in str(caught.value)
+
+
+def test_missing_or_foreign_image(tmp_path: Path) -> None:
+    path = tmp_path / "m.yaml"
+    path.write_text("image: gone.pgm\nresolution: 0.1\n")
+    with pytest.raises(BenchError, match="does not exist"):
+        load_map(path)
+    Image.fromarray(np.zeros((4, 4), np.uint8)).save(tmp_path / "m.jpg")
+    path.write_text("image: m.jpg\nresolution: 0.1\n")
+    with pytest.raises(BenchError, match="JPEG; allowed: PGM, PNG"):
+        load_map(path)
+    (tmp_path / "junk.pgm").write_bytes(b"not an image at all")
+    path.write_text("image: junk.pgm\nresolution: 0.1\n")
+    with pytest.raises(BenchError, match="not a readable PGM or PNG"):
+        load_map(path)
+
+
+def test_a_map_without_free_cells_is_refused(tmp_path: Path) -> None:
+    path = _write_map(tmp_path, np.full((20, 20), 205), "image: m.pgm\nresolution: 0.1\n")
+    with pytest.raises(BenchError, match="no free navigation cell"):
+        quantise(load_map(path))
+
+
+def test_mixed_cell_rule(tmp_path: Path) -> None:
+    pixels = np.full((10, 10), 254)
+    pixels[0, 0] = 0  # one occupied pixel in the top-left 5 x 5 cell
+    pixels[5:7, 5:] = 205  # 10 unknown pixels (40 %) in the bottom-right cell
+    pixels[0:1, 5:] = 205  # 5 unknown pixels (20 %) in the top-right cell
+    occupancy = load_map(_write_map(tmp_path, pixels, "image: m.pgm\nresolution: 0.1\n"))
+    settings = GridSettings(cell_size=0.5, largest_region=False)
+    assert quantise(occupancy, settings).free.tolist() == [[False, True], [True, False]]
+    lenient = GridSettings(cell_size=0.5, occupied_share=0.05, unknown_share=0.5,
+                           largest_region=False)
+    assert quantise(occupancy, lenient).free.all()
+
+
+def test_procedural_maps_are_seeded_and_gmapping_like() -> None:
+    first = procedural_map(np.random.default_rng(3), 12.0)
+    again = procedural_map(np.random.default_rng(3), 12.0)
+    other = procedural_map(np.random.default_rng(4), 12.0)
+    assert np.array_equal(first.classes, again.classes)
+    assert not np.array_equal(first.classes, other.classes)
+    fractions = first.fractions()
+    assert fractions["free"] > 0.3 and fractions["occupied"] > 0.01 and fractions["unknown"] > 0
+    grids = procedural_grids(0, 8, 24, GridSettings())
+    assert grids.shape == (8, 24, 24)
+    assert np.array_equal(grids, procedural_grids(0, 8, 24, GridSettings()))
+    for free in grids:
+        assert free.mean() >= 0.2 and np.array_equal(largest_region(free), free)
