@@ -8,6 +8,9 @@ CRAFTWORLD_IDS: dict[str, dict[str, object]] = {
     "SkillBench/CraftWorld-v0": {"observation": "image"},
     "SkillBench/CraftWorldSymbolic-v0": {"observation": "symbolic"},
 }
+NAVIGATION_IDS: dict[str, dict[str, object]] = {
+    "SkillBench/Navigation-v0": {},
+}
 
 
 def register_envs() -> None:
@@ -19,5 +22,14 @@ def register_envs() -> None:
             id=env_id,
             entry_point="benchmark.craftworld.env:CraftWorldEnv",
             vector_entry_point="benchmark.craftworld.env:CraftWorldVectorEnv",
+            kwargs=dict(kwargs),
+        )
+    for env_id, kwargs in NAVIGATION_IDS.items():
+        if env_id in gym.registry:
+            continue
+        gym.register(
+            id=env_id,
+            entry_point="benchmark.navigation.env:NavigationEnv",
+            vector_entry_point="benchmark.navigation.env:NavigationVectorEnv",
             kwargs=dict(kwargs),
         )

@@ -16,11 +16,12 @@ from benchmark.craftworld.env import CraftWorldEnv, CraftWorldVectorEnv
 from benchmark.envs import CRAFTWORLD_IDS
 from benchmark.errors import BenchError
 
-# Every environment this package registers (Minigrid style: walk the registry).
+# Every CraftWorld environment this package registers (Minigrid style: walk the registry;
+# the navigation ids have their own tests in test_navigation_env.py).
 REGISTERED = sorted(
     env_id
     for env_id, spec in gym.registry.items()
-    if isinstance(spec.entry_point, str) and spec.entry_point.startswith("benchmark.")
+    if isinstance(spec.entry_point, str) and spec.entry_point.startswith("benchmark.craftworld.")
 )
 
 

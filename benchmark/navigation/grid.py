@@ -129,5 +129,42 @@ def quantise(occupancy: OccupancyMap, settings: GridSettings | None = None) -> N
                    source=occupancy)
 
 
-__all__ = ["GridSettings", "NavGrid", "blocked_cells", "largest_region", "pool_counts",
-           "quantise"]
+@dataclass(frozen=True)
+class Window:
+    """A size x size piece of a larger grid (padded with blocked cells beyond its edge), reduced
+    to its own largest free region: one world of the navigation canvas."""
+
+    free: np.ndarray
+    top: int
+    left: int
+
+
+def crop(free: np.ndarray, top: int, left: int, size: int) -> np.ndarray:
+    """free[top:top + size, left:left + size], blocked beyond the grid's edge."""
+    out = np.zeros((size, size), dtype=bool)
+    rows = slice(max(top, 0), min(top + size, free.shape[0]))
+    cols = slice(max(left, 0), min(left + size, free.shape[1]))
+    out[rows.start - top:rows.stop - top, cols.start - left:cols.stop - left] = free[rows, cols]
+    return out
+
+
+def windows(free: np.ndarray, size: int, min_free: int) -> list[Window]:
+    """The windows of a grid at a stride of half a window (one centred window when the grid is
+    smaller) whose largest free region holds at least ``min_free`` cells."""
+    def starts(extent: int) -> list[int]:
+        if extent <= size:
+            return [(extent - size) // 2]
+        stride = max(1, size // 2)
+        return sorted({*range(0, extent - size + 1, stride), extent - size})
+
+    found = []
+    for top in starts(free.shape[0]):
+        for left in starts(free.shape[1]):
+            region = largest_region(crop(free, top, left, size))
+            if region.sum() >= min_free:
+                found.append(Window(region, top, left))
+    return found
+
+
+__all__ = ["GridSettings", "NavGrid", "Window", "blocked_cells", "crop", "largest_region",
+           "pool_counts", "quantise", "windows"]
