@@ -87,7 +87,16 @@ def _build_parser() -> argparse.ArgumentParser:
         sub.add_argument("--quick", action="store_true", help="smaller sizes, seconds")
         if name == "train":
             sub.add_argument("--agents", type=_csv, help="comma-separated agents (default all)")
+    _register_extensions(commands)
     return parser
+
+
+def _register_extensions(commands: argparse._SubParsersAction) -> None:
+    """Subcommands that live downstream of the harness (reports, studies, the UI): each
+    module adds its parser and sets ``handler``."""
+    from reports import cli as report_cli
+
+    report_cli.register(commands)
 
 
 def _command_run(args: argparse.Namespace) -> None:
@@ -193,7 +202,8 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, _exit_on_sigterm)
     try:
         args = _build_parser().parse_args(argv)
-        COMMANDS[args.command](args)
+        handler = getattr(args, "handler", None) or COMMANDS[args.command]
+        handler(args)
     except BenchError as error:
         print(f"error: {error}", file=sys.stderr)
         return EXIT_BAD_INPUT

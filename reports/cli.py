@@ -1,0 +1,37 @@
+"""`bench report` and `bench ui` on the command line (light: the work is imported on use)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+DEFAULT_REPS = 2000
+
+
+def register(commands: argparse._SubParsersAction) -> None:
+    """Adds `bench report` to the command line."""
+    parser = commands.add_parser("report", help="rebuild a paper table from the tracking store")
+    parser.add_argument("--suite", required=True, help="sota (Table III), ablation (Table I), "
+                        "nav (Table II), or any suite with runs")
+    parser.add_argument("--tracking-uri", help="MLflow store (default sqlite:///mlflow.db)")
+    parser.add_argument("--out", type=Path, help="output folder (default bench-reports/SUITE)")
+    parser.add_argument("--preset", help="report the runs of this preset (default: the preset "
+                        "of the newest finished run)")
+    parser.add_argument("--reps", type=int, default=DEFAULT_REPS, help="bootstrap resamples")
+    parser.add_argument("--seed", type=int, default=0, help="bootstrap seed")
+    parser.add_argument("--no-mlflow", action="store_true", help="do not log a report run")
+    parser.add_argument("--no-progress", action="store_true")
+    parser.set_defaults(handler=_command_report)
+
+
+def _command_report(args: argparse.Namespace) -> None:
+    from reports.report import make_report
+    from reports.tables import to_markdown
+
+    out = args.out or Path("bench-reports") / Path(args.suite).stem
+    report, written, run_id = make_report(args.suite, out, args.tracking_uri, args.preset,
+                                          args.reps, args.seed, not args.no_mlflow,
+                                          not args.no_progress)
+    print(to_markdown(report).split("\n## ")[0].rstrip())
+    print(f"\nwrote {len(written)} files to {out}"
+          + (f"; logged as MLflow run {run_id}" if run_id else ""))

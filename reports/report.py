@@ -1,0 +1,141 @@
+"""`bench report --suite sota|ablation|nav`: a suite's table rebuilt from the tracking store,
+written as Markdown, LaTeX, CSV and figures to a folder and logged to MLflow as a report run.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import shutil
+import tempfile
+from datetime import UTC, datetime
+from pathlib import Path
+
+import matplotlib.pyplot as plt
+
+from benchmark.errors import BenchError
+from benchmark.tracking import Tracker
+from reports import figures
+from reports.aggregates import DEFAULT_REPS
+from reports.store import (
+    CURVE_METRIC,
+    SuiteResults,
+    load_results,
+    open_store,
+    reconstruction_grid,
+    training_curves,
+)
+from reports.tables import (
+    Report,
+    aggregates_frame,
+    build_report,
+    cells_frame,
+    spec_for,
+    to_latex,
+    to_markdown,
+)
+
+REPORT_KIND = "report"
+MARKDOWN, LATEX, CELLS, AGGREGATES = "report.md", "table.tex", "cells.csv", "aggregates.csv"
+
+
+def _suite_agents(suite: str) -> list[str]:
+    """The suite file's agent order when the suite is built in (a store may hold others)."""
+    from benchmark.suites import builtin_suites, load_suite
+
+    return list(load_suite(suite).agents) if suite in builtin_suites() else []
+
+
+def _duration(seconds: float) -> str:
+    minutes, rest = divmod(round(seconds), 60)
+    return f"{minutes} min {rest:02d} s"
+
+
+def provenance(results: SuiteResults) -> dict[str, str]:
+    """What the scoreboard states beside its numbers: command, commit, machine, wall time."""
+    runs = results.runs_table
+    wall = sum((parent.info.end_time - parent.info.start_time) / 1000
+               for parent in results.parents if parent.info.end_time)
+    return {
+        "command": f"bench run --suite {results.suite} --preset {results.preset}",
+        "commit": ", ".join(sorted(set(runs["git_commit"]) - {""})) or "unknown",
+        "runs": f"{len(runs)} (agent, seed) units, latest FINISHED run of each",
+        "device": ", ".join(sorted(set(runs["device"]) - {""})) or "unknown",
+        "wall time of the suite runs": _duration(wall),
+        "training time, all units": _duration(float(runs["train_seconds"].sum())),
+        "report made on": f"{platform.platform()}, {os.cpu_count()} CPUs, "
+                          f"{datetime.now(UTC):%Y-%m-%d %H:%M} UTC",
+    }
+
+
+def _save_figures(report: Report, tracker: Tracker, results: SuiteResults,
+                  folder: Path) -> list[str]:
+    drawn = {"success-vs-skills.png": figures.success_by_skills(report),
+             "episode-length.png": figures.episode_lengths(report),
+             "training-curves.png": figures.training_curves(
+                 training_curves(tracker, results), report.agents, CURVE_METRIC)}
+    names = []
+    for name, figure in drawn.items():
+        if figure is None:
+            continue
+        figure.savefig(folder / name, dpi=120)
+        plt.close(figure)
+        names.append(name)
+    grid = reconstruction_grid(tracker, results, folder / "downloads")
+    if grid is not None:
+        shutil.move(grid, folder / "reconstruction.png")
+        names.append("reconstruction.png")
+    shutil.rmtree(folder / "downloads", ignore_errors=True)
+    return names
+
+
+def write_report(report: Report, folder: Path) -> list[Path]:
+    """The text outputs (figures are already in ``folder``)."""
+    (folder / MARKDOWN).write_text(to_markdown(report))
+    (folder / LATEX).write_text(to_latex(report))
+    cells_frame(report).to_csv(folder / CELLS, index=False)
+    aggregates_frame(report).to_csv(folder / AGGREGATES, index=False)
+    return [folder / name for name in (MARKDOWN, LATEX, CELLS, AGGREGATES)]
+
+
+def _log_report_run(tracker: Tracker, report: Report, folder: Path) -> str:
+    experiment = tracker.experiment(f"skill-bench/{report.spec.suite}/reports")
+    tags = {"skill_bench.kind": REPORT_KIND, "suite": report.spec.suite,
+            "preset": report.preset}
+    with tracker.run(experiment, f"report-{report.spec.suite}-{report.preset}", tags) as run_id:
+        tracker.log_params(run_id, {"reps": report.reps, "seed": report.seed,
+                                    "agents": report.agents, "protocols": report.protocols})
+        tracker.log_metrics(run_id, {
+            f"report/{agent}/{cell.protocol.replace(',', '_')}/success_rate":
+                cell.success.estimate for (agent, _), cell in report.cells.items()})
+        for path in sorted(folder.iterdir()):
+            tracker.log_artifact(run_id, path)
+    return run_id
+
+
+def make_report(suite: str, out: Path, tracking_uri: str | None = None,
+                preset: str | None = None, reps: int = DEFAULT_REPS, seed: int = 0,
+                log_run: bool = True, progress: bool = True
+                ) -> tuple[Report, list[Path], str | None]:
+    """Build, write and (by default) log the report; returns it, the files written and the
+    report run's id."""
+    if reps < 100:
+        raise BenchError(f"--reps must be at least 100 for a 95 % interval, got {reps}")
+    tracker = open_store(tracking_uri)
+    results = load_results(tracker, suite, preset, _suite_agents(suite), progress)
+    agents = list(dict.fromkeys(results.runs_table["agent"]))
+    report = build_report(spec_for(suite), results.preset, results.episodes,
+                          results.runs_table, agents, reps, seed)
+    report.provenance = provenance(results)
+    out = Path(out)
+    # Built in a scratch folder and copied at the end: a failure leaves the folder untouched.
+    with tempfile.TemporaryDirectory() as scratch:
+        folder = Path(scratch)
+        report.figures = _save_figures(report, tracker, results, folder)
+        write_report(report, folder)
+        run_id = _log_report_run(tracker, report, folder) if log_run else None
+        out.mkdir(parents=True, exist_ok=True)
+        written = []
+        for path in sorted(folder.iterdir()):
+            written.append(Path(shutil.copy(path, out / path.name)))
+    return report, written, run_id

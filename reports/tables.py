@@ -1,0 +1,344 @@
+"""The paper's tables rebuilt from per-episode results: cells with intervals, aggregates across
+protocols, and the paper's figures beside ours; rendered as Markdown, LaTeX and CSV.
+
+Everything here is a pure function of the episode and run tables (no tracking store), so that a
+golden test can pin the layout.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+
+from benchmark.protocols import PROTOCOLS
+from reports.aggregates import (
+    DEFAULT_REPS,
+    NAN_INTERVAL,
+    Interval,
+    episode_interval,
+    interquartile_mean,
+    optimality_gap,
+    probability_of_improvement,
+    stratified_interval,
+)
+from reports.paper import PRIMARY, TABLE_I, TABLE_II, TABLE_III, PaperRow, PaperTable
+
+
+@dataclass(frozen=True)
+class ReportSpec:
+    suite: str
+    paper: PaperTable | None
+    primary_protocol: str | None = None
+    """the protocol the paper's protocol-less figures sit in (None: the report's first)"""
+    note: str = ""
+
+
+SPECS = {
+    "sota": ReportSpec("sota", TABLE_III),
+    "ablation": ReportSpec(
+        "ablation", TABLE_I, "1,1",
+        "The paper's Table I names no protocol; its success and episode length stand beside "
+        "our 1,1 column (their lengths, 17.9 to 69.3 steps, fit short composed tasks)."),
+    "nav": ReportSpec(
+        "nav", TABLE_II, None,
+        "The paper's Table II names no protocol; its figures stand beside the report's first "
+        "protocol. The previous state of the art (94.6 %) is cited, not reproduced."),
+}
+
+
+def spec_for(suite: str) -> ReportSpec:
+    """The built-in suites' specs; any other suite is reported without paper figures."""
+    return SPECS.get(suite, ReportSpec(suite, None))
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One agent on one protocol: success and mean length of successes, each with its 95 %
+    interval over seeds and episodes."""
+
+    agent: str
+    protocol: str
+    success: Interval
+    length: Interval
+    seeds: int
+    episodes: int
+
+
+@dataclass(frozen=True)
+class AgentSummary:
+    agent: str
+    seeds: int
+    imitation_accuracy: Interval
+    iqm: Interval
+    """interquartile mean of per-seed success rates across protocols"""
+    optimality_gap: Interval
+    train_seconds: float
+    eval_seconds: float
+    samples_per_second: float
+
+
+@dataclass(frozen=True)
+class Improvement:
+    better: str
+    than: str
+    probability: Interval
+
+
+@dataclass
+class Report:
+    spec: ReportSpec
+    preset: str
+    agents: list[str]
+    protocols: list[str]
+    cells: dict[tuple[str, str], Cell]
+    summaries: dict[str, AgentSummary]
+    improvements: list[Improvement]
+    provenance: dict[str, str] = field(default_factory=dict)
+    figures: list[str] = field(default_factory=list)
+    reps: int = DEFAULT_REPS
+    seed: int = 0
+
+    @property
+    def primary_protocol(self) -> str:
+        return self.spec.primary_protocol or self.protocols[0]
+
+
+def protocol_order(names: list[str]) -> list[str]:
+    """The harness's protocols in their registry order, then any other (navigation) by name."""
+    known = [name for name in PROTOCOLS if name in names]
+    return known + sorted(set(names) - set(known))
+
+
+def _cell(agent: str, protocol: str, episodes: pd.DataFrame, reps: int,
+          seed: list[int]) -> Cell:
+    by_seed = [group for _, group in episodes.groupby("seed", sort=True)]
+    success = [group["success"].to_numpy(float) for group in by_seed]
+    lengths = [group["length"].to_numpy(float) for group in by_seed]
+    return Cell(agent, protocol,
+                episode_interval(success, reps=reps, seed=[*seed, 0]),
+                episode_interval(lengths, success, reps=reps, seed=[*seed, 1]),
+                len(by_seed), len(episodes))
+
+
+def build_cells(episodes: pd.DataFrame, agents: list[str], protocols: list[str],
+                reps: int = DEFAULT_REPS, seed: int = 0) -> dict[tuple[str, str], Cell]:
+    """One cell per (agent, protocol) that has episodes."""
+    cells = {}
+    groups = dict(tuple(episodes.groupby(["agent", "protocol"], sort=False)))
+    for a, agent in enumerate(agents):
+        for p, protocol in enumerate(protocols):
+            if (agent, protocol) in groups:
+                cells[agent, protocol] = _cell(agent, protocol, groups[agent, protocol], reps,
+                                               [seed, a, p])
+    return cells
+
+
+def success_matrix(episodes: pd.DataFrame, agent: str, protocols: list[str]) -> np.ndarray:
+    """(seeds, protocols) success rates of an agent's seeds that ran every protocol."""
+    rates = (episodes[episodes["agent"] == agent]
+             .groupby(["seed", "protocol"])["success"].mean().unstack("protocol"))
+    return rates.reindex(columns=protocols).dropna().to_numpy(float)
+
+
+def _summary(agent: str, index: int, episodes: pd.DataFrame, runs: pd.DataFrame,
+             protocols: list[str], reps: int, seed: int) -> AgentSummary:
+    scores = success_matrix(episodes, agent, protocols)
+    own = runs[runs["agent"] == agent]
+    accuracy = own["imitation_accuracy"].dropna().to_numpy(float)
+    accuracy_interval = (episode_interval([accuracy[i : i + 1] for i in range(len(accuracy))],
+                                          reps=reps, seed=[seed, index, 2])
+                         if len(accuracy) else NAN_INTERVAL)
+    return AgentSummary(
+        agent, int(own["seed"].nunique()), accuracy_interval,
+        stratified_interval(scores, interquartile_mean, reps, [seed, index, 3]),
+        stratified_interval(scores, optimality_gap, reps, [seed, index, 4]),
+        float(own["train_seconds"].mean()), float(own["eval_seconds"].mean()),
+        float(own["samples_per_second"].mean()))
+
+
+def build_report(spec: ReportSpec, preset: str, episodes: pd.DataFrame, runs: pd.DataFrame,
+                 agents: list[str] | None = None, reps: int = DEFAULT_REPS,
+                 seed: int = 0) -> Report:
+    """Cells, per-agent aggregates and each agent's probability of improving on the first."""
+    agents = agents or list(dict.fromkeys(episodes["agent"]))
+    protocols = protocol_order(list(dict.fromkeys(episodes["protocol"])))
+    summaries = {agent: _summary(agent, i, episodes, runs, protocols, reps, seed)
+                 for i, agent in enumerate(agents)}
+    baseline = agents[0]
+    improvements = [
+        Improvement(agent, baseline, probability_of_improvement(
+            success_matrix(episodes, agent, protocols),
+            success_matrix(episodes, baseline, protocols), reps, [seed, i, 5]))
+        for i, agent in enumerate(agents) if agent != baseline]
+    return Report(spec, preset, agents, protocols,
+                  build_cells(episodes, agents, protocols, reps, seed), summaries,
+                  improvements, reps=reps, seed=seed)
+
+
+# --- formatting ----------------------------------------------------------------------------
+def _number(value: float | None, scale: float = 1.0) -> str:
+    return "-" if value is None or math.isnan(value) else f"{scale * value:.1f}"
+
+
+def _interval(interval: Interval, scale: float = 1.0) -> str:
+    if math.isnan(interval.estimate):
+        return "-"
+    return (f"{_number(interval.estimate, scale)} [{_number(interval.low, scale)}, "
+            f"{_number(interval.high, scale)}]")
+
+
+def cell_text(cell: Cell | None) -> str:
+    if cell is None:
+        return "-"
+    return (f"{_interval(cell.success, 100)} / {_interval(cell.length)} "
+            f"({cell.seeds} seeds, {cell.episodes} ep.)")
+
+
+def _published(value: float | None) -> str:
+    """A paper figure as printed there (str keeps 26.95 and 52.5 as they are)."""
+    return "-" if value is None else str(value)
+
+
+def _paper_figure(row: PaperRow, protocol: str, primary: str) -> str:
+    key = PRIMARY if PRIMARY in row.success else protocol
+    if key == PRIMARY and protocol != primary:
+        return "-"
+    if key not in row.success:
+        return "-"
+    return f"{_published(row.success[key])} / {_published(row.length.get(key))}"
+
+
+def _paper_label(row: PaperRow) -> str:
+    note = f" ({row.note})" if row.note else ""
+    return f"paper: {row.label}{note}"
+
+
+def table_rows(report: Report) -> tuple[list[str], list[list[str]]]:
+    """(header, rows) of the main table: our agents, then the paper's rows."""
+    header = ["agent", "imitation acc. %", *report.protocols]
+    rows = []
+    for agent in report.agents:
+        summary = report.summaries[agent]
+        rows.append([agent,
+                     f"{_interval(summary.imitation_accuracy, 100)} ({summary.seeds} seeds)",
+                     *(cell_text(report.cells.get((agent, p))) for p in report.protocols)])
+    for row in report.spec.paper.rows if report.spec.paper else ():
+        rows.append([_paper_label(row), _published(row.imitation_accuracy),
+                     *(_paper_figure(row, p, report.primary_protocol)
+                       for p in report.protocols)])
+    return header, rows
+
+
+def aggregate_rows(report: Report) -> tuple[list[str], list[list[str]]]:
+    header = ["agent", "seeds", "IQM success %", "optimality gap %", "train s / seed",
+              "eval s / seed", "samples/s"]
+    rows = [[s.agent, str(s.seeds), _interval(s.iqm, 100), _interval(s.optimality_gap, 100),
+             f"{s.train_seconds:.1f}", f"{s.eval_seconds:.1f}", f"{s.samples_per_second:.0f}"]
+            for s in report.summaries.values()]
+    return header, rows
+
+
+def improvement_rows(report: Report) -> tuple[list[str], list[list[str]]]:
+    header = ["agent X", "agent Y", "P(X > Y) %"]
+    return header, [[i.better, i.than, _interval(i.probability, 100)]
+                    for i in report.improvements]
+
+
+def _markdown_table(header: list[str], rows: list[list[str]]) -> list[str]:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    return lines + ["| " + " | ".join(row) + " |" for row in rows]
+
+
+def to_markdown(report: Report) -> str:
+    spec = report.spec
+    title = f"{spec.paper.name}: " if spec.paper else ""
+    lines = [f"# {title}suite {spec.suite} (preset {report.preset})", ""]
+    if spec.paper:
+        lines += [f"Beside the SKILL-IL paper's {spec.paper.name} ({spec.paper.caption}).", ""]
+    lines += [
+        "Each cell: success % [95 % interval] / mean episode length of successes [95 % "
+        "interval] (seeds, episodes). Intervals: percentile bootstrap over seeds, then over "
+        f"episodes within each seed ({report.reps} resamples, seed {report.seed}). Checkpoint: "
+        "the last of training. Imitation accuracy: mean over seeds [bootstrap over seeds].", ""]
+    if spec.note:
+        lines += [spec.note, ""]
+    lines += _markdown_table(*table_rows(report))
+    lines += ["", "## Aggregates over protocols", "",
+              "IQM and optimality gap of per-seed success rates over the protocols "
+              f"{', '.join(report.protocols)}, with stratified-bootstrap intervals (seeds "
+              "redrawn within each protocol). Times are means over seeds.", ""]
+    lines += _markdown_table(*aggregate_rows(report))
+    if report.improvements:
+        lines += ["", "## Probability of improvement", "",
+                  "P(X > Y): the chance that a seed of X beats a seed of Y on a protocol drawn "
+                  "at random (ties count half), with a stratified-bootstrap interval.", ""]
+        lines += _markdown_table(*improvement_rows(report))
+    if report.provenance:
+        lines += ["", "## Provenance", ""]
+        lines += [f"- {key}: {value}" for key, value in report.provenance.items()]
+    if report.figures:
+        lines += ["", "## Figures", ""]
+        lines += [f"![{name}]({name})" for name in report.figures]
+    return "\n".join(lines) + "\n"
+
+
+_LATEX_SPECIAL = {"\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#",
+                  "_": r"\_", "{": r"\{", "}": r"\}", "~": r"\textasciitilde{}",
+                  "^": r"\textasciicircum{}"}
+
+
+def _latex(text: str) -> str:
+    return "".join(_LATEX_SPECIAL.get(char, char) for char in text)
+
+
+def to_latex(report: Report) -> str:
+    header, rows = table_rows(report)
+    caption = (f"{report.spec.paper.name} rebuilt: suite {report.spec.suite}, preset "
+               f"{report.preset}" if report.spec.paper else
+               f"Suite {report.spec.suite}, preset {report.preset}")
+    lines = [r"\begin{table*}[th]", r"\centering", r"\resizebox{\textwidth}{!}{%",
+             r"\begin{tabular}{" + "l" * len(header) + "}", r"\hline",
+             " & ".join(_latex(h) for h in header) + r" \\ \hline"]
+    lines += [" & ".join(_latex(cell) for cell in row) + r" \\" for row in rows]
+    lines += [r"\hline", r"\end{tabular}%", "}",
+              r"\caption{" + _latex(caption) + ". Success \\% [95 \\% interval] / episode "
+              "length [95 \\% interval] (seeds, episodes).}",
+              r"\label{tab:skill-bench-" + report.spec.suite + "}", r"\end{table*}"]
+    return "\n".join(lines) + "\n"
+
+
+def cells_frame(report: Report) -> pd.DataFrame:
+    """The cells as numbers (success as a fraction), with the paper's figures (%) beside."""
+    rows = []
+    for (agent, protocol), cell in report.cells.items():
+        paper = report.spec.paper.row_for(agent) if report.spec.paper else None
+        key = PRIMARY if paper and PRIMARY in paper.success else protocol
+        in_column = paper is not None and (key != PRIMARY
+                                           or protocol == report.primary_protocol)
+        rows.append({
+            "agent": agent, "protocol": protocol,
+            "success": cell.success.estimate, "success_low": cell.success.low,
+            "success_high": cell.success.high, "length": cell.length.estimate,
+            "length_low": cell.length.low, "length_high": cell.length.high,
+            "seeds": cell.seeds, "episodes": cell.episodes,
+            "paper_success_percent": paper.success.get(key) if in_column else None,
+            "paper_length": paper.length.get(key) if in_column else None,
+        })
+    return pd.DataFrame(rows)
+
+
+def aggregates_frame(report: Report) -> pd.DataFrame:
+    rows = []
+    for s in report.summaries.values():
+        rows.append({"agent": s.agent, "seeds": s.seeds,
+                     "imitation_accuracy": s.imitation_accuracy.estimate,
+                     "iqm": s.iqm.estimate, "iqm_low": s.iqm.low, "iqm_high": s.iqm.high,
+                     "optimality_gap": s.optimality_gap.estimate,
+                     "optimality_gap_low": s.optimality_gap.low,
+                     "optimality_gap_high": s.optimality_gap.high,
+                     "train_seconds": s.train_seconds, "eval_seconds": s.eval_seconds,
+                     "samples_per_second": s.samples_per_second})
+    return pd.DataFrame(rows)

@@ -1,0 +1,157 @@
+"""`bench report`: tables rebuilt from a real smoke suite in a real SQLite MLflow store (one
+cell per agent and protocol, intervals around their estimates, the paper's figures beside,
+every output file, a report run in MLflow), a golden Markdown layout from fixed episodes, the
+data-driven navigation table, and bad input refused with nothing written."""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from mlflow.tracking import MlflowClient
+
+from benchmark import cli
+from benchmark.runner import run_suite
+from benchmark.suites import load_preset, load_suite
+from reports.report import make_report
+from reports.tables import build_report, cells_frame, spec_for, to_latex, to_markdown
+
+pytestmark = pytest.mark.usefixtures("torch_one_thread", "isolated_mlflow")
+
+GOLDEN = Path(__file__).parent / "golden" / "report-sota.md"
+SOTA_PROTOCOLS = ("4-skills", "8-skills", "16-skills", "1,1", "2,2", "4,4")
+
+
+@pytest.fixture(scope="module")
+def smoke_store(tmp_path_factory, migrated_store, smoke_dataset, torch_one_thread) -> str:
+    """The sota suite at the smoke preset with two seeds, in a store of its own."""
+    folder = tmp_path_factory.mktemp("report-store")
+    shutil.copyfile(migrated_store, folder / "mlflow.db")
+    shutil.copytree(smoke_dataset, folder / "work" / "data" / smoke_dataset.name)
+    uri = f"sqlite:///{folder / 'mlflow.db'}"
+    run_suite(load_suite("sota"), load_preset("smoke"), uri, seeds=[0, 1],
+              work_dir=folder / "work", progress=False)
+    return uri
+
+
+def test_report_from_a_smoke_suite(smoke_store, tmp_path):
+    out = tmp_path / "out"
+    report, written, run_id = make_report("sota", out, smoke_store, reps=300, progress=False)
+    assert set(report.cells) == {(a, p) for a in ("cpv-naive", "cpv-full")
+                                 for p in SOTA_PROTOCOLS}
+    for cell in report.cells.values():
+        assert cell.seeds == 2 and cell.episodes >= 2
+        assert cell.success.contains(cell.success.estimate)
+        if not np.isnan(cell.length.estimate):
+            assert cell.length.contains(cell.length.estimate)
+    names = {path.name for path in written}
+    assert {"report.md", "table.tex", "cells.csv", "aggregates.csv", "success-vs-skills.png",
+            "episode-length.png", "training-curves.png"} <= names
+    markdown = (out / "report.md").read_text()
+    assert "| paper: CPV-FULL | - | 71.8 / 83.3 | 37.3 / 142.8 |" in markdown
+    assert "(2 seeds, " in markdown
+    cells = pd.read_csv(out / "cells.csv")
+    assert len(cells) == 12
+    full = cells[(cells["agent"] == "cpv-full") & (cells["protocol"] == "2,2")].iloc[0]
+    assert full["paper_success_percent"] == 58.0 and full["paper_length"] == 270.2
+    logged = MlflowClient(smoke_store).get_run(run_id)
+    assert logged.data.tags["skill_bench.kind"] == "report"
+    artifacts = {item.path for item in MlflowClient(smoke_store).list_artifacts(run_id)}
+    assert names <= artifacts
+
+
+def test_report_command_line(smoke_store, tmp_path, capsys):
+    out = tmp_path / "cli-out"
+    code = cli.main(["report", "--suite", "sota", "--tracking-uri", smoke_store, "--out",
+                     str(out), "--reps", "200", "--no-mlflow", "--no-progress"])
+    assert code == 0
+    printed = capsys.readouterr().out
+    assert "# Table III: suite sota (preset smoke)" in printed and "paper: SKILL" in printed
+    assert (out / "report.md").is_file()
+
+
+@pytest.mark.parametrize("case", ["no runs", "no store", "bad preset", "few reps"])
+def test_bad_report_input_is_one_line_and_writes_nothing(case, smoke_store, tmp_path, capsys):
+    uri = {"no store": f"sqlite:///{tmp_path / 'absent.db'}"}.get(case, smoke_store)
+    suite = "nav" if case == "no runs" else "sota"
+    extra = {"bad preset": ["--preset", "paper"], "few reps": ["--reps", "5"]}.get(case, [])
+    before = len(MlflowClient(smoke_store).search_experiments())
+    out = tmp_path / "out"
+    code = cli.main(["report", "--suite", suite, "--tracking-uri", uri, "--out", str(out),
+                     "--no-progress", *extra])
+    error = capsys.readouterr().err
+    assert code == 2 and error.startswith("error: ") and error.count("\n") == 1
+    assert not out.exists() and not (tmp_path / "absent.db").exists()
+    assert len(MlflowClient(smoke_store).search_experiments()) == before
+
+
+def synthetic(agents: list[str], protocols: list[str], seeds: int = 3, episodes: int = 10,
+              seed: int = 0) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Fixed episodes and runs: success rates spread over agents and protocols."""
+    rng = np.random.default_rng(seed)
+    rows, runs = [], []
+    for a, agent in enumerate(agents):
+        for s in range(seeds):
+            runs.append({"agent": agent, "seed": s, "imitation_accuracy": 0.6 + 0.05 * a
+                         + 0.01 * s, "train_seconds": 100.0 + a, "eval_seconds": 10.0,
+                         "samples_per_second": 3000.0})
+            for p, protocol in enumerate(protocols):
+                success = rng.random(episodes) < 0.9 - 0.12 * p + 0.05 * a
+                for e in range(episodes):
+                    rows.append({"agent": agent, "seed": s, "protocol": protocol,
+                                 "episode": e, "success": bool(success[e]),
+                                 "length": int(rng.integers(10, 90 * (p + 1)))})
+    return pd.DataFrame(rows), pd.DataFrame(runs)
+
+
+def golden_report():
+    episodes, runs = synthetic(["cpv-naive", "cpv-full"], list(SOTA_PROTOCOLS))
+    report = build_report(spec_for("sota"), "cpu", episodes, runs, reps=500, seed=0)
+    report.provenance = {"command": "bench run --suite sota --preset cpu", "commit": "abc1234"}
+    report.figures = ["success-vs-skills.png", "episode-length.png"]
+    return report
+
+
+def test_markdown_layout_is_pinned():
+    markdown = to_markdown(golden_report())
+    if os.environ.get("UPDATE_GOLDEN"):
+        GOLDEN.write_text(markdown)
+    assert markdown == GOLDEN.read_text()
+
+
+def test_intervals_contain_estimates_and_latex_escapes():
+    report = golden_report()
+    for cell in report.cells.values():
+        assert cell.success.low <= cell.success.estimate <= cell.success.high
+        assert cell.length.low <= cell.length.estimate <= cell.length.high
+        assert (cell.seeds, cell.episodes) == (3, 30)
+    latex = to_latex(report)
+    assert r"\begin{tabular}{llllllll}" in latex and r"\%" in latex and "NAÏVE" in latex
+
+
+def test_ablation_puts_table_one_beside_the_composed_protocol():
+    agents = ["cpv-full", "skill-no-ot", "skill", "skill-fs", "skill-fs-dl"]
+    episodes, runs = synthetic(agents, ["1,1", "4-skills"], seeds=2)
+    report = build_report(spec_for("ablation"), "cpu", episodes, runs, reps=200)
+    cells = cells_frame(report).set_index(["agent", "protocol"])
+    assert cells.loc[("skill-fs-dl", "1,1"), "paper_success_percent"] == 94.0
+    assert pd.isna(cells.loc[("skill-fs-dl", "4-skills"), "paper_success_percent"])
+    assert "| paper: SKILL+FS+DL | 70.62 | - | 94.0 / 17.88 |" in to_markdown(report)
+
+
+def test_navigation_table_is_data_driven():
+    # The navigation suite is not built yet: whatever protocols its runs hold are reported,
+    # the paper's Table II beside the first.
+    agents = ["skill-fs", "skill-fs-dl", "skill-fs-kl", "skill-fs-sl"]
+    episodes, runs = synthetic(agents, ["nav-maze", "nav-open"], seeds=2)
+    report = build_report(spec_for("nav"), "cpu", episodes, runs, reps=200)
+    assert report.protocols == ["nav-maze", "nav-open"]
+    markdown = to_markdown(report)
+    assert "| paper: SKILL+FS+KL | - | 98.0 / 13.31 | - |" in markdown
+    assert "previous SOTA (Bian et al. 2021) (cited, not reproduced) | - | 94.6 / - | - |" in (
+        markdown)
+    assert len(report.cells) == 8
