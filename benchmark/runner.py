@@ -15,7 +15,7 @@ import time
 import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import pandas as pd
 import torch
@@ -33,11 +33,87 @@ from benchmark.protocols import (
     run_protocol,
     summarise,
 )
-from benchmark.suites import Preset, Suite
+from benchmark.suites import DEFAULT_ENVIRONMENT, Preset, Suite
 from benchmark.tracking import UNIT_KEY_TAG, Tracker, flatten
 from benchmark.training import TrainSettings, train
 
 DEFAULT_WORK_DIR = Path(".bench")
+
+
+class Environment(Protocol):
+    """What the runner needs from an environment (a suite's ``environment``): its data, batches,
+    protocols and analysis. The tracking layout around them is the same for every one."""
+
+    name: str
+    version: str
+
+    def data_config(self, values: dict[str, Any]) -> Any: ...
+    def load_dataset(self, config: Any, root: Path, progress: bool) -> tuple[Any, Path, bool]: ...
+    def sampler(self, dataset: Any, split: str, observation: str, device: torch.device,
+                partners: bool = False) -> Any: ...
+    def observation_shape(self, observation: str, dataset: Any) -> tuple[int, int, int]: ...
+    def get_protocol(self, name: str) -> Any: ...
+    def eval_settings(self, values: dict[str, Any]) -> Any: ...
+    def check(self, protocols: tuple[str, ...], observation: str, settings: Any,
+              dataset_config: Any) -> None: ...
+    def run_protocol(self, agent, dataset: Any, protocol: Any, settings: Any, observation: str,
+                     progress: bool) -> pd.DataFrame: ...
+    def summarise(self, episodes: pd.DataFrame) -> dict[str, float]: ...
+    def analyse(self, agent, observation: str, settings: dict[str, Any]) -> Any: ...
+
+
+class CraftWorld:
+    """The CraftWorld environment of the harness (module functions looked up at call time, so a
+    test may patch ``runner.run_protocol``)."""
+
+    name, version = "craftworld", ENV_VERSION
+
+    def data_config(self, values: dict[str, Any]) -> DatasetConfig:
+        config = DatasetConfig(**values)
+        if config.validation_fraction <= 0:
+            raise BenchError("the preset's dataset needs a validation split "
+                             "(validation_fraction > 0) for imitation accuracy")
+        return config
+
+    def load_dataset(self, config: DatasetConfig, root: Path, progress: bool
+                     ) -> tuple[CraftDataset, Path, bool]:
+        folder, reused = make_dataset(config, root, progress=progress)
+        return CraftDataset.load(folder), folder, reused
+
+    def sampler(self, dataset, split, observation, device, partners=False) -> BatchSampler:
+        return BatchSampler(dataset, split, observation, device, partners=partners)
+
+    def observation_shape(self, observation: str, dataset) -> tuple[int, int, int]:
+        return observation_shape(observation)
+
+    def get_protocol(self, name: str):
+        return get_protocol(name)
+
+    def eval_settings(self, values: dict[str, Any]) -> EvalSettings:
+        return EvalSettings.from_mapping(values)
+
+    def check(self, protocols, observation, settings, dataset_config) -> None:
+        pass  # the suite and preset loaders have checked everything CraftWorld needs
+
+    def run_protocol(self, agent, dataset, protocol, settings, observation, progress):
+        return run_protocol(agent, dataset, protocol, settings, observation, progress)
+
+    def summarise(self, episodes: pd.DataFrame) -> dict[str, float]:
+        return summarise(episodes)
+
+    def analyse(self, agent, observation: str, settings: dict[str, Any]):
+        return agent.analyse(observation, settings)
+
+
+def environment(name: str) -> Environment:
+    """The environment a suite names (suites.ENVIRONMENTS lists them)."""
+    if name == "navigation":
+        from benchmark.navigation.harness import Navigation
+
+        return Navigation()
+    if name != DEFAULT_ENVIRONMENT:
+        raise BenchError(f"unknown environment {name!r}; allowed: craftworld, navigation")
+    return CraftWorld()
 
 
 @dataclass(frozen=True)
@@ -50,6 +126,9 @@ class Unit:
         identity = {"agent": self.agent, "seed": self.seed, "config": self.config,
                     "preset": preset.to_dict(), "protocols": list(suite.protocols),
                     "dataset": dataset_hash, "env": ENV_VERSION}
+        if suite.environment != DEFAULT_ENVIRONMENT:  # CraftWorld keys stay what they were
+            identity.update(environment=suite.environment,
+                            env=environment(suite.environment).version)
         return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:20]
 
 
@@ -96,21 +175,19 @@ def run_suite(suite: Suite, preset: Preset, tracking_uri: str | None = None,
               work_dir: Path = DEFAULT_WORK_DIR, force: bool = False,
               device: str | None = None, progress: bool = True) -> pd.DataFrame:
     """Run a suite; returns the summary table (one row per unit and protocol)."""
+    env = environment(suite.environment)
     units = plan_units(suite, agents, seeds)
     for protocol in suite.protocols:
-        get_protocol(protocol)
+        env.get_protocol(protocol)
     torch_device = resolve_device(device or preset.device)
-    eval_settings = EvalSettings.from_mapping(preset.eval)
+    eval_settings = env.eval_settings(preset.eval)
     TrainSettings(**preset.train)  # validate before touching the store
-    data_config = DatasetConfig(**preset.dataset)
-    if data_config.validation_fraction <= 0:
-        raise BenchError("the preset's dataset needs a validation split (validation_fraction "
-                         "> 0) for imitation accuracy")
+    data_config = env.data_config(preset.dataset)
+    env.check(suite.protocols, preset.observation, eval_settings, data_config)
     tracker = Tracker(tracking_uri)
     experiment_id = tracker.experiment(f"skill-bench/{suite.name}")
 
-    folder, reused = make_dataset(data_config, Path(work_dir) / "data", progress=progress)
-    dataset = CraftDataset.load(folder)
+    dataset, folder, reused = env.load_dataset(data_config, Path(work_dir) / "data", progress)
     done = {} if force else tracker.finished_units(experiment_id)
     # The summary covers the whole suite at this preset (not only a --agents/--seeds subset),
     # and nothing of other presets or configs that share the experiment.
@@ -118,9 +195,10 @@ def run_suite(suite: Suite, preset: Preset, tracking_uri: str | None = None,
     keys = {u.key(suite, preset, digest) for u in units + plan_units(suite, None, None)}
     todo = [(u, key) for u in units if (key := u.key(suite, preset, digest)) not in done]
     tags = {"suite": suite.name, "preset": preset.name, "git_commit": git_commit(),
-            "env_version": ENV_VERSION, "package_version": benchmark.__version__}
+            "environment": env.name, "env_version": env.version,
+            "package_version": benchmark.__version__}
     if not todo:
-        return _summary_from_store(tracker, experiment_id, keys)
+        return _summary_from_store(tracker, experiment_id, keys, env)
     with tracker.run(experiment_id, f"{suite.name}-{preset.name}",
                      {**tags, "skill_bench.kind": "suite"}) as parent_id:
         tracker.log_params(parent_id, {"agents": [u.agent for u in units],
@@ -128,26 +206,39 @@ def run_suite(suite: Suite, preset: Preset, tracking_uri: str | None = None,
                                        "protocols": list(suite.protocols),
                                        "dataset.folder": str(folder),
                                        "dataset.reused": reused})
+        _log_reference_results(tracker, parent_id, suite)
         partners = any(get_agent(unit.agent).needs_partners for unit, _ in todo)
-        samplers = {"train": BatchSampler(dataset, "train", preset.observation, torch_device,
-                                          partners=partners),
-                    "validation": BatchSampler(dataset, "validation", preset.observation,
-                                               torch_device)}
+        samplers = {"train": env.sampler(dataset, "train", preset.observation, torch_device,
+                                         partners=partners),
+                    "validation": env.sampler(dataset, "validation", preset.observation,
+                                              torch_device)}
         for unit, key in todo:
             _run_unit(tracker, experiment_id, parent_id, unit, key, suite, preset, dataset,
                       samplers, eval_settings, torch_device, tags, Path(work_dir), progress,
-                      force)
-    return _summary_from_store(tracker, experiment_id, keys)
+                      force, env)
+    return _summary_from_store(tracker, experiment_id, keys, env)
+
+
+def _log_reference_results(tracker: Tracker, run_id: str, suite: Suite) -> None:
+    """Figures a suite carries from the literature (cited, not reproduced) go with its run."""
+    if not suite.reference_results:
+        return
+    with tempfile.TemporaryDirectory() as scratch:
+        path = Path(scratch) / "reference_results.json"
+        path.write_text(json.dumps(list(suite.reference_results), indent=2))
+        tracker.log_artifact(run_id, path)
 
 
 def _run_unit(tracker: Tracker, experiment_id: str, parent_id: str, unit: Unit, key: str,
               suite: Suite, preset: Preset, dataset: CraftDataset,
               samplers: dict[str, BatchSampler], eval_settings: EvalSettings,
               device: torch.device, tags: dict[str, str], work_dir: Path,
-              progress: bool, force: bool) -> None:
+              progress: bool, force: bool, env: Environment | None = None) -> None:
+    env = env or CraftWorld()
     agent_class = get_agent(unit.agent)
     config = make_config(unit.agent, unit.config)
-    agent = agent_class(config, observation_shape(preset.observation), device, unit.seed)
+    agent = agent_class(config, env.observation_shape(preset.observation, dataset), device,
+                        unit.seed)
     settings = TrainSettings(**{**preset.train, "seed": unit.seed})
     unit_eval = dataclasses.replace(eval_settings, seed=unit.seed)
     checkpoint = work_dir / "checkpoints" / f"{key}.pt"
@@ -169,13 +260,13 @@ def _run_unit(tracker: Tracker, experiment_id: str, parent_id: str, unit: Unit, 
         train_seconds = time.perf_counter() - started
         episodes, results = [], {}
         for name in suite.protocols:
-            table = run_protocol(agent, dataset, get_protocol(name), unit_eval,
-                                 preset.observation, progress)
+            table = env.run_protocol(agent, dataset, env.get_protocol(name), unit_eval,
+                                     preset.observation, progress)
             episodes.append(table)
-            results[name] = summarise(table)
+            results[name] = env.summarise(table)
         accuracy = imitation_accuracy(agent, samplers["validation"], preset.imitation_samples,
                                       unit.seed)
-        metrics = {f"eval/{get_protocol(name).slug}/{k}": v
+        metrics = {f"eval/{env.get_protocol(name).slug}/{k}": v
                    for name, r in results.items() for k, v in r.items()}
         metrics.update({"eval/imitation_accuracy": accuracy,
                         "time/train_seconds": train_seconds,
@@ -183,13 +274,14 @@ def _run_unit(tracker: Tracker, experiment_id: str, parent_id: str, unit: Unit, 
         tracker.log_metrics(run_id, metrics, settings.steps)
         _log_artifacts(tracker, run_id, agent, unit, params, pd.concat(episodes))
         log_analysis(tracker, run_id, agent, preset.observation,
-                     {**preset.analysis, "seed": unit.seed})
+                     {**preset.analysis, "seed": unit.seed}, env)
 
 
 def log_analysis(tracker: Tracker, run_id: str, agent, observation: str,
-                 settings: dict[str, Any]) -> dict[str, float] | None:
-    """Run the agent's own analysis (if it has one) and log it into the run."""
-    result = agent.analyse(observation, settings)
+                 settings: dict[str, Any], env: Environment | None = None
+                 ) -> dict[str, float] | None:
+    """Run the agent's own analysis in its environment (if it has one), logged into the run."""
+    result = (env or CraftWorld()).analyse(agent, observation, settings)
     if result is None:
         return None
     metrics, figures = result
@@ -215,10 +307,12 @@ def _log_artifacts(tracker: Tracker, run_id: str, agent, unit: Unit, params: dic
             tracker.log_artifact(run_id, folder / name)
 
 
-def _summary_from_store(tracker: Tracker, experiment_id: str, keys: set[str]) -> pd.DataFrame:
+def _summary_from_store(tracker: Tracker, experiment_id: str, keys: set[str],
+                        env: Environment | None = None) -> pd.DataFrame:
     """One row per (unit, protocol) of this invocation's units, from the latest FINISHED run
     of each, read back from MLflow (a --force rerun replaces its unit, it does not add a seed;
     runs of other presets or configs in the same experiment stay out)."""
+    env = env or CraftWorld()
     runs = tracker.finished_runs(experiment_id)
     rows, seen = [], set()
     for run in runs:
@@ -231,7 +325,7 @@ def _summary_from_store(tracker: Tracker, experiment_id: str, keys: set[str]) ->
                      k.count("/") == 2}
         for protocol in protocols:
             rows.append({"agent": run.data.tags.get("agent"), "seed": run.data.tags.get("seed"),
-                         "protocol": get_protocol(protocol).name,
+                         "protocol": env.get_protocol(protocol).name,
                          "success_rate": metrics.get(f"eval/{protocol}/success_rate"),
                          "episode_length": metrics.get(f"eval/{protocol}/episode_length"),
                          "imitation_accuracy": metrics.get("eval/imitation_accuracy")})
@@ -254,6 +348,9 @@ def analyse_run(run_id: str, tracking_uri: str | None = None,
     name = run.data.tags.get("agent")
     if name is None:
         raise BenchError(f"run {run_id} is not an agent run of a suite (no agent tag)")
+    if run.data.tags.get("environment", DEFAULT_ENVIRONMENT) != DEFAULT_ENVIRONMENT:
+        raise BenchError(f"run {run_id} is a {run.data.tags['environment']} run; the "
+                         "disentanglement analysis reads CraftWorld runs")
     agent_class = get_agent(name)
     if agent_class.analyse is Agent.analyse:
         raise BenchError(f"run {run_id} is a {name} run; the disentanglement analysis needs a "

@@ -13,10 +13,12 @@ from benchmark.errors import BenchError
 from benchmark.protocols import get_protocol
 
 SUITE_KEYS = {"name", "description", "agents", "protocols", "seeds", "preset", "agent_config",
-              "observation"}
+              "observation", "environment", "presets", "reference_results"}
 PRESET_KEYS = {"description", "observation", "device", "imitation_samples", "dataset", "train",
                "eval", "analysis"}
 OBSERVATIONS = ("image", "symbolic")
+DEFAULT_ENVIRONMENT = "craftworld"
+ENVIRONMENTS = (DEFAULT_ENVIRONMENT, "navigation")
 
 
 @dataclass(frozen=True)
@@ -31,6 +33,21 @@ class Suite:
     """per-agent config overrides, e.g. [agent_config.cpv-full] learning_rate = 3e-4"""
     observation: str | None = None
     """'image' or 'symbolic' to override the preset's observation"""
+    environment: str = DEFAULT_ENVIRONMENT
+    """'craftworld' or 'navigation': whose data, protocols and presets the suite uses"""
+    presets: dict[str, dict[str, Any]] = field(default_factory=dict)
+    """the suite's own presets ([presets.smoke] ...), used instead of presets.toml when given"""
+    reference_results: tuple[dict[str, Any], ...] = ()
+    """figures cited from the literature ([[reference_results]]), logged, never reproduced"""
+
+
+def protocol_lookup(environment: str):
+    """The protocol getter of an environment (navigation's is imported only when asked for)."""
+    if environment == "navigation":
+        from benchmark.navigation.protocols import get_protocol as navigation_protocol
+
+        return navigation_protocol
+    return get_protocol
 
 
 @dataclass(frozen=True)
@@ -94,11 +111,17 @@ def load_suite(name_or_path: str) -> Suite:
             description=str(data.get("description", "")),
             agent_config=dict(data.get("agent_config", {})),
             observation=data.get("observation"),
+            environment=str(data.get("environment", DEFAULT_ENVIRONMENT)),
+            presets=dict(data.get("presets", {})),
+            reference_results=tuple(data.get("reference_results", ())),
         )
     except KeyError as error:
         raise BenchError(f"suite file {path}: missing key {error.args[0]!r}") from None
+    if suite.environment not in ENVIRONMENTS:
+        raise BenchError(f"suite file {path}: environment {suite.environment!r}; allowed: "
+                         f"{', '.join(ENVIRONMENTS)}")
     for protocol in suite.protocols:
-        get_protocol(protocol)
+        protocol_lookup(suite.environment)(protocol)
     if suite.observation is not None and suite.observation not in OBSERVATIONS:
         raise BenchError(f"suite file {path}: observation {suite.observation!r}; allowed: "
                          f"{', '.join(OBSERVATIONS)}")
@@ -125,8 +148,9 @@ def builtin_presets() -> list[str]:
     return sorted(_read_toml(_suite_folder() / "presets.toml"))
 
 
-def load_preset(name: str) -> Preset:
-    presets = _read_toml(_suite_folder() / "presets.toml")
+def load_preset(name: str, presets: dict[str, Any] | None = None) -> Preset:
+    """A preset of presets.toml, or of ``presets`` (a suite's own) when given."""
+    presets = presets or _read_toml(_suite_folder() / "presets.toml")
     if name not in presets:
         raise BenchError(f"unknown preset {name!r}; allowed: {', '.join(sorted(presets))}")
     data = presets[name]
@@ -149,7 +173,7 @@ def preset_for(suite: Suite, preset_name: str | None = None,
                observation: str | None = None) -> Preset:
     """The preset a run uses: named (or the suite's), observation overridden by the suite file
     and then by the command line."""
-    preset = load_preset(preset_name or suite.preset)
+    preset = load_preset(preset_name or suite.preset, suite.presets or None)
     chosen = observation or suite.observation
     if chosen is None:
         return preset

@@ -1,0 +1,163 @@
+"""`bench maps`: a local map set for navigation (import with a preview picture, list) and
+`bench maps plan`, the inference API from the command line. Registered by benchmark.cli."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+DEFAULT_MAP_SET = Path(".bench/maps")
+PREVIEW_SUFFIX = ".preview.png"
+
+
+def _pair(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be X,Y in metres, got {text!r}") from None
+    if len(values) not in (2, 3):
+        raise argparse.ArgumentTypeError(f"must be X,Y (or X,Y,YAW), got {text!r}")
+    return values
+
+
+def register(commands: argparse._SubParsersAction) -> None:
+    """Adds `bench maps import|list|plan` to the command line."""
+    maps = commands.add_parser("maps", help="navigation map sets and the map-to-move API")
+    maps.set_defaults(handler=command_maps)
+    # The nested parsers are of bench's own class, whose usage errors are one line, exit 2.
+    sub = maps.add_subparsers(dest="maps_command", required=True, parser_class=type(maps))
+    add = sub.add_parser("import", help="add map_server maps (YAML + PGM/PNG) to a map set")
+    add.add_argument("files", nargs="+", type=Path, help="map YAML files")
+    add.add_argument("--map-set", type=Path, default=DEFAULT_MAP_SET,
+                     help=f"map set folder (default {DEFAULT_MAP_SET})")
+    add.add_argument("--cell-size", type=float, default=0.5, help="metres per navigation cell")
+    add.add_argument("--show", action="store_true", help="also open the preview picture")
+    listing = sub.add_parser("list", help="the maps of a map set")
+    listing.add_argument("--map-set", type=Path, default=DEFAULT_MAP_SET)
+    route = sub.add_parser("plan", help="next move and planned cells of a trained run")
+    route.add_argument("--map", required=True, type=Path, help="map YAML file")
+    route.add_argument("--pose", required=True, type=_pair, help="robot X,Y in metres")
+    route.add_argument("--goal", required=True, type=_pair, help="goal X,Y in metres")
+    source = route.add_mutually_exclusive_group(required=True)
+    source.add_argument("--run", help="MLflow run id of a nav-suite unit")
+    source.add_argument("--checkpoint", type=Path, help="a checkpoint.pt file")
+    route.add_argument("--cell-size", type=float, default=0.5,
+                       help="metres per cell for --checkpoint (a run records its own)")
+    route.add_argument("--tracking-uri", help="MLflow store (default sqlite:///mlflow.db)")
+    route.add_argument("--picture", type=Path, help="write the window and path as a PNG")
+
+
+def command_maps(args: argparse.Namespace) -> None:
+    if args.maps_command == "import":
+        for path in args.files:
+            print(import_map(path, args.map_set, args.cell_size, show=args.show))
+    elif args.maps_command == "list":
+        from benchmark.navigation.protocols import map_set_files
+
+        for path in map_set_files(args.map_set):
+            print(path)
+    else:
+        _command_plan(args)
+
+
+def preview_picture(yaml_path: Path, cell_size: float) -> tuple[np.ndarray, str]:
+    """(RGB picture, one-line summary) of a map: its classes beside its navigation grid."""
+    from benchmark.navigation.grid import GridSettings, quantise
+    from benchmark.navigation.maps import load_map
+
+    occupancy = load_map(yaml_path)
+    grid = quantise(occupancy, GridSettings(cell_size=cell_size))
+    shades = np.array([[250, 250, 250], [20, 20, 20], [160, 160, 170]], dtype=np.uint8)
+    left = shades[occupancy.classes]
+    cells = np.where(grid.free[..., None], [250, 250, 250], [20, 20, 20]).astype(np.uint8)
+    rows = np.minimum((np.arange(left.shape[0]) / grid.pixels_per_cell).astype(int),
+                      grid.shape[0] - 1)
+    cols = np.minimum((np.arange(left.shape[1]) / grid.pixels_per_cell).astype(int),
+                      grid.shape[1] - 1)
+    right = cells[rows[:, None], cols[None, :]]
+    gap = np.full((left.shape[0], 8, 3), 255, dtype=np.uint8)
+    fractions = occupancy.fractions()
+    summary = (f"{occupancy.name}: {occupancy.shape[1]} x {occupancy.shape[0]} pixels at "
+               f"{occupancy.resolution:g} m; free {fractions['free']:.3f}, occupied "
+               f"{fractions['occupied']:.3f}, unknown {fractions['unknown']:.3f}; navigation "
+               f"grid {grid.shape[1]} x {grid.shape[0]} cells at {cell_size:g} m, "
+               f"{int(grid.free.sum())} free and connected")
+    return np.concatenate([left, gap, right], axis=1), summary
+
+
+def import_map(yaml_path: Path, map_set: Path, cell_size: float = 0.5,
+               show: bool = False) -> str:
+    """Copy a map (YAML and image) into the map set and write its preview; returns a line to
+    print. The YAML's image is rewritten to the copied file's bare name."""
+    import yaml
+    from PIL import Image
+
+    from benchmark.navigation.maps import read_yaml
+
+    settings = read_yaml(yaml_path)
+    picture, summary = preview_picture(yaml_path, cell_size)  # refuses unusable maps first
+    map_set.mkdir(parents=True, exist_ok=True)
+    name = Path(yaml_path).stem
+    image = settings["image"]
+    raw = yaml.safe_load(Path(yaml_path).read_text())
+    raw["image"] = f"{name}{image.suffix.lower()}"
+    _write_atomically(map_set / raw["image"], image.read_bytes())
+    _write_atomically(map_set / f"{name}.yaml", yaml.safe_dump(raw, sort_keys=False).encode())
+    preview = map_set / f"{name}{PREVIEW_SUFFIX}"
+    Image.fromarray(picture).save(preview)
+    if show:
+        Image.fromarray(picture).show()
+    return f"imported {summary}; preview {preview}"
+
+
+def _write_atomically(path: Path, data: bytes) -> None:
+    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    try:
+        with os.fdopen(handle, "wb") as file:
+            file.write(data)
+        os.replace(temporary, path)
+    except BaseException:
+        Path(temporary).unlink(missing_ok=True)
+        raise
+
+
+def _command_plan(args: argparse.Namespace) -> None:
+    from benchmark.navigation.inference import load_policy, load_run, plan
+
+    if args.checkpoint is not None:
+        policy = load_policy(args.checkpoint, args.cell_size)
+    else:
+        policy = load_run(args.run, args.tracking_uri)
+    result = plan(args.map, args.pose, args.goal, policy)
+    print(f"move: {result.move_name} ({result.move})")
+    print(f"robot cell {result.robot_cell}, goal cell {result.goal_cell}, window target "
+          f"{result.target_cell}; planned {len(result.path) - 1} moves "
+          f"({'reaches' if result.reached else 'does not reach'} it), shortest "
+          f"{len(result.shortest_path) - 1}")
+    print("path (x, y m): " + " ".join(f"({x:.2f},{y:.2f})" for x, y in result.path_metres))
+    if args.picture:
+        _save_plan_picture(args, result, policy.grid_size)
+
+
+def _save_plan_picture(args: argparse.Namespace, result, size: int) -> None:
+    from PIL import Image
+
+    from benchmark.navigation.core import readable_picture
+    from benchmark.navigation.grid import GridSettings, crop, quantise
+    from benchmark.navigation.maps import load_map
+
+    grid = quantise(load_map(args.map), GridSettings(cell_size=args.cell_size,
+                                                     largest_region=False))
+    top, left = result.window
+    window = crop(grid.free, top, left, size)
+    local = np.array([(r - top, c - left) for r, c in result.path])
+    target = np.array(result.target_cell) - (top, left)
+    Image.fromarray(readable_picture(window, local[0], target, path=local)).save(args.picture)
+    print(f"picture {args.picture}")
+
+
+__all__ = ["command_maps", "import_map", "preview_picture", "register"]
