@@ -94,8 +94,10 @@ def _build_parser() -> argparse.ArgumentParser:
 def _register_extensions(commands: argparse._SubParsersAction) -> None:
     """Subcommands that live downstream of the harness (reports, studies, the UI): each
     module adds its parser and sets ``handler``."""
+    from benchmark.navigation import cli as navigation_cli
     from reports import cli as report_cli
 
+    navigation_cli.register(commands)
     report_cli.register(commands)
 
 
