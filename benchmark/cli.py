@@ -96,9 +96,11 @@ def _register_extensions(commands: argparse._SubParsersAction) -> None:
     module adds its parser and sets ``handler``."""
     from benchmark.navigation import cli as navigation_cli
     from reports import cli as report_cli
+    from studies import cli as study_cli
 
     navigation_cli.register(commands)
     report_cli.register(commands)
+    study_cli.register(commands)
 
 
 def _command_run(args: argparse.Namespace) -> None:

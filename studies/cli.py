@@ -1,0 +1,92 @@
+"""`bench study partition-ratio | epsilon | field` on the command line (light: the work is
+imported on use)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+# name -> (default agent, field, low, high, log): the paper's two knobs.
+STUDIES = {
+    "partition-ratio": ("skill-fs", "skill_ratio", 0.1, 0.9, False),
+    "epsilon": ("skill-fs-dl", "epsilon", 1e-3, 1.0, True),
+}
+DEFAULT_PROTOCOLS = "4-skills,1_1,2_2"
+
+
+def _common(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--preset", default="cpu", help="training budget (default cpu)")
+    parser.add_argument("--protocols", default=DEFAULT_PROTOCOLS,
+                        help="comma-separated protocols of the objective; 1_1 for 1,1 "
+                        f"(default {DEFAULT_PROTOCOLS})")
+    parser.add_argument("--seeds", default="0", help="training seeds per trial (default 0)")
+    parser.add_argument("--storage", default="sqlite:///optuna.db",
+                        help="Optuna storage URL or a journal file path")
+    parser.add_argument("--study-name", help="resume a study by its name (default from the "
+                        "search)")
+    parser.add_argument("--n-trials", type=int, default=10, help="trials in this invocation")
+    parser.add_argument("--timeout", type=float, help="seconds per worker")
+    parser.add_argument("--workers", type=int, default=1, help="local processes")
+    parser.add_argument("--pruner", default="wilcoxon",
+                        help="wilcoxon, median, none or threshold:LOW")
+    parser.add_argument("--sampler-seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per worker")
+    parser.add_argument("--tracking-uri", help="MLflow store (default sqlite:///mlflow.db)")
+    parser.add_argument("--work-dir", type=Path, default=Path(".bench"))
+    parser.add_argument("--no-progress", action="store_true")
+
+
+def register(commands: argparse._SubParsersAction) -> None:
+    """Adds `bench study` to the command line."""
+    study = commands.add_parser("study", help="Optuna searches over an agent config field")
+    kinds = study.add_subparsers(dest="study_kind", required=True,
+                                 parser_class=type(study))
+    for name, (agent, field, low, high, log) in STUDIES.items():
+        sub = kinds.add_parser(name, help=f"search {field} of {agent} "
+                               f"({'log ' if log else ''}{low} .. {high})")
+        sub.add_argument("--agent", default=agent)
+        sub.add_argument("--low", type=float, default=low)
+        sub.add_argument("--high", type=float, default=high)
+        sub.set_defaults(field=field, log=log)
+        _common(sub)
+    generic = kinds.add_parser("field", help="search any numeric config field of an agent")
+    generic.add_argument("--agent", required=True)
+    generic.add_argument("--field", required=True)
+    generic.add_argument("--low", type=float, required=True)
+    generic.add_argument("--high", type=float, required=True)
+    generic.add_argument("--log", action="store_true", help="sample on a log scale")
+    _common(generic)
+    study.set_defaults(handler=_command_study)
+
+
+def _integers(text: str) -> list[int]:
+    from benchmark.errors import BenchError
+
+    try:
+        return [int(item) for item in text.split(",") if item.strip()]
+    except ValueError:
+        raise BenchError(f"--seeds must be comma-separated integers, got {text!r}") from None
+
+
+def _command_study(args: argparse.Namespace) -> None:
+    from studies.space import search_space
+    from studies.study import run_study
+
+    space = search_space(args.agent, args.field, args.low, args.high, args.log)
+    kind = args.study_kind if args.study_kind in STUDIES else args.field
+    name = args.study_name or f"{kind}-{args.agent}-{args.preset}"
+    if args.threads >= 1:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    result = run_study(space, args.preset, [p for p in args.protocols.split(",") if p.strip()],
+                       _integers(args.seeds), args.storage, name, args.tracking_uri,
+                       args.n_trials, args.timeout, args.workers, args.work_dir, args.pruner,
+                       args.sampler_seed, args.threads, not args.no_progress)
+    print(f"study {result.study_name}: {result.trials} trials in the storage; MLflow parent "
+          f"run {result.parent_run_id}")
+    if result.best_value is None:
+        print("no trial completed yet")
+        return
+    params = ", ".join(f"{k} = {v:.6g}" for k, v in result.best_params.items())
+    print(f"best validation success {100 * result.best_value:.1f} %: {params}")

@@ -1,0 +1,165 @@
+"""One Optuna trial: train the agent with the suggested value through the harness's own training
+loop, evaluate it with the harness's protocol rollouts on validation references and worlds, and
+record it as a nested MLflow run of the study.
+
+The objective is the mean validation success over every (training seed, protocol) instance.
+Each instance is reported to Optuna as one step (its index in the canonical order), visited in
+an order shuffled per trial, as WilcoxonPruner expects; a pruned trial ends its MLflow run
+KILLED with the tag ``optuna.trial_state = PRUNED``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from benchmark.errors import BenchError
+from studies.space import SearchSpace
+
+STUDY_NAME_TAG, TRIAL_NUMBER_TAG, TRIAL_STATE_TAG = (
+    "optuna.study_name", "optuna.trial_number", "optuna.trial_state")
+
+
+@dataclass(frozen=True)
+class StudySettings:
+    """Everything a worker process needs (plain, picklable values)."""
+
+    space: SearchSpace
+    preset: str
+    protocols: tuple[str, ...]
+    seeds: tuple[int, ...]
+    storage: str
+    study_name: str
+    tracking_uri: str
+    experiment_id: str
+    dataset_folder: Path
+    pruner: str = "wilcoxon"
+    sampler_seed: int = 0
+    threads: int = 1
+    progress: bool = False
+
+
+@contextmanager
+def trial_run(tracker, settings: StudySettings, parent_id: str, trial) -> Iterator[str]:
+    """The trial's nested run; its end status and tag follow how the trial ended."""
+    import optuna
+
+    tags = {"mlflow.parentRunId": parent_id, STUDY_NAME_TAG: settings.study_name,
+            TRIAL_NUMBER_TAG: str(trial.number), "skill_bench.kind": "trial",
+            "agent": settings.space.agent, "preset": settings.preset}
+    run_id = tracker.client.create_run(settings.experiment_id, run_name=f"trial-{trial.number}",
+                                       tags=tags).info.run_id
+    try:
+        yield run_id
+    except optuna.TrialPruned:
+        tracker.set_tags(run_id, {TRIAL_STATE_TAG: "PRUNED"})
+        tracker.client.set_terminated(run_id, "KILLED")
+        raise
+    except BaseException:
+        tracker.set_tags(run_id, {TRIAL_STATE_TAG: "FAIL"})
+        tracker.client.set_terminated(run_id, "FAILED")
+        raise
+    tracker.set_tags(run_id, {TRIAL_STATE_TAG: "COMPLETE"})
+    tracker.client.set_terminated(run_id, "FINISHED")
+
+
+class Objective:
+    """Callable by Optuna; loads the dataset and validation references once per process."""
+
+    def __init__(self, settings: StudySettings, parent_id: str) -> None:
+        self.settings = settings
+        self.parent_id = parent_id
+        self._loaded = None
+
+    def _load(self):
+        if self._loaded is None:
+            from benchmark.data.batches import BatchSampler
+            from benchmark.data.dataset import CraftDataset
+            from benchmark.protocols import EvalSettings, get_protocol
+            from benchmark.suites import load_preset
+            from benchmark.tracking import Tracker
+            from studies.validation import validation_dataset
+
+            preset = load_preset(self.settings.preset)
+            dataset = CraftDataset.load(self.settings.dataset_folder)
+            protocols = [get_protocol(name) for name in self.settings.protocols]
+            validation = validation_dataset(dataset, [p.skills_per_part for p in protocols])
+            partners = _agent_class(self.settings.space.agent).needs_partners
+            sampler = BatchSampler(dataset, "train", preset.observation, "cpu",
+                                   partners=partners)
+            self._loaded = (preset, validation, protocols, sampler,
+                            EvalSettings.from_mapping(preset.eval),
+                            Tracker(self.settings.tracking_uri))
+        return self._loaded
+
+    def __call__(self, trial) -> float:
+        import optuna
+
+        preset, validation, protocols, sampler, eval_settings, tracker = self._load()
+        space = self.settings.space
+        value = space.suggest(trial)
+        with trial_run(tracker, self.settings, self.parent_id, trial) as run_id:
+            tracker.log_params(run_id, {space.field: value, "agent": space.agent,
+                                        "protocols": list(self.settings.protocols),
+                                        "seeds": list(self.settings.seeds)})
+            order = np.random.default_rng([self.settings.sampler_seed, trial.number])
+            scores = []
+            for seed_index in order.permutation(len(self.settings.seeds)):
+                seed = self.settings.seeds[seed_index]
+                agent = _trained_agent(space, value, seed, preset, sampler, self.settings)
+                for protocol_index in order.permutation(len(protocols)):
+                    protocol = protocols[protocol_index]
+                    rate = _validation_success(agent, validation, protocol, eval_settings,
+                                               seed, preset.observation)
+                    scores.append(rate)
+                    step = int(seed_index * len(protocols) + protocol_index)
+                    trial.report(rate, step)
+                    tracker.log_metrics(run_id, {
+                        f"validation/{protocol.slug}/seed{seed}/success_rate": rate}, step)
+                    if trial.should_prune():
+                        tracker.log_metrics(run_id, {"value_so_far": float(np.mean(scores))})
+                        raise optuna.TrialPruned()
+            objective = float(np.mean(scores))
+            tracker.log_metrics(run_id, {"value": objective})
+        return objective
+
+
+def _agent_class(name: str):
+    from benchmark.agents import get_agent
+
+    return get_agent(name)
+
+
+def _trained_agent(space: SearchSpace, value: float, seed: int, preset, sampler,
+                   settings: StudySettings):
+    """The harness's training loop on the preset's budget, from scratch (no checkpoint reuse
+    across trials: each trial's value differs)."""
+    from benchmark.agents import make_config
+    from benchmark.data.batches import observation_shape
+    from benchmark.training import TrainSettings, train
+
+    config = make_config(space.agent, {space.field: value})
+    agent = _agent_class(space.agent)(config, observation_shape(preset.observation), "cpu", seed)
+    train_settings = TrainSettings(**{**preset.train, "seed": seed})
+    with tempfile.TemporaryDirectory() as scratch:
+        train(agent, sampler, train_settings, Path(scratch) / "checkpoint.pt",
+              progress=settings.progress)
+    return agent
+
+
+def _validation_success(agent, validation, protocol, eval_settings, seed: int,
+                        observation: str) -> float:
+    from benchmark.protocols import run_protocol, summarise
+    from studies.validation import VALIDATION_EVAL_SEED
+
+    settings = dataclasses.replace(eval_settings, seed=VALIDATION_EVAL_SEED + seed)
+    rate = summarise(run_protocol(agent, validation, protocol, settings, observation))
+    if rate["episodes"] < 1:
+        raise BenchError(f"protocol {protocol.name} ran no validation episode")
+    return float(rate["success_rate"])

@@ -1,0 +1,62 @@
+"""Optuna storages named on the command line: an RDB URL, or a journal file path.
+
+A journal file (``JournalStorage(JournalFileBackend(path))``) is the safe choice for several
+processes on one host; SQLite works for one process or a few; PostgreSQL or MySQL for several
+machines.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+from benchmark.errors import BenchError
+
+DEFAULT_STORAGE = "sqlite:///optuna.db"
+RDB_SCHEMES = ("sqlite", "postgresql", "mysql", "mssql", "oracle")
+
+
+def _scheme(spec: str) -> str | None:
+    match = re.match(r"^([A-Za-z][A-Za-z0-9+.-]*)://", spec)
+    return match.group(1).split("+", 1)[0].lower() if match else None
+
+
+def check_storage(spec: str) -> str:
+    """The storage spec, checked up front (before any study or run is created)."""
+    scheme = _scheme(spec)
+    if scheme is None:
+        parent = Path(spec).expanduser().resolve().parent
+        if not spec or Path(spec).is_dir():
+            raise BenchError(f"journal storage {spec!r} must be a file path")
+        if not parent.is_dir():
+            raise BenchError(f"journal storage {spec!r}: folder {parent} does not exist")
+        return spec
+    if scheme not in RDB_SCHEMES:
+        raise BenchError(f"unknown storage scheme {scheme!r} in {redact(spec)!r}; allowed: "
+                         f"{', '.join(RDB_SCHEMES)} URLs, or a journal file path")
+    if scheme == "sqlite":
+        path = spec[len("sqlite:///"):] if spec.startswith("sqlite:///") else ""
+        if not path or not Path(path).expanduser().resolve().parent.is_dir():
+            raise BenchError(f"bad SQLite storage {spec!r}; expected sqlite:///PATH in an "
+                             "existing folder")
+    return spec
+
+
+def is_journal(spec: str) -> bool:
+    return _scheme(spec) is None
+
+
+def open_storage(spec: str):
+    """The Optuna storage object of a checked spec."""
+    import optuna
+    from optuna.storages import JournalStorage
+    from optuna.storages.journal import JournalFileBackend
+
+    if is_journal(spec):
+        return JournalStorage(JournalFileBackend(str(Path(spec).expanduser())))
+    return optuna.storages.RDBStorage(spec)
+
+
+def redact(spec: str) -> str:
+    """A URL fit to record: any password replaced."""
+    return re.sub(r"(://[^:/@]+):[^@]*@", r"\1:***@", spec)

@@ -1,0 +1,238 @@
+"""`bench study`: an Optuna search over one agent config field, tracked in MLflow.
+
+A study is one parent MLflow run (experiment ``skill-bench/studies``, found again by study name
+and storage when the study is resumed) and one nested run per trial. ``--workers N`` starts N
+local processes on one storage; the store and the study are created here first, so that
+workers never race to migrate a fresh database.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import warnings
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from benchmark.errors import BenchError
+from studies.objective import STUDY_NAME_TAG, Objective, StudySettings
+from studies.space import SearchSpace
+from studies.storage import check_storage, open_storage, redact
+
+EXPERIMENT = "skill-bench/studies"
+STORAGE_TAG = "optuna.storage"
+PRUNERS = ("wilcoxon", "median", "none", "threshold:LOW")
+
+
+@dataclass(frozen=True)
+class StudyResult:
+    study_name: str
+    parent_run_id: str
+    trials: int
+    best_value: float | None
+    best_params: dict
+    plots: list[str]
+
+
+def make_pruner(name: str):
+    """wilcoxon (instances compared with the best trial's), median, none, or threshold:LOW
+    (prune any trial whose reported success falls below LOW)."""
+    import optuna
+
+    if name == "wilcoxon":
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+            return optuna.pruners.WilcoxonPruner(p_threshold=0.1)
+    if name == "median":
+        return optuna.pruners.MedianPruner(n_startup_trials=2)
+    if name == "none":
+        return optuna.pruners.NopPruner()
+    if name.startswith("threshold:"):
+        try:
+            return optuna.pruners.ThresholdPruner(lower=float(name.split(":", 1)[1]))
+        except ValueError:
+            pass
+    raise BenchError(f"unknown pruner {name!r}; allowed: {', '.join(PRUNERS)}")
+
+
+def make_sampler(seed: int, worker: int, trials_before: int, workers: int):
+    """TPE, seeded per worker and per resumption: the same seed everywhere would make every
+    worker (and every resumed run) start from the same random points."""
+    import optuna
+
+    entropy = np.random.SeedSequence([seed, worker, trials_before]).generate_state(1)[0]
+    return optuna.samplers.TPESampler(seed=int(entropy), constant_liar=workers > 1)
+
+
+def _worker(settings: StudySettings, parent_id: str, worker: int, workers: int,
+            trials: int, timeout: float | None, trials_before: int) -> None:
+    import optuna
+    import torch
+
+    torch.set_num_threads(settings.threads)
+    study = optuna.load_study(
+        study_name=settings.study_name, storage=open_storage(settings.storage),
+        sampler=make_sampler(settings.sampler_seed, worker, trials_before, workers),
+        pruner=make_pruner(settings.pruner))
+    study.optimize(Objective(settings, parent_id), n_trials=trials, timeout=timeout,
+                   show_progress_bar=settings.progress and workers == 1)
+
+
+def _shares(trials: int, workers: int) -> list[int]:
+    """Trials per worker, summing to ``trials`` exactly."""
+    return [trials // workers + (index < trials % workers) for index in range(workers)]
+
+
+def _run_workers(settings: StudySettings, parent_id: str, trials: int, workers: int,
+                 timeout: float | None, trials_before: int) -> None:
+    if workers == 1:
+        _worker(settings, parent_id, 0, 1, trials, timeout, trials_before)
+        return
+    # A fork server, not fork: forking a process whose torch threads hold a lock can hang.
+    # The server imports the heavy modules once; each worker forks from it ready to go.
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload(["torch", "mlflow", "optuna", "studies.objective",
+                                    "benchmark.protocols", "benchmark.training"])
+    processes = [context.Process(target=_worker, args=(settings, parent_id, index, workers,
+                                                       share, timeout, trials_before))
+                 for index, share in enumerate(_shares(trials, workers)) if share]
+    for process in processes:
+        process.start()
+    for process in processes:
+        process.join()
+    failed = [p.exitcode for p in processes if p.exitcode != 0]
+    if failed:
+        raise RuntimeError(f"{len(failed)} study worker(s) failed (exit codes {failed})")
+
+
+def _parent_run(tracker, settings: StudySettings, space: SearchSpace) -> str:
+    """The study's parent run: the existing one when the study is resumed."""
+    found = tracker.client.search_runs(
+        [settings.experiment_id],
+        filter_string=f"tags.`{STUDY_NAME_TAG}` = '{settings.study_name}' and "
+                      f"tags.`{STORAGE_TAG}` = '{redact(settings.storage)}' and "
+                      "tags.`skill_bench.kind` = 'study'", max_results=1)
+    if found:
+        run_id = found[0].info.run_id
+        tracker.client.update_run(run_id, status="RUNNING")
+        return run_id
+    tags = {STUDY_NAME_TAG: settings.study_name, STORAGE_TAG: redact(settings.storage),
+            "skill_bench.kind": "study", "agent": space.agent, "preset": settings.preset}
+    run_id = tracker.client.create_run(settings.experiment_id,
+                                       run_name=f"study-{settings.study_name}",
+                                       tags=tags).info.run_id
+    tracker.log_params(run_id, {"space": asdict(space), "protocols": list(settings.protocols),
+                                "seeds": list(settings.seeds), "pruner": settings.pruner,
+                                "sampler": "TPE", "sampler_seed": settings.sampler_seed,
+                                "objective": "mean validation success over (seed, protocol)"})
+    return run_id
+
+
+def _create_study(settings: StudySettings, space: SearchSpace):
+    import optuna
+
+    study = optuna.create_study(storage=open_storage(settings.storage),
+                                study_name=settings.study_name, direction="maximize",
+                                load_if_exists=True)
+    recorded = study.user_attrs.get("space")
+    if recorded is not None and recorded != asdict(space):
+        raise BenchError(f"study {settings.study_name!r} already searches {recorded}; name a "
+                         "new study (--study-name) for another space")
+    study.set_user_attr("space", asdict(space))
+    study.set_user_attr("protocols", list(settings.protocols))
+    return study
+
+
+def _save_plots(study, tracker, run_id: str) -> list[str]:
+    """History, importances and objective against each parameter, logged to the parent run.
+    A plot that cannot be drawn yet (too few finished trials) is skipped with a warning."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import optuna
+    from optuna.visualization import matplotlib as optuna_plots
+
+    drawn = {"history.png": lambda: optuna_plots.plot_optimization_history(study),
+             "importances.png": lambda: optuna_plots.plot_param_importances(
+                 study, evaluator=optuna.importance.PedAnovaImportanceEvaluator()),
+             "objective-vs-params.png": lambda: optuna_plots.plot_slice(study)}
+    names = []
+    for name, plot in drawn.items():
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the matplotlib backend is marked experimental
+            try:
+                axes = plot()
+            except (ValueError, RuntimeError, ZeroDivisionError) as error:
+                warnings.warn(f"plot {name} skipped: {error}", RuntimeWarning, stacklevel=2)
+                continue
+        figure = np.ravel(axes)[0].figure
+        figure.tight_layout()
+        tracker.client.log_figure(run_id, figure, f"plots/{name}")
+        plt.close(figure)
+        names.append(name)
+    return names
+
+
+def _log_best(study, tracker, run_id: str) -> tuple[float | None, dict]:
+    import optuna
+
+    complete = study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
+    counts = {state.name.lower(): len(study.get_trials(deepcopy=False, states=(state,)))
+              for state in optuna.trial.TrialState}
+    tracker.log_metrics(run_id, {f"trials/{k}": v for k, v in counts.items()})
+    if not complete:
+        return None, {}
+    best = study.best_trial
+    tracker.log_params(run_id, {f"best.{k}": v for k, v in best.params.items()} | {
+        "best.trial_number": best.number})
+    tracker.log_metrics(run_id, {"best_value": best.value})
+    return float(best.value), dict(best.params)
+
+
+def run_study(space: SearchSpace, preset: str, protocols: list[str], seeds: list[int],
+              storage: str, study_name: str, tracking_uri: str | None = None,
+              n_trials: int = 10, timeout: float | None = None, workers: int = 1,
+              work_dir: Path = Path(".bench"), pruner: str = "wilcoxon",
+              sampler_seed: int = 0, threads: int = 1, progress: bool = True) -> StudyResult:
+    """Run (or resume) a study; every input is checked before anything is written."""
+    import optuna
+
+    from benchmark.data.dataset import DatasetConfig, make_dataset
+    from benchmark.protocols import get_protocol
+    from benchmark.suites import load_preset
+    from benchmark.tracking import Tracker, resolve_tracking_uri
+
+    names = tuple(get_protocol(name).name for name in protocols)
+    chosen = load_preset(preset)
+    for value, label in ((n_trials, "--n-trials"), (workers, "--workers"), (threads, "--threads")):
+        if value < 1:
+            raise BenchError(f"{label} must be a positive integer, got {value}")
+    if timeout is not None and timeout <= 0:
+        raise BenchError(f"--timeout must be positive seconds, got {timeout}")
+    if not seeds or min(seeds) < 0:
+        raise BenchError("--seeds must be non-negative integers")
+    make_pruner(pruner)
+    check_storage(storage)
+    resolve_tracking_uri(tracking_uri)
+
+    tracker = Tracker(tracking_uri)
+    folder, _ = make_dataset(DatasetConfig(**chosen.dataset), Path(work_dir) / "data",
+                             progress=progress)
+    settings = StudySettings(space, preset, names, tuple(seeds), storage, study_name,
+                             tracker.uri, tracker.experiment(EXPERIMENT), folder, pruner,
+                             sampler_seed, threads, progress)
+    study = _create_study(settings, space)
+    trials_before = len(study.trials)
+    parent_id = _parent_run(tracker, settings, space)
+    try:
+        _run_workers(settings, parent_id, n_trials, workers, timeout, trials_before)
+        study = optuna.load_study(study_name=study_name, storage=open_storage(storage))
+        best_value, best_params = _log_best(study, tracker, parent_id)
+        plots = _save_plots(study, tracker, parent_id)
+    except BaseException:
+        tracker.client.set_terminated(parent_id, "FAILED")
+        raise
+    tracker.client.set_terminated(parent_id, "FINISHED")
+    return StudyResult(study_name, parent_id, len(study.trials), best_value, best_params, plots)

@@ -1,0 +1,113 @@
+"""`bench study`: real Optuna storages (SQLite, a journal file with two worker processes) and a
+real MLflow store; real smoke training and validation rollouts in every trial."""
+
+from __future__ import annotations
+
+import optuna
+import pytest
+from mlflow.tracking import MlflowClient
+
+from benchmark import cli
+from benchmark.data.dataset import CraftDataset
+from benchmark.errors import BenchError
+from studies.space import search_space
+from studies.storage import check_storage
+from studies.study import EXPERIMENT, run_study
+from studies.validation import validation_dataset
+
+pytestmark = pytest.mark.usefixtures("torch_one_thread", "isolated_mlflow")
+
+# cpv-full trains fastest; 1,1 and 2,2 run one and two validation episodes at the smoke preset.
+PROTOCOLS = ["1_1", "2_2"]
+
+
+def study(tracking_uri, work_dir, storage, name, trials, **extra):
+    space = search_space("cpv-full", "learning_rate", 1e-4, 1e-2, log=True)
+    return run_study(space, "smoke", PROTOCOLS, [0], storage, name, tracking_uri, trials,
+                     work_dir=work_dir, progress=False, **extra)
+
+
+def trial_runs(tracking_uri: str, name: str) -> list:
+    client = MlflowClient(tracking_uri)
+    experiment = client.get_experiment_by_name(EXPERIMENT)
+    runs = client.search_runs([experiment.experiment_id],
+                              filter_string=f"tags.`optuna.study_name` = '{name}'")
+    return [run for run in runs if run.data.tags.get("skill_bench.kind") == "trial"]
+
+
+def test_sqlite_study_tracks_every_trial_and_resumes(tracking_uri, work_dir, tmp_path):
+    storage = f"sqlite:///{tmp_path / 'optuna.db'}"
+    first = study(tracking_uri, work_dir, storage, "lr", 2)
+    assert first.trials == 2 and first.best_value is not None
+    assert set(first.best_params) == {"learning_rate"}
+    assert {"history.png", "objective-vs-params.png"} <= set(first.plots)
+    runs = trial_runs(tracking_uri, "lr")
+    assert sorted(int(r.data.tags["optuna.trial_number"]) for r in runs) == [0, 1]
+    assert all(r.data.tags["mlflow.parentRunId"] == first.parent_run_id for r in runs)
+    assert all(r.data.tags["optuna.trial_state"] == "COMPLETE" for r in runs)
+    assert all("learning_rate" in r.data.params and "value" in r.data.metrics for r in runs)
+    parent = MlflowClient(tracking_uri).get_run(first.parent_run_id)
+    assert "best.learning_rate" in parent.data.params
+
+    resumed = study(tracking_uri, work_dir, storage, "lr", 1)
+    loaded = optuna.load_study(study_name="lr", storage=storage)
+    assert [t.number for t in loaded.trials] == [0, 1, 2]
+    assert resumed.parent_run_id == first.parent_run_id
+    assert len(trial_runs(tracking_uri, "lr")) == 3
+
+
+def test_journal_study_with_two_workers(tracking_uri, work_dir, tmp_path):
+    journal = tmp_path / "study.log"
+    result = study(tracking_uri, work_dir, str(journal), "lr-parallel", 2, workers=2)
+    stored = optuna.load_study(study_name="lr-parallel", storage=optuna.storages.JournalStorage(
+        optuna.storages.journal.JournalFileBackend(str(journal))))
+    assert len(stored.trials) == result.trials == 2
+    assert all(t.state == optuna.trial.TrialState.COMPLETE for t in stored.trials)
+    runs = trial_runs(tracking_uri, "lr-parallel")
+    assert sorted(int(r.data.tags["optuna.trial_number"]) for r in runs) == [0, 1]
+
+
+def test_pruned_trial_is_pruned_in_optuna_and_mlflow(tracking_uri, work_dir, tmp_path):
+    # Smoke agents succeed on no validation episode: a threshold of 0.5 prunes at the first
+    # report.
+    storage = f"sqlite:///{tmp_path / 'optuna.db'}"
+    study(tracking_uri, work_dir, storage, "pruned", 1, pruner="threshold:0.5")
+    trial = optuna.load_study(study_name="pruned", storage=storage).trials[0]
+    assert trial.state == optuna.trial.TrialState.PRUNED
+    (run,) = trial_runs(tracking_uri, "pruned")
+    assert run.data.tags["optuna.trial_state"] == "PRUNED" and run.info.status == "KILLED"
+
+
+def test_validation_references_are_not_the_test_references(smoke_dataset):
+    dataset = CraftDataset.load(smoke_dataset)
+    validation = validation_dataset(dataset, [1, 2])
+    for n in (1, 2):
+        test, held = dataset.test_references[n], validation.test_references[n]
+        assert len(held.initial) == len(test.initial)
+        shared = {row.tobytes() for row in test.initial} & {row.tobytes() for row in held.initial}
+        assert not shared
+    assert set(validation.test_references) == {1, 2}
+
+
+@pytest.mark.parametrize("case, extra", [
+    ("missing field", ["field", "--agent", "cpv-full", "--field", "skill_ratio", "--low", "0.1",
+                       "--high", "0.9"]),
+    ("empty range", ["partition-ratio", "--low", "0.6", "--high", "0.4"]),
+    ("bad storage", ["epsilon", "--storage", "redis://localhost/0"]),
+    ("invalid end", ["partition-ratio", "--low", "0", "--high", "0.5"]),
+    ("text field", ["field", "--agent", "skill", "--field", "composition_form", "--low", "0",
+                    "--high", "1"]),
+])
+def test_bad_study_input_is_one_line_and_writes_nothing(case, extra, tmp_path, monkeypatch,
+                                                        capsys):
+    monkeypatch.chdir(tmp_path)
+    code = cli.main(["study", *extra, "--preset", "smoke", "--no-progress"])
+    error = capsys.readouterr().err
+    assert code == 2 and error.startswith("error: ") and error.count("\n") == 1, error
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_storage_checks():
+    assert check_storage("sqlite:///optuna.db") == "sqlite:///optuna.db"
+    with pytest.raises(BenchError, match="unknown storage scheme"):
+        check_storage("ftp://host/x")
