@@ -71,8 +71,9 @@ class SkillConfig:
     """Weight of empty (zero) target pixels in the masked L1 loss. The paper masks them out
     entirely (0), which a decoder can satisfy by painting everything; a small weight keeps
     empty space honest."""
-    decoder_channels: int = 32
-    """Channels of the 4-layer decoders."""
+    decoder_channels: int = 16
+    """Channels of the 4-layer decoders. The paper gives no width; the four decoders' convs
+    are most of a SKILL step on a CPU, and 16 channels cost about 0.6x of 32 per step."""
 
     def __post_init__(self) -> None:
         skill_size = round(self.latent_dim * self.skill_ratio)
