@@ -100,6 +100,7 @@ def _register_extensions(commands: argparse._SubParsersAction) -> None:
 
     navigation_cli.register(commands)
     report_cli.register(commands)
+    report_cli.register_ui(commands)
     study_cli.register(commands)
 
 

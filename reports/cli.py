@@ -35,3 +35,21 @@ def _command_report(args: argparse.Namespace) -> None:
     print(to_markdown(report).split("\n## ")[0].rstrip())
     print(f"\nwrote {len(written)} files to {out}"
           + (f"; logged as MLflow run {run_id}" if run_id else ""))
+
+
+def register_ui(commands: argparse._SubParsersAction) -> None:
+    """Adds `bench ui` to the command line."""
+    parser = commands.add_parser("ui", help="the MLflow UI (and Optuna dashboard) on 127.0.0.1")
+    parser.add_argument("--tracking-uri", help="MLflow store (default sqlite:///mlflow.db)")
+    parser.add_argument("--suite", help="print the address of this suite's experiment")
+    parser.add_argument("--port", type=int, default=5000)
+    parser.add_argument("--study-storage", help="also serve optuna-dashboard on this Optuna "
+                        "storage (URL or journal file), if installed")
+    parser.add_argument("--dashboard-port", type=int, default=8080)
+    parser.set_defaults(handler=_command_ui)
+
+
+def _command_ui(args: argparse.Namespace) -> None:
+    from reports.ui import serve
+
+    serve(args.tracking_uri, args.suite, args.port, args.study_storage, args.dashboard_port)
