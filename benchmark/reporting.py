@@ -22,7 +22,9 @@ def print_summary(summary: pd.DataFrame, title: str) -> None:
     means = grouped[["success_rate", "episode_length"]].mean()
     seeds = grouped.size()
     order = list(PROTOCOLS)
-    protocols = sorted(dict.fromkeys(summary["protocol"]), key=order.index)
+    # CraftWorld's protocols in registry order; another environment's (navigation) as they come.
+    protocols = sorted(dict.fromkeys(summary["protocol"]),
+                       key=lambda name: order.index(name) if name in order else len(order))
     table = Table(title=f"{title}: success % / mean episode length (mean over seeds)")
     table.add_column("agent")
     table.add_column("seeds")

@@ -40,7 +40,8 @@ def register(commands: argparse._SubParsersAction) -> None:
     listing.add_argument("--map-set", type=Path, default=DEFAULT_MAP_SET)
     route = sub.add_parser("plan", help="next move and planned cells of a trained run")
     route.add_argument("--map", required=True, type=Path, help="map YAML file")
-    route.add_argument("--pose", required=True, type=_pair, help="robot X,Y in metres")
+    route.add_argument("--pose", required=True, type=_pair,
+                       help="robot X,Y in metres (write --pose=-1.5,2 when X is negative)")
     route.add_argument("--goal", required=True, type=_pair, help="goal X,Y in metres")
     source = route.add_mutually_exclusive_group(required=True)
     source.add_argument("--run", help="MLflow run id of a nav-suite unit")

@@ -178,7 +178,8 @@ def run_protocol(agent: Agent, dataset: NavDataset, protocol: NavProtocol,
         active &= ~batch.reached & (batch.steps < caps)
     return pd.DataFrame({
         "protocol": protocol.name, "episode": worlds, "map": map_names,
-        "start": [f"{r},{c}" for r, c in start], "target": [f"{r},{c}" for r, c in target],
+        "start_row": start[:, 0], "start_col": start[:, 1],
+        "target_row": target[:, 0], "target_col": target[:, 1],
         "shortest_length": distance, "success": batch.reached, "length": batch.steps,
         "step_cap": caps,
     })
