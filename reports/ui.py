@@ -34,11 +34,9 @@ def _check_port(port: int) -> None:
 
 
 def _store_uri(tracking_uri: str | None) -> str:
-    from benchmark.tracking import resolve_tracking_uri
+    from reports.store import existing_store_uri
 
-    uri = resolve_tracking_uri(tracking_uri)
-    if uri.startswith("sqlite:///") and not Path(uri[len("sqlite:///"):]).expanduser().is_file():
-        raise BenchError(f"no tracking store at {uri}; run `bench run` first")
+    uri = existing_store_uri(tracking_uri)
     if uri.startswith(("http://", "https://")):
         raise BenchError(f"{uri} is already a tracking server: open it in a browser")
     return uri
