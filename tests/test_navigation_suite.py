@@ -75,6 +75,9 @@ def test_nav_suite_smoke_end_to_end(tmp_path, tracking_uri, monkeypatch, capsys,
         assert run.data.params["data.grid_size"] == "24"
         artifacts = {a.path for a in client.list_artifacts(run.info.run_id)}
         assert {"episodes.csv", "config.json", "checkpoint.pt"} <= artifacts
+        if run.data.tags["agent"].startswith("skill"):  # the disentanglement analysis
+            assert "disentanglement.png" in artifacts
+            assert run.data.metrics["analysis/reconstruction_ratio_skill_to_knowledge"] > 0
     episodes = client.download_artifacts(units[0].info.run_id, "episodes.csv", str(tmp_path))
     table = pd.read_csv(episodes)
     assert {"protocol", "success", "length", "map", "shortest_length"} <= set(table.columns)

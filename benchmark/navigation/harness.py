@@ -21,6 +21,10 @@ OBSERVATION = "image"
 class Navigation:
     name, version = "navigation", ENV_VERSION
 
+    def __init__(self) -> None:
+        self.config: NavDatasetConfig | None = None
+        """the loaded dataset's config (the analysis draws its maps alike)"""
+
     def data_config(self, values: dict[str, Any]) -> NavDatasetConfig:
         try:
             config = NavDatasetConfig(**values)
@@ -34,6 +38,7 @@ class Navigation:
     def load_dataset(self, config: NavDatasetConfig, root: Path, progress: bool
                      ) -> tuple[NavDataset, Path, bool]:
         folder, reused = make_dataset(config, root, progress=progress)
+        self.config = config
         return NavDataset.load(folder), folder, reused
 
     def sampler(self, dataset: NavDataset, split: str, observation: str, device: torch.device,
@@ -67,9 +72,20 @@ class Navigation:
     def summarise(self, episodes: pd.DataFrame) -> dict[str, float]:
         return protocols.summarise(episodes)
 
-    def analyse(self, agent, observation: str, settings: dict[str, Any]) -> None:
-        # SKILL's own analysis draws CraftWorld demonstrations; navigation has none yet.
-        return None
+    def analyse(self, agent, observation: str, settings: dict[str, Any]):
+        """SKILL agents (those with a latent to split) get navigation's disentanglement
+        analysis; SKILL's own would draw CraftWorld demonstrations."""
+        if not hasattr(agent, "embed") or self.config is None:
+            return None
+        from benchmark.navigation.analysis import disentanglement
+        from skill.analysis import AnalysisSettings
+
+        try:
+            chosen = AnalysisSettings(**settings)
+        except TypeError as error:
+            raise BenchError(f"bad analysis settings: {error}") from None
+        metrics, figure = disentanglement(agent, self.config, chosen)
+        return metrics, {"disentanglement.png": figure}
 
 
 def _check_observation(observation: str) -> None:
