@@ -38,6 +38,8 @@ def success_by_skills(report: Report):
             axis.fill_between(skills, [100 * c.success.low for c in cells],
                               [100 * c.success.high for c in cells], color=colour, alpha=0.15)
     axis.set_xscale("log", base=2)
+    ticks = sorted({PROTOCOLS[p].total_skills for p in known})
+    axis.set_xticks(ticks, [str(t) for t in ticks])
     axis.set_xlabel("skills in the task")
     axis.set_ylabel("success % (95 % interval)")
     axis.set_ylim(-2, 102)

@@ -67,11 +67,18 @@ def test_journal_study_with_two_workers(tracking_uri, work_dir, tmp_path):
     assert sorted(int(r.data.tags["optuna.trial_number"]) for r in runs) == [0, 1]
 
 
-def test_pruned_trial_is_pruned_in_optuna_and_mlflow(tracking_uri, work_dir, tmp_path):
-    # Smoke agents succeed on no validation episode: a threshold of 0.5 prunes at the first
-    # report.
+def test_pruned_trial_is_pruned_in_optuna_and_mlflow(tracking_uri, work_dir, tmp_path, capsys):
+    # Through the command line. Smoke agents succeed on no validation episode: a threshold of
+    # 0.5 prunes at the first report.
     storage = f"sqlite:///{tmp_path / 'optuna.db'}"
-    study(tracking_uri, work_dir, storage, "pruned", 1, pruner="threshold:0.5")
+    code = cli.main(["study", "field", "--agent", "cpv-full", "--field", "learning_rate",
+                     "--low", "1e-4", "--high", "1e-2", "--log", "--preset", "smoke",
+                     "--protocols", ",".join(PROTOCOLS), "--storage", storage,
+                     "--study-name", "pruned", "--n-trials", "1", "--pruner", "threshold:0.5",
+                     "--tracking-uri", tracking_uri, "--work-dir", str(work_dir),
+                     "--no-progress"])
+    assert code == 0
+    assert "study pruned: 1 trials in the storage" in capsys.readouterr().out
     trial = optuna.load_study(study_name="pruned", storage=storage).trials[0]
     assert trial.state == optuna.trial.TrialState.PRUNED
     (run,) = trial_runs(tracking_uri, "pruned")
