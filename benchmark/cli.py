@@ -48,6 +48,8 @@ def _build_parser() -> argparse.ArgumentParser:
     run.add_argument("--observation", help="image or symbolic (default: suite, then preset)")
     run.add_argument("--threads", type=int,
                      help="torch CPU threads (default: torch's; 1 when sharing the machine)")
+    run.add_argument("--workers", type=int, default=1,
+                     help="units run at once, each in its own process (default 1)")
     run.add_argument("--no-progress", action="store_true")
 
     commands.add_parser("agents", help="list registered agents and their config fields")
@@ -119,7 +121,8 @@ def _command_run(args: argparse.Namespace) -> None:
     preset = preset_for(suite, args.preset, args.observation)
     summary = run_suite(suite, preset, tracking_uri=args.tracking_uri, agents=args.agents,
                         seeds=args.seeds, work_dir=args.work_dir, force=args.force,
-                        device=args.device, progress=not args.no_progress)
+                        device=args.device, progress=not args.no_progress,
+                        workers=args.workers)
     print_summary(summary, f"{suite.name} / {preset.name}")
 
 

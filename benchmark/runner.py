@@ -9,6 +9,9 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import multiprocessing
+import os
+import signal
 import subprocess
 import tempfile
 import time
@@ -22,6 +25,7 @@ import torch
 
 import benchmark
 from benchmark.agents import get_agent, make_config, save_checkpoint
+from benchmark.claims import Heartbeat, process_token
 from benchmark.craftworld.env import ENV_VERSION
 from benchmark.data.batches import BatchSampler, observation_shape
 from benchmark.data.dataset import CraftDataset, DatasetConfig, make_dataset
@@ -170,11 +174,35 @@ def plan_units(suite: Suite, agents: list[str] | None, seeds: list[int] | None) 
     return units
 
 
+@dataclass(frozen=True)
+class UnitJob:
+    """What a process needs to run units of one invocation (picklable: sent to workers)."""
+
+    suite: Suite
+    preset: Preset
+    tracking_uri: str
+    work_dir: Path
+    device: str
+    experiment_id: str
+    parent_id: str
+    todo: tuple[tuple[Unit, str], ...]
+    tags: dict[str, str]
+    force: bool
+    progress: bool
+    threads: int
+
+
 def run_suite(suite: Suite, preset: Preset, tracking_uri: str | None = None,
               agents: list[str] | None = None, seeds: list[int] | None = None,
               work_dir: Path = DEFAULT_WORK_DIR, force: bool = False,
-              device: str | None = None, progress: bool = True) -> pd.DataFrame:
-    """Run a suite; returns the summary table (one row per unit and protocol)."""
+              device: str | None = None, progress: bool = True,
+              workers: int = 1) -> pd.DataFrame:
+    """Run a suite; returns the summary table (one row per unit and protocol).
+
+    ``workers`` > 1 runs units in that many processes on the one store; the store and the
+    dataset are made here first, so that workers never race to create either."""
+    if workers < 1:
+        raise BenchError(f"--workers must be a positive integer, got {workers}")
     env = environment(suite.environment)
     units = plan_units(suite, agents, seeds)
     for protocol in suite.protocols:
@@ -188,6 +216,7 @@ def run_suite(suite: Suite, preset: Preset, tracking_uri: str | None = None,
     experiment_id = tracker.experiment(f"skill-bench/{suite.name}")
 
     dataset, folder, reused = env.load_dataset(data_config, Path(work_dir) / "data", progress)
+    tracker.fail_stale_runs(experiment_id)  # runs of a killed invocation: FAILED, not RUNNING
     done = {} if force else tracker.finished_units(experiment_id)
     # The summary covers the whole suite at this preset (not only a --agents/--seeds subset),
     # and nothing of other presets or configs that share the experiment.
@@ -199,24 +228,92 @@ def run_suite(suite: Suite, preset: Preset, tracking_uri: str | None = None,
             "package_version": benchmark.__version__}
     if not todo:
         return _summary_from_store(tracker, experiment_id, keys, env)
-    with tracker.run(experiment_id, f"{suite.name}-{preset.name}",
-                     {**tags, "skill_bench.kind": "suite"}) as parent_id:
+    with (Heartbeat(tracker.set_tag) as heartbeat,
+          tracker.run(experiment_id, f"{suite.name}-{preset.name}",
+                      {**tags, "skill_bench.kind": "suite"}, heartbeat=heartbeat) as parent_id):
         tracker.log_params(parent_id, {"agents": [u.agent for u in units],
                                        "seeds": sorted({u.seed for u in units}),
                                        "protocols": list(suite.protocols),
                                        "dataset.folder": str(folder),
-                                       "dataset.reused": reused})
+                                       "dataset.reused": reused, "workers": workers})
         _log_reference_results(tracker, parent_id, suite)
-        partners = any(get_agent(unit.agent).needs_partners for unit, _ in todo)
-        samplers = {"train": env.sampler(dataset, "train", preset.observation, torch_device,
-                                         partners=partners),
-                    "validation": env.sampler(dataset, "validation", preset.observation,
-                                              torch_device)}
-        for unit, key in todo:
-            _run_unit(tracker, experiment_id, parent_id, unit, key, suite, preset, dataset,
-                      samplers, eval_settings, torch_device, tags, Path(work_dir), progress,
-                      force, env)
+        job = UnitJob(suite, preset, tracker.uri, Path(work_dir), str(torch_device),
+                      experiment_id, parent_id, tuple(todo), tags, force, progress,
+                      torch.get_num_threads())
+        if workers > 1 and len(todo) > 1:
+            _run_in_processes(job, min(workers, len(todo)))
+        else:
+            _run_units(job, tracker, env, dataset, heartbeat)
     return _summary_from_store(tracker, experiment_id, keys, env)
+
+
+def _run_units(job: UnitJob, tracker: Tracker, env: Environment, dataset: Any,
+               heartbeat: Heartbeat, first: int = 0) -> None:
+    """Run the job's units, starting at index ``first`` and wrapping round; a unit that
+    another process has finished or holds meanwhile is skipped."""
+    device = torch.device(job.device)
+    partners = any(get_agent(unit.agent).needs_partners for unit, _ in job.todo)
+    observation = job.preset.observation
+    samplers = {"train": env.sampler(dataset, "train", observation, device, partners=partners),
+                "validation": env.sampler(dataset, "validation", observation, device)}
+    eval_settings = env.eval_settings(job.preset.eval)
+    for unit, key in job.todo[first:] + job.todo[:first]:
+        _run_unit(tracker, job.experiment_id, job.parent_id, unit, key, job.suite, job.preset,
+                  dataset, samplers, eval_settings, device, job.tags, job.work_dir,
+                  job.progress, job.force, env, heartbeat)
+
+
+def _run_in_processes(job: UnitJob, workers: int) -> None:
+    # A fork server, not fork: forking a process whose torch threads hold a lock can hang.
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload(["torch", "mlflow", "benchmark.runner"])
+    me = (os.getpid(), process_token(os.getpid()))
+    processes = [context.Process(target=_worker, name=f"bench-worker-{index}",
+                                 args=(job, index * len(job.todo) // workers, me))
+                 for index in range(workers)]
+    try:
+        for process in processes:
+            process.start()
+        for process in processes:
+            process.join()
+    finally:
+        for process in processes:
+            if process.is_alive():  # we are unwinding (SIGTERM, Ctrl-C): end the units KILLED
+                process.terminate()
+                process.join()
+    failed = [process.exitcode for process in processes if process.exitcode != 0]
+    if failed:
+        raise RuntimeError(f"{len(failed)} of {workers} workers failed (exit codes {failed}); "
+                           "their runs are marked FAILED and rerun by the next `bench run`")
+
+
+def _worker(job: UnitJob, first: int, parent: tuple[int, str | None]) -> None:
+    """One worker process: load the parent's dataset (reused from its cache), run units."""
+    signal.signal(signal.SIGTERM, _exit_on_sigterm)
+    torch.set_num_threads(job.threads)
+    tracker = Tracker(job.tracking_uri)
+    env = environment(job.suite.environment)
+    data_config = env.data_config(job.preset.dataset)
+    dataset, _, _ = env.load_dataset(data_config, job.work_dir / "data", False)
+    with Heartbeat(tracker.set_tag, watch=parent) as heartbeat:
+        _run_units(dataclasses.replace(job, progress=False), tracker, env, dataset, heartbeat,
+                   first)
+
+
+def _exit_on_sigterm(signum: int, _frame: object) -> None:
+    raise SystemExit(128 + signum)  # unwinds like Ctrl-C: the unit's run ends KILLED
+
+
+def _checkpoint_step(path: Path) -> int:
+    """The training step a checkpoint holds (0 when there is none or it is unreadable: training
+    then reports the problem itself)."""
+    if not path.is_file():
+        return 0
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        return int(state.get("extra", {}).get("step", 0))
+    except Exception:  # training reports an unreadable checkpoint itself
+        return 0
 
 
 def _log_reference_results(tracker: Tracker, run_id: str, suite: Suite) -> None:
@@ -233,7 +330,8 @@ def _run_unit(tracker: Tracker, experiment_id: str, parent_id: str, unit: Unit, 
               suite: Suite, preset: Preset, dataset: CraftDataset,
               samplers: dict[str, BatchSampler], eval_settings: EvalSettings,
               device: torch.device, tags: dict[str, str], work_dir: Path,
-              progress: bool, force: bool, env: Environment | None = None) -> None:
+              progress: bool, force: bool, env: Environment | None = None,
+              heartbeat: Heartbeat | None = None) -> None:
     env = env or CraftWorld()
     agent_class = get_agent(unit.agent)
     config = make_config(unit.agent, unit.config)
@@ -242,12 +340,16 @@ def _run_unit(tracker: Tracker, experiment_id: str, parent_id: str, unit: Unit, 
     settings = TrainSettings(**{**preset.train, "seed": unit.seed})
     unit_eval = dataclasses.replace(eval_settings, seed=unit.seed)
     checkpoint = work_dir / "checkpoints" / f"{key}.pt"
-    if force:
-        checkpoint.unlink(missing_ok=True)  # --force trains again, it does not resume
     run_tags = {**tags, "agent": unit.agent, "seed": str(unit.seed), UNIT_KEY_TAG: key,
                 "device": str(device)}
-    with tracker.run(experiment_id, f"{unit.agent}-seed{unit.seed}", run_tags,
-                     parent_id=parent_id) as run_id:
+    with tracker.unit_run(experiment_id, f"{unit.agent}-seed{unit.seed}", run_tags, key,
+                          parent_id, heartbeat, force) as run_id:
+        if run_id is None:
+            return  # finished, or being run, by another process meanwhile
+        if force:
+            checkpoint.unlink(missing_ok=True)  # --force trains again, it does not resume
+        # A unit resumed after a crash keeps the training record its earlier runs logged.
+        tracker.copy_training_history(experiment_id, key, run_id, _checkpoint_step(checkpoint))
         params = {**flatten("agent", unit.config), **flatten("train", settings.to_dict()),
                   **flatten("eval", unit_eval.to_dict()),
                   **flatten("data", dataset.config.to_dict()),

@@ -7,20 +7,25 @@ result; a FINISHED child run with that key means the unit is done.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+from benchmark.claims import STALE_TAG, Heartbeat, is_live, owner_tags
 from benchmark.errors import BenchError
 
 DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
 KNOWN_SCHEMES = ("sqlite", "postgresql", "mysql", "mssql", "http", "https", "databricks")
 UNIT_KEY_TAG = "skill_bench.unit_key"
 _PARAMS_PER_CALL, _METRICS_PER_CALL = 100, 1000
+# A write that meets a busy store ("database is locked" after SQLite's own 20 s wait, a
+# PostgreSQL connection dropped) is tried again this many times, with growing pauses.
+_RETRIES, _FIRST_PAUSE = 6, 0.5
 
 
 def resolve_tracking_uri(uri: str | None) -> str:
@@ -58,7 +63,7 @@ class Tracker:
         self.uri = resolve_tracking_uri(uri)
         mlflow.set_tracking_uri(self.uri)
         try:
-            self.client = MlflowClient(tracking_uri=self.uri)
+            self.client = _Retrying(MlflowClient(tracking_uri=self.uri))
             self.client.search_experiments(max_results=1)
         except Exception as error:  # any backend failure is the URI's fault at this point
             raise BenchError(f"cannot open tracking store {self.uri!r}: "
@@ -89,24 +94,131 @@ class Tracker:
         return {run.data.tags[UNIT_KEY_TAG]: run.info.run_id
                 for run in self.finished_runs(experiment_id) if UNIT_KEY_TAG in run.data.tags}
 
+    def unit_runs(self, experiment_id: str, key: str) -> list:
+        """Every run of the experiment tagged with unit ``key`` (any status, all pages)."""
+        runs, token = [], None
+        while True:
+            page = self.client.search_runs([experiment_id],
+                                           filter_string=f"tags.`{UNIT_KEY_TAG}` = '{key}'",
+                                           max_results=1000, page_token=token)
+            runs.extend(page)
+            token = page.token
+            if not token:
+                return runs
+
+    def fail_stale_runs(self, experiment_id: str) -> int:
+        """Mark FAILED every RUNNING run of the experiment whose owner is gone (a process
+        killed with SIGKILL); returns how many."""
+        running = self.client.search_runs([experiment_id],
+                                          filter_string="attributes.status = 'RUNNING'",
+                                          max_results=10_000)
+        stale = [run for run in running if not is_live(run.data.tags)]
+        for run in stale:
+            self._mark_stale(run)
+        return len(stale)
+
+    def _mark_stale(self, run) -> None:
+        gone = run.data.tags.get("skill_bench.owner", "an unknown owner")
+        self.client.set_tag(run.info.run_id, STALE_TAG, f"{gone} is gone")
+        self.client.set_terminated(run.info.run_id, "FAILED")
+
+    def unit_taken(self, experiment_id: str, key: str, mine: str | None = None,
+                   force: bool = False, parent_id: str | None = None) -> bool:
+        """Whether unit ``key`` is done (with ``force``: done under parent run ``parent_id``),
+        or held by a live run older than run ``mine``.
+
+        Claims are made by creating a run first and looking second: of the live runs of a key
+        the oldest (start time, then id) wins, so processes that start one unit at once, on
+        one machine or several, agree which of them runs it. Stale runs met here are failed."""
+        order = None
+        rivals = []
+        for run in self.unit_runs(experiment_id, key):
+            if run.info.run_id == mine:
+                order = (run.info.start_time, run.info.run_id)
+            elif run.info.status == "FINISHED" and (
+                    not force or run.data.tags.get("mlflow.parentRunId") == parent_id):
+                return True
+            elif run.info.status == "RUNNING":
+                if is_live(run.data.tags):
+                    rivals.append((run.info.start_time, run.info.run_id))
+                else:
+                    self._mark_stale(run)
+        return any(order is None or rival < order for rival in rivals)
+
     @contextmanager
     def run(self, experiment_id: str, name: str, tags: Mapping[str, str],
-            parent_id: str | None = None) -> Iterator[str]:
-        """A run that always ends: FINISHED, FAILED on an error, KILLED on Ctrl-C or SIGTERM."""
-        all_tags = dict(tags)
+            parent_id: str | None = None, heartbeat: Heartbeat | None = None) -> Iterator[str]:
+        """A run that always ends: FINISHED, FAILED on an error, KILLED on Ctrl-C or SIGTERM.
+        It carries its owner, and ``heartbeat`` keeps it visibly alive while it is open."""
+        run_id = self._create(experiment_id, name, tags, parent_id)
+        with self._ending(run_id, heartbeat):
+            yield run_id
+
+    @contextmanager
+    def unit_run(self, experiment_id: str, name: str, tags: Mapping[str, str], key: str,
+                 parent_id: str, heartbeat: Heartbeat | None = None,
+                 force: bool = False) -> Iterator[str | None]:
+        """The child run of unit ``key``, or None when the unit is done or another live
+        process holds it (see ``unit_taken``); a lost claim's run is deleted."""
+        if self.unit_taken(experiment_id, key, force=force, parent_id=parent_id):
+            yield None
+            return
+        run_id = self._create(experiment_id, name, tags, parent_id)
+        if self.unit_taken(experiment_id, key, run_id, force, parent_id):
+            self.client.delete_run(run_id)
+            yield None
+            return
+        with self._ending(run_id, heartbeat):
+            yield run_id
+
+    def _create(self, experiment_id: str, name: str, tags: Mapping[str, str],
+                parent_id: str | None) -> str:
+        all_tags = {**tags, **owner_tags()}
         if parent_id:
             all_tags["mlflow.parentRunId"] = parent_id
-        run = self.client.create_run(experiment_id, run_name=name, tags=all_tags)
-        run_id = run.info.run_id
+        return self.client.create_run(experiment_id, run_name=name, tags=all_tags).info.run_id
+
+    @contextmanager
+    def _ending(self, run_id: str, heartbeat: Heartbeat | None) -> Iterator[None]:
+        if heartbeat is not None:
+            heartbeat.add(run_id)
         try:
-            yield run_id
+            yield
         except (KeyboardInterrupt, SystemExit):
             self.client.set_terminated(run_id, "KILLED")
             raise
         except BaseException:
             self.client.set_terminated(run_id, "FAILED")
             raise
+        finally:
+            if heartbeat is not None:
+                heartbeat.discard(run_id)
         self.client.set_terminated(run_id, "FINISHED")
+
+    def copy_training_history(self, experiment_id: str, key: str, run_id: str,
+                              up_to_step: int) -> int:
+        """Copy the training metrics (steps 1..up_to_step) of earlier runs of unit ``key`` into
+        ``run_id``: a unit resumed from its step-``up_to_step`` checkpoint then holds the whole
+        training record, as an uninterrupted run would. Training is exactly reproducible, so
+        any earlier run's value at a step is the value. Returns the points copied."""
+        if up_to_step < 1:
+            return 0
+        points = {}
+        earlier = [r for r in self.unit_runs(experiment_id, key) if r.info.run_id != run_id]
+        for run in sorted(earlier, key=lambda r: r.info.start_time):
+            for name in run.data.metrics:
+                if name.startswith(("eval/", "time/")):
+                    continue  # measured after training: this run measures them itself
+                for point in self.client.get_metric_history(run.info.run_id, name):
+                    if 1 <= point.step <= up_to_step:
+                        points[name, point.step] = point
+        items = list(points.values())
+        for start in range(0, len(items), _METRICS_PER_CALL):
+            self.client.log_batch(run_id, metrics=items[start : start + _METRICS_PER_CALL])
+        return len(items)
+
+    def set_tag(self, run_id: str, key: str, value: str) -> None:
+        self.client.set_tag(run_id, key, value)
 
     def log_params(self, run_id: str, params: Mapping[str, Any]) -> None:
         from mlflow.entities import Param
@@ -131,6 +243,38 @@ class Tracker:
 
     def log_artifact(self, run_id: str, path: Path, folder: str | None = None) -> None:
         self.client.log_artifact(run_id, str(path), artifact_path=folder)
+
+
+class _Retrying:
+    """An MlflowClient whose calls are retried while the store is temporarily unavailable
+    (MLflow's TEMPORARILY_UNAVAILABLE: a locked SQLite file, a dropped database connection).
+    Such a failure rolled its transaction back, so trying again writes nothing twice."""
+
+    def __init__(self, client: Any) -> None:
+        self._client = client
+
+    def __getattr__(self, name: str) -> Any:
+        attribute = getattr(self._client, name)
+        return _retried(attribute) if callable(attribute) else attribute
+
+
+def _retried(call: Callable) -> Callable:
+    from mlflow.exceptions import MlflowException
+
+    @functools.wraps(call)
+    def retrying(*args: Any, **kwargs: Any) -> Any:
+        pause = _FIRST_PAUSE
+        for attempt in range(_RETRIES + 1):
+            try:
+                return call(*args, **kwargs)
+            except MlflowException as error:
+                if error.error_code != "TEMPORARILY_UNAVAILABLE" or attempt == _RETRIES:
+                    raise
+            time.sleep(pause)
+            pause *= 2
+        raise AssertionError("unreachable")
+
+    return retrying
 
 
 def _param_text(value: Any) -> str:

@@ -1,0 +1,128 @@
+"""Who owns a RUNNING run, and whether that owner is still alive.
+
+A process killed with SIGKILL cannot end its MLflow runs: they stay RUNNING for ever. Every run
+the harness opens therefore carries its owner (host, process id and the process's start time)
+and a heartbeat tag that a background thread refreshes. A RUNNING run is stale when its owner
+is gone: on this host, when that process no longer exists (known at once); on another host,
+when its heartbeat is older than ``GRACE_SECONDS``. Stale runs are marked FAILED and their unit
+runs again, resuming from its checkpoint.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import socket
+import threading
+import time
+from collections.abc import Callable, Mapping
+from pathlib import Path
+
+OWNER_TAG = "skill_bench.owner"
+HEARTBEAT_TAG = "skill_bench.heartbeat"
+STALE_TAG = "skill_bench.stale"
+HEARTBEAT_SECONDS = 15.0
+# Several missed beats: a worker busy in a long evaluation still beats from its thread, so only
+# a dead process (or a cut network) goes this long without one.
+GRACE_SECONDS = 120.0
+
+
+def process_token(pid: int) -> str | None:
+    """The start time of process ``pid`` (clock ticks since boot, from /proc), or None when no
+    such process exists. A pid reused by a later process gets another token."""
+    try:
+        text = Path(f"/proc/{pid}/stat").read_text()
+    except FileNotFoundError:
+        return None
+    except OSError:
+        return _exists(pid)  # no /proc here: liveness without reuse detection
+    # The command name (field 2) may hold spaces and parentheses; the fields after it do not.
+    fields = text.rsplit(")", 1)[1].split()
+    return fields[19]  # field 22 of stat: starttime
+
+
+def _exists(pid: int) -> str | None:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return None
+    except PermissionError:
+        pass  # another user's process: it exists
+    return ""
+
+
+def owner() -> str:
+    """This process as an owner: host/pid/start token."""
+    pid = os.getpid()
+    return f"{socket.gethostname()}/{pid}/{process_token(pid) or ''}"
+
+
+def owner_tags() -> dict[str, str]:
+    return {OWNER_TAG: owner(), HEARTBEAT_TAG: f"{time.time():.0f}"}
+
+
+def is_live(tags: Mapping[str, str], now: float | None = None) -> bool:
+    """Whether the owner of a RUNNING run with these tags may still be working on it."""
+    recorded = tags.get(OWNER_TAG)
+    if recorded is None or recorded.count("/") != 2:
+        return False  # opened by a harness without owners: nobody can still be beating for it
+    host, pid, token = recorded.split("/")
+    if host == socket.gethostname() and pid.isdigit():
+        found = process_token(int(pid))
+        return found is not None and (found == token or "" in (found, token))
+    try:
+        beat = float(tags.get(HEARTBEAT_TAG, "0"))
+    except ValueError:
+        return False
+    return (now if now is not None else time.time()) - beat < GRACE_SECONDS
+
+
+class Heartbeat:
+    """A daemon thread that refreshes the heartbeat tag of the runs this process owns.
+
+    ``watch`` is an (pid, token) pair of a process whose death ends this one at once: a worker
+    whose `bench run` was killed leaves instead of training on as an orphan."""
+
+    def __init__(self, set_tag: Callable[[str, str, str], None],
+                 interval: float = HEARTBEAT_SECONDS,
+                 watch: tuple[int, str | None] | None = None) -> None:
+        self._set_tag, self._interval, self._watch = set_tag, interval, watch
+        self._runs: set[str] = set()
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="heartbeat", daemon=True)
+
+    def __enter__(self) -> Heartbeat:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+
+    def add(self, run_id: str) -> None:
+        with self._lock:
+            self._runs.add(run_id)
+
+    def discard(self, run_id: str) -> None:
+        with self._lock:
+            self._runs.discard(run_id)
+
+    def _loop(self) -> None:
+        # The parent check is cheap and should be prompt; tag writes go out every ``interval``.
+        tick = min(self._interval, 1.0) if self._watch is not None else self._interval
+        last_beat = time.monotonic()
+        while not self._stop.wait(tick):
+            if self._watch is not None and process_token(self._watch[0]) != self._watch[1]:
+                os._exit(70)  # the parent is gone: its runs are stale now, ours become so too
+            if time.monotonic() - last_beat >= self._interval:
+                last_beat = time.monotonic()
+                self.beat()
+
+    def beat(self) -> None:
+        with self._lock:
+            runs = list(self._runs)
+        for run_id in runs:
+            # A missed beat (store busy, network down) is simply tried again at the next one.
+            with contextlib.suppress(Exception):
+                self._set_tag(run_id, HEARTBEAT_TAG, f"{time.time():.0f}")

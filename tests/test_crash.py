@@ -1,0 +1,268 @@
+"""Crash safety: `bench run` killed with SIGKILL during data generation, training, evaluation
+and logging, then started again, ends as an uninterrupted run does.
+
+Everything is real: a `python -m benchmark.cli run` subprocess on an SQLite store in a tmp
+folder, watched from here (the data folder, the checkpoint folder and the store, read-only) and
+killed with SIGKILL when it reaches each point; the uninterrupted run to compare with is the same
+suite run once without a kill.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pytest
+from mlflow.tracking import MlflowClient
+
+from benchmark.claims import OWNER_TAG, STALE_TAG
+from benchmark.tracking import UNIT_KEY_TAG
+
+pytestmark = pytest.mark.usefixtures("isolated_mlflow")
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+STEPS = 120
+# The smoke preset's dataset (so the session's smoke dataset serves the uninterrupted run), more
+# training steps so that a kill can land between checkpoints, and two protocols to evaluate.
+SUITE = f"""
+name = "crash"
+agents = ["cpv-full"]
+protocols = ["1,1", "2,2"]
+seeds = [0, 1]
+preset = "crash"
+
+[presets.crash]
+observation = "symbolic"
+device = "cpu"
+imitation_samples = 256
+[presets.crash.dataset]
+num_samples = 256
+test_references_per_skill = 2
+[presets.crash.train]
+steps = {STEPS}
+batch_size = 32
+checkpoint_every = 20
+log_every = 20
+[presets.crash.eval]
+episodes_scale = 0.1
+"""
+
+
+def bench_command(suite: Path, uri: str, work: Path) -> list[str]:
+    return [sys.executable, "-m", "benchmark.cli", "run", "--suite", str(suite),
+            "--tracking-uri", uri, "--work-dir", str(work), "--no-progress", "--threads", "1"]
+
+
+def bench_env() -> dict[str, str]:
+    env = {**os.environ, "PYTHONPATH": str(REPO_ROOT), "MLFLOW_DISABLE_TELEMETRY": "true",
+           "OMP_NUM_THREADS": "1"}
+    env.pop("MLFLOW_TRACKING_URI", None)
+    return env
+
+
+class Store:
+    """Read-only looks into the SQLite file of the MLflow store while `bench run` writes it."""
+
+    def __init__(self, db: Path) -> None:
+        self.db = db
+
+    def rows(self, query: str, *args: object) -> list[tuple]:
+        if not self.db.exists():
+            return []
+        try:
+            with sqlite3.connect(f"file:{self.db}?mode=ro", uri=True, timeout=5) as connection:
+                return connection.execute(query, args).fetchall()
+        except sqlite3.OperationalError:  # not migrated yet, or busy: look again shortly
+            return []
+
+    def running_metric(self, seed: int, key: str, step: int | None = None) -> bool:
+        """Whether a RUNNING run of ``seed`` has logged ``key`` (at ``step``)."""
+        return bool(self.rows(
+            "SELECT 1 FROM metrics m JOIN runs r ON m.run_uuid = r.run_uuid "
+            "JOIN tags t ON t.run_uuid = r.run_uuid AND t.key = 'seed' AND t.value = ? "
+            "WHERE r.status = 'RUNNING' AND m.key = ? AND (? IS NULL OR m.step = ?)",
+            str(seed), key, step, step))
+
+
+@dataclass
+class KillPoint:
+    name: str
+    reached: Callable[[], bool]
+
+
+@dataclass
+class Chain:
+    """What the killed-and-restarted invocations left, and what each kill found."""
+
+    uri: str
+    db: Path
+    work: Path
+    outcomes: list[str] = field(default_factory=list)
+    """per kill point: 'killed' or 'finished first' (the run ended before the point came)"""
+    checkpoint_steps: list[int] = field(default_factory=list)
+
+
+def run_until(command: list[str], point: KillPoint, timeout: float = 240) -> str:
+    """Start `bench run`, SIGKILL it once ``point`` is reached; 'killed' or 'finished first'."""
+    process = subprocess.Popen(command, cwd=REPO_ROOT, env=bench_env(), start_new_session=True,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + timeout
+    try:
+        while process.poll() is None and time.monotonic() < deadline:
+            if point.reached():
+                process.send_signal(signal.SIGKILL)  # the main process only, as the OOM killer
+                process.wait()
+                return "killed"
+            time.sleep(0.02)
+        assert process.poll() is not None, f"no exit and no {point.name} in {timeout} s"
+        assert process.returncode == 0, process.stderr.read().decode()[-2000:]
+        return "finished first"
+    finally:
+        _end_session(process)
+
+
+def _end_session(process: subprocess.Popen) -> None:
+    """Dataset pool workers of a killed run may outlive it by a moment; end them too."""
+    try:
+        os.killpg(process.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+    process.wait()
+    if process.stderr:
+        process.stderr.close()
+
+
+def checkpoint_steps(work: Path) -> list[int]:
+    import torch
+
+    steps = []
+    for path in sorted((work / "checkpoints").glob("*.pt")):
+        steps.append(torch.load(path, weights_only=True)["extra"]["step"])
+    return steps
+
+
+def scratch_folders(work: Path) -> list[Path]:
+    return list((work / "data").glob(".craftworld-*.tmp-*")) if (work / "data").is_dir() else []
+
+
+@pytest.fixture(scope="module")
+def suite_file(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("suite") / "crash.toml"
+    path.write_text(SUITE)
+    return path
+
+
+@pytest.fixture(scope="module")
+def killed_chain(tmp_path_factory, migrated_store, suite_file) -> Chain:
+    """From an empty work folder: killed in data generation, in seed 0's training, evaluation
+    and logging, in seed 1's training, then run to the end."""
+    root = tmp_path_factory.mktemp("killed")
+    db, work = root / "mlflow.db", root / "work"
+    shutil.copyfile(migrated_store, db)
+    chain = Chain(f"sqlite:///{db}", db, work)
+    store = Store(db)
+    checkpoints = work / "checkpoints"
+    points = [
+        KillPoint("data generation", lambda: bool(scratch_folders(work))),
+        KillPoint("training, seed 0", lambda: any(checkpoints.glob("*.pt"))),
+        KillPoint("evaluation, seed 0", lambda: store.running_metric(0, "losses/total", STEPS)),
+        KillPoint("logging, seed 0",
+                  lambda: store.running_metric(0, "eval/imitation_accuracy")),
+        KillPoint("training, seed 1", lambda: len(list(checkpoints.glob("*.pt"))) == 2),
+    ]
+    command = bench_command(suite_file, chain.uri, work)
+    for point in points:
+        chain.outcomes.append(run_until(command, point))
+        chain.checkpoint_steps.append(max(checkpoint_steps(work) or [0]))
+    final = subprocess.run(command, cwd=REPO_ROOT, env=bench_env(), capture_output=True,
+                           text=True, timeout=240)
+    assert final.returncode == 0, final.stderr[-2000:]
+    return chain
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory, migrated_store, smoke_dataset, suite_file) -> str:
+    """The same suite, never killed (its dataset: the session's smoke dataset, same config)."""
+    root = tmp_path_factory.mktemp("uninterrupted")
+    db, work = root / "mlflow.db", root / "work"
+    shutil.copyfile(migrated_store, db)
+    shutil.copytree(smoke_dataset, work / "data" / smoke_dataset.name)
+    done = subprocess.run(bench_command(suite_file, f"sqlite:///{db}", work), cwd=REPO_ROOT,
+                          env=bench_env(), capture_output=True, text=True, timeout=240)
+    assert done.returncode == 0, done.stderr[-2000:]
+    return f"sqlite:///{db}"
+
+
+def all_runs(uri: str) -> list:
+    client = MlflowClient(tracking_uri=uri)
+    experiment = client.get_experiment_by_name("skill-bench/crash")
+    return list(client.search_runs([experiment.experiment_id], max_results=1000))
+
+
+def finished_children(uri: str) -> dict[str, object]:
+    children = [run for run in all_runs(uri) if UNIT_KEY_TAG in run.data.tags]
+    finished = [run for run in children if run.info.status == "FINISHED"]
+    keys = [run.data.tags[UNIT_KEY_TAG] for run in finished]
+    assert len(keys) == len(set(keys)), "a unit has two FINISHED runs"
+    return {run.data.tags["seed"]: run for run in finished}
+
+
+def test_kills_land_in_each_phase(killed_chain):
+    """The kills hit what they aimed at (a kill point the run outran would test nothing)."""
+    outcomes = dict(zip(["data", "train0", "eval0", "log0", "train1"], killed_chain.outcomes,
+                        strict=True))
+    assert outcomes["data"] == "killed"
+    assert outcomes["train0"] == "killed" and outcomes["eval0"] == "killed"
+    assert outcomes["train1"] == "killed"
+    # Seed 0's training was interrupted part way: the restart resumed from a checkpoint.
+    assert 0 < killed_chain.checkpoint_steps[1] <= STEPS
+
+
+def test_one_finished_run_per_unit_and_none_running(killed_chain):
+    runs = all_runs(killed_chain.uri)
+    assert "RUNNING" not in {run.info.status for run in runs}
+    assert set(finished_children(killed_chain.uri)) == {"0", "1"}
+    # Every run a kill left behind was recognised as stale on restart and failed.
+    failed = [run for run in runs if run.info.status == "FAILED"]
+    assert failed, "the kills left no run behind"
+    assert all(STALE_TAG in run.data.tags for run in failed)
+    assert all(OWNER_TAG in run.data.tags for run in runs)
+    parents = [run for run in runs if run.data.tags.get("skill_bench.kind") == "suite"]
+    assert sum(run.info.status == "FINISHED" for run in parents) >= 1
+
+
+def test_the_dataset_is_built_once_and_reused(killed_chain):
+    folders = [p for p in (killed_chain.work / "data").iterdir() if not p.name.startswith(".")]
+    assert len(folders) == 1
+    parents = [run for run in all_runs(killed_chain.uri)
+               if run.data.tags.get("skill_bench.kind") == "suite"]
+    reused = {run.data.params.get("dataset.reused") for run in parents
+              if run.info.start_time > min(r.info.start_time for r in parents)}
+    assert reused == {"true"}  # every invocation after the one that built it reused it
+
+
+def test_killed_runs_end_with_the_uninterrupted_metrics(killed_chain, uninterrupted):
+    resumed, straight = finished_children(killed_chain.uri), finished_children(uninterrupted)
+    assert set(resumed) == set(straight) == {"0", "1"}
+    client = MlflowClient(tracking_uri=killed_chain.uri)
+    straight_client = MlflowClient(tracking_uri=uninterrupted)
+    for seed, run in resumed.items():
+        other = straight[seed]
+        assert run.data.tags[UNIT_KEY_TAG] == other.data.tags[UNIT_KEY_TAG]
+        measured = {k: v for k, v in other.data.metrics.items()
+                    if not k.startswith(("time/", "throughput/"))}
+        assert {k: run.data.metrics.get(k) for k in measured} == pytest.approx(measured)
+        # The whole training record, not only its last point, as if never interrupted.
+        history = [(p.step, p.value) for p in client.get_metric_history(run.info.run_id,
+                                                                       "losses/total")]
+        expected = [(p.step, p.value) for p in straight_client.get_metric_history(
+            other.info.run_id, "losses/total")]
+        assert sorted(set(history)) == sorted(expected)
