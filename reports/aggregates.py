@@ -54,6 +54,27 @@ def _ratio(numerator: np.ndarray, denominator: np.ndarray) -> np.ndarray:
                         np.nan)
 
 
+def _two_level_sums(groups: list[np.ndarray], masses: list[np.ndarray],
+                    rng: np.random.Generator, reps: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per resample: seeds drawn with replacement, each drawn seed's episodes redrawn (as many
+    as it has); returns the sums of weight * value and of weight. Seeds of unequal episode
+    counts are padded to the widest and the padding weighs nothing."""
+    sizes = np.array([len(group) for group in groups])
+    width = int(sizes.max())
+    values = np.zeros((len(groups), width))
+    weights = np.zeros((len(groups), width))
+    for row, (group, mass) in enumerate(zip(groups, masses, strict=True)):
+        values[row, : len(group)] = group
+        weights[row, : len(group)] = mass
+    chosen = rng.integers(0, len(groups), size=(reps, len(groups)))
+    counts = sizes[chosen][..., None]
+    draws = np.minimum((rng.random((reps, len(groups), width)) * counts).astype(np.int64),
+                       counts - 1)
+    drawn_weights = weights[chosen[..., None], draws] * (np.arange(width) < counts)
+    numerator = (values[chosen[..., None], draws] * drawn_weights).sum(axis=(1, 2))
+    return numerator, drawn_weights.sum(axis=(1, 2))
+
+
 def episode_interval(values: Sequence[np.ndarray], weights: Sequence[np.ndarray] | None = None,
                      reps: int = DEFAULT_REPS, seed: Seed = 0,
                      confidence: float = CONFIDENCE) -> Interval:
@@ -70,17 +91,7 @@ def episode_interval(values: Sequence[np.ndarray], weights: Sequence[np.ndarray]
                                                                      strict=True))),
                             np.array(sum(m.sum() for m in masses))))
     rng = np.random.default_rng(seed)
-    count = len(groups)
-    chosen = rng.integers(0, count, size=(reps, count))
-    numerator, denominator = np.zeros(reps), np.zeros(reps)
-    for slot in range(count):
-        for index, (group, mass) in enumerate(zip(groups, masses, strict=True)):
-            rows = np.nonzero(chosen[:, slot] == index)[0]
-            if not len(rows):
-                continue
-            draws = rng.integers(0, len(group), size=(len(rows), len(group)))
-            numerator[rows] += (group[draws] * mass[draws]).sum(axis=1)
-            denominator[rows] += mass[draws].sum(axis=1)
+    numerator, denominator = _two_level_sums(groups, masses, rng, reps)
     low, high = _percentiles(_ratio(numerator, denominator), confidence)
     return Interval(estimate, low, high)
 

@@ -40,7 +40,8 @@ def test_seed_level_bootstrap_matches_the_interval_of_a_mean():
 
 
 def test_bootstrap_is_reproducible_under_a_seed():
-    groups = [np.random.default_rng(s).random(30) < 0.4 for s in range(3)]
+    # Continuous values: percentiles of 0/1 outcomes can coincide under two seeds.
+    groups = [np.random.default_rng(s).normal(size=30) for s in range(3)]
     scores = np.random.default_rng(9).random((3, 6))
     assert episode_interval(groups, seed=5) == episode_interval(groups, seed=5)
     assert episode_interval(groups, seed=5) != episode_interval(groups, seed=6)

@@ -28,13 +28,15 @@ SOTA_PROTOCOLS = ("4-skills", "8-skills", "16-skills", "1,1", "2,2", "4,4")
 
 @pytest.fixture(scope="module")
 def smoke_store(tmp_path_factory, migrated_store, smoke_dataset, torch_one_thread) -> str:
-    """The sota suite at the smoke preset with two seeds, in a store of its own."""
+    """The sota suite's CPV agents at the smoke preset with two seeds, in a store of its own."""
     folder = tmp_path_factory.mktemp("report-store")
     shutil.copyfile(migrated_store, folder / "mlflow.db")
     shutil.copytree(smoke_dataset, folder / "work" / "data" / smoke_dataset.name)
     uri = f"sqlite:///{folder / 'mlflow.db'}"
-    run_suite(load_suite("sota"), load_preset("smoke"), uri, seeds=[0, 1],
-              work_dir=folder / "work", progress=False)
+    # The CPV agents only: SKILL's training and analysis would double the time; the report
+    # holds whatever agents the store has.
+    run_suite(load_suite("sota"), load_preset("smoke"), uri, agents=["cpv-naive", "cpv-full"],
+              seeds=[0, 1], work_dir=folder / "work", progress=False)
     return uri
 
 
