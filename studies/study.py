@@ -9,6 +9,7 @@ workers never race to migrate a fresh database.
 from __future__ import annotations
 
 import multiprocessing
+import re
 import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -191,6 +192,34 @@ def _log_best(study, tracker, run_id: str) -> tuple[float | None, dict]:
     return float(best.value), dict(best.params)
 
 
+def _check_inputs(protocols: list[str], seeds: list[int], storage: str, study_name: str,
+                  n_trials: int, timeout: float | None, workers: int, pruner: str,
+                  threads: int, tracking_uri: str | None) -> tuple[str, ...]:
+    """Every check that can fail on bad input, before anything is written; returns the
+    protocols' names."""
+    from benchmark.protocols import get_protocol
+    from benchmark.tracking import resolve_tracking_uri
+
+    names = tuple(get_protocol(name).name for name in protocols)
+    for value, label in ((n_trials, "--n-trials"), (workers, "--workers"), (threads, "--threads")):
+        if value < 1:
+            raise BenchError(f"{label} must be a positive integer, got {value}")
+    if timeout is not None and timeout <= 0:
+        raise BenchError(f"--timeout must be positive seconds, got {timeout}")
+    if not seeds or min(seeds) < 0:
+        raise BenchError("--seeds must be non-negative integers")
+    if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", study_name):
+        raise BenchError(f"study name {study_name!r}: use letters, digits, '.', '_' and '-'")
+    make_pruner(pruner)
+    check_storage(storage)
+    if workers > 1 and storage.startswith("sqlite:"):
+        warnings.warn("several workers on one SQLite file can hit 'database is locked'; a "
+                      "journal file (--storage study.log) is the safer choice", RuntimeWarning,
+                      stacklevel=2)
+    resolve_tracking_uri(tracking_uri)
+    return names
+
+
 def run_study(space: SearchSpace, preset: str, protocols: list[str], seeds: list[int],
               storage: str, study_name: str, tracking_uri: str | None = None,
               n_trials: int = 10, timeout: float | None = None, workers: int = 1,
@@ -200,23 +229,12 @@ def run_study(space: SearchSpace, preset: str, protocols: list[str], seeds: list
     import optuna
 
     from benchmark.data.dataset import DatasetConfig, make_dataset
-    from benchmark.protocols import get_protocol
     from benchmark.suites import load_preset
-    from benchmark.tracking import Tracker, resolve_tracking_uri
+    from benchmark.tracking import Tracker
 
-    names = tuple(get_protocol(name).name for name in protocols)
+    names = _check_inputs(protocols, seeds, storage, study_name, n_trials, timeout, workers,
+                          pruner, threads, tracking_uri)
     chosen = load_preset(preset)
-    for value, label in ((n_trials, "--n-trials"), (workers, "--workers"), (threads, "--threads")):
-        if value < 1:
-            raise BenchError(f"{label} must be a positive integer, got {value}")
-    if timeout is not None and timeout <= 0:
-        raise BenchError(f"--timeout must be positive seconds, got {timeout}")
-    if not seeds or min(seeds) < 0:
-        raise BenchError("--seeds must be non-negative integers")
-    make_pruner(pruner)
-    check_storage(storage)
-    resolve_tracking_uri(tracking_uri)
-
     tracker = Tracker(tracking_uri)
     folder, _ = make_dataset(DatasetConfig(**chosen.dataset), Path(work_dir) / "data",
                              progress=progress)

@@ -104,6 +104,8 @@ def test_validation_references_are_not_the_test_references(smoke_dataset):
     ("invalid end", ["partition-ratio", "--low", "0", "--high", "0.5"]),
     ("text field", ["field", "--agent", "skill", "--field", "composition_form", "--low", "0",
                     "--high", "1"]),
+    ("bad name", ["epsilon", "--study-name", "it's"]),
+    ("unknown protocol", ["epsilon", "--protocols", "3-skills"]),
 ])
 def test_bad_study_input_is_one_line_and_writes_nothing(case, extra, tmp_path, monkeypatch,
                                                         capsys):
