@@ -96,9 +96,10 @@ def serve(tracking_uri: str | None = None, suite: str | None = None, port: int =
         if dashboard is None:
             print("optuna-dashboard is not installed (pip install optuna-dashboard): serving "
                   "MLflow only", file=sys.stderr)
+    # The address first: the servers' own logs follow on the same terminal.
+    print(f"MLflow UI: {address}  (store {store})", flush=True)
     processes = [subprocess.Popen(mlflow_command(store, port), start_new_session=True)]
     try:
-        print(f"MLflow UI: {address}  (store {store})", flush=True)
         if dashboard is not None:
             processes.append(subprocess.Popen(dashboard, start_new_session=True))
             print(f"Optuna dashboard: http://{HOST}:{dashboard_port}", flush=True)
