@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmark.errors import BenchError
+from benchmark.tracking import flatten
 from studies.space import SearchSpace
 
 STUDY_NAME_TAG, TRIAL_NUMBER_TAG, TRIAL_STATE_TAG = (
@@ -105,9 +106,11 @@ class Objective:
         space = self.settings.space
         value = space.suggest(trial)
         with trial_run(tracker, self.settings, self.parent_id, trial) as run_id:
+            config = dataclasses.asdict(_config(space, value))
             tracker.log_params(run_id, {space.field: value, "agent": space.agent,
                                         "protocols": list(self.settings.protocols),
-                                        "seeds": list(self.settings.seeds)})
+                                        "seeds": list(self.settings.seeds),
+                                        **flatten("agent", config)})
             order = np.random.default_rng([self.settings.sampler_seed, trial.number])
             scores = []
             for seed_index in order.permutation(len(self.settings.seeds)):
@@ -130,6 +133,12 @@ class Objective:
         return objective
 
 
+def _config(space: SearchSpace, value: float):
+    from benchmark.agents import make_config
+
+    return make_config(space.agent, {space.field: value})
+
+
 def _agent_class(name: str):
     from benchmark.agents import get_agent
 
@@ -140,12 +149,11 @@ def _trained_agent(space: SearchSpace, value: float, seed: int, preset, sampler,
                    settings: StudySettings):
     """The harness's training loop on the preset's budget, from scratch (no checkpoint reuse
     across trials: each trial's value differs)."""
-    from benchmark.agents import make_config
     from benchmark.data.batches import observation_shape
     from benchmark.training import TrainSettings, train
 
-    config = make_config(space.agent, {space.field: value})
-    agent = _agent_class(space.agent)(config, observation_shape(preset.observation), "cpu", seed)
+    agent = _agent_class(space.agent)(_config(space, value),
+                                      observation_shape(preset.observation), "cpu", seed)
     train_settings = TrainSettings(**{**preset.train, "seed": seed})
     with tempfile.TemporaryDirectory() as scratch:
         train(agent, sampler, train_settings, Path(scratch) / "checkpoint.pt",

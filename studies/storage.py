@@ -8,12 +8,14 @@ machines.
 from __future__ import annotations
 
 import re
+import warnings
 from pathlib import Path
 
 from benchmark.errors import BenchError
 
 DEFAULT_STORAGE = "sqlite:///optuna.db"
 RDB_SCHEMES = ("sqlite", "postgresql", "mysql", "mssql", "oracle")
+HEARTBEAT_SECONDS = 60
 
 
 def _scheme(spec: str) -> str | None:
@@ -54,7 +56,13 @@ def open_storage(spec: str):
 
     if is_journal(spec):
         return JournalStorage(JournalFileBackend(str(Path(spec).expanduser())))
-    return optuna.storages.RDBStorage(spec)
+    # A worker that dies mid-trial stops its heartbeat: after the grace period the trial is
+    # marked FAIL and queued again once, instead of staying RUNNING for ever.
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        return optuna.storages.RDBStorage(
+            spec, heartbeat_interval=HEARTBEAT_SECONDS, grace_period=3 * HEARTBEAT_SECONDS,
+            failed_trial_callback=optuna.storages.RetryFailedTrialCallback(max_retry=1))
 
 
 def redact(spec: str) -> str:
