@@ -202,13 +202,21 @@ def _published(value: float | None) -> str:
     return "-" if value is None else str(value)
 
 
-def _paper_figure(row: PaperRow, protocol: str, primary: str) -> str:
+def paper_figures(row: PaperRow | None, protocol: str,
+                  primary: str) -> tuple[float | None, float | None] | None:
+    """(success %, length) the paper gives for this protocol's column, or None. A table without
+    protocol columns (PRIMARY) stands beside the report's primary protocol only."""
+    if row is None:
+        return None
     key = PRIMARY if PRIMARY in row.success else protocol
-    if key == PRIMARY and protocol != primary:
-        return "-"
-    if key not in row.success:
-        return "-"
-    return f"{_published(row.success[key])} / {_published(row.length.get(key))}"
+    if (key == PRIMARY and protocol != primary) or key not in row.success:
+        return None
+    return row.success[key], row.length.get(key)
+
+
+def _paper_figure(row: PaperRow, protocol: str, primary: str) -> str:
+    figures = paper_figures(row, protocol, primary)
+    return "-" if figures is None else f"{_published(figures[0])} / {_published(figures[1])}"
 
 
 def _paper_label(row: PaperRow) -> str:
@@ -314,18 +322,15 @@ def cells_frame(report: Report) -> pd.DataFrame:
     """The cells as numbers (success as a fraction), with the paper's figures (%) beside."""
     rows = []
     for (agent, protocol), cell in report.cells.items():
-        paper = report.spec.paper.row_for(agent) if report.spec.paper else None
-        key = PRIMARY if paper and PRIMARY in paper.success else protocol
-        in_column = paper is not None and (key != PRIMARY
-                                           or protocol == report.primary_protocol)
+        paper = paper_figures(report.spec.paper.row_for(agent) if report.spec.paper else None,
+                              protocol, report.primary_protocol) or (None, None)
         rows.append({
             "agent": agent, "protocol": protocol,
             "success": cell.success.estimate, "success_low": cell.success.low,
             "success_high": cell.success.high, "length": cell.length.estimate,
             "length_low": cell.length.low, "length_high": cell.length.high,
             "seeds": cell.seeds, "episodes": cell.episodes,
-            "paper_success_percent": paper.success.get(key) if in_column else None,
-            "paper_length": paper.length.get(key) if in_column else None,
+            "paper_success_percent": paper[0], "paper_length": paper[1],
         })
     return pd.DataFrame(rows)
 
