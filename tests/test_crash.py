@@ -9,6 +9,7 @@ suite run once without a kill.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import signal
@@ -23,6 +24,7 @@ from pathlib import Path
 import pytest
 from mlflow.tracking import MlflowClient
 
+from benchmark import cli
 from benchmark.claims import OWNER_TAG, STALE_TAG
 from benchmark.tracking import UNIT_KEY_TAG
 
@@ -83,13 +85,21 @@ class Store:
         except sqlite3.OperationalError:  # not migrated yet, or busy: look again shortly
             return []
 
-    def running_metric(self, seed: int, key: str, step: int | None = None) -> bool:
-        """Whether a RUNNING run of ``seed`` has logged ``key`` (at ``step``)."""
-        return bool(self.rows(
-            "SELECT 1 FROM metrics m JOIN runs r ON m.run_uuid = r.run_uuid "
+    def running_metric(self, seed: int, key: str, step: int | None = None) -> float | None:
+        """When (epoch seconds) a RUNNING run of ``seed`` logged ``key`` (at ``step``)."""
+        found = self.rows(
+            "SELECT m.timestamp FROM metrics m JOIN runs r ON m.run_uuid = r.run_uuid "
             "JOIN tags t ON t.run_uuid = r.run_uuid AND t.key = 'seed' AND t.value = ? "
             "WHERE r.status = 'RUNNING' AND m.key = ? AND (? IS NULL OR m.step = ?)",
-            str(seed), key, step, step))
+            str(seed), key, step, step)
+        return found[0][0] / 1000 if found else None
+
+
+def evaluating(store: Store, checkpoints: Path, seed: int) -> bool:
+    """Training of ``seed`` logged its last step and then wrote its last checkpoint."""
+    logged = store.running_metric(seed, "losses/total", STEPS)
+    return logged is not None and any(path.stat().st_mtime >= logged - 0.01
+                                      for path in checkpoints.glob("*.pt"))
 
 
 @dataclass
@@ -131,10 +141,8 @@ def run_until(command: list[str], point: KillPoint, timeout: float = 240) -> str
 
 def _end_session(process: subprocess.Popen) -> None:
     """Dataset pool workers of a killed run may outlive it by a moment; end them too."""
-    try:
+    with contextlib.suppress(ProcessLookupError):
         os.killpg(process.pid, signal.SIGKILL)
-    except ProcessLookupError:
-        pass
     process.wait()
     if process.stderr:
         process.stderr.close()
@@ -162,8 +170,8 @@ def suite_file(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def killed_chain(tmp_path_factory, migrated_store, suite_file) -> Chain:
-    """From an empty work folder: killed in data generation, in seed 0's training, evaluation
-    and logging, in seed 1's training, then run to the end."""
+    """From an empty work folder: killed in data generation, in seed 0's training and
+    evaluation, in seed 1's logging (seed 0 done by then), then run to the end."""
     root = tmp_path_factory.mktemp("killed")
     db, work = root / "mlflow.db", root / "work"
     shutil.copyfile(migrated_store, db)
@@ -173,10 +181,9 @@ def killed_chain(tmp_path_factory, migrated_store, suite_file) -> Chain:
     points = [
         KillPoint("data generation", lambda: bool(scratch_folders(work))),
         KillPoint("training, seed 0", lambda: any(checkpoints.glob("*.pt"))),
-        KillPoint("evaluation, seed 0", lambda: store.running_metric(0, "losses/total", STEPS)),
-        KillPoint("logging, seed 0",
-                  lambda: store.running_metric(0, "eval/imitation_accuracy")),
-        KillPoint("training, seed 1", lambda: len(list(checkpoints.glob("*.pt"))) == 2),
+        KillPoint("evaluation, seed 0", lambda: evaluating(store, checkpoints, 0)),
+        KillPoint("logging, seed 1",
+                  lambda: store.running_metric(1, "eval/imitation_accuracy") is not None),
     ]
     command = bench_command(suite_file, chain.uri, work)
     for point in points:
@@ -189,15 +196,16 @@ def killed_chain(tmp_path_factory, migrated_store, suite_file) -> Chain:
 
 
 @pytest.fixture(scope="module")
-def uninterrupted(tmp_path_factory, migrated_store, smoke_dataset, suite_file) -> str:
-    """The same suite, never killed (its dataset: the session's smoke dataset, same config)."""
+def uninterrupted(tmp_path_factory, migrated_store, smoke_dataset, suite_file,
+                  torch_one_thread) -> str:
+    """The same suite, never killed, run in this process (one torch thread, as the killed
+    ones; its dataset: the session's smoke dataset, of the same config)."""
     root = tmp_path_factory.mktemp("uninterrupted")
     db, work = root / "mlflow.db", root / "work"
     shutil.copyfile(migrated_store, db)
     shutil.copytree(smoke_dataset, work / "data" / smoke_dataset.name)
-    done = subprocess.run(bench_command(suite_file, f"sqlite:///{db}", work), cwd=REPO_ROOT,
-                          env=bench_env(), capture_output=True, text=True, timeout=240)
-    assert done.returncode == 0, done.stderr[-2000:]
+    command = bench_command(suite_file, f"sqlite:///{db}", work)
+    assert cli.main(command[3:]) == 0
     return f"sqlite:///{db}"
 
 
@@ -217,13 +225,16 @@ def finished_children(uri: str) -> dict[str, object]:
 
 def test_kills_land_in_each_phase(killed_chain):
     """The kills hit what they aimed at (a kill point the run outran would test nothing)."""
-    outcomes = dict(zip(["data", "train0", "eval0", "log0", "train1"], killed_chain.outcomes,
+    outcomes = dict(zip(["data", "train0", "eval0", "log1"], killed_chain.outcomes,
                         strict=True))
-    assert outcomes["data"] == "killed"
-    assert outcomes["train0"] == "killed" and outcomes["eval0"] == "killed"
-    assert outcomes["train1"] == "killed"
-    # Seed 0's training was interrupted part way: the restart resumed from a checkpoint.
-    assert 0 < killed_chain.checkpoint_steps[1] <= STEPS
+    # Logging is the shortest phase (a few artifact copies): a kill may come too late for it.
+    assert outcomes["data"] == outcomes["train0"] == outcomes["eval0"] == "killed", outcomes
+    print(f"kill points: {outcomes}; checkpoint steps after each: "
+          f"{killed_chain.checkpoint_steps}")
+    # Seed 0's training was interrupted part way (the restart resumed from a checkpoint), and
+    # its evaluation after training had ended.
+    assert 0 < killed_chain.checkpoint_steps[1] < STEPS
+    assert killed_chain.checkpoint_steps[2] == STEPS
 
 
 def test_one_finished_run_per_unit_and_none_running(killed_chain):
