@@ -135,7 +135,7 @@ class SotaRun:
 
 @pytest.fixture(scope="module")
 def sota_run(tmp_path_factory, migrated_store, smoke_dataset, torch_one_thread) -> SotaRun:
-    """`bench run --suite sota --preset smoke`, once for the module (2 agents x 3 seeds)."""
+    """`bench run --suite sota --preset smoke`, once for the module (3 agents x 3 seeds)."""
     root = tmp_path_factory.mktemp("sota")
     db = root / "mlflow.db"
     shutil.copyfile(migrated_store, db)
@@ -167,7 +167,7 @@ def test_sota_smoke_run_is_tracked(sota_run):
     assert parent["status"] == "FINISHED"
     assert parent["params.dataset.reused"] == "true"  # the cached smoke dataset was used
     units = len(suite.agents) * len(suite.seeds)
-    assert len(children) == units  # 2 agents x 3 seeds
+    assert len(children) == units  # agents x seeds
     assert len(runs) == units + 1
     assert set(children["status"]) == {"FINISHED"}
     assert set(children["tags.mlflow.parentRunId"]) == {parent["run_id"]}
