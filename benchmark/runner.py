@@ -24,7 +24,7 @@ import pandas as pd
 import torch
 
 import benchmark
-from benchmark.agents import get_agent, make_config, save_checkpoint
+from benchmark.agents import get_agent, load_checkpoint, make_config, save_checkpoint
 from benchmark.claims import Heartbeat, process_token
 from benchmark.craftworld.env import ENV_VERSION
 from benchmark.data.batches import BatchSampler, observation_shape
@@ -213,16 +213,20 @@ def run_suite(suite: Suite, preset: Preset, tracking_uri: str | None = None,
     data_config = env.data_config(preset.dataset)
     env.check(suite.protocols, preset.observation, eval_settings, data_config)
     tracker = Tracker(tracking_uri)
-    experiment_id = tracker.experiment(f"skill-bench/{suite.name}")
-
+    experiment = f"skill-bench/{suite.name}"
     dataset, folder, reused = env.load_dataset(data_config, Path(work_dir) / "data", progress)
-    tracker.fail_stale_runs(experiment_id)  # runs of a killed invocation: FAILED, not RUNNING
-    done = {} if force else tracker.finished_units(experiment_id)
+    # Bad input (a dataset or checkpoint) is refused before this invocation writes to the store.
+    found = tracker.find_experiment(experiment)
+    done = {} if force or found is None else tracker.finished_units(found)
     # The summary covers the whole suite at this preset (not only a --agents/--seeds subset),
     # and nothing of other presets or configs that share the experiment.
     digest = data_config.digest()
     keys = {u.key(suite, preset, digest) for u in units + plan_units(suite, None, None)}
     todo = [(u, key) for u in units if (key := u.key(suite, preset, digest)) not in done]
+    if not force:
+        _check_checkpoints(todo, env, preset, dataset, Path(work_dir))
+    experiment_id = found or tracker.experiment(experiment)
+    tracker.fail_stale_runs(experiment_id)  # runs of a killed invocation: FAILED, not RUNNING
     tags = {"suite": suite.name, "preset": preset.name, "git_commit": git_commit(),
             "environment": env.name, "env_version": env.version,
             "package_version": benchmark.__version__}
@@ -302,6 +306,25 @@ def _worker(job: UnitJob, first: int, parent: tuple[int, str | None]) -> None:
 
 def _exit_on_sigterm(signum: int, _frame: object) -> None:
     raise SystemExit(128 + signum)  # unwinds like Ctrl-C: the unit's run ends KILLED
+
+
+def _check_checkpoints(todo: list[tuple[Unit, str]], env: Environment, preset: Preset,
+                       dataset: Any, work_dir: Path) -> None:
+    """Every checkpoint a unit would resume from loads into its agent: a foreign, altered or
+    pickled-object file is a one-line error before any run is opened, not a failed run."""
+    shape = env.observation_shape(preset.observation, dataset)
+    for unit, key in todo:
+        path = work_dir / "checkpoints" / f"{key}.pt"
+        if not path.exists():
+            continue
+        agent = get_agent(unit.agent)(make_config(unit.agent, unit.config), shape, "cpu",
+                                      unit.seed)
+        try:
+            load_checkpoint(agent, path)
+        except BenchError as error:
+            raise BenchError(f"checkpoint {path} of {unit.agent} seed {unit.seed}: "
+                             f"{str(error).replace(str(path), 'it')} (--force trains afresh)"
+                             ) from None
 
 
 def _checkpoint_step(path: Path) -> int:
@@ -440,7 +463,7 @@ def analyse_run(run_id: str, tracking_uri: str | None = None,
     artifact, run the agent's analysis and log it into that run."""
     from mlflow.exceptions import MlflowException
 
-    from benchmark.agents import Agent, load_checkpoint
+    from benchmark.agents import Agent
 
     tracker = Tracker(tracking_uri)
     try:

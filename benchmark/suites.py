@@ -84,6 +84,9 @@ def _read_toml(path: Path) -> dict[str, Any]:
         raise BenchError(f"malformed suite file {path}: {error}") from None
     except OSError as error:
         raise BenchError(f"cannot read suite file {path}: {error.strerror}") from None
+    except UnicodeDecodeError as error:
+        raise BenchError(f"suite file {path} is not UTF-8 text ({error.reason} at byte "
+                         f"{error.start})") from None
 
 
 def load_suite(name_or_path: str) -> Suite:

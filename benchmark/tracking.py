@@ -43,6 +43,8 @@ def resolve_tracking_uri(uri: str | None) -> str:
         parent = Path(path).expanduser().resolve().parent
         if not parent.is_dir():
             raise BenchError(f"tracking URI {uri!r}: folder {parent} does not exist")
+        if Path(path).expanduser().is_dir():
+            raise BenchError(f"tracking URI {uri!r} names a folder, not a database file")
     return uri
 
 
@@ -69,10 +71,14 @@ class Tracker:
             raise BenchError(f"cannot open tracking store {self.uri!r}: "
                              f"{str(error).splitlines()[0][:200]}") from None
 
-    def experiment(self, name: str) -> str:
+    def find_experiment(self, name: str) -> str | None:
         found = self.client.get_experiment_by_name(name)
+        return None if found is None else found.experiment_id
+
+    def experiment(self, name: str) -> str:
+        found = self.find_experiment(name)
         if found is not None:
-            return found.experiment_id
+            return found
         root = _artifact_root(self.uri)
         location = f"{root}/{name}" if root else None
         return self.client.create_experiment(name, artifact_location=location)

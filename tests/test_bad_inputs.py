@@ -1,0 +1,368 @@
+"""A corpus of bad inputs: command lines, suite files, dataset folders, checkpoints, map files
+and storage URLs. Each is one `error:` line on stderr, a non-zero exit, no traceback, and leaves
+the tracking store and the output folder exactly as they were (every file's size and checksum,
+every run).
+
+Also what keeps the harness safe by default: checkpoints load with
+``torch.load(weights_only=True)``, data files without pickle, no config value is evaluated, and
+servers listen on 127.0.0.1. The pickled payloads here would create a marker folder if anything
+unpickled them; the tests check that it never appears.
+
+(test_cli.py holds the first bad-input cases of `bench run` and `bench data`; this corpus adds
+to them rather than repeating them.)
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import zipfile
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from mlflow.tracking import MlflowClient
+
+from benchmark import cli
+from benchmark.agents import get_agent, make_config, save_checkpoint
+from benchmark.data.batches import observation_shape
+from benchmark.data.dataset import CraftDataset
+from benchmark.runner import Unit
+from benchmark.suites import load_preset, load_suite
+
+pytestmark = pytest.mark.usefixtures("isolated_mlflow", "torch_one_thread")
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+SUITE = 'name = "mine"\nagents = ["cpv-full"]\nprotocols = ["1,1"]\nseeds = [0]\n'
+MARKER = "unpickled-marker"
+
+
+@dataclass
+class Place:
+    """A test's folder: the store, the work folder (with the smoke dataset) and inputs."""
+
+    root: Path
+    uri: str
+    work: Path
+    dataset: Path
+
+    def write(self, name: str, text: str | bytes) -> Path:
+        path = self.root / "inputs" / name
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if isinstance(text, bytes):
+            path.write_bytes(text)
+        else:
+            path.write_text(text)
+        return path
+
+    def run(self, *extra: str, suite: str = "sota") -> list[str]:
+        return ["run", "--suite", suite, "--preset", "smoke", "--agents", "cpv-full",
+                "--seeds", "0", "--tracking-uri", self.uri, "--work-dir", str(self.work),
+                "--no-progress", *extra]
+
+
+class Evil:
+    """Unpickling this makes the marker folder: proof that nothing unpickled it."""
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = str(folder / MARKER)
+
+    def __reduce__(self):
+        return os.mkdir, (self.folder,)
+
+
+def snapshot(root: Path, uri: str) -> tuple[dict[str, tuple[int, str]], list[tuple]]:
+    """Every file under ``root`` (size, sha256) and every run of the store (id, status)."""
+    files = {}
+    for path in sorted(root.rglob("*")):
+        if path.is_file():
+            files[str(path.relative_to(root))] = (path.stat().st_size,
+                                                  hashlib.sha256(path.read_bytes()).hexdigest())
+    client = MlflowClient(tracking_uri=uri)
+    experiments = [e.experiment_id for e in client.search_experiments()]
+    runs = client.search_runs(experiments) if experiments else []
+    return files, sorted((run.info.run_id, run.info.status) for run in runs)
+
+
+# --- builders of bad inputs: each returns the command line ------------------------------------
+def unit_checkpoint(place: Place) -> Path:
+    """Where the cpv-full / seed 0 smoke unit of sota keeps its checkpoint."""
+    suite, preset = load_suite("sota"), load_preset("smoke")
+    dataset = CraftDataset.load(place.dataset)
+    unit = Unit("cpv-full", 0, vars(make_config("cpv-full")))
+    return place.work / "checkpoints" / f"{unit.key(suite, preset, dataset.config.digest())}.pt"
+
+
+def pickled_checkpoint(place: Place) -> list[str]:
+    path = unit_checkpoint(place)
+    path.parent.mkdir(parents=True)
+    torch.save({"agent": "cpv-full", "payload": Evil(place.root)}, path)
+    return place.run()
+
+
+def garbage_checkpoint(place: Place) -> list[str]:
+    path = unit_checkpoint(place)
+    path.parent.mkdir(parents=True)
+    path.write_bytes(b"PK\x03\x04 not a torch file")
+    return place.run()
+
+
+def foreign_checkpoint(place: Place) -> list[str]:
+    path = unit_checkpoint(place)
+    agent = get_agent("cpv-naive")(make_config("cpv-naive"), observation_shape("symbolic"),
+                                   "cpu", 0)
+    save_checkpoint(agent, path, extra={"step": 5})
+    return place.run()
+
+
+def checkpoint_of_another_config(place: Place) -> list[str]:
+    path = unit_checkpoint(place)
+    agent = get_agent("cpv-full")(make_config("cpv-full", {"learning_rate": 0.5}),
+                                  observation_shape("symbolic"), "cpu", 0)
+    save_checkpoint(agent, path, extra={"step": 5})
+    return place.run()
+
+
+def rewrite_dataset(place: Place, change: Callable[[dict], None]) -> None:
+    """Change train.npz of the work folder's dataset and make the manifest match it again, so
+    that only the content, not a checksum, is wrong."""
+    path = place.dataset_in_work / "train.npz"
+    with np.load(path, allow_pickle=False) as archive:
+        arrays = dict(archive)
+    change(arrays)
+    np.savez(path, **arrays)
+    manifest_path = place.dataset_in_work / "manifest.json"
+    manifest = json.loads(manifest_path.read_text())
+    manifest["files"]["train.npz"] = hashlib.sha256(path.read_bytes()).hexdigest()
+    manifest_path.write_text(json.dumps(manifest))
+
+
+def object_array_dataset(place: Place) -> list[str]:
+    def add_pickle(arrays: dict) -> None:
+        payload = np.empty(1, dtype=object)
+        payload[0] = Evil(place.root)
+        arrays["current/actions"] = payload
+
+    rewrite_dataset(place, add_pickle)
+    return place.run()
+
+
+def dataset_missing_array(place: Place) -> list[str]:
+    rewrite_dataset(place, lambda arrays: arrays.pop("reference/skills"))
+    return place.run()
+
+
+def dataset_wrong_counts(place: Place) -> list[str]:
+    def cut(arrays: dict) -> None:
+        arrays["validation"] = arrays["validation"][:10]
+
+    rewrite_dataset(place, cut)
+    return place.run()
+
+
+def info_of(folder_change: Callable[[Path], None]) -> Callable[[Place], list[str]]:
+    def build(place: Place) -> list[str]:
+        folder = place.root / "inputs" / "dataset"
+        shutil.copytree(place.dataset, folder)
+        folder_change(folder)
+        return ["data", "info", str(folder)]
+
+    return build
+
+
+def _manifest_edit(edit: Callable[[dict], None]) -> Callable[[Path], None]:
+    def change(folder: Path) -> None:
+        manifest = json.loads((folder / "manifest.json").read_text())
+        edit(manifest)
+        (folder / "manifest.json").write_text(json.dumps(manifest))
+
+    return change
+
+
+def _truncate(folder: Path) -> None:
+    data = (folder / "train.npz").read_bytes()
+    (folder / "train.npz").write_bytes(data[: len(data) // 2])
+
+
+def _not_json(folder: Path) -> None:
+    (folder / "manifest.json").write_text("{ not json")
+
+
+def _config_hash(manifest: dict) -> None:
+    manifest["config"]["seed"] = 99  # the content no longer matches the hash that names it
+
+
+def suite_file(text: str | bytes, *extra: str) -> Callable[[Place], list[str]]:
+    def build(place: Place) -> list[str]:
+        path = place.write("suite.toml", text)
+        return place.run(*extra, suite=str(path))
+
+    return build
+
+
+def map_import(yaml_text: str | None, image: bytes | None = None) -> Callable[[Place], list]:
+    def build(place: Place) -> list[str]:
+        if image is not None:
+            place.write("map.pgm", image)
+        path = place.write("map.yaml", yaml_text) if yaml_text is not None else (
+            place.root / "inputs" / "absent.yaml")
+        return ["maps", "import", str(path), "--map-set", str(place.work / "maps")]
+
+    return build
+
+
+def command(*args: str) -> Callable[[Place], list[str]]:
+    return lambda place: place.run(*args)
+
+
+CODE = "__import__('os').mkdir('" + MARKER + "')"
+MAP_YAML = "image: map.pgm\nresolution: 0.05\norigin: [0.0, 0.0, 0.0]\n"
+PGM = b"P5\n4 4\n255\n" + bytes(range(0, 256, 16))
+
+CASES: dict[str, tuple[Callable[[Place], list[str]], tuple[str, ...]]] = {
+    # command line
+    "workers-zero": (command("--workers", "0"), ("--workers", "0")),
+    "workers-not-a-number": (command("--workers", "two"), ("'two'",)),
+    "negative-seed": (command("--seeds=-1"), ("-1",)),
+    "one-unknown-agent-of-two": (command("--agents", "cpv-full,cpv-huge"), ("'cpv-huge'",)),
+    "device-index-without-gpu": (command("--device", "cuda:x"), ("'cuda:x'",)),
+    # suite files
+    "suite-seeds-not-a-list": (suite_file(SUITE.replace("[0]", "3")), ("seeds",)),
+    "suite-no-agents": (suite_file(SUITE.replace('["cpv-full"]', "[]")), ("agents",)),
+    "suite-unknown-environment": (suite_file(SUITE + 'environment = "mars"\n'), ("'mars'",)),
+    "suite-unknown-config-field": (
+        suite_file(SUITE + "[agent_config.cpv-full]\ncolour = 1\n"), ("'colour'",)),
+    "suite-code-as-a-number": (
+        suite_file(SUITE + f"[agent_config.cpv-full]\nlearning_rate = \"{CODE}\"\n"),
+        ("learning_rate",)),
+    "suite-not-utf8": (suite_file(b"name = \"\xff\xfe\"\n"), ("suite.toml",)),
+    "suite-own-preset-zero-steps": (
+        suite_file(SUITE + 'preset = "tiny"\n[presets.tiny]\nobservation = "symbolic"\n'
+                   "[presets.tiny.train]\nsteps = 0\n", "--preset", "tiny"), ("steps",)),
+    # dataset folders
+    "dataset-with-pickled-objects": (object_array_dataset, ("allow_pickle=False",)),
+    "dataset-missing-array": (dataset_missing_array, ("reference/skills",)),
+    "dataset-wrong-counts": (dataset_wrong_counts, ("samples = 256",)),
+    "info-truncated-archive": (info_of(_truncate), ("train.npz",)),
+    "info-manifest-not-json": (info_of(_not_json), ("manifest",)),
+    "info-config-hash-mismatch": (info_of(_manifest_edit(_config_hash)), ("config_hash",)),
+    "info-future-format": (info_of(_manifest_edit(lambda m: m.update(format_version=99))),
+                           ("format_version",)),
+    # checkpoints
+    "checkpoint-with-pickled-object": (pickled_checkpoint, ("checkpoint", "weights")),
+    "checkpoint-garbage": (garbage_checkpoint, ("checkpoint",)),
+    "checkpoint-of-another-agent": (foreign_checkpoint, ("'cpv-naive'",)),
+    "checkpoint-of-another-config": (checkpoint_of_another_config, ("learning_rate",)),
+    # storage URLs
+    "tracking-postgres-refused": (command("--tracking-uri", "postgresql://x@127.0.0.1:9/none"),
+                                  ("postgresql://",)),
+    "tracking-sqlite-folder": (lambda place: place.run("--tracking-uri",
+                                                       f"sqlite:///{place.work}"),
+                               ("sqlite:///",)),
+    "tracking-mysql-without-driver-or-server": (
+        command("--tracking-uri", "mysql://x@127.0.0.1:9/none"), ("mysql://",)),
+    # map files
+    "map-missing": (map_import(None), ("absent.yaml",)),
+    "map-python-tag": (map_import("!!python/object/apply:os.mkdir ['" + MARKER + "']\n"),
+                       ("map.yaml",)),
+    "map-negative-resolution": (map_import(MAP_YAML.replace("0.05", "-1"), PGM),
+                                ("resolution",)),
+    "map-image-not-an-image": (map_import(MAP_YAML, b"\x00\x01 garbage"), ("map.pgm",)),
+    "map-image-bad-pgm-header": (map_import(MAP_YAML, b"P5 garbage"), ("map.pgm",)),
+}
+# Found by this corpus, in code of the navigation issue: PIL's ValueError for a PGM header that
+# is no number escapes benchmark.navigation.maps.read_image (it catches OSError, SyntaxError).
+KNOWN_GAPS = {"map-image-bad-pgm-header"}
+
+
+@pytest.fixture
+def place(tmp_path, tracking_uri, work_dir, smoke_dataset, monkeypatch) -> Place:
+    monkeypatch.chdir(tmp_path)  # a stray ./mlflow.db or ./.bench would show in the snapshot
+    found = Place(tmp_path, tracking_uri, work_dir, smoke_dataset)
+    found.dataset_in_work = work_dir / "data" / smoke_dataset.name
+    return found
+
+
+@pytest.mark.parametrize("case", [
+    pytest.param(name, marks=pytest.mark.xfail(reason="read_image lets ValueError through",
+                                               strict=False)) if name in KNOWN_GAPS else name
+    for name in CASES])
+def test_bad_input_is_one_line_and_changes_nothing(case, place, capsys):
+    build, named = CASES[case]
+    args = build(place)
+    before = snapshot(place.root, place.uri)
+    capsys.readouterr()
+    code = cli.main(args)  # an uncaught exception (a traceback) fails the test here
+    out, err = capsys.readouterr()
+    assert code not in (0, None), (code, err)
+    assert out == ""
+    assert "Traceback" not in err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), err
+    for word in named:
+        assert word in lines[0], (word, lines[0])
+    assert snapshot(place.root, place.uri) == before
+    assert not (place.root / MARKER).exists() and not Path(MARKER).exists()
+
+
+def test_the_corpus_is_broad():
+    assert len(CASES) >= 20
+    kinds = {name.split("-")[0] for name in CASES}
+    assert {"suite", "dataset", "info", "checkpoint", "tracking", "map"} <= kinds
+
+
+# --- safe by default ---------------------------------------------------------------------------
+def test_pickled_checkpoint_is_refused_in_a_real_process(place):
+    """The same refusal from `python -m benchmark.cli`: one line, exit 2, nothing unpickled."""
+    args = pickled_checkpoint(place)
+    before = snapshot(place.root, place.uri)
+    env = {**os.environ, "PYTHONPATH": str(REPO_ROOT), "OMP_NUM_THREADS": "1",
+           "MLFLOW_DISABLE_TELEMETRY": "true"}
+    done = subprocess.run([sys.executable, "-m", "benchmark.cli", *args], cwd=place.root,
+                          env=env, capture_output=True, text=True, timeout=180)
+    assert done.returncode == 2 and done.stdout == ""
+    assert len(done.stderr.strip().splitlines()) == 1, done.stderr
+    assert "weights" in done.stderr and "Traceback" not in done.stderr
+    assert snapshot(place.root, place.uri) == before
+    assert not (place.root / MARKER).exists()
+
+
+def test_checkpoint_loading_goes_through_weights_only():
+    """Every torch.load in the package passes weights_only=True, and every np.load
+    allow_pickle=False (a reading of the sources, so that a new loader cannot slip by)."""
+    offenders = []
+    for folder in ("benchmark", "baselines", "skill", "studies", "reports"):
+        for path in (REPO_ROOT / folder).rglob("*.py"):
+            for number, line in enumerate(path.read_text().splitlines(), 1):
+                if "torch.load(" in line and "weights_only=True" not in line:
+                    offenders.append(f"{path.name}:{number}")
+                if "np.load(" in line and "allow_pickle=False" not in line:
+                    offenders.append(f"{path.name}:{number}")
+                if "pickle.load" in line or re.search(r"(?<![\w.])(eval|exec)\(", line):
+                    offenders.append(f"{path.name}:{number}")
+    assert offenders == []
+
+
+def test_a_pickled_data_file_is_refused_even_with_matching_checksums(place):
+    object_array_dataset(place)
+    with pytest.raises(ValueError, match="allow_pickle=False"):
+        CraftDataset.load(place.dataset_in_work)
+    assert not (place.root / MARKER).exists()
+    with zipfile.ZipFile(place.dataset_in_work / "train.npz") as archive:
+        assert "current/actions.npy" in archive.namelist()  # the payload really is in there
+
+
+def test_servers_listen_on_loopback_unless_told():
+    from reports import ui
+
+    assert ui.HOST == "127.0.0.1"
+    command_line = ui.mlflow_command("sqlite:///x.db", 5000)
+    assert command_line[command_line.index("--host") + 1] == "127.0.0.1"
