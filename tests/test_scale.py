@@ -1,0 +1,192 @@
+"""Several workers on one store: `bench run --workers 2` on one SQLite file, and the pieces that
+make it safe across processes and machines (owners, heartbeats, stale runs, claims), each on a
+real SQLite MLflow store.
+
+(Two `bench study` workers on one Optuna journal file are tested in test_studies.py.)
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from mlflow.tracking import MlflowClient
+
+from benchmark import cli
+from benchmark.claims import (
+    GRACE_SECONDS,
+    HEARTBEAT_TAG,
+    OWNER_TAG,
+    STALE_TAG,
+    Heartbeat,
+    is_live,
+    owner,
+    process_token,
+)
+from benchmark.tracking import UNIT_KEY_TAG, Tracker
+
+pytestmark = pytest.mark.usefixtures("isolated_mlflow")
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+SUITE = ('name = "pair"\nagents = ["cpv-full"]\nprotocols = ["1,1"]\nseeds = [0, 1]\n'
+         'preset = "smoke"\n')
+
+
+def bench_process(cwd: Path, *args: str) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONPATH": str(REPO_ROOT), "MLFLOW_DISABLE_TELEMETRY": "true",
+           "OMP_NUM_THREADS": "1"}
+    env.pop("MLFLOW_TRACKING_URI", None)
+    return subprocess.run([sys.executable, "-m", "benchmark.cli", *args], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=300)
+
+
+def suite_runs(uri: str, experiment: str = "skill-bench/pair") -> list:
+    client = MlflowClient(tracking_uri=uri)
+    found = client.get_experiment_by_name(experiment)
+    return list(client.search_runs([found.experiment_id], max_results=1000)) if found else []
+
+
+def check_one_finished_run_per_unit(runs: list, units: int) -> list:
+    """The children: one FINISHED run per unit key, nothing left RUNNING, nothing else."""
+    assert "RUNNING" not in {run.info.status for run in runs}
+    children = [run for run in runs if UNIT_KEY_TAG in run.data.tags]
+    assert [run.info.status for run in children] == ["FINISHED"] * units
+    assert len({run.data.tags[UNIT_KEY_TAG] for run in children}) == units
+    return children
+
+
+def test_two_workers_share_one_sqlite_store(tmp_path, tracking_uri, work_dir, migrated_store,
+                                            torch_one_thread):
+    suite = tmp_path / "pair.toml"
+    suite.write_text(SUITE)
+    args = ["run", "--suite", str(suite), "--tracking-uri", tracking_uri, "--work-dir",
+            str(work_dir), "--no-progress", "--threads", "1"]
+    done = bench_process(tmp_path, *args, "--workers", "2")
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "locked" not in done.stderr and "Traceback" not in done.stderr
+    runs = suite_runs(tracking_uri)
+    children = check_one_finished_run_per_unit(runs, 2)
+    parents = [run for run in runs if run.data.tags.get("skill_bench.kind") == "suite"]
+    assert [run.info.status for run in parents] == ["FINISHED"]
+    assert parents[0].data.params["workers"] == "2"
+    # Two worker processes, neither of them the parent, ran one unit each.
+    owners = {run.data.tags[OWNER_TAG] for run in children}
+    assert len(owners) == 2 and parents[0].data.tags[OWNER_TAG] not in owners
+    assert {run.data.tags["mlflow.parentRunId"] for run in children} == {parents[0].info.run_id}
+
+    # The same suite in one process, on a second store: the same numbers.
+    shutil.copyfile(migrated_store, tmp_path / "sequential.db")
+    sequential = f"sqlite:///{tmp_path / 'sequential.db'}"
+    assert cli.main([*args[:3], "--tracking-uri", sequential, *args[5:]]) == 0
+    alone = check_one_finished_run_per_unit(suite_runs(sequential), 2)
+    by_seed = {run.data.tags["seed"]: run.data.metrics for run in alone}
+    for run in children:
+        expected = {k: v for k, v in by_seed[run.data.tags["seed"]].items()
+                    if k.startswith("eval/")}
+        assert expected and {k: run.data.metrics[k] for k in expected} == expected
+
+
+def test_workers_must_be_positive(tmp_path, tracking_uri, work_dir, capsys):
+    code = cli.main(["run", "--suite", "sota", "--preset", "smoke", "--tracking-uri",
+                     tracking_uri, "--work-dir", str(work_dir), "--workers", "-3"])
+    assert code == 2
+    assert capsys.readouterr().err.strip() == "error: --workers must be a positive integer, got -3"
+
+
+# Owners, heartbeats and stale runs --------------------------------------------------------------
+def dead_pid() -> int:
+    """The pid of a process that has just ended."""
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    child.wait()
+    return child.pid
+
+
+def test_liveness_of_owners():
+    now = time.time()
+    assert process_token(os.getpid())
+    assert is_live({OWNER_TAG: owner(), HEARTBEAT_TAG: "0"})  # this host: the pid decides
+    host = owner().split("/")[0]
+    assert not is_live({OWNER_TAG: f"{host}/{dead_pid()}/1", HEARTBEAT_TAG: f"{now}"})
+    # A reused pid (another start time) is another process.
+    assert not is_live({OWNER_TAG: f"{host}/{os.getpid()}/1", HEARTBEAT_TAG: f"{now}"})
+    # Another host: the heartbeat decides.
+    assert is_live({OWNER_TAG: "elsewhere/1/1", HEARTBEAT_TAG: f"{now - 5}"}, now)
+    assert not is_live({OWNER_TAG: "elsewhere/1/1",
+                        HEARTBEAT_TAG: f"{now - GRACE_SECONDS - 1}"}, now)
+    assert not is_live({})  # no owner: opened by a harness that had none
+
+
+def test_stale_runs_are_failed_and_live_ones_kept(tracking_uri):
+    tracker = Tracker(tracking_uri)
+    experiment = tracker.experiment("skill-bench/stale")
+    host = owner().split("/")[0]
+    owners = {"dead": f"{host}/{dead_pid()}/1", "alive": owner(),
+              "far-and-silent": "elsewhere/1/1", "far-and-beating": "elsewhere/2/1"}
+    beats = {"far-and-silent": time.time() - GRACE_SECONDS - 60}
+    ids = {}
+    for name, who in owners.items():
+        run = tracker.client.create_run(experiment, run_name=name, tags={
+            OWNER_TAG: who, HEARTBEAT_TAG: f"{beats.get(name, time.time()):.0f}"})
+        ids[name] = run.info.run_id
+    assert tracker.fail_stale_runs(experiment) == 2
+    status = {name: tracker.client.get_run(run_id) for name, run_id in ids.items()}
+    assert {n: r.info.status for n, r in status.items()} == {
+        "dead": "FAILED", "alive": "RUNNING", "far-and-silent": "FAILED",
+        "far-and-beating": "RUNNING"}
+    assert owners["dead"] in status["dead"].data.tags[STALE_TAG]
+
+
+def test_the_oldest_live_claim_wins(tracking_uri):
+    """Two processes that open the same unit at once: each looks after creating its run, and
+    both agree that the older run holds the unit; a finished run settles it for everyone."""
+    tracker = Tracker(tracking_uri)
+    experiment = tracker.experiment("skill-bench/claims")
+    tags = {UNIT_KEY_TAG: "unit-a"}
+    first = tracker._create(experiment, "first", tags, None)
+    time.sleep(0.01)
+    second = tracker._create(experiment, "second", tags, None)
+    assert not tracker.unit_taken(experiment, "unit-a", first)
+    assert tracker.unit_taken(experiment, "unit-a", second)
+    assert tracker.unit_taken(experiment, "unit-a")  # a newcomer sees it held
+    with tracker.unit_run(experiment, "third", tags, "unit-a", "") as third:
+        assert third is None  # held by a live run: not even a claim is made
+    tracker.client.set_terminated(first, "FINISHED")
+    assert tracker.unit_taken(experiment, "unit-a", second)
+    assert not tracker.unit_taken(experiment, "unit-b")
+
+
+def test_a_resumed_unit_gets_the_training_record_of_its_earlier_runs(tracking_uri):
+    tracker = Tracker(tracking_uri)
+    experiment = tracker.experiment("skill-bench/history")
+    tags = {UNIT_KEY_TAG: "unit-h"}
+    killed = tracker._create(experiment, "killed", tags, None)
+    for step in (10, 20, 30):
+        tracker.log_metrics(killed, {"losses/total": 1.0 / step}, step)
+    tracker.log_metrics(killed, {"eval/x/success_rate": 0.5}, 30)
+    tracker.client.set_terminated(killed, "FAILED")
+    resumed = tracker._create(experiment, "resumed", tags, None)
+    assert tracker.copy_training_history(experiment, "unit-h", resumed, up_to_step=20) == 2
+    history = tracker.client.get_metric_history(resumed, "losses/total")
+    assert [(p.step, p.value) for p in history] == [(10, 0.1), (20, 0.05)]
+    assert tracker.client.get_metric_history(resumed, "eval/x/success_rate") == []
+
+
+def test_heartbeat_refreshes_its_runs(tracking_uri):
+    tracker = Tracker(tracking_uri)
+    experiment = tracker.experiment("skill-bench/beat")
+    run_id = tracker._create(experiment, "beating", {}, None)
+    tracker.set_tag(run_id, HEARTBEAT_TAG, "0")
+    with Heartbeat(tracker.set_tag, interval=0.2) as heartbeat:
+        heartbeat.add(run_id)
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:
+            beat = float(tracker.client.get_run(run_id).data.tags[HEARTBEAT_TAG])
+            if beat > 0:
+                break
+            time.sleep(0.1)
+    assert time.time() - beat < 30
