@@ -252,7 +252,8 @@ def test_suite_logs_through_an_mlflow_server_on_postgres(mlflow_server, postgres
         names = {item.path for item in client.list_artifacts(run.info.run_id)}
         assert {"episodes.csv", "checkpoint.pt"} <= names  # served by the tracking server
     # The rows are in PostgreSQL itself.
-    with psycopg.connect(postgres.url("mlflow", driver="")) as connection, connection.cursor() as cursor:
+    with (psycopg.connect(postgres.url("mlflow", driver="")) as connection,
+          connection.cursor() as cursor):
         cursor.execute("SELECT status, count(*) FROM runs GROUP BY status")
         assert dict(cursor.fetchall()) == {"FINISHED": len(runs)}
 
