@@ -38,6 +38,8 @@ def process_token(pid: int) -> str | None:
         return _exists(pid)  # no /proc here: liveness without reuse detection
     # The command name (field 2) may hold spaces and parentheses; the fields after it do not.
     fields = text.rsplit(")", 1)[1].split()
+    if fields[0] in ("Z", "X"):
+        return None  # exited, not yet reaped (an orphan's reaper may be slow or absent)
     return fields[19]  # field 22 of stat: starttime
 
 

@@ -7,9 +7,11 @@ result; a FINISHED child run with that key means the unit is done.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import os
+import re
 import time
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
@@ -26,6 +28,7 @@ _PARAMS_PER_CALL, _METRICS_PER_CALL = 100, 1000
 # A write that meets a busy store ("database is locked" after SQLite's own 20 s wait, a
 # PostgreSQL connection dropped) is tried again this many times, with growing pauses.
 _RETRIES, _FIRST_PAUSE = 6, 0.5
+_CONNECT_SECONDS = 10
 
 
 def resolve_tracking_uri(uri: str | None) -> str:
@@ -48,6 +51,38 @@ def resolve_tracking_uri(uri: str | None) -> str:
     return uri
 
 
+def _check_reachable(uri: str) -> None:
+    """One quick connection to a database or tracking server. MLflow itself retries an
+    unreachable store for minutes, logging a warning each time; a store that is down is a
+    one-line error instead."""
+    scheme = uri.split(":", 1)[0].split("+", 1)[0].lower()
+    try:
+        if scheme in ("postgresql", "mysql", "mssql"):
+            import sqlalchemy
+
+            engine = sqlalchemy.create_engine(uri, pool_pre_ping=False)
+            try:
+                engine.connect().close()
+            finally:
+                engine.dispose()
+        elif scheme in ("http", "https"):
+            import urllib.error
+            import urllib.request
+
+            # An HTTP error is an answer: whatever it said, MLflow will say it better.
+            with contextlib.suppress(urllib.error.HTTPError):
+                urllib.request.urlopen(uri, timeout=_CONNECT_SECONDS).close()
+    except Exception as error:  # a driver missing, a refused connection, a host unknown
+        reason = str(getattr(error, "reason", None) or error).strip().splitlines()
+        raise BenchError(f"cannot open tracking store {_redact(uri)!r}: "
+                         f"{(reason or [type(error).__name__])[0][:200]}") from None
+
+
+def _redact(uri: str) -> str:
+    """A URI fit to print: any password replaced."""
+    return re.sub(r"(://[^:/@]+):[^@]*@", r"\1:***@", uri)
+
+
 def _artifact_root(uri: str) -> str | None:
     """Artifacts of a local SQLite store go next to the database, whatever the working folder."""
     if uri.startswith("sqlite:///"):
@@ -63,12 +98,13 @@ class Tracker:
         from mlflow.tracking import MlflowClient
 
         self.uri = resolve_tracking_uri(uri)
+        _check_reachable(self.uri)
         mlflow.set_tracking_uri(self.uri)
         try:
             self.client = _Retrying(MlflowClient(tracking_uri=self.uri))
             self.client.search_experiments(max_results=1)
         except Exception as error:  # any backend failure is the URI's fault at this point
-            raise BenchError(f"cannot open tracking store {self.uri!r}: "
+            raise BenchError(f"cannot open tracking store {_redact(self.uri)!r}: "
                              f"{str(error).splitlines()[0][:200]}") from None
 
     def find_experiment(self, name: str) -> str | None:

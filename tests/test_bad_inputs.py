@@ -269,6 +269,11 @@ CASES: dict[str, tuple[Callable[[Place], list[str]], tuple[str, ...]]] = {
                                ("sqlite:///",)),
     "tracking-mysql-without-driver-or-server": (
         command("--tracking-uri", "mysql://x@127.0.0.1:9/none"), ("mysql://",)),
+    "tracking-server-down": (command("--tracking-uri", "http://127.0.0.1:9"),
+                             ("http://127.0.0.1:9", "refused")),
+    "tracking-password-not-shown": (
+        command("--tracking-uri", "postgresql+psycopg://x:hunter2@127.0.0.1:9/none"),
+        ("x:***@",)),
     # map files
     "map-missing": (map_import(None), ("absent.yaml",)),
     "map-python-tag": (map_import("!!python/object/apply:os.mkdir ['" + MARKER + "']\n"),
@@ -309,6 +314,7 @@ def test_bad_input_is_one_line_and_changes_nothing(case, place, capsys):
     assert len(lines) == 1 and lines[0].startswith("error: "), err
     for word in named:
         assert word in lines[0], (word, lines[0])
+    assert "hunter2" not in err  # a password in a storage URL is never printed
     assert snapshot(place.root, place.uri) == before
     assert not (place.root / MARKER).exists() and not Path(MARKER).exists()
 

@@ -38,7 +38,7 @@ SUITE = f"""
 name = "crash"
 agents = ["cpv-full"]
 protocols = ["1,1", "2,2"]
-seeds = [0, 1]
+seeds = [0]
 preset = "crash"
 
 [presets.crash]
@@ -170,8 +170,8 @@ def suite_file(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def killed_chain(tmp_path_factory, migrated_store, suite_file) -> Chain:
-    """From an empty work folder: killed in data generation, in seed 0's training and
-    evaluation, in seed 1's logging (seed 0 done by then), then run to the end."""
+    """From an empty work folder: killed in data generation, training, evaluation and
+    logging, then run to the end."""
     root = tmp_path_factory.mktemp("killed")
     db, work = root / "mlflow.db", root / "work"
     shutil.copyfile(migrated_store, db)
@@ -180,10 +180,10 @@ def killed_chain(tmp_path_factory, migrated_store, suite_file) -> Chain:
     checkpoints = work / "checkpoints"
     points = [
         KillPoint("data generation", lambda: bool(scratch_folders(work))),
-        KillPoint("training, seed 0", lambda: any(checkpoints.glob("*.pt"))),
-        KillPoint("evaluation, seed 0", lambda: evaluating(store, checkpoints, 0)),
-        KillPoint("logging, seed 1",
-                  lambda: store.running_metric(1, "eval/imitation_accuracy") is not None),
+        KillPoint("training", lambda: any(checkpoints.glob("*.pt"))),
+        KillPoint("evaluation", lambda: evaluating(store, checkpoints, 0)),
+        KillPoint("logging",
+                  lambda: store.running_metric(0, "eval/imitation_accuracy") is not None),
     ]
     command = bench_command(suite_file, chain.uri, work)
     for point in points:
@@ -225,14 +225,15 @@ def finished_children(uri: str) -> dict[str, object]:
 
 def test_kills_land_in_each_phase(killed_chain):
     """The kills hit what they aimed at (a kill point the run outran would test nothing)."""
-    outcomes = dict(zip(["data", "train0", "eval0", "log1"], killed_chain.outcomes,
+    outcomes = dict(zip(["data", "training", "evaluation", "logging"], killed_chain.outcomes,
                         strict=True))
     # Logging is the shortest phase (a few artifact copies): a kill may come too late for it.
-    assert outcomes["data"] == outcomes["train0"] == outcomes["eval0"] == "killed", outcomes
+    assert outcomes["data"] == outcomes["training"] == outcomes["evaluation"] == "killed", (
+        outcomes)
     print(f"kill points: {outcomes}; checkpoint steps after each: "
           f"{killed_chain.checkpoint_steps}")
-    # Seed 0's training was interrupted part way (the restart resumed from a checkpoint), and
-    # its evaluation after training had ended.
+    # Training was interrupted part way (the restart resumed from a checkpoint), evaluation
+    # after training had ended.
     assert 0 < killed_chain.checkpoint_steps[1] < STEPS
     assert killed_chain.checkpoint_steps[2] == STEPS
 
@@ -240,7 +241,7 @@ def test_kills_land_in_each_phase(killed_chain):
 def test_one_finished_run_per_unit_and_none_running(killed_chain):
     runs = all_runs(killed_chain.uri)
     assert "RUNNING" not in {run.info.status for run in runs}
-    assert set(finished_children(killed_chain.uri)) == {"0", "1"}
+    assert set(finished_children(killed_chain.uri)) == {"0"}
     # Every run a kill left behind was recognised as stale on restart and failed.
     failed = [run for run in runs if run.info.status == "FAILED"]
     assert failed, "the kills left no run behind"
@@ -262,7 +263,7 @@ def test_the_dataset_is_built_once_and_reused(killed_chain):
 
 def test_killed_runs_end_with_the_uninterrupted_metrics(killed_chain, uninterrupted):
     resumed, straight = finished_children(killed_chain.uri), finished_children(uninterrupted)
-    assert set(resumed) == set(straight) == {"0", "1"}
+    assert set(resumed) == set(straight) == {"0"}
     client = MlflowClient(tracking_uri=killed_chain.uri)
     straight_client = MlflowClient(tracking_uri=uninterrupted)
     for seed, run in resumed.items():

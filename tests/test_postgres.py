@@ -25,6 +25,7 @@ from pathlib import Path
 
 import pytest
 
+from benchmark import cli
 from benchmark.tracking import UNIT_KEY_TAG
 
 pytestmark = pytest.mark.usefixtures("isolated_mlflow")
@@ -226,7 +227,7 @@ def _wait_for(uri: str, server: subprocess.Popen, log: Path, timeout: float = 18
 
 
 def test_suite_logs_through_an_mlflow_server_on_postgres(mlflow_server, postgres, tmp_path,
-                                                         work_dir):
+                                                         work_dir, monkeypatch):
     import psycopg
     from mlflow.tracking import MlflowClient
 
@@ -258,7 +259,6 @@ def test_suite_logs_through_an_mlflow_server_on_postgres(mlflow_server, postgres
         assert dict(cursor.fetchall()) == {"FINISHED": len(runs)}
 
     # A second invocation, as from another machine, finds every unit done.
-    again = subprocess.run(command, cwd=tmp_path, env=child_env(), capture_output=True,
-                           text=True, timeout=300)
-    assert again.returncode == 0, again.stderr[-3000:]
+    monkeypatch.chdir(tmp_path)
+    assert cli.main(command[3:-4]) == 0  # in this process: no --threads, no --workers
     assert len(client.search_runs([experiment.experiment_id])) == len(runs)

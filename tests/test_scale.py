@@ -7,8 +7,11 @@ real SQLite MLflow store.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
+import signal
+import sqlite3
 import subprocess
 import sys
 import time
@@ -89,6 +92,78 @@ def test_two_workers_share_one_sqlite_store(tmp_path, tracking_uri, work_dir, mi
         expected = {k: v for k, v in by_seed[run.data.tags["seed"]].items()
                     if k.startswith("eval/")}
         assert expected and {k: run.data.metrics[k] for k in expected} == expected
+
+
+def session_alive(session: int) -> list[int]:
+    """The processes of a session that have not exited (zombies count as exited)."""
+    alive = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[3]) == session and fields[0] not in ("Z", "X"):
+            alive.append(int(stat.parent.name))
+    return alive
+
+
+def running_children(db: Path) -> int:
+    query = ("SELECT count(*) FROM runs r JOIN tags t ON t.run_uuid = r.run_uuid "
+             f"AND t.key = '{UNIT_KEY_TAG}' WHERE r.status = 'RUNNING'")
+    try:
+        with sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=5) as connection:
+            return connection.execute(query).fetchone()[0]
+    except sqlite3.OperationalError:
+        return 0
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux /proc")
+def test_workers_of_a_killed_run_leave_and_a_rerun_finishes(tmp_path, tracking_uri, work_dir,
+                                                            torch_one_thread, monkeypatch):
+    """SIGKILL to `bench run --workers 2` alone (not its workers): the workers see their
+    parent gone and leave within seconds; the next run fails their runs as stale and finishes
+    every unit once."""
+    suite = tmp_path / "pair.toml"
+    suite.write_text(SUITE.replace('preset = "smoke"', 'preset = "long"') + (
+        '[presets.long]\nobservation = "symbolic"\nimitation_samples = 64\n'
+        "[presets.long.dataset]\nnum_samples = 256\ntest_references_per_skill = 2\n"
+        "[presets.long.train]\nsteps = 200\nbatch_size = 32\ncheckpoint_every = 50\n"
+        "[presets.long.eval]\nepisodes_scale = 0.05\n"))
+    args = ["run", "--suite", str(suite), "--tracking-uri", tracking_uri, "--work-dir",
+            str(work_dir), "--no-progress"]
+    env = {**os.environ, "PYTHONPATH": str(REPO_ROOT), "MLFLOW_DISABLE_TELEMETRY": "true",
+           "OMP_NUM_THREADS": "1"}
+    process = subprocess.Popen([sys.executable, "-m", "benchmark.cli", *args, "--threads", "1",
+                                "--workers", "2"], cwd=tmp_path, env=env,
+                               start_new_session=True, stdout=subprocess.DEVNULL,
+                               stderr=subprocess.DEVNULL)
+    db = Path(tracking_uri[len("sqlite:///"):])
+    try:
+        deadline = time.monotonic() + 240
+        while running_children(db) < 2:
+            assert process.poll() is None and time.monotonic() < deadline
+            time.sleep(0.05)
+        process.send_signal(signal.SIGKILL)
+        process.wait()
+        deadline = time.monotonic() + 30
+        while session_alive(process.pid) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        left = session_alive(process.pid)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(process.pid, signal.SIGKILL)
+    assert left == [], "workers outlived their killed parent"
+    assert running_children(db) == 2  # SIGKILL: nobody could end these runs
+
+    monkeypatch.chdir(tmp_path)
+    assert cli.main(args) == 0
+    runs = suite_runs(tracking_uri)
+    assert "RUNNING" not in {run.info.status for run in runs}
+    children = [run for run in runs if UNIT_KEY_TAG in run.data.tags]
+    finished = [run for run in children if run.info.status == "FINISHED"]
+    assert sorted(run.data.tags["seed"] for run in finished) == ["0", "1"]
+    stale = [run for run in runs if STALE_TAG in run.data.tags]
+    assert len(stale) == 3 and {run.info.status for run in stale} == {"FAILED"}  # 2 + parent
 
 
 def test_workers_must_be_positive(tmp_path, tracking_uri, work_dir, capsys):
