@@ -219,6 +219,12 @@ def map_import(yaml_text: str | None, image: bytes | None = None) -> Callable[[P
     return build
 
 
+def study(place: Place, storage: str) -> list[str]:
+    return ["study", "partition-ratio", "--preset", "smoke", "--storage", storage,
+            "--tracking-uri", place.uri, "--work-dir", str(place.work), "--n-trials", "1",
+            "--no-progress"]
+
+
 def command(*args: str) -> Callable[[Place], list[str]]:
     return lambda place: place.run(*args)
 
@@ -274,6 +280,9 @@ CASES: dict[str, tuple[Callable[[Place], list[str]], tuple[str, ...]]] = {
     "tracking-password-not-shown": (
         command("--tracking-uri", "postgresql+psycopg://x:hunter2@127.0.0.1:9/none"),
         ("x:***@",)),
+    "study-journal-is-a-folder": (lambda place: study(place, str(place.work)), ("journal",)),
+    "study-postgres-refused": (lambda place: study(place, "postgresql+psycopg://x@127.0.0.1:9/n"),
+                               ("postgresql",)),
     # map files
     "map-missing": (map_import(None), ("absent.yaml",)),
     "map-python-tag": (map_import("!!python/object/apply:os.mkdir ['" + MARKER + "']\n"),
@@ -285,7 +294,9 @@ CASES: dict[str, tuple[Callable[[Place], list[str]], tuple[str, ...]]] = {
 }
 # Found by this corpus, in code of the navigation issue: PIL's ValueError for a PGM header that
 # is no number escapes benchmark.navigation.maps.read_image (it catches OSError, SyntaxError).
-KNOWN_GAPS = {"map-image-bad-pgm-header"}
+# And in code of the studies issue: an unreachable PostgreSQL storage is a traceback from
+# optuna.create_study, after the MLflow store and the dataset were made.
+KNOWN_GAPS = {"map-image-bad-pgm-header", "study-postgres-refused"}
 
 
 @pytest.fixture
@@ -297,7 +308,7 @@ def place(tmp_path, tracking_uri, work_dir, smoke_dataset, monkeypatch) -> Place
 
 
 @pytest.mark.parametrize("case", [
-    pytest.param(name, marks=pytest.mark.xfail(reason="read_image lets ValueError through",
+    pytest.param(name, marks=pytest.mark.xfail(reason="a gap in another issue's code (above)",
                                                strict=False)) if name in KNOWN_GAPS else name
     for name in CASES])
 def test_bad_input_is_one_line_and_changes_nothing(case, place, capsys):
@@ -322,7 +333,8 @@ def test_bad_input_is_one_line_and_changes_nothing(case, place, capsys):
 def test_the_corpus_is_broad():
     assert len(CASES) >= 20
     kinds = {name.split("-")[0] for name in CASES}
-    assert {"suite", "dataset", "info", "checkpoint", "tracking", "map"} <= kinds
+    assert {"suite", "dataset", "info", "checkpoint", "tracking", "study", "map"} <= kinds
+    assert len(set(CASES) - KNOWN_GAPS) >= 20
 
 
 # --- safe by default ---------------------------------------------------------------------------
