@@ -66,13 +66,19 @@ class CPVNaiveConfig(CPVConfig):
 
 # CraftWorld images have 3 x 3 pixels per cell, and the reference's first conv (k3 s3) turns each
 # cell into one position: 33 x 30 -> 11 x 10. A symbolic observation already is the 11 x 10 cell
-# grid, so there the first conv keeps its size (k3 s1 p1) and the rest of the network sees the
-# same 11 x 10 grid as with images. Frames with a side below this are treated as cell grids.
+# grid, so there the first conv keeps its size (k3 s1 p1). Frames with a side below this are
+# treated as cell grids.
 PIXEL_FRAME_MIN_SIDE = 30
+# A cell grid this small keeps its resolution one layer longer (conv 32 k3 s1 instead of k5 s2):
+# on CraftWorld's one-hot 11 x 10 grid that learned faster per minute and composed better (the
+# learning check: 35 % vs 26 % at 4 skills, see README), at 1.8x the encoder's cost per sample.
+SMALL_GRID_MAX_SIDE = 16
 
 
 class Encoder(nn.Module):
-    """The CPV CNN: 3 convs with ReLU, then a linear layer to ``embedding_dim`` (no activation)."""
+    """The CPV CNN: 3 convs with ReLU, then a linear layer to ``embedding_dim`` (no activation).
+
+    The reference's layout for images; on small cell grids the second conv keeps the grid."""
 
     def __init__(self, in_channels: int, height: int, width: int, embedding_dim: int) -> None:
         super().__init__()
@@ -80,10 +86,14 @@ class Encoder(nn.Module):
             first = nn.Conv2d(in_channels, 16, kernel_size=3, stride=3)
         else:
             first = nn.Conv2d(in_channels, 16, kernel_size=3, stride=1, padding=1)
+        if max(height, width) <= SMALL_GRID_MAX_SIDE:
+            second = nn.Conv2d(16, 32, kernel_size=3, stride=1, padding=1)
+        else:
+            second = nn.Conv2d(16, 32, kernel_size=5, stride=2, padding=2)
         self.convs = nn.Sequential(
             first,
             nn.ReLU(),
-            nn.Conv2d(16, 32, kernel_size=5, stride=2, padding=2),
+            second,
             nn.ReLU(),
             nn.Conv2d(32, 64, kernel_size=3, stride=2, padding=1),
             nn.ReLU(),
