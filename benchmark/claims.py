@@ -53,10 +53,20 @@ def _exists(pid: int) -> str | None:
     return ""
 
 
+def machine() -> str:
+    """This machine: its host name and, where Linux tells it, its boot id (two machines named
+    alike, or one machine rebooted, are told apart; pids are per boot)."""
+    try:
+        boot = Path("/proc/sys/kernel/random/boot_id").read_text().strip()[:8]
+    except OSError:
+        boot = ""
+    return f"{socket.gethostname()}@{boot}".replace("/", "_")
+
+
 def owner() -> str:
-    """This process as an owner: host/pid/start token."""
+    """This process as an owner: machine/pid/start token."""
     pid = os.getpid()
-    return f"{socket.gethostname()}/{pid}/{process_token(pid) or ''}"
+    return f"{machine()}/{pid}/{process_token(pid) or ''}"
 
 
 def owner_tags() -> dict[str, str]:
@@ -69,7 +79,7 @@ def is_live(tags: Mapping[str, str], now: float | None = None) -> bool:
     if recorded is None or recorded.count("/") != 2:
         return False  # opened by a harness without owners: nobody can still be beating for it
     host, pid, token = recorded.split("/")
-    if host == socket.gethostname() and pid.isdigit():
+    if host == machine() and pid.isdigit():
         found = process_token(int(pid))
         return found is not None and (found == token or "" in (found, token))
     try:

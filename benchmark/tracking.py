@@ -60,7 +60,9 @@ def _check_reachable(uri: str) -> None:
         if scheme in ("postgresql", "mysql", "mssql"):
             import sqlalchemy
 
-            engine = sqlalchemy.create_engine(uri, pool_pre_ping=False)
+            # A host that drops packets would otherwise hold us for the TCP timeout (minutes).
+            timeout = {"connect_timeout": _CONNECT_SECONDS} if scheme != "mssql" else {}
+            engine = sqlalchemy.create_engine(uri, connect_args=timeout)
             try:
                 engine.connect().close()
             finally:
