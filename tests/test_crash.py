@@ -158,7 +158,7 @@ def checkpoint_steps(work: Path) -> list[int]:
 
 
 def scratch_folders(work: Path) -> list[Path]:
-    return list((work / "data").glob(".craftworld-*.tmp-*")) if (work / "data").is_dir() else []
+    return list((work / "data").glob(".craftworld-*.tmp*")) if (work / "data").is_dir() else []
 
 
 @pytest.fixture(scope="module")
@@ -254,6 +254,7 @@ def test_one_finished_run_per_unit_and_none_running(killed_chain):
 def test_the_dataset_is_built_once_and_reused(killed_chain):
     folders = [p for p in (killed_chain.work / "data").iterdir() if not p.name.startswith(".")]
     assert len(folders) == 1
+    assert scratch_folders(killed_chain.work) == []  # the killed build's scratch was removed
     parents = [run for run in all_runs(killed_chain.uri)
                if run.data.tags.get("skill_bench.kind") == "suite"]
     reused = {run.data.params.get("dataset.reused") for run in parents
@@ -278,3 +279,21 @@ def test_killed_runs_end_with_the_uninterrupted_metrics(killed_chain, uninterrup
         expected = [(p.step, p.value) for p in straight_client.get_metric_history(
             other.info.run_id, "losses/total")]
         assert sorted(set(history)) == sorted(expected)
+
+
+def test_only_abandoned_builds_of_this_machine_are_removed(tmp_path):
+    from benchmark.claims import machine
+    from benchmark.data.dataset import _remove_abandoned_builds
+
+    ended = subprocess.Popen([sys.executable, "-c", "pass"])
+    ended.wait()
+    folder = tmp_path / "craftworld-abc"
+    names = {"killed": f".{folder.name}.tmp~{machine()}~{ended.pid}~x1",
+             "running": f".{folder.name}.tmp~{machine()}~{os.getpid()}~x2",
+             "elsewhere": f".{folder.name}.tmp~other@1234~{ended.pid}~x3",
+             "another dataset": f".craftworld-def.tmp~{machine()}~{ended.pid}~x4"}
+    for name in names.values():
+        (tmp_path / name).mkdir()
+    _remove_abandoned_builds(folder)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        name for key, name in names.items() if key != "killed")

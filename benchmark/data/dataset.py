@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from benchmark.claims import machine, process_token
 from benchmark.craftworld.env import ENV_VERSION
 from benchmark.craftworld.expert import EXPERT_STYLES
 from benchmark.data import generate
@@ -180,7 +181,11 @@ def build_dataset(config: DatasetConfig, folder: Path, workers: int = 2,
     same parent, then renamed. A failure leaves nothing behind."""
     folder = Path(folder)
     folder.parent.mkdir(parents=True, exist_ok=True)
-    scratch = Path(tempfile.mkdtemp(prefix=f".{folder.name}.tmp-", dir=folder.parent))
+    _remove_abandoned_builds(folder)
+    # The scratch name says who builds in it, so that a build killed with SIGKILL (which
+    # cannot clean up) is recognised and removed by the next one.
+    scratch = Path(tempfile.mkdtemp(prefix=f".{folder.name}.tmp~{machine()}~{os.getpid()}~",
+                                    dir=folder.parent))
     try:
         training = _training_blocks(config, workers, progress)
         tests = _test_blocks(config, workers, progress)
@@ -215,6 +220,15 @@ def build_dataset(config: DatasetConfig, folder: Path, workers: int = 2,
         shutil.rmtree(scratch, ignore_errors=True)
         raise
     return folder
+
+
+def _remove_abandoned_builds(folder: Path) -> None:
+    """Remove the scratch folders of builds of ``folder`` whose process, on this machine, is
+    gone. Builds of other machines (a shared work folder) are left alone."""
+    for scratch in folder.parent.glob(f".{folder.name}.tmp~*~*~*"):
+        _, builder, pid, _ = scratch.name.split("~", 3)
+        if builder == machine() and pid.isdigit() and process_token(int(pid)) is None:
+            shutil.rmtree(scratch, ignore_errors=True)
 
 
 def _replace_folder(new: Path, folder: Path) -> None:
