@@ -1,6 +1,12 @@
 """Reading a suite's results back from the tracking store: the latest FINISHED run of every
-(agent, seed) at one preset, its per-episode table, imitation accuracy, run times and training
-curves. Nothing here knows a suite's agents or protocols: whatever the runs hold is reported.
+(agent, seed) at one preset and the suite's current config, its per-episode table, imitation
+accuracy, run times and training curves. Whatever agents and seeds the runs hold is reported.
+
+Which runs are current is decided by their unit key (``UNIT_KEY_TAG``), computed as ``bench run``
+computes it (``Unit.key``: agent config, preset, protocols, seed, dataset digest): after a change
+to a preset or an agent's config, runs of the old config stay in the store but out of the report.
+A suite whose file is not at hand (not built in) cannot have its keys computed; its report takes
+the key set of the newest suite run (``bench run`` invocation) at the preset instead.
 """
 
 from __future__ import annotations
@@ -16,7 +22,7 @@ import pandas as pd
 from tqdm import tqdm
 
 from benchmark.errors import BenchError
-from benchmark.tracking import Tracker
+from benchmark.tracking import UNIT_KEY_TAG, Tracker
 
 EPISODES_ARTIFACT = "episodes.csv"
 RECONSTRUCTION_ARTIFACT = "disentanglement.png"
@@ -62,12 +68,70 @@ def _agent_runs(tracker: Tracker, suite: str) -> list:
             if "agent" in run.data.tags and "seed" in run.data.tags]
 
 
-def _latest_per_unit(runs: list, preset: str) -> list:
-    """The newest run of each (agent, seed) at the preset: a --force rerun replaces its unit."""
-    latest: dict[tuple[str, int], object] = {}
+def current_key_sets(suite: str, preset: str, runs: list) -> list[set[str]] | None:
+    """The unit keys of the suite at ``preset`` and its current config, one set per observation
+    a run may have used (the suite's, then each ``--observation`` override), for every agent and
+    seed of the suite or of ``runs``; None when the suite cannot be loaded by that name. The
+    keys are computed as ``bench run`` computes them; no dataset is built (only its digest)."""
+    from benchmark.agents import get_agent
+    from benchmark.runner import environment, plan_units
+    from benchmark.suites import OBSERVATIONS, builtin_suites, load_suite, preset_for
+
+    if suite not in builtin_suites():
+        return None
+    definition = load_suite(suite)
+    env = environment(definition.environment)
+    agents = list(definition.agents)
+    for run in runs:
+        name = run.data.tags["agent"]
+        if name not in agents:
+            try:
+                get_agent(name)
+            except BenchError:  # an agent since removed from the harness: never current
+                continue
+            agents.append(name)
+    seeds = sorted({*definition.seeds, *(int(run.data.tags["seed"]) for run in runs)})
+    units = plan_units(definition, agents, seeds)
+    key_sets = []
+    for observation in dict.fromkeys((None, *OBSERVATIONS)):
+        try:
+            chosen = preset_for(definition, preset, observation)
+        except BenchError:  # a preset since removed: no current config to compare with
+            return None
+        digest = env.data_config(chosen.dataset).digest()
+        keys = {unit.key(definition, chosen, digest) for unit in units}
+        if keys not in key_sets:
+            key_sets.append(keys)
+    return key_sets
+
+
+def _newest_key_set(runs: list) -> set[str]:
+    """The unit keys of the newest suite run's (parent run's) units: the fallback when the
+    suite's current keys cannot be computed."""
     for run in runs:  # newest first
+        parent = run.data.tags.get("mlflow.parentRunId")
+        if parent:
+            return {r.data.tags[UNIT_KEY_TAG] for r in runs
+                    if r.data.tags.get("mlflow.parentRunId") == parent
+                    and UNIT_KEY_TAG in r.data.tags}
+    return set()
+
+
+def _latest_per_unit(runs: list, preset: str, key_sets: list[set[str]] | None = None) -> list:
+    """The newest run of each (agent, seed) at the preset among the current units: those of the
+    key set (of ``key_sets``) holding the newest run, or, without key sets, of the newest suite
+    run. A --force rerun replaces its unit; runs of an older config stay out."""
+    at_preset = [run for run in runs if run.data.tags.get("preset") == preset
+                 and UNIT_KEY_TAG in run.data.tags]
+    if key_sets is None:
+        current = _newest_key_set(at_preset)
+    else:
+        current = next((keys for run in at_preset for keys in key_sets
+                        if run.data.tags[UNIT_KEY_TAG] in keys), set())
+    latest: dict[tuple[str, int], object] = {}
+    for run in at_preset:  # newest first
         tags = run.data.tags
-        if tags.get("preset") == preset:
+        if tags[UNIT_KEY_TAG] in current:
             latest.setdefault((tags["agent"], int(tags["seed"])), run)
     return list(latest.values())
 
@@ -122,11 +186,16 @@ def load_results(tracker: Tracker, suite: str, preset: str | None = None,
                          f"(experiment skill-bench/{suite}); run `bench run --suite {suite}` "
                          "first")
     chosen = preset or runs[0].data.tags.get("preset", "")
-    picked = _latest_per_unit(runs, chosen)
-    if not picked:
+    at_preset = [run for run in runs if run.data.tags.get("preset") == chosen]
+    if not at_preset:
         presets = sorted({run.data.tags.get("preset", "?") for run in runs})
         raise BenchError(f"suite {suite!r} has no finished runs at preset {chosen!r}; "
                          f"presets with runs: {', '.join(presets)}")
+    picked = _latest_per_unit(at_preset, chosen, current_key_sets(suite, chosen, at_preset))
+    if not picked:
+        raise BenchError(f"suite {suite!r} has finished runs at preset {chosen!r}, but none "
+                         "of its current config (the suite, its agents' configs or the preset "
+                         f"changed since); run `bench run --suite {suite} --preset {chosen}`")
     order = {name: index for index, name in enumerate(agent_order or [])}
     picked.sort(key=lambda run: (order.get(run.data.tags["agent"], len(order)),
                                  run.data.tags["agent"], int(run.data.tags["seed"])))

@@ -5,6 +5,7 @@ data-driven navigation table, and bad input refused with nothing written."""
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import shutil
 from pathlib import Path
@@ -15,9 +16,12 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from benchmark import cli
-from benchmark.runner import run_suite
+from benchmark.data.dataset import DatasetConfig
+from benchmark.runner import plan_units, run_suite
 from benchmark.suites import load_preset, load_suite
+from benchmark.tracking import UNIT_KEY_TAG, Tracker
 from reports.report import make_report
+from reports.store import load_results
 from reports.tables import build_report, cells_frame, spec_for, to_latex, to_markdown
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread", "isolated_mlflow")
@@ -89,6 +93,33 @@ def test_bad_report_input_is_one_line_and_writes_nothing(case, smoke_store, tmp_
     assert code == 2 and error.startswith("error: ") and error.count("\n") == 1
     assert not out.exists() and not (tmp_path / "absent.db").exists()
     assert len(MlflowClient(smoke_store).search_experiments()) == before
+
+
+@pytest.mark.parametrize("change", ["agent config", "preset", "suite without a file"])
+def test_report_holds_only_the_current_config(change, tracking_uri, work_dir):
+    """Two smoke runs of one suite with different configs in one store: seeds 0 and 1 at the
+    old config, then seed 0 at the new one. The report holds seed 0 of the new config only,
+    not the old config's seed 1 beside it."""
+    suite, preset = load_suite("sota"), load_preset("smoke")
+    old_suite, old_preset = suite, preset
+    if change == "agent config":
+        old_suite = dataclasses.replace(suite, agent_config={"cpv-naive": {"hidden_dim": 32}})
+    elif change == "preset":
+        old_preset = dataclasses.replace(preset, train={**preset.train, "steps": 10})
+    else:  # no suite file to compute keys from: the newest suite run's units are current
+        suite = dataclasses.replace(suite, name="custom")
+        old_suite = dataclasses.replace(suite, agent_config={"cpv-naive": {"hidden_dim": 32}})
+    run_suite(old_suite, old_preset, tracking_uri, agents=["cpv-naive"], seeds=[0, 1],
+              work_dir=work_dir, progress=False)
+    run_suite(suite, preset, tracking_uri, agents=["cpv-naive"], seeds=[0], work_dir=work_dir,
+              progress=False)
+    results = load_results(Tracker(tracking_uri), suite.name, progress=False)
+    assert list(results.runs_table["seed"]) == [0]
+    assert set(results.episodes["seed"]) == {0}
+    (unit,) = plan_units(suite, ["cpv-naive"], [0])
+    current = unit.key(suite, preset, DatasetConfig(**preset.dataset).digest())
+    assert [run.data.tags[UNIT_KEY_TAG] for run in results.runs] == [current]
+    assert len(results.parents) == 1
 
 
 def synthetic(agents: list[str], protocols: list[str], seeds: int = 3, episodes: int = 10,
