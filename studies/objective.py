@@ -46,36 +46,46 @@ class StudySettings:
     progress: bool = False
 
 
+class _Pruned(SystemExit):
+    """A pruned trial carried through ``Tracker.run``, which ends a run KILLED on SystemExit
+    (FAILED on any other error); ``trial_run`` raises the TrialPruned again outside it."""
+
+
 @contextmanager
-def trial_run(tracker, settings: StudySettings, parent_id: str, trial) -> Iterator[str]:
-    """The trial's nested run; its end status and tag follow how the trial ended."""
+def trial_run(tracker, settings: StudySettings, parent_id: str, trial,
+              heartbeat=None) -> Iterator[str]:
+    """The trial's nested run, opened by the harness's ``Tracker.run`` (owner and heartbeat
+    tags: a killed study's runs are found stale and failed). It ends FINISHED, KILLED when the
+    trial is pruned or interrupted, FAILED on an error; its trial-state tag says which."""
     import optuna
 
-    tags = {"mlflow.parentRunId": parent_id, STUDY_NAME_TAG: settings.study_name,
-            TRIAL_NUMBER_TAG: str(trial.number), "skill_bench.kind": "trial",
-            "agent": settings.space.agent, "preset": settings.preset}
-    run_id = tracker.client.create_run(settings.experiment_id, run_name=f"trial-{trial.number}",
-                                       tags=tags).info.run_id
+    tags = {STUDY_NAME_TAG: settings.study_name, TRIAL_NUMBER_TAG: str(trial.number),
+            "skill_bench.kind": "trial", "agent": settings.space.agent,
+            "preset": settings.preset}
     try:
-        yield run_id
-    except optuna.TrialPruned:
-        tracker.set_tags(run_id, {TRIAL_STATE_TAG: "PRUNED"})
-        tracker.client.set_terminated(run_id, "KILLED")
-        raise
-    except BaseException:
-        tracker.set_tags(run_id, {TRIAL_STATE_TAG: "FAIL"})
-        tracker.client.set_terminated(run_id, "FAILED")
-        raise
-    tracker.set_tags(run_id, {TRIAL_STATE_TAG: "COMPLETE"})
-    tracker.client.set_terminated(run_id, "FINISHED")
+        with tracker.run(settings.experiment_id, f"trial-{trial.number}", tags, parent_id,
+                         heartbeat) as run_id:
+            try:
+                yield run_id
+            except optuna.TrialPruned as pruned:
+                tracker.set_tags(run_id, {TRIAL_STATE_TAG: "PRUNED"})
+                raise _Pruned() from pruned
+            except BaseException:
+                tracker.set_tags(run_id, {TRIAL_STATE_TAG: "FAIL"})
+                raise
+            tracker.set_tags(run_id, {TRIAL_STATE_TAG: "COMPLETE"})
+    except _Pruned as carried:
+        raise carried.__cause__ from None
 
 
 class Objective:
     """Callable by Optuna; loads the dataset and validation references once per process."""
 
-    def __init__(self, settings: StudySettings, parent_id: str) -> None:
+    def __init__(self, settings: StudySettings, parent_id: str, heartbeat=None) -> None:
         self.settings = settings
         self.parent_id = parent_id
+        self.heartbeat = heartbeat
+        """the process's ``benchmark.claims.Heartbeat``, which keeps trial runs alive"""
         self._loaded = None
 
     def _load(self):
@@ -105,7 +115,7 @@ class Objective:
         preset, validation, protocols, sampler, eval_settings, tracker = self._load()
         space = self.settings.space
         value = space.suggest(trial)
-        with trial_run(tracker, self.settings, self.parent_id, trial) as run_id:
+        with trial_run(tracker, self.settings, self.parent_id, trial, self.heartbeat) as run_id:
             config = dataclasses.asdict(_config(space, value))
             tracker.log_params(run_id, {space.field: value, "agent": space.agent,
                                         "protocols": list(self.settings.protocols),

@@ -9,8 +9,12 @@ workers never race to migrate a fresh database.
 from __future__ import annotations
 
 import multiprocessing
+import os
 import re
+import signal
 import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -67,17 +71,37 @@ def make_sampler(seed: int, worker: int, trials_before: int, workers: int):
 
 
 def _worker(settings: StudySettings, parent_id: str, worker: int, workers: int,
-            trials: int, timeout: float | None, trials_before: int) -> None:
+            trials: int, timeout: float | None, trials_before: int, heartbeat=None,
+            parent: tuple[int, str | None] | None = None) -> None:
+    """Run a worker's share of trials. In a worker process (``parent`` given) SIGTERM unwinds
+    like Ctrl-C, so its trial run ends KILLED, and a heartbeat of its own keeps that run alive
+    while the study process (``parent``) lives."""
     import optuna
     import torch
+
+    from benchmark.claims import Heartbeat
+    from benchmark.tracking import Tracker
 
     torch.set_num_threads(settings.threads)
     study = optuna.load_study(
         study_name=settings.study_name, storage=open_storage(settings.storage),
         sampler=make_sampler(settings.sampler_seed, worker, trials_before, workers),
         pruner=make_pruner(settings.pruner))
-    study.optimize(Objective(settings, parent_id), n_trials=trials, timeout=timeout,
-                   show_progress_bar=settings.progress and workers == 1)
+
+    def optimize(beat) -> None:
+        study.optimize(Objective(settings, parent_id, beat), n_trials=trials, timeout=timeout,
+                       show_progress_bar=settings.progress and workers == 1)
+
+    if parent is None:
+        optimize(heartbeat)
+        return
+    signal.signal(signal.SIGTERM, _exit_on_sigterm)
+    with Heartbeat(Tracker(settings.tracking_uri).set_tag, watch=parent) as own:
+        optimize(own)
+
+
+def _exit_on_sigterm(signum: int, _frame: object) -> None:
+    raise SystemExit(128 + signum)  # unwinds like Ctrl-C: the trial's run ends KILLED
 
 
 def _shares(trials: int, workers: int) -> list[int]:
@@ -86,48 +110,88 @@ def _shares(trials: int, workers: int) -> list[int]:
 
 
 def _run_workers(settings: StudySettings, parent_id: str, trials: int, workers: int,
-                 timeout: float | None, trials_before: int) -> None:
+                 timeout: float | None, trials_before: int, heartbeat=None) -> None:
     if workers == 1:
-        _worker(settings, parent_id, 0, 1, trials, timeout, trials_before)
+        _worker(settings, parent_id, 0, 1, trials, timeout, trials_before, heartbeat)
         return
+    from benchmark.claims import process_token
+
     # A fork server, not fork: forking a process whose torch threads hold a lock can hang.
     # The server imports the heavy modules once; each worker forks from it ready to go.
     context = multiprocessing.get_context("forkserver")
     context.set_forkserver_preload(["torch", "mlflow", "optuna", "studies.objective",
                                     "benchmark.protocols", "benchmark.training"])
+    me = (os.getpid(), process_token(os.getpid()))
     processes = [context.Process(target=_worker, args=(settings, parent_id, index, workers,
-                                                       share, timeout, trials_before))
+                                                       share, timeout, trials_before, None,
+                                                       me))
                  for index, share in enumerate(_shares(trials, workers)) if share]
-    for process in processes:
-        process.start()
-    for process in processes:
-        process.join()
+    try:
+        for process in processes:
+            process.start()
+        for process in processes:
+            process.join()
+    finally:
+        for process in processes:
+            if process.is_alive():  # we are unwinding (SIGTERM, Ctrl-C): end the trials KILLED
+                process.terminate()
+                process.join()
     failed = [p.exitcode for p in processes if p.exitcode != 0]
     if failed:
-        raise RuntimeError(f"{len(failed)} study worker(s) failed (exit codes {failed})")
+        raise BenchError(f"{len(failed)} of {len(processes)} study workers failed (exit codes "
+                         f"{failed}); their trials are marked FAIL in the study and their runs "
+                         "FAILED; rerun the command to resume the study")
 
 
-def _parent_run(tracker, settings: StudySettings, space: SearchSpace) -> str:
-    """The study's parent run: the existing one when the study is resumed."""
+@contextmanager
+def _parent_run(tracker, settings: StudySettings, space: SearchSpace,
+                heartbeat=None) -> Iterator[str]:
+    """The study's parent run, open while the study runs: a new one (``Tracker.run``), or the
+    existing one reopened when the study is resumed. Either carries this process as its owner
+    and heartbeat, and ends FINISHED, FAILED on an error or KILLED on Ctrl-C or SIGTERM."""
     found = tracker.client.search_runs(
         [settings.experiment_id],
         filter_string=f"tags.`{STUDY_NAME_TAG}` = '{settings.study_name}' and "
                       f"tags.`{STORAGE_TAG}` = '{redact(settings.storage)}' and "
                       "tags.`skill_bench.kind` = 'study'", max_results=1)
     if found:
-        run_id = found[0].info.run_id
-        tracker.client.update_run(run_id, status="RUNNING")
-        return run_id
+        with _reopened(tracker, found[0].info.run_id, heartbeat) as run_id:
+            yield run_id
+        return
     tags = {STUDY_NAME_TAG: settings.study_name, STORAGE_TAG: redact(settings.storage),
             "skill_bench.kind": "study", "agent": space.agent, "preset": settings.preset}
-    run_id = tracker.client.create_run(settings.experiment_id,
-                                       run_name=f"study-{settings.study_name}",
-                                       tags=tags).info.run_id
-    tracker.log_params(run_id, {"space": asdict(space), "protocols": list(settings.protocols),
-                                "seeds": list(settings.seeds), "pruner": settings.pruner,
-                                "sampler": "TPE", "sampler_seed": settings.sampler_seed,
-                                "objective": "mean validation success over (seed, protocol)"})
-    return run_id
+    with tracker.run(settings.experiment_id, f"study-{settings.study_name}", tags,
+                     heartbeat=heartbeat) as run_id:
+        tracker.log_params(run_id, {"space": asdict(space),
+                                    "protocols": list(settings.protocols),
+                                    "seeds": list(settings.seeds), "pruner": settings.pruner,
+                                    "sampler": "TPE", "sampler_seed": settings.sampler_seed,
+                                    "objective": "mean validation success over (seed, protocol)"})
+        yield run_id
+
+
+@contextmanager
+def _reopened(tracker, run_id: str, heartbeat=None) -> Iterator[str]:
+    """An ended run RUNNING again under this process (owner and heartbeat tags, as
+    ``Tracker.run`` gives a new run), ended as ``Tracker.run`` ends its runs."""
+    from benchmark.claims import owner_tags
+
+    tracker.set_tags(run_id, owner_tags())
+    tracker.client.update_run(run_id, status="RUNNING")
+    if heartbeat is not None:
+        heartbeat.add(run_id)
+    try:
+        yield run_id
+    except (KeyboardInterrupt, SystemExit):
+        tracker.client.set_terminated(run_id, "KILLED")
+        raise
+    except BaseException:
+        tracker.client.set_terminated(run_id, "FAILED")
+        raise
+    finally:
+        if heartbeat is not None:
+            heartbeat.discard(run_id)
+    tracker.client.set_terminated(run_id, "FINISHED")
 
 
 def _create_study(settings: StudySettings, space: SearchSpace):
@@ -228,6 +292,7 @@ def run_study(space: SearchSpace, preset: str, protocols: list[str], seeds: list
     """Run (or resume) a study; every input is checked before anything is written."""
     import optuna
 
+    from benchmark.claims import Heartbeat
     from benchmark.data.dataset import DatasetConfig, make_dataset
     from benchmark.suites import load_preset
     from benchmark.tracking import Tracker
@@ -238,19 +303,17 @@ def run_study(space: SearchSpace, preset: str, protocols: list[str], seeds: list
     tracker = Tracker(tracking_uri)
     folder, _ = make_dataset(DatasetConfig(**chosen.dataset), Path(work_dir) / "data",
                              progress=progress)
+    experiment_id = tracker.experiment(EXPERIMENT)
+    tracker.fail_stale_runs(experiment_id)  # runs of a killed study: FAILED, not RUNNING
     settings = StudySettings(space, preset, names, tuple(seeds), storage, study_name,
-                             tracker.uri, tracker.experiment(EXPERIMENT), folder, pruner,
-                             sampler_seed, threads, progress)
+                             tracker.uri, experiment_id, folder, pruner, sampler_seed, threads,
+                             progress)
     study = _create_study(settings, space)
     trials_before = len(study.trials)
-    parent_id = _parent_run(tracker, settings, space)
-    try:
-        _run_workers(settings, parent_id, n_trials, workers, timeout, trials_before)
+    with (Heartbeat(tracker.set_tag) as heartbeat,
+          _parent_run(tracker, settings, space, heartbeat) as parent_id):
+        _run_workers(settings, parent_id, n_trials, workers, timeout, trials_before, heartbeat)
         study = optuna.load_study(study_name=study_name, storage=open_storage(storage))
         best_value, best_params = _log_best(study, tracker, parent_id)
         plots = _save_plots(study, tracker, parent_id)
-    except BaseException:
-        tracker.client.set_terminated(parent_id, "FAILED")
-        raise
-    tracker.client.set_terminated(parent_id, "FINISHED")
     return StudyResult(study_name, parent_id, len(study.trials), best_value, best_params, plots)

@@ -3,16 +3,22 @@ real MLflow store; real smoke training and validation rollouts in every trial.""
 
 from __future__ import annotations
 
+from pathlib import Path
+from types import SimpleNamespace
+
 import optuna
 import pytest
 from mlflow.tracking import MlflowClient
 
 from benchmark import cli
+from benchmark.claims import HEARTBEAT_TAG, OWNER_TAG, machine
 from benchmark.data.dataset import CraftDataset
 from benchmark.errors import BenchError
+from benchmark.tracking import Tracker
+from studies.objective import StudySettings, trial_run
 from studies.space import search_space
 from studies.storage import check_storage
-from studies.study import EXPERIMENT, run_study
+from studies.study import EXPERIMENT, _run_workers, run_study
 from studies.validation import validation_dataset
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread", "isolated_mlflow")
@@ -49,10 +55,25 @@ def test_sqlite_study_tracks_every_trial_and_resumes(tracking_uri, work_dir, tmp
     parent = MlflowClient(tracking_uri).get_run(first.parent_run_id)
     assert "best.learning_rate" in parent.data.params
 
+    assert all(OWNER_TAG in r.data.tags and HEARTBEAT_TAG in r.data.tags for r in runs)
+    assert parent.info.status == "FINISHED" and OWNER_TAG in parent.data.tags
+
+    # A study killed with SIGKILL: its parent and a trial run stay RUNNING, owned by a process
+    # that is gone. The next start fails them as stale, and the resumed study reopens its parent.
+    client = MlflowClient(tracking_uri)
+    gone = {OWNER_TAG: f"{machine()}/999999999/1"}
+    client.update_run(first.parent_run_id, "RUNNING")
+    client.set_tag(first.parent_run_id, OWNER_TAG, gone[OWNER_TAG])
+    stale = client.create_run(parent.info.experiment_id, tags={
+        **gone, "optuna.study_name": "lr", "mlflow.parentRunId": first.parent_run_id})
     resumed = study(tracking_uri, work_dir, storage, "lr", 1)
     loaded = optuna.load_study(study_name="lr", storage=storage)
     assert [t.number for t in loaded.trials] == [0, 1, 2]
     assert resumed.parent_run_id == first.parent_run_id
+    assert client.get_run(stale.info.run_id).info.status == "FAILED"
+    reopened = client.get_run(first.parent_run_id)
+    assert reopened.info.status == "FINISHED"
+    assert reopened.data.tags[OWNER_TAG] != gone[OWNER_TAG]
     assert len(trial_runs(tracking_uri, "lr")) == 3
 
 
@@ -83,6 +104,39 @@ def test_pruned_trial_is_pruned_in_optuna_and_mlflow(tracking_uri, work_dir, tmp
     assert trial.state == optuna.trial.TrialState.PRUNED
     (run,) = trial_runs(tracking_uri, "pruned")
     assert run.data.tags["optuna.trial_state"] == "PRUNED" and run.info.status == "KILLED"
+
+
+@pytest.mark.parametrize("error, status, state", [
+    (KeyboardInterrupt, "KILLED", "FAIL"), (optuna.TrialPruned, "KILLED", "PRUNED"),
+    (RuntimeError, "FAILED", "FAIL"), (None, "FINISHED", "COMPLETE")])
+def test_trial_run_ends_as_the_harness_ends_runs(error, status, state, tracking_uri):
+    """Ctrl-C in a trial ends its run KILLED (as `bench run` does), not FAILED; a pruned trial
+    ends KILLED tagged PRUNED; the run has an owner and a parent."""
+    tracker = Tracker(tracking_uri)
+    experiment = tracker.experiment(EXPERIMENT)
+    with tracker.run(experiment, "study", {}) as parent_id:
+        settings = StudySettings(search_space("cpv-full", "learning_rate", 1e-4, 1e-2, log=True),
+                                 "smoke", ("1,1",), (0,), "study.log", "s", tracker.uri,
+                                 experiment, Path("data"))
+        with pytest.raises(error or ZeroDivisionError) as raised:
+            with trial_run(tracker, settings, parent_id, SimpleNamespace(number=3)) as run_id:
+                if error is not None:
+                    raise error()
+            raise ZeroDivisionError
+        assert raised.type is (error or ZeroDivisionError)
+    run = MlflowClient(tracking_uri).get_run(run_id)
+    assert run.info.status == status and run.data.tags["optuna.trial_state"] == state
+    assert run.data.tags["mlflow.parentRunId"] == parent_id and OWNER_TAG in run.data.tags
+
+
+def test_failed_study_workers_are_a_one_line_error(tracking_uri, tmp_path):
+    """Worker processes that fail (here: no such study in the storage) are a BenchError, which
+    the command line prints as one line."""
+    settings = StudySettings(search_space("cpv-full", "learning_rate", 1e-4, 1e-2, log=True),
+                             "smoke", ("1,1",), (0,), str(tmp_path / "study.log"), "absent",
+                             tracking_uri, "0", tmp_path)
+    with pytest.raises(BenchError, match="2 of 2 study workers failed"):
+        _run_workers(settings, "no-parent", 2, 2, None, 0)
 
 
 def test_validation_references_are_not_the_test_references(smoke_dataset):
