@@ -125,6 +125,18 @@ def test_missing_or_foreign_image(tmp_path: Path) -> None:
         load_map(path)
 
 
+@pytest.mark.parametrize("content", [b"P5 garbage", b"P5\n4 x\n255\n" + bytes(16),
+                                     b"P5\n4 4\nmax\n" + bytes(16)])
+def test_a_bad_pgm_header_is_a_one_line_error(tmp_path: Path, content: bytes) -> None:
+    """PIL raises ValueError for a size or maximum that is no number."""
+    (tmp_path / "bad.pgm").write_bytes(content)
+    path = tmp_path / "m.yaml"
+    path.write_text("image: bad.pgm\nresolution: 0.1\n")
+    with pytest.raises(BenchError, match=r"bad\.pgm is not a readable PGM or PNG") as caught:
+        load_map(path)
+    assert "\n" not in str(caught.value)
+
+
 def test_a_map_without_free_cells_is_refused(tmp_path: Path) -> None:
     path = _write_map(tmp_path, np.full((20, 20), 205), "image: m.pgm\nresolution: 0.1\n")
     with pytest.raises(BenchError, match="no free navigation cell"):

@@ -142,7 +142,10 @@ def read_image(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
                                  "PGM, PNG")
             image.load()
             return _grey_and_alpha(image)
-    except (UnidentifiedImageError, OSError, SyntaxError) as error:
+    except BenchError:
+        raise
+    # PIL's ValueError: a PGM header whose size or maximum is no number.
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as error:
         raise BenchError(f"map image {path} is not a readable PGM or PNG "
                          f"({_first_line(error)})") from None
 
