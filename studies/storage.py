@@ -16,6 +16,7 @@ from benchmark.errors import BenchError
 DEFAULT_STORAGE = "sqlite:///optuna.db"
 RDB_SCHEMES = ("sqlite", "postgresql", "mysql", "mssql", "oracle")
 HEARTBEAT_SECONDS = 60
+CONNECT_SECONDS = 10
 
 
 def _scheme(spec: str) -> str | None:
@@ -41,7 +42,28 @@ def check_storage(spec: str) -> str:
         if not path or not Path(path).expanduser().resolve().parent.is_dir():
             raise BenchError(f"bad SQLite storage {spec!r}; expected sqlite:///PATH in an "
                              "existing folder")
+    else:
+        _check_reachable(spec, scheme)
     return spec
+
+
+def _check_reachable(spec: str, scheme: str) -> None:
+    """One short connection to a database server: one that is down or refuses us is a one-line
+    error before any study or run is created, not a traceback from optuna.create_study after."""
+    try:
+        import sqlalchemy
+
+        # A host that drops packets would otherwise hold us for the TCP timeout (minutes).
+        timeout = {"connect_timeout": CONNECT_SECONDS} if scheme in ("postgresql", "mysql") else {}
+        engine = sqlalchemy.create_engine(spec, connect_args=timeout)
+        try:
+            engine.connect().close()
+        finally:
+            engine.dispose()
+    except Exception as error:  # a driver missing, a refused connection, a host unknown
+        reason = str(getattr(error, "orig", None) or error).strip().splitlines()
+        raise BenchError(f"cannot open study storage {redact(spec)!r}: "
+                         f"{(reason or [type(error).__name__])[0][:200]}") from None
 
 
 def is_journal(spec: str) -> bool:

@@ -155,6 +155,7 @@ def test_validation_references_are_not_the_test_references(smoke_dataset):
                        "--high", "0.9"]),
     ("empty range", ["partition-ratio", "--low", "0.6", "--high", "0.4"]),
     ("bad storage", ["epsilon", "--storage", "redis://localhost/0"]),
+    ("unreachable storage", ["epsilon", "--storage", "postgresql://x:hunter2@127.0.0.1:9/n"]),
     ("invalid end", ["partition-ratio", "--low", "0", "--high", "0.5"]),
     ("text field", ["field", "--agent", "skill", "--field", "composition_form", "--low", "0",
                     "--high", "1"]),
@@ -167,6 +168,7 @@ def test_bad_study_input_is_one_line_and_writes_nothing(case, extra, tmp_path, m
     code = cli.main(["study", *extra, "--preset", "smoke", "--no-progress"])
     error = capsys.readouterr().err
     assert code == 2 and error.startswith("error: ") and error.count("\n") == 1, error
+    assert "hunter2" not in error
     assert list(tmp_path.iterdir()) == []
 
 
