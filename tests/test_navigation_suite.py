@@ -225,3 +225,30 @@ def test_plan_command_and_its_bad_input(tmp_path, capsys, untrained_checkpoint) 
                           str(tmp_path / "none.pt"), "--pose", "1,1", "--goal", "2,2")
     _one_line_error(code, err, "no checkpoint file")
     assert occupancy.classes[tuple(np.argwhere(occupancy.classes == FREE)[0])] == FREE
+
+
+def test_plan_picture_is_drawn_at_the_policy_cell_size(tmp_path, capsys, monkeypatch,
+                                                        untrained_checkpoint) -> None:
+    """A run's policy brings its own cell size (0.25 m here); the picture is drawn on the map
+    at that size, the grid the plan was made on, not at --cell-size (default 0.5 m)."""
+    from benchmark.navigation import inference
+    from benchmark.navigation.core import readable_picture
+    from benchmark.navigation.grid import crop
+
+    map_file = write_procedural_map(tmp_path)
+    policy = inference.load_policy(untrained_checkpoint, cell_size=0.25)
+    monkeypatch.setattr(inference, "load_run", lambda run_id, uri=None: policy)
+    grid = quantise(load_map(map_file), GridSettings(cell_size=0.25))
+    cells = np.argwhere(grid.free)
+    pose, goal = _metres(grid, cells[0]), _metres(grid, cells[len(cells) // 2])
+    code, _, err = _bench(capsys, "maps", "plan", "--map", str(map_file), "--run", "any",
+                          "--pose={},{}".format(*pose), "--goal={},{}".format(*goal),
+                          "--picture", str(tmp_path / "plan.png"))
+    assert code == 0, err
+    result = plan(map_file, pose, goal, policy)
+    top, left = result.window
+    unlimited = quantise(load_map(map_file), GridSettings(cell_size=0.25, largest_region=False))
+    local = np.array([(r - top, c - left) for r, c in result.path])
+    expected = readable_picture(crop(unlimited.free, top, left, policy.grid_size), local[0],
+                                np.array(result.target_cell) - (top, left), path=local)
+    assert np.array_equal(np.asarray(Image.open(tmp_path / "plan.png")), expected)

@@ -141,24 +141,23 @@ def _command_plan(args: argparse.Namespace) -> None:
           f"{len(result.shortest_path) - 1}")
     print("path (x, y m): " + " ".join(f"({x:.2f},{y:.2f})" for x, y in result.path_metres))
     if args.picture:
-        _save_plan_picture(args, result, policy.grid_size)
+        _save_plan_picture(args.picture, result, policy.grid_size)
 
 
-def _save_plan_picture(args: argparse.Namespace, result, size: int) -> None:
+def _save_plan_picture(picture: Path, result, size: int) -> None:
+    """The policy's window and planned path, drawn on the grid the plan was made on (the map
+    at the policy's cell size, not --cell-size, which a run's own cell size overrides)."""
     from PIL import Image
 
     from benchmark.navigation.core import readable_picture
-    from benchmark.navigation.grid import GridSettings, crop, quantise
-    from benchmark.navigation.maps import load_map
+    from benchmark.navigation.grid import crop
 
-    grid = quantise(load_map(args.map), GridSettings(cell_size=args.cell_size,
-                                                     largest_region=False))
     top, left = result.window
-    window = crop(grid.free, top, left, size)
+    window = crop(result.grid.free, top, left, size)
     local = np.array([(r - top, c - left) for r, c in result.path])
     target = np.array(result.target_cell) - (top, left)
-    Image.fromarray(readable_picture(window, local[0], target, path=local)).save(args.picture)
-    print(f"picture {args.picture}")
+    Image.fromarray(readable_picture(window, local[0], target, path=local)).save(picture)
+    print(f"picture {picture}")
 
 
 __all__ = ["command_maps", "import_map", "preview_picture", "register"]

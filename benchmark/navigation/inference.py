@@ -63,6 +63,8 @@ class Plan:
     """the goal, or the waypoint on the way to it when the goal is beyond the window"""
     window: tuple[int, int] = field(default=(0, 0))
     """(top, left) of the window in the map grid"""
+    grid: NavGrid | None = field(default=None, repr=False, compare=False)
+    """the map quantised at the policy's cell size: the grid the cells above index"""
 
 
 def load_policy(checkpoint: str | Path, cell_size: float = 0.5) -> Policy:
@@ -155,7 +157,7 @@ def plan(map_file: str | Path, pose: tuple[float, ...], goal: tuple[float, float
     return Plan(move=move, move_name=ACTION_NAMES[move] if moves else "arrived", path=path,
                 path_metres=[grid.cell_to_world(r, c) for r, c in path], reached=reached,
                 shortest_path=[(int(r), int(c)) for r, c in shortest], robot_cell=robot,
-                goal_cell=goal_cell, target_cell=target, window=(top, left))
+                goal_cell=goal_cell, target_cell=target, window=(top, left), grid=grid)
 
 
 def _roll_out(agent: Agent, window: np.ndarray, start: np.ndarray, target: np.ndarray,
