@@ -112,11 +112,14 @@ def load_suite(name_or_path: str) -> Suite:
             seeds=tuple(_integers(data.get("seeds", [0]), path)),
             preset=str(data.get("preset", "cpu")),
             description=str(data.get("description", "")),
-            agent_config=dict(data.get("agent_config", {})),
+            agent_config=_tables(data.get("agent_config", {}), "agent_config", path,
+                                 "[agent_config.AGENT] tables of config fields"),
             observation=data.get("observation"),
             environment=str(data.get("environment", DEFAULT_ENVIRONMENT)),
-            presets=dict(data.get("presets", {})),
-            reference_results=tuple(data.get("reference_results", ())),
+            presets=_tables(data.get("presets", {}), "presets", path,
+                            "[presets.NAME] tables of preset settings"),
+            reference_results=tuple(_list_of_tables(data.get("reference_results", []),
+                                                    "reference_results", path)),
         )
     except KeyError as error:
         raise BenchError(f"suite file {path}: missing key {error.args[0]!r}") from None
@@ -135,6 +138,25 @@ def _strings(value: Any, key: str, path: Path) -> list[str]:
     if not isinstance(value, list) or not value or not all(isinstance(v, str) for v in value):
         raise BenchError(f"suite file {path}: {key} must be a non-empty list of strings, "
                          f"got {value!r}")
+    return value
+
+
+def _tables(value: Any, key: str, path: Path, allowed: str) -> dict[str, dict[str, Any]]:
+    """A table whose every value is itself a table (agent_config, presets)."""
+    if not isinstance(value, dict):
+        raise BenchError(f"suite file {path}: {key} must be a table of tables ({allowed}), "
+                         f"got {value!r}")
+    for name, entry in value.items():
+        if not isinstance(entry, dict):
+            raise BenchError(f"suite file {path}: {key}.{name} must be a table ({allowed}), "
+                             f"got {entry!r}")
+    return dict(value)
+
+
+def _list_of_tables(value: Any, key: str, path: Path) -> list[dict[str, Any]]:
+    if not isinstance(value, list) or not all(isinstance(entry, dict) for entry in value):
+        raise BenchError(f"suite file {path}: {key} must be an array of tables "
+                         f"([[{key}]] entries), got {value!r}")
     return value
 
 
@@ -157,14 +179,25 @@ def load_preset(name: str, presets: dict[str, Any] | None = None) -> Preset:
     if name not in presets:
         raise BenchError(f"unknown preset {name!r}; allowed: {', '.join(sorted(presets))}")
     data = presets[name]
+    if not isinstance(data, dict):
+        raise BenchError(f"preset {name} must be a table of settings, got {data!r}")
     unknown = set(data) - PRESET_KEYS
     if unknown:
         raise BenchError(f"preset {name}: unknown key {sorted(unknown)[0]!r}")
     if data.get("observation") not in OBSERVATIONS:
         raise BenchError(f"preset {name}: observation {data.get('observation')!r}; allowed: "
                          f"{', '.join(OBSERVATIONS)}")
-    if int(data.get("imitation_samples", 1024)) < 1:
-        raise BenchError(f"preset {name}: imitation_samples must be positive")
+    samples = data.get("imitation_samples", 1024)
+    if not isinstance(samples, int) or isinstance(samples, bool) or samples < 1:
+        raise BenchError(f"preset {name}: imitation_samples must be a positive integer, got "
+                         f"{samples!r}")
+    for key in ("dataset", "train", "eval", "analysis"):
+        if not isinstance(data.get(key, {}), dict):
+            raise BenchError(f"preset {name}: {key} must be a table ([...{key}] settings), "
+                             f"got {data[key]!r}")
+    for key in ("device", "description"):
+        if not isinstance(data.get(key, ""), str):
+            raise BenchError(f"preset {name}: {key} must be a string, got {data[key]!r}")
     return Preset(name=name, observation=data["observation"], device=data.get("device", "cpu"),
                   imitation_samples=int(data.get("imitation_samples", 1024)),
                   dataset=dict(data.get("dataset", {})), train=dict(data.get("train", {})),
