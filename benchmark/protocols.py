@@ -201,7 +201,7 @@ def run_protocol(agent: Agent, dataset: CraftDataset, protocol: Protocol,
             break
         logits = agent.action_logits(task[live], start[live], render(world.pack()[live]))
         actions = np.full(count, -1, dtype=np.int16)
-        actions[live] = _choose(logits, settings.greedy, torch_rng)
+        actions[live] = choose(logits, settings.greedy, torch_rng)
         changes = world.step(actions)
         ever_inclusion |= inclusion.update(changes) & active
         ever_ordered |= ordered.update(world.counts()) & active
@@ -222,7 +222,8 @@ def run_protocol(agent: Agent, dataset: CraftDataset, protocol: Protocol,
     })
 
 
-def _choose(logits: torch.Tensor, greedy: bool, generator: torch.Generator) -> np.ndarray:
+def choose(logits: torch.Tensor, greedy: bool, generator: torch.Generator) -> np.ndarray:
+    """One action per row of ``logits``: the argmax, or sampled from the softmax."""
     if greedy:
         return logits.argmax(dim=1).cpu().numpy()
     probabilities = torch.softmax(logits.float().cpu(), dim=1)

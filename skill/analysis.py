@@ -57,9 +57,12 @@ def _single_skill_frames(settings: AnalysisSettings) -> tuple[np.ndarray, np.nda
     return block.initial, replay_final(block), lists[rows, 0].astype(np.int64)
 
 
-def _train_probe(features: torch.Tensor, labels: torch.Tensor, train: slice, test: slice,
-                 steps: int, generator: torch.Generator) -> float:
-    probe = nn.Sequential(nn.Linear(features.shape[1], 64), nn.ReLU(), nn.Linear(64, NUM_SKILLS))
+def train_probe(features: torch.Tensor, labels: torch.Tensor, train: slice, test: slice,
+                steps: int, generator: torch.Generator, num_classes: int | None = None) -> float:
+    """Held-out accuracy of a small classifier of ``labels`` (0 .. num_classes - 1; default:
+    the largest label + 1) from ``features``, trained on the ``train`` rows."""
+    classes = int(labels.max()) + 1 if num_classes is None else num_classes
+    probe = nn.Sequential(nn.Linear(features.shape[1], 64), nn.ReLU(), nn.Linear(64, classes))
     for layer in probe:
         if isinstance(layer, nn.Linear):
             nn.init.kaiming_normal_(layer.weight, generator=generator)
@@ -76,9 +79,11 @@ def _train_probe(features: torch.Tensor, labels: torch.Tensor, train: slice, tes
         return float((probe(inputs[test]).argmax(1) == labels[test]).float().mean())
 
 
-def _train_decoder(part: torch.Tensor, targets: torch.Tensor, train: slice, test: slice,
-                   settings: AnalysisSettings, shape: tuple[int, int, int], empty_weight: float,
-                   generator: torch.Generator) -> tuple[float, torch.Tensor]:
+def train_decoder(part: torch.Tensor, targets: torch.Tensor, train: slice, test: slice,
+                  settings: AnalysisSettings, shape: tuple[int, int, int], empty_weight: float,
+                  generator: torch.Generator) -> tuple[float, torch.Tensor]:
+    """(held-out masked L1 loss, reconstructions) of a decoder rebuilding ``targets`` from
+    ``part`` alone."""
     channels, height, width = shape
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(int(torch.randint(2**31, (1,), generator=generator)))
@@ -127,17 +132,18 @@ def disentanglement(agent: SkillAgent, observation: str,
     train, test = slice(settings.held_out, None), slice(0, settings.held_out)
     generator = torch.Generator().manual_seed(settings.seed)
     metrics = {
-        "analysis/probe_accuracy_skill": _train_probe(skill_part, labels_t, train, test,
-                                                      settings.probe_steps, generator),
-        "analysis/probe_accuracy_knowledge": _train_probe(knowledge_part, labels_t, train, test,
-                                                          settings.probe_steps, generator),
+        "analysis/probe_accuracy_skill": train_probe(skill_part, labels_t, train, test,
+                                                     settings.probe_steps, generator, NUM_SKILLS),
+        "analysis/probe_accuracy_knowledge": train_probe(knowledge_part, labels_t, train, test,
+                                                         settings.probe_steps, generator,
+                                                         NUM_SKILLS),
     }
     targets = torch.cat([frames_first, frames_last], 1)
     shape = agent.observation_shape
     empty = agent.config.empty_pixel_weight
     reconstructions = {}
     for name, part in (("full", latent), ("skill", skill_part), ("knowledge", knowledge_part)):
-        loss, pictures = _train_decoder(part, targets, train, test, settings, shape, empty,
+        loss, pictures = train_decoder(part, targets, train, test, settings, shape, empty,
                                         generator)
         metrics[f"analysis/reconstruction_loss_{name}"] = loss
         reconstructions[name] = pictures

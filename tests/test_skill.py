@@ -169,3 +169,41 @@ def test_disentanglement_analysis_reports_both_parts(tmp_path):
     # The same seed gives the same analysis.
     again, _ = disentanglement(agent, "symbolic", settings)
     assert again == metrics
+
+
+def test_probe_has_one_output_per_class():
+    """Navigation's probe has 4 classes, CraftWorld's 5; eight well-separated classes are
+    learned (a probe fixed at NUM_SKILLS outputs could not even score labels above 4)."""
+    from skill.analysis import train_probe
+
+    generator = torch.Generator().manual_seed(0)
+    labels = torch.arange(400) % 8
+    features = torch.nn.functional.one_hot(labels, 8).float() + 0.01 * torch.randn(
+        400, 8, generator=generator)
+    train, test = slice(100, None), slice(0, 100)
+    for classes in (None, 8, 11):
+        accuracy = train_probe(features, labels, train, test, 200, generator, classes)
+        assert accuracy > 0.9, (classes, accuracy)
+
+
+def test_navigation_analysis_probes_its_four_directions(monkeypatch):
+    from benchmark.navigation import analysis
+    from benchmark.navigation.data import NavDatasetConfig
+    from skill.analysis import AnalysisSettings
+
+    seen = []
+    real = analysis.train_probe
+
+    def spy(*args, **kwargs):
+        seen.append(args[6] if len(args) > 6 else kwargs.get("num_classes"))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(analysis, "train_probe", spy)
+    config = NavDatasetConfig(num_samples=64, num_maps=4)
+    agent = get_agent("skill-fs")(make_config("skill-fs"), (3, config.grid_size, config.grid_size),
+                                  seed=0)
+    settings = AnalysisSettings(demonstrations=40, held_out=10, probe_steps=3, decoder_steps=1,
+                                batch_size=8)
+    metrics, _ = analysis.disentanglement(agent, config, settings)
+    assert seen == [4, 4]
+    assert 0.0 <= metrics["analysis/probe_accuracy_skill"] <= 1.0

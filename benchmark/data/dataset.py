@@ -162,7 +162,8 @@ def _validation_split(config: DatasetConfig) -> np.ndarray:
     return (mixed % np.uint64(1_000_000)) < int(config.validation_fraction * 1_000_000)
 
 
-def _sha256(path: Path) -> str:
+def sha256(path: Path) -> str:
+    """The SHA-256 hex digest of a file's bytes."""
     digest = hashlib.sha256()
     with open(path, "rb") as handle:
         for piece in iter(lambda: handle.read(1 << 20), b""):
@@ -212,10 +213,10 @@ def build_dataset(config: DatasetConfig, folder: Path, workers: int = 2,
                 "demonstrations": config.num_samples * len(ROLES),
                 "frames": int(sum(b.lengths().sum() + len(b.initial) for b in training.values())),
             },
-            "files": {name: _sha256(scratch / name) for name in DATA_FILES},
+            "files": {name: sha256(scratch / name) for name in DATA_FILES},
         }
         (scratch / "manifest.json").write_text(json.dumps(manifest, indent=2))
-        _replace_folder(scratch, folder)
+        replace_folder(scratch, folder)
     except BaseException:
         shutil.rmtree(scratch, ignore_errors=True)
         raise
@@ -231,7 +232,7 @@ def _remove_abandoned_builds(folder: Path) -> None:
             shutil.rmtree(scratch, ignore_errors=True)
 
 
-def _replace_folder(new: Path, folder: Path) -> None:
+def replace_folder(new: Path, folder: Path) -> None:
     """Move a finished build into place; an old dataset there is moved aside first and removed
     only once the new one is in. Anything else in the way is refused, never deleted."""
     if not folder.exists():
@@ -294,7 +295,7 @@ def read_manifest(folder: Path, verify: bool = True) -> dict:
             file = folder / name
             if not file.is_file():
                 raise BenchError(f"{folder}: {name} is missing")
-            if _sha256(file) != expected:
+            if sha256(file) != expected:
                 raise BenchError(f"{folder}: checksum of {name} does not match the manifest")
     return manifest
 

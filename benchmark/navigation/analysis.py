@@ -20,7 +20,7 @@ import torch
 from benchmark.navigation.core import readable_picture, sample_tasks
 from benchmark.navigation.data import FrameRenderer, NavDatasetConfig
 from benchmark.navigation.procedural import procedural_grid
-from skill.analysis import AnalysisSettings, _train_decoder, _train_probe
+from skill.analysis import AnalysisSettings, train_decoder, train_probe
 
 ANALYSIS_PURPOSE = 3
 DIRECTIONS = ("up", "right", "down", "left")
@@ -57,19 +57,22 @@ def disentanglement(agent, config: NavDatasetConfig, settings: AnalysisSettings
     train, test = slice(settings.held_out, None), slice(0, settings.held_out)
     generator = torch.Generator().manual_seed(settings.seed)
     metrics = {
-        "analysis/probe_accuracy_skill": _train_probe(skill_part, labels, train, test,
-                                                      settings.probe_steps, generator),
-        "analysis/probe_accuracy_knowledge": _train_probe(knowledge_part, labels, train, test,
-                                                          settings.probe_steps, generator),
-        "analysis/chance_accuracy": float(np.bincount(labels[test], minlength=4).max()
+        "analysis/probe_accuracy_skill": train_probe(skill_part, labels, train, test,
+                                                     settings.probe_steps, generator,
+                                                     len(DIRECTIONS)),
+        "analysis/probe_accuracy_knowledge": train_probe(knowledge_part, labels, train, test,
+                                                         settings.probe_steps, generator,
+                                                         len(DIRECTIONS)),
+        "analysis/chance_accuracy": float(np.bincount(labels[test],
+                                                      minlength=len(DIRECTIONS)).max()
                                           / len(labels[test])),
     }
     targets = torch.cat([first, goal], 1)
     pictures = {}
     for name, part in (("full", latent), ("skill", skill_part), ("knowledge", knowledge_part)):
-        loss, pictures[name] = _train_decoder(part, targets, train, test, settings,
-                                              agent.observation_shape,
-                                              agent.config.empty_pixel_weight, generator)
+        loss, pictures[name] = train_decoder(part, targets, train, test, settings,
+                                             agent.observation_shape,
+                                             agent.config.empty_pixel_weight, generator)
         metrics[f"analysis/reconstruction_loss_{name}"] = loss
     metrics["analysis/reconstruction_ratio_skill_to_knowledge"] = (
         metrics["analysis/reconstruction_loss_skill"]

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from benchmark.data.dataset import _replace_folder, _sha256
+from benchmark.data.dataset import replace_folder, sha256
 from benchmark.errors import BenchError
 from benchmark.navigation.core import MOVES, expert_paths, sample_tasks
 from benchmark.navigation.env import ENV_VERSION
@@ -274,10 +274,10 @@ def build_dataset(config: NavDatasetConfig, folder: Path, progress: bool = True)
                        "validation": int(validation.sum()),
                        "train": int((~validation).sum()),
                        "mean_length": float(lengths.mean()), "max_length": int(lengths.max())},
-            "files": {DATA_FILE: _sha256(scratch / DATA_FILE)},
+            "files": {DATA_FILE: sha256(scratch / DATA_FILE)},
         }
         (scratch / "manifest.json").write_text(json.dumps(manifest, indent=2))
-        _replace_folder(scratch, folder)
+        replace_folder(scratch, folder)
     except BaseException:
         shutil.rmtree(scratch, ignore_errors=True)
         raise
@@ -298,7 +298,7 @@ def read_manifest(folder: Path, verify: bool = True) -> dict:
         raise BenchError(f"{path}: format or config hash does not match this version")
     if verify:
         file = Path(folder) / DATA_FILE
-        if not file.is_file() or _sha256(file) != manifest.get("files", {}).get(DATA_FILE):
+        if not file.is_file() or sha256(file) != manifest.get("files", {}).get(DATA_FILE):
             raise BenchError(f"{folder}: {DATA_FILE} is missing or does not match its checksum")
     return manifest
 

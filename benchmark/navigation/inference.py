@@ -30,6 +30,7 @@ from benchmark.navigation.core import (
 from benchmark.navigation.data import FrameRenderer
 from benchmark.navigation.grid import FOUR_NEIGHBOURS, GridSettings, NavGrid, crop, quantise
 from benchmark.navigation.maps import load_map
+from benchmark.protocols import choose
 
 
 @dataclass(frozen=True)
@@ -178,12 +179,7 @@ def _roll_out(agent: Agent, window: np.ndarray, start: np.ndarray, target: np.nd
     visited, moves = [batch.agent[0].copy()], []
     while not batch.reached[0] and batch.steps[0] < cap:
         logits = agent.action_logits(task, first, render(world, batch.agent, target[None]))
-        logits = logits[:, :NUM_ACTIONS]
-        if greedy:
-            action = int(logits.argmax(dim=1)[0])
-        else:
-            action = int(torch.multinomial(torch.softmax(logits.float(), 1), 1,
-                                           generator=generator)[0, 0])
+        action = int(choose(logits[:, :NUM_ACTIONS], greedy, generator)[0])
         moves.append(action)
         batch.step(np.array([action]))
         visited.append(batch.agent[0].copy())

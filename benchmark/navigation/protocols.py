@@ -27,8 +27,7 @@ from benchmark.navigation.data import HELD_OUT_PURPOSE, FrameRenderer, NavDatase
 from benchmark.navigation.grid import GridSettings, quantise, windows
 from benchmark.navigation.maps import load_map
 from benchmark.navigation.procedural import procedural_grid
-from benchmark.protocols import _choose as choose
-from benchmark.protocols import wilson_interval
+from benchmark.protocols import choose, wilson_interval
 
 DEFAULT_MAP_SET = Path(".bench/maps")
 
