@@ -75,15 +75,41 @@ TABLE_I = PaperTable(
     ),
 )
 
+def _agent_label(agent: str) -> str:
+    """skill-fs-dl -> SKILL+FS+DL: the paper's name of a SKILL variant."""
+    return agent.upper().replace("-", "+")
+
+
+def _reference_rows(entries: list[dict]) -> tuple[PaperRow, ...]:
+    """Paper rows from a suite's ``reference_results`` (fractions there, % here): an entry with
+    per-agent figures gives a row per agent; one with a single figure is a row of its own,
+    marked "cited, not reproduced" when it was not (a figure no agent here re-implements)."""
+    ours, cited = [], []
+    for entry in entries:
+        success, length = entry.get("success_rate"), entry.get("episode_length")
+        if isinstance(success, dict):
+            lengths = length if isinstance(length, dict) else {}
+            ours += [_single_row(_agent_label(agent), agent, round(100 * rate, 2),
+                                 lengths.get(agent)) for agent, rate in success.items()]
+        elif success is not None:
+            cited.append(_single_row(entry.get("row", entry["label"]), None,
+                                     round(100 * success, 2), length,
+                                     note="" if entry.get("reproduced") else
+                                     "cited, not reproduced"))
+    return tuple(ours + cited)
+
+
+def _suite_references(suite: str) -> list[dict]:
+    """The ``reference_results`` of a built-in suite file (read as TOML: no suite loading)."""
+    import tomllib
+    from importlib import resources
+
+    text = (resources.files("benchmark") / "suites" / f"{suite}.toml").read_text()
+    return list(tomllib.loads(text).get("reference_results", []))
+
+
+# The one copy of Table II's figures is the nav suite file's reference_results, which `bench run`
+# also logs with every nav suite run.
 TABLE_II = PaperTable(
     "Table II", "Ablation study for the navigation environment. KL: larger knowledge "
-    "partition; SL: larger skill partition",
-    (
-        _single_row("SKILL+FS", "skill-fs", 90.0, 14.82),
-        _single_row("SKILL+FS+DL", "skill-fs-dl", 96.0, 13.08),
-        _single_row("SKILL+FS+KL", "skill-fs-kl", 98.0, 13.31),
-        _single_row("SKILL+FS+SL", "skill-fs-sl", 84.0, 11.47),
-        _single_row("previous SOTA (Bian et al. 2021)", None, 94.6, None,
-                    note="cited, not reproduced"),
-    ),
-)
+    "partition; SL: larger skill partition", _reference_rows(_suite_references("nav")))

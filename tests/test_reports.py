@@ -188,3 +188,17 @@ def test_navigation_table_is_data_driven():
     assert "previous SOTA (Bian et al. 2021) (cited, not reproduced) | - | 94.6 / - | - |" in (
         markdown)
     assert len(report.cells) == 8
+
+
+def test_table_two_is_the_nav_suite_reference_results():
+    """One copy of the paper's Table II: the nav suite file's figures, which runs also log."""
+    from reports.paper import TABLE_II
+
+    cited = {entry.get("row"): entry for entry in load_suite("nav").reference_results}
+    per_agent = next(e for e in cited.values() if isinstance(e["success_rate"], dict))
+    for agent, rate in per_agent["success_rate"].items():
+        row = TABLE_II.row_for(agent)
+        assert row.success["*"] == pytest.approx(100 * rate)
+        assert row.length["*"] == per_agent["episode_length"][agent]
+    sota = next(row for row in TABLE_II.rows if row.agent is None)
+    assert sota.success["*"] == 94.6 and sota.note == "cited, not reproduced"
