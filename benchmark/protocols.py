@@ -46,7 +46,12 @@ class Protocol:
     @property
     def slug(self) -> str:
         """The name as MLflow accepts it in metric keys (no commas): '1,1' -> '1_1'."""
-        return self.name.replace(",", "_")
+        return slug(self.name)
+
+
+def slug(name: str) -> str:
+    """A protocol name (of any environment) as MLflow accepts it in metric keys: '1,1' -> '1_1'."""
+    return name.replace(",", "_")
 
 
 PROTOCOLS: dict[str, Protocol] = {

@@ -14,6 +14,7 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 
 from benchmark.errors import BenchError
+from benchmark.protocols import slug
 from benchmark.tracking import Tracker
 from reports import figures
 from reports.aggregates import DEFAULT_REPS
@@ -106,7 +107,7 @@ def _log_report_run(tracker: Tracker, report: Report, folder: Path) -> str:
         tracker.log_params(run_id, {"reps": report.reps, "seed": report.seed,
                                     "agents": report.agents, "protocols": report.protocols})
         tracker.log_metrics(run_id, {
-            f"report/{agent}/{cell.protocol.replace(',', '_')}/success_rate":
+            f"report/{agent}/{slug(cell.protocol)}/success_rate":
                 cell.success.estimate for (agent, _), cell in report.cells.items()})
         for path in sorted(folder.iterdir()):
             tracker.log_artifact(run_id, path)

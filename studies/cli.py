@@ -15,13 +15,18 @@ DEFAULT_PROTOCOLS = "4-skills,1_1,2_2"
 
 
 def _common(parser: argparse.ArgumentParser) -> None:
+    from benchmark.cli import _int_csv  # loaded: it is benchmark.cli that builds this parser
+    from studies.storage import DEFAULT_STORAGE
+
     parser.add_argument("--preset", default="cpu", help="training budget (default cpu)")
     parser.add_argument("--protocols", default=DEFAULT_PROTOCOLS,
                         help="comma-separated protocols of the objective; 1_1 for 1,1 "
                         f"(default {DEFAULT_PROTOCOLS})")
-    parser.add_argument("--seeds", default="0", help="training seeds per trial (default 0)")
-    parser.add_argument("--storage", default="sqlite:///optuna.db",
-                        help="Optuna storage URL or a journal file path")
+    parser.add_argument("--seeds", type=_int_csv, default=[0],
+                        help="comma-separated training seeds per trial (default 0)")
+    parser.add_argument("--storage", default=DEFAULT_STORAGE,
+                        help=f"Optuna storage URL or a journal file path (default "
+                        f"{DEFAULT_STORAGE})")
     parser.add_argument("--study-name", help="resume a study by its name (default from the "
                         "search)")
     parser.add_argument("--n-trials", type=int, default=10, help="trials in this invocation")
@@ -59,15 +64,6 @@ def register(commands: argparse._SubParsersAction) -> None:
     study.set_defaults(handler=_command_study)
 
 
-def _integers(text: str) -> list[int]:
-    from benchmark.errors import BenchError
-
-    try:
-        return [int(item) for item in text.split(",") if item.strip()]
-    except ValueError:
-        raise BenchError(f"--seeds must be comma-separated integers, got {text!r}") from None
-
-
 def _command_study(args: argparse.Namespace) -> None:
     from studies.space import search_space
     from studies.study import run_study
@@ -80,7 +76,7 @@ def _command_study(args: argparse.Namespace) -> None:
 
         torch.set_num_threads(args.threads)
     result = run_study(space, args.preset, [p for p in args.protocols.split(",") if p.strip()],
-                       _integers(args.seeds), args.storage, name, args.tracking_uri,
+                       args.seeds, args.storage, name, args.tracking_uri,
                        args.n_trials, args.timeout, args.workers, args.work_dir, args.pruner,
                        args.sampler_seed, args.threads, not args.no_progress)
     print(f"study {result.study_name}: {result.trials} trials in the storage; MLflow parent "

@@ -88,5 +88,7 @@ def open_storage(spec: str):
 
 
 def redact(spec: str) -> str:
-    """A URL fit to record: any password replaced."""
-    return re.sub(r"(://[^:/@]+):[^@]*@", r"\1:***@", spec)
+    """A URL fit to record: any password replaced (as the tracking store's URIs are)."""
+    from benchmark.tracking import _redact
+
+    return _redact(spec)

@@ -161,6 +161,7 @@ def test_validation_references_are_not_the_test_references(smoke_dataset):
                     "--high", "1"]),
     ("bad name", ["epsilon", "--study-name", "it's"]),
     ("unknown protocol", ["epsilon", "--protocols", "3-skills"]),
+    ("bad seeds", ["epsilon", "--seeds", "0,x"]),
 ])
 def test_bad_study_input_is_one_line_and_writes_nothing(case, extra, tmp_path, monkeypatch,
                                                         capsys):
