@@ -250,8 +250,10 @@ def _log_best(study, tracker, run_id: str) -> tuple[float | None, dict]:
     if not complete:
         return None, {}
     best = study.best_trial
-    tracker.log_params(run_id, {f"best.{k}": v for k, v in best.params.items()} | {
-        "best.trial_number": best.number})
+    # Tags, not params: a resumed study may find a better trial, and MLflow refuses to change
+    # a param once logged.
+    tracker.set_tags(run_id, {f"best.{k}": str(v) for k, v in best.params.items()} | {
+        "best.trial_number": str(best.number)})
     tracker.log_metrics(run_id, {"best_value": best.value})
     return float(best.value), dict(best.params)
 

@@ -292,11 +292,6 @@ CASES: dict[str, tuple[Callable[[Place], list[str]], tuple[str, ...]]] = {
     "map-image-not-an-image": (map_import(MAP_YAML, b"\x00\x01 garbage"), ("map.pgm",)),
     "map-image-bad-pgm-header": (map_import(MAP_YAML, b"P5 garbage"), ("map.pgm",)),
 }
-# Found by this corpus, in code of the navigation issue: PIL's ValueError for a PGM header that
-# is no number escapes benchmark.navigation.maps.read_image (it catches OSError, SyntaxError).
-# And in code of the studies issue: an unreachable PostgreSQL storage is a traceback from
-# optuna.create_study, after the MLflow store and the dataset were made.
-KNOWN_GAPS = {"map-image-bad-pgm-header", "study-postgres-refused"}
 
 
 @pytest.fixture
@@ -307,10 +302,7 @@ def place(tmp_path, tracking_uri, work_dir, smoke_dataset, monkeypatch) -> Place
     return found
 
 
-@pytest.mark.parametrize("case", [
-    pytest.param(name, marks=pytest.mark.xfail(reason="a gap in another issue's code (above)",
-                                               strict=False)) if name in KNOWN_GAPS else name
-    for name in CASES])
+@pytest.mark.parametrize("case", list(CASES))
 def test_bad_input_is_one_line_and_changes_nothing(case, place, capsys):
     build, named = CASES[case]
     args = build(place)
@@ -334,7 +326,6 @@ def test_the_corpus_is_broad():
     assert len(CASES) >= 20
     kinds = {name.split("-")[0] for name in CASES}
     assert {"suite", "dataset", "info", "checkpoint", "tracking", "study", "map"} <= kinds
-    assert len(set(CASES) - KNOWN_GAPS) >= 20
 
 
 # --- safe by default ---------------------------------------------------------------------------

@@ -53,7 +53,7 @@ def test_sqlite_study_tracks_every_trial_and_resumes(tracking_uri, work_dir, tmp
     assert all(r.data.tags["optuna.trial_state"] == "COMPLETE" for r in runs)
     assert all("learning_rate" in r.data.params and "value" in r.data.metrics for r in runs)
     parent = MlflowClient(tracking_uri).get_run(first.parent_run_id)
-    assert "best.learning_rate" in parent.data.params
+    assert "best.learning_rate" in parent.data.tags
 
     assert all(OWNER_TAG in r.data.tags and HEARTBEAT_TAG in r.data.tags for r in runs)
     assert parent.info.status == "FINISHED" and OWNER_TAG in parent.data.tags
