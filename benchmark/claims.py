@@ -138,3 +138,21 @@ class Heartbeat:
             # A missed beat (store busy, network down) is simply tried again at the next one.
             with contextlib.suppress(Exception):
                 self._set_tag(run_id, HEARTBEAT_TAG, f"{time.time():.0f}")
+
+
+def run_to_the_end(processes: list) -> list[int]:
+    """Start and join worker processes; the non-zero exit codes of those that failed.
+
+    If the caller unwinds meanwhile (SIGTERM, Ctrl-C), the workers still alive are terminated, so
+    that they end their own runs KILLED rather than train on as orphans."""
+    try:
+        for process in processes:
+            process.start()
+        for process in processes:
+            process.join()
+    finally:
+        for process in processes:
+            if process.is_alive():
+                process.terminate()
+                process.join()
+    return [process.exitcode for process in processes if process.exitcode != 0]

@@ -25,7 +25,7 @@ import torch
 
 import benchmark
 from benchmark.agents import get_agent, load_checkpoint, make_config, save_checkpoint
-from benchmark.claims import Heartbeat, process_token
+from benchmark.claims import Heartbeat, process_token, run_to_the_end
 from benchmark.craftworld.env import ENV_VERSION
 from benchmark.data.batches import BatchSampler, observation_shape
 from benchmark.data.dataset import CraftDataset, DatasetConfig, make_dataset
@@ -275,17 +275,7 @@ def _run_in_processes(job: UnitJob, workers: int) -> None:
     processes = [context.Process(target=_worker, name=f"bench-worker-{index}",
                                  args=(job, index * len(job.todo) // workers, me))
                  for index in range(workers)]
-    try:
-        for process in processes:
-            process.start()
-        for process in processes:
-            process.join()
-    finally:
-        for process in processes:
-            if process.is_alive():  # we are unwinding (SIGTERM, Ctrl-C): end the units KILLED
-                process.terminate()
-                process.join()
-    failed = [process.exitcode for process in processes if process.exitcode != 0]
+    failed = run_to_the_end(processes)
     if failed:
         raise RuntimeError(f"{len(failed)} of {workers} workers failed (exit codes {failed}); "
                            "their runs are marked FAILED and rerun by the next `bench run`")

@@ -114,7 +114,7 @@ def _run_workers(settings: StudySettings, parent_id: str, trials: int, workers: 
     if workers == 1:
         _worker(settings, parent_id, 0, 1, trials, timeout, trials_before, heartbeat)
         return
-    from benchmark.claims import process_token
+    from benchmark.claims import process_token, run_to_the_end
 
     # A fork server, not fork: forking a process whose torch threads hold a lock can hang.
     # The server imports the heavy modules once; each worker forks from it ready to go.
@@ -126,17 +126,7 @@ def _run_workers(settings: StudySettings, parent_id: str, trials: int, workers: 
                                                        share, timeout, trials_before, None,
                                                        me))
                  for index, share in enumerate(_shares(trials, workers)) if share]
-    try:
-        for process in processes:
-            process.start()
-        for process in processes:
-            process.join()
-    finally:
-        for process in processes:
-            if process.is_alive():  # we are unwinding (SIGTERM, Ctrl-C): end the trials KILLED
-                process.terminate()
-                process.join()
-    failed = [p.exitcode for p in processes if p.exitcode != 0]
+    failed = run_to_the_end(processes)
     if failed:
         raise BenchError(f"{len(failed)} of {len(processes)} study workers failed (exit codes "
                          f"{failed}); their trials are marked FAIL in the study and their runs "
