@@ -73,11 +73,7 @@ class CraftWorld:
     name, version = "craftworld", ENV_VERSION
 
     def data_config(self, values: dict[str, Any]) -> DatasetConfig:
-        config = DatasetConfig(**values)
-        if config.validation_fraction <= 0:
-            raise BenchError("the preset's dataset needs a validation split "
-                             "(validation_fraction > 0) for imitation accuracy")
-        return config
+        return DatasetConfig(**values)
 
     def load_dataset(self, config: DatasetConfig, root: Path, progress: bool
                      ) -> tuple[CraftDataset, Path, bool]:
@@ -211,6 +207,9 @@ def run_suite(suite: Suite, preset: Preset, tracking_uri: str | None = None,
     eval_settings = env.eval_settings(preset.eval)
     TrainSettings(**preset.train)  # validate before touching the store
     data_config = env.data_config(preset.dataset)
+    if data_config.validation_fraction <= 0:  # every environment's imitation accuracy needs it
+        raise BenchError("the preset's dataset needs a validation split "
+                         "(validation_fraction > 0) for imitation accuracy")
     env.check(suite.protocols, preset.observation, eval_settings, data_config)
     tracker = Tracker(tracking_uri)
     experiment = f"skill-bench/{suite.name}"

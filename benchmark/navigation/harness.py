@@ -27,13 +27,9 @@ class Navigation:
 
     def data_config(self, values: dict[str, Any]) -> NavDatasetConfig:
         try:
-            config = NavDatasetConfig(**values)
+            return NavDatasetConfig(**values)
         except TypeError as error:
             raise BenchError(f"bad navigation dataset settings: {error}") from None
-        if config.validation_fraction <= 0:
-            raise BenchError("the preset's dataset needs a validation split "
-                             "(validation_fraction > 0) for imitation accuracy")
-        return config
 
     def load_dataset(self, config: NavDatasetConfig, root: Path, progress: bool
                      ) -> tuple[NavDataset, Path, bool]:
