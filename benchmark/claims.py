@@ -12,9 +12,12 @@ from __future__ import annotations
 
 import contextlib
 import os
+import signal
 import socket
+import sys
 import threading
 import time
+import traceback
 from collections.abc import Callable, Mapping
 from pathlib import Path
 
@@ -140,8 +143,8 @@ class Heartbeat:
                 self._set_tag(run_id, HEARTBEAT_TAG, f"{time.time():.0f}")
 
 
-def run_to_the_end(processes: list) -> list[int]:
-    """Start and join worker processes; the non-zero exit codes of those that failed.
+def run_to_the_end(processes: list) -> list:
+    """Start and join worker processes; those that failed (a non-zero exit code).
 
     If the caller unwinds meanwhile (SIGTERM, Ctrl-C), the workers still alive are terminated, so
     that they end their own runs KILLED rather than train on as orphans."""
@@ -155,4 +158,51 @@ def run_to_the_end(processes: list) -> list[int]:
             if process.is_alive():
                 process.terminate()
                 process.join()
-    return [process.exitcode for process in processes if process.exitcode != 0]
+    return [process for process in processes if process.exitcode != 0]
+
+
+def logged(log: str, target: Callable, *args: object) -> None:
+    """``target(*args)`` as the body of a worker process. An exception does not print its
+    traceback on the terminal the workers share with their parent: the traceback goes to the
+    file ``log`` (headed by one line naming the error) and the process exits with code 1. Ctrl-C
+    (which reaches every worker) ends it quietly with 130; the parent says "interrupted"."""
+    try:
+        target(*args)
+    except KeyboardInterrupt:
+        sys.exit(128 + signal.SIGINT)
+    except Exception as error:  # SystemExit (SIGTERM, a lost parent) keeps its own exit code
+        first = (str(error).strip().splitlines() or [""])[0]
+        try:
+            Path(log).parent.mkdir(parents=True, exist_ok=True)
+            Path(log).write_text(f"{type(error).__name__}: {first}\n\n{traceback.format_exc()}")
+        except OSError:
+            traceback.print_exc()  # nowhere to write it: the terminal is better than nothing
+        sys.exit(1)
+
+
+def how_it_ended(exitcode: int) -> str:
+    """A worker's exit as words: "exit code 1", "killed by signal SIGKILL"."""
+    if exitcode >= 0:
+        return f"exit code {exitcode}"
+    try:
+        return f"killed by signal {signal.Signals(-exitcode).name}"
+    except ValueError:
+        return f"killed by signal {-exitcode}"
+
+
+def worker_failures(failed: list, total: int, logs: Mapping[str, Path],
+                    opened: Callable[[int], list[str]]) -> str:
+    """One line on the failed worker processes of ``total``: each one's name, how it ended, the
+    runs it left unfinished (``opened(pid)``) and its error and traceback file (``logs``, by
+    process name) when it wrote one."""
+    parts = []
+    for process in failed:
+        text = f"{process.name} ({how_it_ended(process.exitcode)})"
+        runs = opened(process.pid)
+        text += f" in {', '.join(runs)}" if runs else " before it opened a run"
+        log = logs.get(process.name)
+        if log is not None and log.is_file():
+            with log.open() as file:
+                text += f": {file.readline().strip()[:300]}; traceback in {log}"
+        parts.append(text)
+    return f"{len(failed)} of {total} workers failed: {'; '.join(parts)}"

@@ -1,4 +1,5 @@
-"""The `bench` command line. Bad input is one line on stderr and exit code 2, never a traceback."""
+"""The `bench` command line. Bad input is one line on stderr and exit code 2, a failed worker
+process one line and exit code 1; never a traceback."""
 
 from __future__ import annotations
 
@@ -10,7 +11,11 @@ from pathlib import Path
 
 from benchmark.errors import BenchError
 
-EXIT_BAD_INPUT = 2
+# Exit codes (a BenchError carries its own): 0 done; 2 bad input or a broken artefact, refused
+# (BenchError); 1 the input was accepted but a worker process of --workers N raised or was
+# killed (WorkerFailed), as argparse and most tools keep 2 for usage errors and 1 for any other
+# failure, so a script can tell "fix the command" from "look at the worker's log, rerun";
+# 130 interrupted (Ctrl-C); 128+N ended by signal N (SIGTERM: 143).
 
 
 class _Parser(argparse.ArgumentParser):
@@ -214,7 +219,7 @@ def main(argv: list[str] | None = None) -> int:
         handler(args)
     except BenchError as error:
         print(f"error: {error}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        return error.exit_code
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130

@@ -25,11 +25,11 @@ import torch
 
 import benchmark
 from benchmark.agents import get_agent, load_checkpoint, make_config, save_checkpoint
-from benchmark.claims import Heartbeat, process_token, run_to_the_end
+from benchmark.claims import Heartbeat, logged, process_token, run_to_the_end, worker_failures
 from benchmark.craftworld.env import ENV_VERSION
 from benchmark.data.batches import BatchSampler, observation_shape
 from benchmark.data.dataset import CraftDataset, DatasetConfig, make_dataset
-from benchmark.errors import BenchError
+from benchmark.errors import BenchError, WorkerFailed
 from benchmark.protocols import (
     EvalSettings,
     get_protocol,
@@ -244,7 +244,7 @@ def run_suite(suite: Suite, preset: Preset, tracking_uri: str | None = None,
                       experiment_id, parent_id, tuple(todo), tags, force, progress,
                       torch.get_num_threads())
         if workers > 1 and len(todo) > 1:
-            _run_in_processes(job, min(workers, len(todo)))
+            _run_in_processes(job, min(workers, len(todo)), tracker)
         else:
             _run_units(job, tracker, env, dataset, heartbeat)
     return _summary_from_store(tracker, experiment_id, keys, env)
@@ -266,18 +266,27 @@ def _run_units(job: UnitJob, tracker: Tracker, env: Environment, dataset: Any,
                   job.progress, job.force, env, heartbeat)
 
 
-def _run_in_processes(job: UnitJob, workers: int) -> None:
+def _run_in_processes(job: UnitJob, workers: int, tracker: Tracker) -> None:
     # A fork server, not fork: forking a process whose torch threads hold a lock can hang.
     context = multiprocessing.get_context("forkserver")
     context.set_forkserver_preload(["torch", "mlflow", "benchmark.runner"])
     me = (os.getpid(), process_token(os.getpid()))
-    processes = [context.Process(target=_worker, name=f"bench-worker-{index}",
-                                 args=(job, index * len(job.todo) // workers, me))
-                 for index in range(workers)]
+    logs = {f"bench-worker-{index}": job.work_dir / "logs" / f"{job.parent_id}-worker-{index}.log"
+            for index in range(workers)}
+    processes = [context.Process(target=logged, name=name,
+                                 args=(str(log), _worker, job, index * len(job.todo) // workers,
+                                       me))
+                 for index, (name, log) in enumerate(logs.items())]
     failed = run_to_the_end(processes)
     if failed:
-        raise RuntimeError(f"{len(failed)} of {workers} workers failed (exit codes {failed}); "
-                           "their runs are marked FAILED and rerun by the next `bench run`")
+        # A worker killed by a signal could not end its unit's run: it is stale now, FAILED.
+        tracker.fail_stale_runs(job.experiment_id)
+
+        def opened(pid: int) -> list[str]:
+            return tracker.unfinished_runs_of(job.experiment_id, job.parent_id, pid)
+
+        raise WorkerFailed(f"{worker_failures(failed, workers, logs, opened)}; the next "
+                           "`bench run` runs every unit not FINISHED")
 
 
 def _worker(job: UnitJob, first: int, parent: tuple[int, str | None]) -> None:

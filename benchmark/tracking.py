@@ -18,7 +18,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from benchmark.claims import STALE_TAG, Heartbeat, is_live, owner_tags
+from benchmark.claims import OWNER_TAG, STALE_TAG, Heartbeat, is_live, machine, owner_tags
 from benchmark.errors import BenchError
 
 DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
@@ -160,6 +160,22 @@ class Tracker:
         for run in stale:
             self._mark_stale(run)
         return len(stale)
+
+    def unfinished_runs_of(self, experiment_id: str, parent_id: str, pid: int) -> list[str]:
+        """"NAME (run ID, STATUS)" of each child run of ``parent_id`` that process ``pid`` of this
+        machine opened and did not finish: what a failed worker process was doing."""
+        mine = f"{machine()}/{pid}/"
+        found, token = [], None
+        while True:
+            page = self.client.search_runs(
+                [experiment_id], filter_string=f"tags.`mlflow.parentRunId` = '{parent_id}'",
+                order_by=["attributes.start_time ASC"], max_results=1000, page_token=token)
+            found.extend(f"{run.info.run_name} (run {run.info.run_id}, {run.info.status})"
+                         for run in page if run.info.status != "FINISHED"
+                         and run.data.tags.get(OWNER_TAG, "").startswith(mine))
+            token = page.token
+            if not token:
+                return found
 
     def _mark_stale(self, run) -> None:
         gone = run.data.tags.get("skill_bench.owner", "an unknown owner")

@@ -110,11 +110,16 @@ def _shares(trials: int, workers: int) -> list[int]:
 
 
 def _run_workers(settings: StudySettings, parent_id: str, trials: int, workers: int,
-                 timeout: float | None, trials_before: int, heartbeat=None) -> None:
+                 timeout: float | None, trials_before: int, log_folder: Path,
+                 heartbeat=None) -> None:
+    """Run the trials in ``workers`` processes (or in this one); a failed worker's traceback
+    is written under ``log_folder``."""
     if workers == 1:
         _worker(settings, parent_id, 0, 1, trials, timeout, trials_before, heartbeat)
         return
-    from benchmark.claims import process_token, run_to_the_end
+    from benchmark.claims import logged, process_token, run_to_the_end, worker_failures
+    from benchmark.errors import WorkerFailed
+    from benchmark.tracking import Tracker
 
     # A fork server, not fork: forking a process whose torch threads hold a lock can hang.
     # The server imports the heavy modules once; each worker forks from it ready to go.
@@ -122,15 +127,24 @@ def _run_workers(settings: StudySettings, parent_id: str, trials: int, workers: 
     context.set_forkserver_preload(["torch", "mlflow", "optuna", "studies.objective",
                                     "benchmark.protocols", "benchmark.training"])
     me = (os.getpid(), process_token(os.getpid()))
-    processes = [context.Process(target=_worker, args=(settings, parent_id, index, workers,
-                                                       share, timeout, trials_before, None,
-                                                       me))
-                 for index, share in enumerate(_shares(trials, workers)) if share]
+    shares = [(f"study-worker-{index}", index, share)
+              for index, share in enumerate(_shares(trials, workers)) if share]
+    logs = {name: log_folder / f"{parent_id}-worker-{index}.log" for name, index, _ in shares}
+    processes = [context.Process(target=logged, name=name,
+                                 args=(str(logs[name]), _worker, settings, parent_id, index,
+                                       workers, share, timeout, trials_before, None, me))
+                 for name, index, share in shares]
     failed = run_to_the_end(processes)
     if failed:
-        raise BenchError(f"{len(failed)} of {len(processes)} study workers failed (exit codes "
-                         f"{failed}); their trials are marked FAIL in the study and their runs "
-                         "FAILED; rerun the command to resume the study")
+        tracker = Tracker(settings.tracking_uri)
+        # A worker killed by a signal could not end its trial's run: it is stale now, FAILED.
+        tracker.fail_stale_runs(settings.experiment_id)
+
+        def opened(pid: int) -> list[str]:
+            return tracker.unfinished_runs_of(settings.experiment_id, parent_id, pid)
+
+        raise WorkerFailed(f"{worker_failures(failed, len(processes), logs, opened)}; rerun "
+                           "the command to resume the study")
 
 
 @contextmanager
@@ -304,7 +318,8 @@ def run_study(space: SearchSpace, preset: str, protocols: list[str], seeds: list
     trials_before = len(study.trials)
     with (Heartbeat(tracker.set_tag) as heartbeat,
           _parent_run(tracker, settings, space, heartbeat) as parent_id):
-        _run_workers(settings, parent_id, n_trials, workers, timeout, trials_before, heartbeat)
+        _run_workers(settings, parent_id, n_trials, workers, timeout, trials_before,
+                     Path(work_dir) / "logs", heartbeat)
         study = optuna.load_study(study_name=study_name, storage=open_storage(storage))
         best_value, best_params = _log_best(study, tracker, parent_id)
         plots = _save_plots(study, tracker, parent_id)

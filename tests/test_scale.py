@@ -173,6 +173,88 @@ def test_workers_must_be_positive(tmp_path, tracking_uri, work_dir, capsys):
     assert capsys.readouterr().err.strip() == "error: --workers must be a positive integer, got -3"
 
 
+def check_failed_workers_line(done: subprocess.CompletedProcess, uri: str, failed: int) -> str:
+    """`bench run` after ``failed`` of its 2 workers failed: exit 1 and one `error:` line on
+    stderr, no traceback, and no run of the store left RUNNING (the suite run FAILED)."""
+    assert done.returncode == 1, done.stderr[-3000:]
+    assert "Traceback" not in done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"error: {failed} of 2 workers failed: "), lines
+    runs = suite_runs(uri)
+    assert "RUNNING" not in {run.info.status for run in runs}
+    parents = [run for run in runs if run.data.tags.get("skill_bench.kind") == "suite"]
+    assert [run.info.status for run in parents] == ["FAILED"]
+    return lines[0]
+
+
+def test_a_unit_that_raises_in_a_worker_is_one_line_naming_it_and_its_log(tmp_path,
+                                                                           tracking_uri,
+                                                                           work_dir):
+    """A unit fails inside its worker only: the checkpoints folder is a file, which the parent's
+    checks (a checkpoint to resume from?) pass over and the first checkpoint write meets."""
+    suite = tmp_path / "pair.toml"
+    suite.write_text(SUITE)
+    (work_dir / "checkpoints").write_text("not a folder")
+    done = bench_process(tmp_path, "run", "--suite", str(suite), "--tracking-uri", tracking_uri,
+                         "--work-dir", str(work_dir), "--no-progress", "--threads", "1",
+                         "--workers", "2")
+    line = check_failed_workers_line(done, tracking_uri, 2)
+    for index, seed in ((0, 0), (1, 1)):
+        assert f"bench-worker-{index} (exit code 1) in cpv-full-seed{seed} (run " in line
+    assert "FileExistsError" in line
+    logs = sorted((work_dir / "logs").glob("*-worker-*.log"))
+    assert len(logs) == 2 and all(f"traceback in {log}" in line for log in logs)
+    assert all("Traceback (most recent call last)" in log.read_text() for log in logs)
+    children = [run for run in suite_runs(tracking_uri) if UNIT_KEY_TAG in run.data.tags]
+    assert sorted(run.info.status for run in children) == ["FAILED", "FAILED"]
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux /proc")
+def test_a_worker_killed_by_a_signal_is_one_line_and_leaves_no_run_running(tmp_path,
+                                                                           tracking_uri,
+                                                                           work_dir):
+    """SIGKILL (the out-of-memory killer's signal) to each worker while it holds a unit: the
+    parent names the signal and the units, and fails the runs the workers could not end."""
+    suite = tmp_path / "pair.toml"
+    suite.write_text(SUITE)
+    env = {**os.environ, "PYTHONPATH": str(REPO_ROOT), "MLFLOW_DISABLE_TELEMETRY": "true",
+           "OMP_NUM_THREADS": "1"}
+    env.pop("MLFLOW_TRACKING_URI", None)
+    process = subprocess.Popen(
+        [sys.executable, "-m", "benchmark.cli", "run", "--suite", str(suite), "--tracking-uri",
+         tracking_uri, "--work-dir", str(work_dir), "--no-progress", "--threads", "1",
+         "--workers", "2"], cwd=tmp_path, env=env, start_new_session=True,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    db = Path(tracking_uri[len("sqlite:///"):])
+    query = ("SELECT t.value FROM runs r JOIN tags t ON t.run_uuid = r.run_uuid AND t.key = "
+             f"'{OWNER_TAG}' JOIN tags k ON k.run_uuid = r.run_uuid AND k.key = "
+             f"'{UNIT_KEY_TAG}' WHERE r.status = 'RUNNING'")
+    killed = set()
+    try:
+        deadline = time.monotonic() + 240
+        while process.poll() is None and time.monotonic() < deadline:
+            with contextlib.suppress(sqlite3.OperationalError), sqlite3.connect(
+                    f"file:{db}?mode=ro", uri=True, timeout=5) as connection:
+                for (holder,) in connection.execute(query).fetchall():
+                    pid = int(holder.split("/")[1])
+                    if pid not in killed:
+                        with contextlib.suppress(ProcessLookupError):
+                            os.kill(pid, signal.SIGKILL)
+                        killed.add(pid)
+            time.sleep(0.05)
+        out, err = process.communicate(timeout=60)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(process.pid, signal.SIGKILL)
+    assert killed and process.pid not in killed
+    done = subprocess.CompletedProcess(process.args, process.returncode, out, err)
+    line = check_failed_workers_line(done, tracking_uri, len(killed))
+    assert line.count("(killed by signal SIGKILL) in cpv-full-seed") == len(killed)
+    assert "traceback in" not in line  # a killed process wrote none
+    stale = [run for run in suite_runs(tracking_uri) if STALE_TAG in run.data.tags]
+    assert len(stale) >= len(killed) and {run.info.status for run in stale} == {"FAILED"}
+
+
 # Owners, heartbeats and stale runs --------------------------------------------------------------
 def dead_pid() -> int:
     """The pid of a process that has just ended."""

@@ -13,7 +13,7 @@ from mlflow.tracking import MlflowClient
 from benchmark import cli
 from benchmark.claims import HEARTBEAT_TAG, OWNER_TAG, machine
 from benchmark.data.dataset import CraftDataset
-from benchmark.errors import BenchError
+from benchmark.errors import BenchError, WorkerFailed
 from benchmark.tracking import Tracker
 from studies.objective import StudySettings, trial_run
 from studies.space import search_space
@@ -130,13 +130,20 @@ def test_trial_run_ends_as_the_harness_ends_runs(error, status, state, tracking_
 
 
 def test_failed_study_workers_are_a_one_line_error(tracking_uri, tmp_path):
-    """Worker processes that fail (here: no such study in the storage) are a BenchError, which
+    """Worker processes that fail (here: no such study in the storage) are a WorkerFailed, which
     the command line prints as one line."""
     settings = StudySettings(search_space("cpv-full", "learning_rate", 1e-4, 1e-2, log=True),
                              "smoke", ("1,1",), (0,), str(tmp_path / "study.log"), "absent",
                              tracking_uri, "0", tmp_path)
-    with pytest.raises(BenchError, match="2 of 2 study workers failed"):
-        _run_workers(settings, "no-parent", 2, 2, None, 0)
+    logs = tmp_path / "logs"
+    with pytest.raises(WorkerFailed, match=r"^2 of 2 workers failed: study-worker-0 \(exit "
+                                           r"code 1\) before it opened a run: KeyError") as raised:
+        _run_workers(settings, "no-parent", 2, 2, None, 0, logs)
+    message = str(raised.value)
+    assert "\n" not in message and "study-worker-1 (exit code 1)" in message
+    written = sorted(logs.glob("no-parent-worker-*.log"))
+    assert len(written) == 2 and all(f"traceback in {log}" in message for log in written)
+    assert all("Traceback (most recent call last)" in log.read_text() for log in written)
 
 
 def test_validation_references_are_not_the_test_references(smoke_dataset):
