@@ -39,6 +39,9 @@ class AnalysisSettings:
     probe_steps: int = 400
     decoder_steps: int = 600
     batch_size: int = 128
+    decoder_channels: int = 16
+    """the analysis decoder's width (skill.agent.Decoder channels); 16 matches the agent's
+    default decoder width (SkillConfig.decoder_channels) and costs about half of 32"""
     expert_style: str = "reference"
     seed: int = 0
 
@@ -57,6 +60,17 @@ def _single_skill_frames(settings: AnalysisSettings) -> tuple[np.ndarray, np.nda
     return block.initial, replay_final(block), lists[rows, 0].astype(np.int64)
 
 
+def standardise(features: torch.Tensor, train: slice) -> torch.Tensor:
+    """``features`` centred and scaled by the ``train`` rows' mean and standard deviation (parts
+    can have very different scales; the probe should not care). A dimension constant over the
+    train rows is only centred: divided by a std clamped at 1e-6, one constant non-zero
+    dimension was an input of about 1e6 that left the probe at chance whatever the others
+    held."""
+    rows = features[train]
+    std = rows.std(0)
+    return (features - rows.mean(0)) / torch.where(std > 1e-6, std, torch.ones_like(std))
+
+
 def train_probe(features: torch.Tensor, labels: torch.Tensor, train: slice, test: slice,
                 steps: int, generator: torch.Generator, num_classes: int | None = None) -> float:
     """Held-out accuracy of a small classifier of ``labels`` (0 .. num_classes - 1; default:
@@ -68,8 +82,7 @@ def train_probe(features: torch.Tensor, labels: torch.Tensor, train: slice, test
             nn.init.kaiming_normal_(layer.weight, generator=generator)
             nn.init.zeros_(layer.bias)
     optimiser = torch.optim.Adam(probe.parameters(), lr=3e-3)
-    scale = features[train].std(0).clamp_min(1e-6)
-    inputs = features / scale  # parts can have very different scales; the probe should not care
+    inputs = standardise(features, train)
     for _ in range(steps):
         loss = F.cross_entropy(probe(inputs[train]), labels[train])
         optimiser.zero_grad()
@@ -79,21 +92,40 @@ def train_probe(features: torch.Tensor, labels: torch.Tensor, train: slice, test
         return float((probe(inputs[test]).argmax(1) == labels[test]).float().mean())
 
 
+def weighted_cross_entropy(logits: torch.Tensor, target: torch.Tensor,
+                           empty_weight: float) -> torch.Tensor:
+    """Per-sample binary cross-entropy of the logits against the target, with masked_l1's
+    weights (1 on the target's non-zero pixels, ``empty_weight`` on its empty ones)."""
+    weight = torch.where(target > 0, 1.0, empty_weight)
+    error = F.binary_cross_entropy_with_logits(logits, target, reduction="none") * weight
+    return error.flatten(1).sum(1) / weight.flatten(1).sum(1).clamp_min(1e-6)
+
+
 def train_decoder(part: torch.Tensor, targets: torch.Tensor, train: slice, test: slice,
                   settings: AnalysisSettings, shape: tuple[int, int, int], empty_weight: float,
                   generator: torch.Generator) -> tuple[float, torch.Tensor]:
     """(held-out masked L1 loss, reconstructions) of a decoder rebuilding ``targets`` from
-    ``part`` alone."""
+    ``part`` alone.
+
+    The decoder is trained on the cross-entropy with masked_l1's pixel weights, not on
+    masked_l1 itself. Trained on masked_l1, whose gradient through the sigmoid vanishes once a
+    pixel is pushed towards 0, and whose empty pixels outweigh the objects in all, every
+    decoder first painted the pair empty and stayed there whatever its input: its held-out
+    loss was the empty pair's (about 0.18 on symbolic frames) and the skill/knowledge ratio 1
+    by construction, even for a perfectly disentangled latent. The weighted cross-entropy keeps
+    its gradient, and its best sigmoid is above 0.5 exactly where masked_l1's best call is
+    "object". The reported loss is still masked_l1."""
     channels, height, width = shape
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(int(torch.randint(2**31, (1,), generator=generator)))
-        decoder = Decoder(part.shape[1], 2 * channels, height, width, 32)
+        decoder = Decoder(part.shape[1], 2 * channels, height, width,
+                          settings.decoder_channels)
     optimiser = torch.optim.Adam(decoder.parameters(), lr=1e-3)
     train_rows = torch.arange(part.shape[0])[train]
     for _ in range(settings.decoder_steps):
         pick = train_rows[torch.randint(len(train_rows), (settings.batch_size,),
                                         generator=generator)]
-        loss = masked_l1(decoder(part[pick]), targets[pick], empty_weight).mean()
+        loss = weighted_cross_entropy(decoder(part[pick]), targets[pick], empty_weight).mean()
         optimiser.zero_grad()
         loss.backward()
         optimiser.step()
