@@ -7,6 +7,7 @@ uninterrupted run would have used: the final weights and metrics are identical.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -33,14 +34,33 @@ class TrainSettings:
     log_every: int = 50
     """steps between logged training metrics"""
     seed: int = 0
+    lr_schedule: str = "constant"
+    """'constant': the agent's learning rate throughout; 'cosine': decayed along a half cosine
+    to 0 at ``steps`` (a fixed short budget ends on small, low-noise updates)"""
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "checkpoint_every", "log_every"):
             if getattr(self, name) < 1:
                 raise BenchError(f"{name} must be a positive integer, got {getattr(self, name)}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise BenchError(f"unknown lr_schedule {self.lr_schedule!r}; allowed: "
+                             f"{', '.join(LR_SCHEDULES)}")
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+LR_SCHEDULES = ("constant", "cosine")
+
+
+def set_learning_rate(optimizer: torch.optim.Optimizer, schedule: str, step: int,
+                      steps: int) -> None:
+    """The rate of ``step`` from the step alone (so a resumed run repeats an uninterrupted one),
+    as a factor of each group's ``initial_lr`` (the agent's configured rate)."""
+    factor = 1.0 if schedule == "constant" else 0.5 * (1.0 + math.cos(math.pi * step / steps))
+    for group in optimizer.param_groups:
+        group.setdefault("initial_lr", group["lr"])
+        group["lr"] = group["initial_lr"] * factor
 
 
 def step_rng(seed: int, step: int) -> np.random.Generator:
@@ -70,6 +90,7 @@ def train(agent: Agent, sampler: BatchSampler, settings: TrainSettings,
               unit="step", disable=not progress, leave=False) as bar:
         for step in range(start_step, end_step):
             rng = step_rng(settings.seed, step)
+            set_learning_rate(agent.optimizer, settings.lr_schedule, step, settings.steps)
             metrics = agent.train_step(sampler.batch(rng, settings.batch_size))
             window_samples += settings.batch_size
             bar.update(1)

@@ -253,6 +253,10 @@ CASES: dict[str, tuple[Callable[[Place], list[str]], tuple[str, ...]]] = {
     "suite-own-preset-zero-steps": (
         suite_file(SUITE + 'preset = "tiny"\n[presets.tiny]\nobservation = "symbolic"\n'
                    "[presets.tiny.train]\nsteps = 0\n", "--preset", "tiny"), ("steps",)),
+    "suite-own-preset-unknown-lr-schedule": (
+        suite_file(SUITE + 'preset = "tiny"\n[presets.tiny]\nobservation = "symbolic"\n'
+                   "[presets.tiny.train]\nlr_schedule = \"warp\"\n", "--preset", "tiny"),
+        ("'warp'", "cosine")),
     # dataset folders
     "dataset-with-pickled-objects": (object_array_dataset, ("allow_pickle=False",)),
     "dataset-missing-array": (dataset_missing_array, ("reference/skills",)),

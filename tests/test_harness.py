@@ -47,7 +47,7 @@ from benchmark.protocols import (
 )
 from benchmark.suites import load_preset, load_suite
 from benchmark.tracking import UNIT_KEY_TAG
-from benchmark.training import TrainSettings, train
+from benchmark.training import LR_SCHEDULES, TrainSettings, train
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread", "isolated_mlflow")
 
@@ -322,9 +322,11 @@ def test_summary_after_force_counts_each_seed_once(reruns):
 
 
 # 3. Exact resume ----------------------------------------------------------------------------------
-def test_interrupted_training_resumes_exactly(dataset, tmp_path):
+@pytest.mark.parametrize("schedule", LR_SCHEDULES)
+def test_interrupted_training_resumes_exactly(schedule, dataset, tmp_path):
     sampler = BatchSampler(dataset, "train", "symbolic")
-    settings = TrainSettings(steps=20, batch_size=32, checkpoint_every=5, log_every=5, seed=3)
+    settings = TrainSettings(steps=20, batch_size=32, checkpoint_every=5, log_every=5, seed=3,
+                             lr_schedule=schedule)
 
     whole_log: list[tuple[int, float]] = []
     whole = new_agent(seed=3)
