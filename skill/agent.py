@@ -215,6 +215,15 @@ def masked_l1(logits: torch.Tensor, target: torch.Tensor, empty_weight: float) -
     return error.flatten(1).sum(1) / weight.flatten(1).sum(1).clamp_min(1e-6)
 
 
+def weighted_bce(logits: torch.Tensor, target: torch.Tensor, empty_weight: float) -> torch.Tensor:
+    """Per-sample binary cross-entropy of the logits against the target, with masked_l1's
+    weights (1 on the target's non-zero pixels, ``empty_weight`` on its empty ones) and its
+    per-sample normalisation. The analysis decoders train on it."""
+    weight = torch.where(target > 0, 1.0, empty_weight)
+    error = F.binary_cross_entropy_with_logits(logits, target, reduction="none") * weight
+    return error.flatten(1).sum(1) / weight.flatten(1).sum(1).clamp_min(1e-6)
+
+
 def mode_weights(modes: torch.Tensor, config: SkillConfig) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-sample (alpha, beta) of L_G."""
     alpha = torch.full(modes.shape, config.action_weight, device=modes.device)

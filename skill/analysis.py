@@ -27,7 +27,7 @@ from benchmark.craftworld.rules import NUM_SKILLS, SKILL_NAMES, required_counts
 from benchmark.data.batches import TorchRenderer
 from benchmark.data.generate import demo_block, run_expert
 from benchmark.data.replay import replay_final
-from skill.agent import Decoder, SkillAgent, masked_l1
+from skill.agent import Decoder, SkillAgent, masked_l1, weighted_bce
 
 
 @dataclass(frozen=True)
@@ -92,15 +92,6 @@ def train_probe(features: torch.Tensor, labels: torch.Tensor, train: slice, test
         return float((probe(inputs[test]).argmax(1) == labels[test]).float().mean())
 
 
-def weighted_cross_entropy(logits: torch.Tensor, target: torch.Tensor,
-                           empty_weight: float) -> torch.Tensor:
-    """Per-sample binary cross-entropy of the logits against the target, with masked_l1's
-    weights (1 on the target's non-zero pixels, ``empty_weight`` on its empty ones)."""
-    weight = torch.where(target > 0, 1.0, empty_weight)
-    error = F.binary_cross_entropy_with_logits(logits, target, reduction="none") * weight
-    return error.flatten(1).sum(1) / weight.flatten(1).sum(1).clamp_min(1e-6)
-
-
 def train_decoder(part: torch.Tensor, targets: torch.Tensor, train: slice, test: slice,
                   settings: AnalysisSettings, shape: tuple[int, int, int], empty_weight: float,
                   generator: torch.Generator) -> tuple[float, torch.Tensor]:
@@ -125,7 +116,7 @@ def train_decoder(part: torch.Tensor, targets: torch.Tensor, train: slice, test:
     for _ in range(settings.decoder_steps):
         pick = train_rows[torch.randint(len(train_rows), (settings.batch_size,),
                                         generator=generator)]
-        loss = weighted_cross_entropy(decoder(part[pick]), targets[pick], empty_weight).mean()
+        loss = weighted_bce(decoder(part[pick]), targets[pick], empty_weight).mean()
         optimiser.zero_grad()
         loss.backward()
         optimiser.step()
