@@ -27,6 +27,7 @@ from benchmark.errors import BenchError
 
 DL_READINGS = ("equation", "prose")
 COMPOSITION_FORMS = ("reference", "demonstration")
+RECONSTRUCTION_LOSSES = ("bce", "l1")
 MODE_ORIGINAL, MODE_SKILL, MODE_KNOWLEDGE = 0, 1, 2
 
 
@@ -68,9 +69,29 @@ class SkillConfig:
     margin: float = 1.0
     """Margin of both triplet losses."""
     empty_pixel_weight: float = 0.1
-    """Weight of empty (zero) target pixels in the masked L1 loss. The paper masks them out
-    entirely (0), which a decoder can satisfy by painting everything; a small weight keeps
-    empty space honest."""
+    """Weight of empty (zero) target pixels in the reconstruction losses (masked L1 and the
+    weighted cross-entropy alike). The paper masks them out entirely (0), which a decoder can
+    satisfy by painting everything; a small weight keeps empty space honest."""
+    reconstruction_loss: str = "bce"
+    """What the gated VAEs' decoders are trained on: 'bce', the binary cross-entropy of their
+    logits with masked L1's pixel weights (weighted_bce), or 'l1', the paper's masked L1 of
+    their sigmoid (masked_l1). Both are logged whichever is trained: losses/reconstruction
+    (and its _reference and _current parts) is always masked L1, the paper's number, and
+    losses/reconstruction_bce the cross-entropy.
+
+    'bce' is the default because the L1 form collapses: its gradient through the sigmoid
+    vanishes once a logit is negative, and a symbolic pair's ~1940 empty values at 0.1 outweigh
+    its ~43 object values, so the decoders paint every pixel empty whatever the latent (masked
+    L1 ~0.18) and give the encoder no reason to split skill from knowledge. Our SKILL runs
+    trained on it logged 0.172 / 0.175 (current / reference branch) at step 2000, and their
+    parts were not disentangled. The cross-entropy keeps its gradient, and its best sigmoid is
+    above 0.5 exactly where masked L1's best call is "object". A decoder fitting 32 fixed codes
+    to 32 symbolic pairs for 150 steps reaches masked L1 0.021 on it and 0.175 on 'l1', the
+    all-empty pair being 0.184:
+    tests/test_skill.py::test_decoder_learns_on_the_agents_reconstruction_loss. Reading the
+    curves: while the cross-entropy's sigmoids are still soft, their masked L1 is above the
+    all-empty pair's (0.27 a branch after 250 steps of batch 32 on the smoke data, vs 0.18;
+    trained on 'l1', 0.18), and it falls below only as the decoders turn confident."""
     decoder_channels: int = 16
     """Channels of the 4-layer decoders. The paper gives no width; the four decoders' convs
     are most of a SKILL step on a CPU, and 16 channels cost about 0.6x of 32 per step."""
@@ -84,6 +105,9 @@ class SkillConfig:
         if self.composition_form not in COMPOSITION_FORMS:
             raise BenchError(f"unknown composition_form {self.composition_form!r}; allowed: "
                              f"{', '.join(COMPOSITION_FORMS)}")
+        if self.reconstruction_loss not in RECONSTRUCTION_LOSSES:
+            raise BenchError(f"unknown reconstruction_loss {self.reconstruction_loss!r}; "
+                             f"allowed: {', '.join(RECONSTRUCTION_LOSSES)}")
         if self.dynamic_loss_reading not in DL_READINGS:
             raise BenchError(f"unknown dynamic_loss_reading {self.dynamic_loss_reading!r}; "
                              f"allowed: {', '.join(DL_READINGS)}")
@@ -218,10 +242,21 @@ def masked_l1(logits: torch.Tensor, target: torch.Tensor, empty_weight: float) -
 def weighted_bce(logits: torch.Tensor, target: torch.Tensor, empty_weight: float) -> torch.Tensor:
     """Per-sample binary cross-entropy of the logits against the target, with masked_l1's
     weights (1 on the target's non-zero pixels, ``empty_weight`` on its empty ones) and its
-    per-sample normalisation. The analysis decoders train on it."""
+    per-sample normalisation. What the decoders train on by default (see
+    SkillConfig.reconstruction_loss), and the analysis decoders always."""
     weight = torch.where(target > 0, 1.0, empty_weight)
     error = F.binary_cross_entropy_with_logits(logits, target, reduction="none") * weight
     return error.flatten(1).sum(1) / weight.flatten(1).sum(1).clamp_min(1e-6)
+
+
+def reconstruction_losses(logits: torch.Tensor, target: torch.Tensor, config: SkillConfig
+                          ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per-sample (trained, masked L1, weighted BCE) reconstruction losses of one branch's
+    logits. The trained one is ``config.reconstruction_loss``'s (the same tensor as one of the
+    other two); both others are logged whichever is trained."""
+    l1 = masked_l1(logits, target, config.empty_pixel_weight)
+    bce = weighted_bce(logits, target, config.empty_pixel_weight)
+    return (bce if config.reconstruction_loss == "bce" else l1), l1, bce
 
 
 def mode_weights(modes: torch.Tensor, config: SkillConfig) -> tuple[torch.Tensor, torch.Tensor]:
@@ -309,17 +344,14 @@ class SkillAgent(Agent):
 
         # Each branch is gated by its own pair type (the grouping is per branch).
         modes, ref_modes = batch["mode"], batch["ref_mode"]
-        reference_rec = masked_l1(
+        reference_rec, reference_l1, reference_bce = reconstruction_losses(
             model.reference_decoder(gate(latent_ref, partition_mask(
                 ref_modes, config.latent_dim, config.skill_size))),
-            torch.cat([batch["ref_target_start"], batch["ref_target_end"]], 1),
-            config.empty_pixel_weight)
-        current_rec = masked_l1(
+            torch.cat([batch["ref_target_start"], batch["ref_target_end"]], 1), config)
+        current_rec, current_l1, current_bce = reconstruction_losses(
             model.current_decoder(gate(latent_progress, partition_mask(
                 modes, config.latent_dim, config.skill_size))),
-            torch.cat([batch["target_start"], batch["target_current"]], 1),
-            config.empty_pixel_weight)
-        reconstruction = reference_rec + current_rec
+            torch.cat([batch["target_start"], batch["target_current"]], 1), config)
         # L_G: beta by each branch's mode; alpha by the current branch's, whose trajectory the
         # policy continues.
         alpha, beta = mode_weights(modes, config)
@@ -335,9 +367,13 @@ class SkillAgent(Agent):
         total = (weighted + config.pair_loss_weight * pair
                  + config.composition_loss_weight * composition + config.kl_weight * kl)
         return {"losses/total": total, "losses/action": action_loss.mean(),
-                "losses/reconstruction": reconstruction.mean(),
-                "losses/reconstruction_reference": reference_rec.mean(),
-                "losses/reconstruction_current": current_rec.mean(),
+                # masked L1 whatever is trained (the paper's metric; curves stay comparable),
+                # kept in the graph so that tests can follow its gradient through the gates
+                "losses/reconstruction": (reference_l1 + current_l1).mean(),
+                "losses/reconstruction_reference": reference_l1.mean(),
+                "losses/reconstruction_current": current_l1.mean(),
+                # the weighted cross-entropy, the trained objective by default
+                "losses/reconstruction_bce": (reference_bce + current_bce).mean(),
                 "losses/pair": pair, "losses/composition": composition, "losses/kl": kl,
                 "metrics/accuracy": (logits.argmax(1) == batch["action"]).float().mean()}
 

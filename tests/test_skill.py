@@ -1,21 +1,27 @@
-"""SKILL: the gradient gating of the gated VAEs, the dynamic loss and bad configurations."""
+"""SKILL: the gradient gating of the gated VAEs, their reconstruction loss, the dynamic loss and
+bad configurations."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
 from benchmark.agents import available_agents, get_agent, make_config
-from benchmark.data.batches import FRAME_KEYS, PARTNER_KEYS
+from benchmark.craftworld.core import pack_states, random_worlds
+from benchmark.data.batches import FRAME_KEYS, PARTNER_KEYS, TorchRenderer
 from benchmark.errors import BenchError
 from skill.agent import (
     MODE_KNOWLEDGE,
     MODE_ORIGINAL,
     MODE_SKILL,
+    GatedVAEDecoder,
     SkillConfig,
     gate,
+    masked_l1,
     mode_weights,
     partition_mask,
+    reconstruction_losses,
 )
 
 SHAPE = (9, 11, 10)
@@ -81,6 +87,16 @@ def test_each_branch_is_gated_by_its_own_pair_type():
     assert skill == 0 and knowledge > 0
 
 
+@pytest.mark.parametrize(("mode", "skill_open", "knowledge_open"), [
+    (MODE_ORIGINAL, True, True), (MODE_SKILL, True, False), (MODE_KNOWLEDGE, False, True)])
+def test_trained_cross_entropy_is_gated_like_masked_l1(mode, skill_open, knowledge_open):
+    # The default objective (reconstruction_loss "bce") goes through the same gates as the
+    # logged masked L1 above: the gate acts on the latent, before any loss.
+    assert make_config("skill-fs").reconstruction_loss == "bce"
+    skill, knowledge = latent_gradients("skill-fs", mode, "losses/reconstruction_bce")
+    assert (skill > 0) == skill_open and (knowledge > 0) == knowledge_open
+
+
 @pytest.mark.parametrize("mode", [MODE_ORIGINAL, MODE_SKILL, MODE_KNOWLEDGE])
 def test_policy_loss_always_reaches_both_parts(mode):
     skill, knowledge = latent_gradients("skill-fs", mode, "losses/action")
@@ -127,6 +143,7 @@ def test_variants_differ_where_the_spec_says():
     {"skill_ratio": 0.0}, {"skill_ratio": 1.0}, {"skill_ratio": 1.5},
     {"skill_ratio": 0.001}, {"skill_ratio": 0.999}, {"epsilon": -0.1},
     {"kl_weight": -1.0}, {"reconstruction_weight": -2}, {"dynamic_loss_reading": "both"},
+    {"reconstruction_loss": "mse"},
 ])
 def test_bad_configs_are_one_line_errors(overrides):
     with pytest.raises(BenchError) as error:
@@ -134,6 +151,68 @@ def test_bad_configs_are_one_line_errors(overrides):
     message = str(error.value)
     assert "\n" not in message
     assert str(next(iter(overrides.values()))) in message
+
+
+def symbolic_pairs(count: int, seed: int) -> torch.Tensor:
+    """(count, 18, 11, 10) real symbolic frame pairs of random worlds (about 43 of a pair's
+    1980 values are objects)."""
+    rng = np.random.default_rng(seed)
+    render = TorchRenderer("symbolic")
+    halves = []
+    for _ in range(2):
+        world = random_worlds(rng, count)
+        halves.append(render(pack_states(world["grid"], world["agent"], world["holding"],
+                                         world["hunger"])))
+    return torch.cat(halves, 1)
+
+
+def fitted_masked_l1(reconstruction_loss: str, steps: int = 150) -> tuple[float, float, float]:
+    """(masked L1 after ``steps`` Adam steps of the agent's gated VAE decoder, the all-empty
+    prediction's, the best code-blind prediction's) on 32 fixed latent codes -> 32 fixed
+    symbolic pairs, trained on the agent's reconstruction loss of that name."""
+    config = SkillConfig(decoder_channels=8, reconstruction_loss=reconstruction_loss)
+    targets = symbolic_pairs(32, seed=0)
+    codes = torch.randn(32, config.latent_dim, generator=torch.Generator().manual_seed(1))
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        decoder = GatedVAEDecoder(config, (9, 11, 10))
+    optimiser = torch.optim.Adam(decoder.parameters(), lr=config.learning_rate)
+    for _ in range(steps):
+        trained, _, _ = reconstruction_losses(decoder(codes), targets, config)
+        optimiser.zero_grad()
+        trained.mean().backward()
+        optimiser.step()
+    with torch.no_grad():
+        fitted = masked_l1(decoder(codes), targets, config.empty_pixel_weight).mean()
+    all_empty = masked_l1(torch.full_like(targets, -30.0), targets, config.empty_pixel_weight)
+    # Without the code, masked L1's best call on a pixel is "object" where objects outweigh
+    # empties there: where they are more common than empty_pixel_weight / (1 + it).
+    share = (targets > 0).float().mean(0, keepdim=True).expand_as(targets)
+    blind_logits = torch.where(share > config.empty_pixel_weight / (1 + config.empty_pixel_weight),
+                               30.0, -30.0)
+    blind = masked_l1(blind_logits, targets, config.empty_pixel_weight)
+    return float(fitted), float(all_empty.mean()), float(blind.mean())
+
+
+def test_decoder_learns_on_the_agents_reconstruction_loss(torch_one_thread):
+    """The default loss (weighted cross-entropy) rebuilds the pairs from the codes. Measured
+    (seeds 0-2 of the targets, codes and weights): 0.021, 0.023, 0.019 after 150 steps, against
+    0.184 for the all-empty prediction and 0.169 for the best code-blind one (seed 0); the
+    paper's masked L1 stays at 0.175 (next test). About 1.3 s on one busy core."""
+    fitted, all_empty, blind = fitted_masked_l1("bce")
+    assert 0.17 < all_empty < 0.2  # ~43 objects vs ~1937 empties at 0.1 a pair
+    assert blind > 0.8 * all_empty  # measured 0.169: little to learn without the code
+    assert fitted < 0.3 * blind, (fitted, blind)
+
+
+def test_decoder_on_the_papers_masked_l1_collapses_to_all_empty(torch_one_thread):
+    """Pins the known collapse of reconstruction_loss "l1" (why it is not the default): its
+    sigmoid's gradient vanishes once a logit is negative and the empty pixels outweigh the
+    objects, so the decoder paints the pairs empty whatever the code. Measured (seeds 0-2):
+    0.175, 0.177, 0.171 after 150 steps, 0.95-0.98 of the all-empty prediction's (seed 0:
+    0.184), above even the best code-blind prediction's (0.169)."""
+    fitted, all_empty, _ = fitted_masked_l1("l1")
+    assert fitted > 0.8 * all_empty, (fitted, all_empty)
 
 
 def test_sampling_agent_acts_reproducibly_after_seeding():
