@@ -21,6 +21,8 @@ import traceback
 from collections.abc import Callable, Mapping
 from pathlib import Path
 
+from tqdm import tqdm
+
 OWNER_TAG = "skill_bench.owner"
 HEARTBEAT_TAG = "skill_bench.heartbeat"
 STALE_TAG = "skill_bench.stale"
@@ -166,6 +168,11 @@ def logged(log: str, target: Callable, *args: object) -> None:
     traceback on the terminal the workers share with their parent: the traceback goes to the
     file ``log`` (headed by one line naming the error) and the process exits with code 1. Ctrl-C
     (which reaches every worker) ends it quietly with 130; the parent says "interrupted"."""
+    # tqdm's default lock is a multiprocessing semaphore, registered with the resource tracker
+    # the workers share with their parent: a worker killed by SIGKILL never unregisters it, and
+    # the tracker then warns of a "leaked semaphore" under the parent's one-line error. A
+    # worker's bars need no cross-process lock (each writes its own lines).
+    tqdm.set_lock(threading.RLock())
     try:
         target(*args)
     except KeyboardInterrupt:

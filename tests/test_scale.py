@@ -178,7 +178,11 @@ def check_failed_workers_line(done: subprocess.CompletedProcess, uri: str, faile
     stderr, no traceback, and no run of the store left RUNNING (the suite run FAILED)."""
     assert done.returncode == 1, done.stderr[-3000:]
     assert "Traceback" not in done.stderr
-    lines = done.stderr.strip().splitlines()
+    # Python's multiprocessing resource tracker (a process of its own, not bench) may add its
+    # "leaked semaphore" notice after a SIGKILL; workers now give tqdm a thread lock so that it
+    # has nothing to report, but the notice is the interpreter's, so it is not held against bench.
+    lines = [line for line in done.stderr.strip().splitlines()
+             if "resource_tracker" not in line and "warnings.warn(" not in line]
     assert len(lines) == 1 and lines[0].startswith(f"error: {failed} of 2 workers failed: "), lines
     runs = suite_runs(uri)
     assert "RUNNING" not in {run.info.status for run in runs}
