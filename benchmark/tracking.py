@@ -211,7 +211,7 @@ class Tracker:
         """A run that always ends: FINISHED, FAILED on an error, KILLED on Ctrl-C or SIGTERM.
         It carries its owner, and ``heartbeat`` keeps it visibly alive while it is open."""
         run_id = self._create(experiment_id, name, tags, parent_id)
-        with self._ending(run_id, heartbeat):
+        with self.ending(run_id, heartbeat):
             yield run_id
 
     @contextmanager
@@ -228,7 +228,7 @@ class Tracker:
             self.client.delete_run(run_id)
             yield None
             return
-        with self._ending(run_id, heartbeat):
+        with self.ending(run_id, heartbeat):
             yield run_id
 
     def _create(self, experiment_id: str, name: str, tags: Mapping[str, str],
@@ -239,7 +239,9 @@ class Tracker:
         return self.client.create_run(experiment_id, run_name=name, tags=all_tags).info.run_id
 
     @contextmanager
-    def _ending(self, run_id: str, heartbeat: Heartbeat | None) -> Iterator[None]:
+    def ending(self, run_id: str, heartbeat: Heartbeat | None) -> Iterator[None]:
+        """Ends ``run_id`` as the block ends: FINISHED, KILLED on Ctrl-C or SIGTERM, FAILED on
+        any other exception; the heartbeat (if any) beats for it meanwhile."""
         if heartbeat is not None:
             heartbeat.add(run_id)
         try:

@@ -182,20 +182,8 @@ def _reopened(tracker, run_id: str, heartbeat=None) -> Iterator[str]:
 
     tracker.set_tags(run_id, owner_tags())
     tracker.client.update_run(run_id, status="RUNNING")
-    if heartbeat is not None:
-        heartbeat.add(run_id)
-    try:
+    with tracker.ending(run_id, heartbeat):
         yield run_id
-    except (KeyboardInterrupt, SystemExit):
-        tracker.client.set_terminated(run_id, "KILLED")
-        raise
-    except BaseException:
-        tracker.client.set_terminated(run_id, "FAILED")
-        raise
-    finally:
-        if heartbeat is not None:
-            heartbeat.discard(run_id)
-    tracker.client.set_terminated(run_id, "FINISHED")
 
 
 def _create_study(settings: StudySettings, space: SearchSpace):
