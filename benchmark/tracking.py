@@ -121,17 +121,23 @@ class Tracker:
         location = f"{root}/{name}" if root else None
         return self.client.create_experiment(name, artifact_location=location)
 
-    def finished_runs(self, experiment_id: str) -> list:
-        """Every FINISHED run of the experiment, newest first (all pages)."""
+    def _search_all(self, experiment_id: str, filter_string: str,
+                    order_by: list[str] | None = None) -> list:
+        """Every run of the experiment that matches ``filter_string``, all pages."""
         runs, token = [], None
         while True:
-            page = self.client.search_runs(
-                [experiment_id], filter_string="attributes.status = 'FINISHED'",
-                order_by=["attributes.start_time DESC"], max_results=1000, page_token=token)
+            page = self.client.search_runs([experiment_id], filter_string=filter_string,
+                                           order_by=order_by, max_results=1000,
+                                           page_token=token)
             runs.extend(page)
             token = page.token
             if not token:
                 return runs
+
+    def finished_runs(self, experiment_id: str) -> list:
+        """Every FINISHED run of the experiment, newest first (all pages)."""
+        return self._search_all(experiment_id, "attributes.status = 'FINISHED'",
+                                ["attributes.start_time DESC"])
 
     def finished_units(self, experiment_id: str) -> dict[str, str]:
         """unit key -> run id of every FINISHED child run of the experiment."""
@@ -140,15 +146,7 @@ class Tracker:
 
     def unit_runs(self, experiment_id: str, key: str) -> list:
         """Every run of the experiment tagged with unit ``key`` (any status, all pages)."""
-        runs, token = [], None
-        while True:
-            page = self.client.search_runs([experiment_id],
-                                           filter_string=f"tags.`{UNIT_KEY_TAG}` = '{key}'",
-                                           max_results=1000, page_token=token)
-            runs.extend(page)
-            token = page.token
-            if not token:
-                return runs
+        return self._search_all(experiment_id, f"tags.`{UNIT_KEY_TAG}` = '{key}'")
 
     def fail_stale_runs(self, experiment_id: str) -> int:
         """Mark FAILED every RUNNING run of the experiment whose owner is gone (a process
@@ -165,20 +163,14 @@ class Tracker:
         """"NAME (run ID, STATUS)" of each child run of ``parent_id`` that process ``pid`` of this
         machine opened and did not finish: what a failed worker process was doing."""
         mine = f"{machine()}/{pid}/"
-        found, token = [], None
-        while True:
-            page = self.client.search_runs(
-                [experiment_id], filter_string=f"tags.`mlflow.parentRunId` = '{parent_id}'",
-                order_by=["attributes.start_time ASC"], max_results=1000, page_token=token)
-            found.extend(f"{run.info.run_name} (run {run.info.run_id}, {run.info.status})"
-                         for run in page if run.info.status != "FINISHED"
-                         and run.data.tags.get(OWNER_TAG, "").startswith(mine))
-            token = page.token
-            if not token:
-                return found
+        children = self._search_all(experiment_id, f"tags.`mlflow.parentRunId` = '{parent_id}'",
+                                    ["attributes.start_time ASC"])
+        return [f"{run.info.run_name} (run {run.info.run_id}, {run.info.status})"
+                for run in children if run.info.status != "FINISHED"
+                and run.data.tags.get(OWNER_TAG, "").startswith(mine)]
 
     def _mark_stale(self, run) -> None:
-        gone = run.data.tags.get("skill_bench.owner", "an unknown owner")
+        gone = run.data.tags.get(OWNER_TAG, "an unknown owner")
         self.client.set_tag(run.info.run_id, STALE_TAG, f"{gone} is gone")
         self.client.set_terminated(run.info.run_id, "FAILED")
 
