@@ -28,13 +28,29 @@ class PaperRow:
 
 
 @dataclass(frozen=True)
+class PaperDisentanglement:
+    """Section IV-B of the paper: what its probes and part decoders measured."""
+
+    probe_skill: float | None
+    """% of task labels recovered from the skill part (None: not reported)"""
+    probe_knowledge: float | None
+    reconstruction_ratio: float
+    """reconstruction loss from the skill part over that from the knowledge part"""
+
+
+@dataclass(frozen=True)
 class PaperTable:
     name: str
     caption: str
     rows: tuple[PaperRow, ...]
+    disentanglement: PaperDisentanglement | None = None
 
     def row_for(self, agent: str) -> PaperRow | None:
         return next((row for row in self.rows if row.agent == agent), None)
+
+
+# "99.2 % ... 12.7 %" (6 task labels) and "around 300 times lower" (section IV-B): CraftWorld.
+CRAFTWORLD_DISENTANGLEMENT = PaperDisentanglement(99.2, 12.7, 300.0)
 
 
 def _protocol_row(label: str, agent: str, figures: tuple[float | None, ...]) -> PaperRow:
@@ -56,6 +72,7 @@ TABLE_III = PaperTable(
                       (61.3, 63.3, 37.5, 132.7, 20.0, 277.8, 80.0, 53.3, 55.0, 103.1, 26.3,
                        198.1)),
     ),
+    CRAFTWORLD_DISENTANGLEMENT,
 )
 
 
@@ -73,6 +90,7 @@ TABLE_I = PaperTable(
         _single_row("SKILL+FS", "skill-fs", 89.0, 19.52, 70.89),
         _single_row("SKILL+FS+DL", "skill-fs-dl", 94.0, 17.88, 70.62),
     ),
+    CRAFTWORLD_DISENTANGLEMENT,
 )
 
 def _agent_label(agent: str) -> str:
@@ -112,4 +130,6 @@ def _suite_references(suite: str) -> list[dict]:
 # also logs with every nav suite run.
 TABLE_II = PaperTable(
     "Table II", "Ablation study for the navigation environment. KL: larger knowledge "
-    "partition; SL: larger skill partition", _reference_rows(_suite_references("nav")))
+    "partition; SL: larger skill partition", _reference_rows(_suite_references("nav")),
+    # The paper gives only the ratio for navigation ("around 250 times lower").
+    PaperDisentanglement(None, None, 250.0))

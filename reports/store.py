@@ -166,15 +166,26 @@ def _read_episodes(tracker: Tracker, run, scratch: Path) -> pd.DataFrame:
     return table.assign(agent=run.data.tags["agent"], seed=int(run.data.tags["seed"]))
 
 
+ANALYSIS_COLUMNS = {
+    "probe_skill": "analysis/probe_accuracy_skill",
+    "probe_knowledge": "analysis/probe_accuracy_knowledge",
+    "probe_chance": "analysis/chance_accuracy",
+    "reconstruction_ratio": "analysis/reconstruction_ratio_skill_to_knowledge",
+}
+"""runs-table column -> the disentanglement analysis's metric (SKILL runs only)."""
+
+
 def _run_row(run) -> dict:
     metrics = run.data.metrics
+    analysis = {column: metrics.get(key, float("nan")) for column, key in ANALYSIS_COLUMNS.items()}
     return {"agent": run.data.tags["agent"], "seed": int(run.data.tags["seed"]),
             "run_id": run.info.run_id, "git_commit": run.data.tags.get("git_commit", ""),
             "device": run.data.tags.get("device", ""),
             "imitation_accuracy": metrics.get("eval/imitation_accuracy", float("nan")),
             "train_seconds": metrics.get("time/train_seconds", float("nan")),
             "eval_seconds": metrics.get("time/eval_seconds", float("nan")),
-            "samples_per_second": metrics.get("throughput/samples_per_second", float("nan"))}
+            "samples_per_second": metrics.get("throughput/samples_per_second", float("nan")),
+            **analysis}
 
 
 def load_results(tracker: Tracker, suite: str, preset: str | None = None,

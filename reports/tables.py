@@ -25,6 +25,7 @@ from reports.aggregates import (
     stratified_interval,
 )
 from reports.paper import PRIMARY, TABLE_I, TABLE_II, TABLE_III, PaperRow, PaperTable
+from reports.store import ANALYSIS_COLUMNS
 
 
 @dataclass(frozen=True)
@@ -78,6 +79,8 @@ class AgentSummary:
     train_seconds: float
     eval_seconds: float
     samples_per_second: float
+    analysis: dict[str, Interval] = field(default_factory=dict)
+    """the disentanglement analysis's ANALYSIS_COLUMNS, mean over the seeds that ran it"""
 
 
 @dataclass(frozen=True)
@@ -143,20 +146,29 @@ def success_matrix(episodes: pd.DataFrame, agent: str, protocols: list[str]) -> 
     return rates.reindex(columns=protocols).dropna().to_numpy(float)
 
 
+def _over_seeds(values: pd.Series, reps: int, seed: list[int]) -> Interval:
+    """Mean of one number per seed, with a bootstrap interval over the seeds."""
+    per_seed = values.dropna().to_numpy(float)
+    if not len(per_seed):
+        return NAN_INTERVAL
+    return episode_interval([per_seed[i : i + 1] for i in range(len(per_seed))], reps=reps,
+                            seed=seed)
+
+
 def _summary(agent: str, index: int, episodes: pd.DataFrame, runs: pd.DataFrame,
              protocols: list[str], reps: int, seed: int) -> AgentSummary:
     scores = success_matrix(episodes, agent, protocols)
     own = runs[runs["agent"] == agent]
-    accuracy = own["imitation_accuracy"].dropna().to_numpy(float)
-    accuracy_interval = (episode_interval([accuracy[i : i + 1] for i in range(len(accuracy))],
-                                          reps=reps, seed=[seed, index, 2])
-                         if len(accuracy) else NAN_INTERVAL)
+    analysis = {column: _over_seeds(own[column], reps, [seed, index, 6, i])
+                for i, column in enumerate(ANALYSIS_COLUMNS) if column in own}
     return AgentSummary(
-        agent, int(own["seed"].nunique()), accuracy_interval,
+        agent, int(own["seed"].nunique()),
+        _over_seeds(own["imitation_accuracy"], reps, [seed, index, 2]),
         stratified_interval(scores, interquartile_mean, reps, [seed, index, 3]),
         stratified_interval(scores, optimality_gap, reps, [seed, index, 4]),
         float(own["train_seconds"].mean()), float(own["eval_seconds"].mean()),
-        float(own["samples_per_second"].mean()))
+        float(own["samples_per_second"].mean()),
+        {column: value for column, value in analysis.items() if not math.isnan(value.estimate)})
 
 
 def build_report(spec: ReportSpec, preset: str, episodes: pd.DataFrame, runs: pd.DataFrame,
@@ -179,15 +191,15 @@ def build_report(spec: ReportSpec, preset: str, episodes: pd.DataFrame, runs: pd
 
 
 # --- formatting ----------------------------------------------------------------------------
-def _number(value: float | None, scale: float = 1.0) -> str:
-    return "-" if value is None or math.isnan(value) else f"{scale * value:.1f}"
+def _number(value: float | None, scale: float = 1.0, digits: int = 1) -> str:
+    return "-" if value is None or math.isnan(value) else f"{scale * value:.{digits}f}"
 
 
-def _interval(interval: Interval, scale: float = 1.0) -> str:
+def _interval(interval: Interval, scale: float = 1.0, digits: int = 1) -> str:
     if math.isnan(interval.estimate):
         return "-"
-    return (f"{_number(interval.estimate, scale)} [{_number(interval.low, scale)}, "
-            f"{_number(interval.high, scale)}]")
+    return (f"{_number(interval.estimate, scale, digits)} [{_number(interval.low, scale, digits)}, "
+            f"{_number(interval.high, scale, digits)}]")
 
 
 def cell_text(cell: Cell | None) -> str:
@@ -255,6 +267,27 @@ def improvement_rows(report: Report) -> tuple[list[str], list[list[str]]]:
                     for i in report.improvements]
 
 
+def disentanglement_rows(report: Report) -> tuple[list[str], list[list[str]]]:
+    """(header, rows) of the analysis table: agents that ran it, then the paper's figures."""
+    header = ["agent", "seeds", "probe, skill part %", "probe, knowledge part %", "chance %",
+              "reconstruction ratio, skill / knowledge"]
+    rows = []
+    for s in report.summaries.values():
+        if not s.analysis:
+            continue
+        part = s.analysis.get
+        rows.append([s.agent, str(s.seeds),
+                     *(_interval(part(column, NAN_INTERVAL), 100)
+                       for column in ("probe_skill", "probe_knowledge", "probe_chance")),
+                     _interval(part("reconstruction_ratio", NAN_INTERVAL), 1, digits=2)])
+    paper = report.spec.paper.disentanglement if report.spec.paper else None
+    if rows and paper:
+        rows.append(["paper (section IV-B)", "-", _published(paper.probe_skill),
+                     _published(paper.probe_knowledge), "-",
+                     f"about {paper.reconstruction_ratio:.0f}"])
+    return header, rows
+
+
 def _markdown_table(header: list[str], rows: list[list[str]]) -> list[str]:
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     return lines + ["| " + " | ".join(row) + " |" for row in rows]
@@ -284,6 +317,15 @@ def to_markdown(report: Report) -> str:
                   "P(X > Y): the chance that a seed of X beats a seed of Y on a protocol drawn "
                   "at random (ties count half), with a stratified-bootstrap interval.", ""]
         lines += _markdown_table(*improvement_rows(report))
+    analysis_header, analysis_rows = disentanglement_rows(report)
+    if analysis_rows:
+        lines += ["", "## Disentanglement", "",
+                  "The analysis at the end of every SKILL run (paper section IV-B): with the "
+                  "encoder frozen, a probe recovers the task label from each part of the latent "
+                  "on held-out embeddings, and a decoder per part reconstructs the frames. A "
+                  "ratio above 1 means the knowledge part reconstructs the world better than "
+                  "the skill part. Mean over seeds [bootstrap over seeds].", ""]
+        lines += _markdown_table(analysis_header, analysis_rows)
     if report.provenance:
         lines += ["", "## Provenance", ""]
         lines += [f"- {key}: {value}" for key, value in report.provenance.items()]
@@ -345,5 +387,6 @@ def aggregates_frame(report: Report) -> pd.DataFrame:
                      "optimality_gap_low": s.optimality_gap.low,
                      "optimality_gap_high": s.optimality_gap.high,
                      "train_seconds": s.train_seconds, "eval_seconds": s.eval_seconds,
-                     "samples_per_second": s.samples_per_second})
+                     "samples_per_second": s.samples_per_second,
+                     **{column: value.estimate for column, value in s.analysis.items()}})
     return pd.DataFrame(rows)

@@ -22,7 +22,14 @@ from benchmark.suites import load_preset, load_suite
 from benchmark.tracking import UNIT_KEY_TAG, Tracker
 from reports.report import make_report
 from reports.store import load_results
-from reports.tables import build_report, cells_frame, spec_for, to_latex, to_markdown
+from reports.tables import (
+    aggregates_frame,
+    build_report,
+    cells_frame,
+    spec_for,
+    to_latex,
+    to_markdown,
+)
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread", "isolated_mlflow")
 
@@ -174,6 +181,31 @@ def test_ablation_puts_table_one_beside_the_composed_protocol():
     assert cells.loc[("skill-fs-dl", "1,1"), "paper_success_percent"] == 94.0
     assert pd.isna(cells.loc[("skill-fs-dl", "4-skills"), "paper_success_percent"])
     assert "| paper: SKILL+FS+DL | 70.62 | - | 94.0 / 17.88 |" in to_markdown(report)
+
+
+def test_disentanglement_table_lists_the_runs_that_ran_the_analysis():
+    agents = ["cpv-full", "skill", "skill-fs"]
+    episodes, runs = synthetic(agents, ["1,1"], seeds=3)
+    skill_runs = runs["agent"] != "cpv-full"
+    runs["probe_skill"] = np.where(skill_runs, 0.9 + 0.05 * runs["seed"], np.nan)
+    runs["probe_knowledge"] = np.where(skill_runs, 0.5, np.nan)
+    runs["probe_chance"] = np.where(skill_runs, 0.2, np.nan)
+    runs["reconstruction_ratio"] = np.where(skill_runs, 1.5 + runs["seed"], np.nan)
+    report = build_report(spec_for("ablation"), "cpu", episodes, runs, reps=200)
+    assert not report.summaries["cpv-full"].analysis
+    ratio = report.summaries["skill"].analysis["reconstruction_ratio"]
+    assert ratio.estimate == pytest.approx(2.5) and ratio.low <= 2.5 <= ratio.high
+    markdown = to_markdown(report)
+    section = markdown.split("## Disentanglement")[1].split("##")[0]
+    assert "| skill | 3 | 95.0 [" in section and "| 50.0 [50.0, 50.0] | 20.0 [20.0, 20.0] |" in (
+        section)
+    assert "cpv-full" not in section
+    assert "| paper (section IV-B) | - | 99.2 | 12.7 | - | about 300 |" in section
+    frame = aggregates_frame(report).set_index("agent")
+    assert frame.loc["skill", "reconstruction_ratio"] == pytest.approx(2.5)
+    assert pd.isna(frame.loc["cpv-full"].get("reconstruction_ratio", np.nan))
+    # Without analysis metrics (CPV-only suites, the golden report) there is no section.
+    assert "## Disentanglement" not in to_markdown(golden_report())
 
 
 def test_navigation_table_is_data_driven():
