@@ -19,6 +19,8 @@ from torch import nn
 from benchmark.agents import NUM_ACTIONS, Agent, register_agent
 from benchmark.errors import BenchError
 
+PLAN_POOLINGS = ("flatten", "sum")
+
 
 @dataclass
 class CPVConfig:
@@ -34,8 +36,16 @@ class CPVConfig:
     """Weight of the compositionality loss: g(s_0, s_t) + g(s_t, s_T) close to g(s_0, s_T)."""
     margin: float = 1.0
     """Margin of both triplet losses."""
+    plan_pooling: str = "flatten"
+    """How g turns its conv features into a plan vector: "flatten" (the reference: a linear
+    layer over every grid position) or "sum" (the features summed over the grid, then the
+    linear layer: the same change gives the same plan vector wherever it happens, in the
+    reference's world or the agent's; the learning check's best on the one-hot grid, README)."""
 
     def __post_init__(self) -> None:
+        if self.plan_pooling not in PLAN_POOLINGS:
+            raise BenchError(f"CPV config field plan_pooling must be one of "
+                             f"{', '.join(PLAN_POOLINGS)}, got {self.plan_pooling!r}")
         positive = {
             "learning_rate": self.learning_rate,
             "embedding_dim": self.embedding_dim,
@@ -78,33 +88,40 @@ SMALL_GRID_MAX_SIDE = 16
 class Encoder(nn.Module):
     """The CPV CNN: 3 convs with ReLU, then a linear layer to ``embedding_dim`` (no activation).
 
-    The reference's layout for images; on small cell grids the second conv keeps the grid."""
+    The reference's layout for images; on small cell grids the second conv keeps the grid.
+    ``pooling="sum"`` keeps the grid through all three convs and sums their features over it
+    before the linear layer."""
 
-    def __init__(self, in_channels: int, height: int, width: int, embedding_dim: int) -> None:
+    def __init__(self, in_channels: int, height: int, width: int, embedding_dim: int,
+                 pooling: str = "flatten") -> None:
         super().__init__()
         if min(height, width) >= PIXEL_FRAME_MIN_SIDE:
             first = nn.Conv2d(in_channels, 16, kernel_size=3, stride=3)
         else:
             first = nn.Conv2d(in_channels, 16, kernel_size=3, stride=1, padding=1)
-        if max(height, width) <= SMALL_GRID_MAX_SIDE:
-            second = nn.Conv2d(16, 32, kernel_size=3, stride=1, padding=1)
+        if pooling == "sum":
+            # Same cost per sample as the small-grid layout on 11 x 10: 32 channels kept at
+            # full resolution instead of 64 at half.
+            rest = [nn.Conv2d(16, 32, kernel_size=3, stride=1, padding=1), nn.ReLU(),
+                    nn.Conv2d(32, 32, kernel_size=3, stride=1, padding=1), nn.ReLU()]
         else:
-            second = nn.Conv2d(16, 32, kernel_size=5, stride=2, padding=2)
-        self.convs = nn.Sequential(
-            first,
-            nn.ReLU(),
-            second,
-            nn.ReLU(),
-            nn.Conv2d(32, 64, kernel_size=3, stride=2, padding=1),
-            nn.ReLU(),
-            nn.Flatten(),
-        )
+            if max(height, width) <= SMALL_GRID_MAX_SIDE:
+                second = nn.Conv2d(16, 32, kernel_size=3, stride=1, padding=1)
+            else:
+                second = nn.Conv2d(16, 32, kernel_size=5, stride=2, padding=2)
+            rest = [second, nn.ReLU(), nn.Conv2d(32, 64, kernel_size=3, stride=2, padding=1),
+                    nn.ReLU()]
+        self.pooling = pooling
+        self.convs = nn.Sequential(first, nn.ReLU(), *rest)
         with torch.no_grad():
-            flat_size = self.convs(torch.zeros(1, in_channels, height, width)).shape[1]
-        self.linear = nn.Linear(flat_size, embedding_dim)
+            features = self._pool(self.convs(torch.zeros(1, in_channels, height, width)))
+        self.linear = nn.Linear(features.shape[1], embedding_dim)
+
+    def _pool(self, features: torch.Tensor) -> torch.Tensor:
+        return features.sum(dim=(2, 3)) if self.pooling == "sum" else features.flatten(1)
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
-        return self.linear(self.convs(frames))
+        return self.linear(self._pool(self.convs(frames)))
 
 
 class CPVNetwork(nn.Module):
@@ -113,7 +130,9 @@ class CPVNetwork(nn.Module):
     def __init__(self, observation_shape: tuple[int, int, int], config: CPVConfig) -> None:
         super().__init__()
         channels, height, width = observation_shape
-        self.plan_encoder = Encoder(2 * channels, height, width, config.embedding_dim)
+        # Only g pools: the policy needs to know where things are from f(s_t).
+        self.plan_encoder = Encoder(2 * channels, height, width, config.embedding_dim,
+                                    config.plan_pooling)
         self.state_encoder = Encoder(channels, height, width, config.embedding_dim)
         self.policy = nn.Sequential(
             nn.Linear(2 * config.embedding_dim, config.hidden_dim),

@@ -204,6 +204,39 @@ def test_cpv_full_overfits_a_tiny_batch():
     assert last["losses/action"] < 0.5 * first, (first, last)
 
 
+def _change_at(cells: list[tuple[int, int]], shape=SYMBOLIC_SHAPE) -> tuple[torch.Tensor, ...]:
+    """A (first, last) one-hot pair on an empty grid: a tree that became sticks at each cell."""
+    first, last = torch.zeros((1, *shape)), torch.zeros((1, *shape))
+    for row, col in cells:
+        first[0, 2, row, col] = 1.0  # tree plane
+        last[0, 5, row, col] = 1.0  # sticks plane
+    return first, last
+
+
+@pytest.mark.parametrize("pooling", ["sum", "flatten"])
+def test_summed_plan_vectors_add_up_wherever_the_change_happens(pooling):
+    """Why plan_pooling="sum" exists: the same change in another place (the reference's world
+    against the agent's) gives the same plan vector. Both poolings add up separate changes;
+    only the sum does not care where they are."""
+    agent = build("cpv-full", SYMBOLIC_SHAPE, seed=3, plan_pooling=pooling)
+    with torch.no_grad():
+        def plan(cells):
+            return agent.model.plan(*_change_at(cells))[0]
+        # Inside the grid by the encoder's reach (3 cells), so no border is in view.
+        here, there = plan([(3, 3)]), plan([(7, 6)])
+        # More than the 7 x 7 receptive field apart, so no conv output sees both changes.
+        near, far, both, none = plan([(1, 0)]), plan([(9, 8)]), plan([(1, 0), (9, 8)]), plan([])
+    same_place = torch.allclose(here, there, atol=1e-4)
+    additive = torch.allclose(both - none, (near - none) + (far - none), atol=1e-4)
+    assert additive
+    assert same_place == (pooling == "sum")
+
+
+def test_plan_pooling_must_be_known():
+    with pytest.raises(BenchError, match="plan_pooling must be one of flatten, sum, got 'max'"):
+        make_config("cpv-full", {"plan_pooling": "max"})
+
+
 PLUGIN_MODULE = "skill_bench_test_plugin"
 BROKEN_MODULE = "skill_bench_test_broken_plugin"
 
