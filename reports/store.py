@@ -174,18 +174,22 @@ ANALYSIS_COLUMNS = {
 }
 """runs-table column -> the disentanglement analysis's metric (SKILL runs only)."""
 
+METRIC_COLUMNS = {
+    "imitation_accuracy": "eval/imitation_accuracy",
+    "train_seconds": "time/train_seconds",
+    "eval_seconds": "time/eval_seconds",
+    "samples_per_second": "throughput/samples_per_second",
+    **ANALYSIS_COLUMNS,
+}
+"""runs-table column -> the run's metric (NaN where the run did not log it)."""
+
 
 def _run_row(run) -> dict:
     metrics = run.data.metrics
-    analysis = {column: metrics.get(key, float("nan")) for column, key in ANALYSIS_COLUMNS.items()}
     return {"agent": run.data.tags["agent"], "seed": int(run.data.tags["seed"]),
             "run_id": run.info.run_id, "git_commit": run.data.tags.get("git_commit", ""),
             "device": run.data.tags.get("device", ""),
-            "imitation_accuracy": metrics.get("eval/imitation_accuracy", float("nan")),
-            "train_seconds": metrics.get("time/train_seconds", float("nan")),
-            "eval_seconds": metrics.get("time/eval_seconds", float("nan")),
-            "samples_per_second": metrics.get("throughput/samples_per_second", float("nan")),
-            **analysis}
+            **{column: metrics.get(key, float("nan")) for column, key in METRIC_COLUMNS.items()}}
 
 
 def load_results(tracker: Tracker, suite: str, preset: str | None = None,
