@@ -10,13 +10,13 @@ Reads top to bottom: config, networks, losses, train step, acting side.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from benchmark.agents import NUM_ACTIONS, Agent, register_agent
+from benchmark.agents import LATER_FIELD, NUM_ACTIONS, Agent, register_agent
 from benchmark.errors import BenchError
 
 PLAN_POOLINGS = ("flatten", "sum")
@@ -36,7 +36,7 @@ class CPVConfig:
     """Weight of the compositionality loss: g(s_0, s_t) + g(s_t, s_T) close to g(s_0, s_T)."""
     margin: float = 1.0
     """Margin of both triplet losses."""
-    plan_pooling: str = "flatten"
+    plan_pooling: str = field(default="flatten", metadata={LATER_FIELD: True})
     """How g turns its conv features into a plan vector: "flatten" (the reference: a linear
     layer over every grid position) or "sum" (the features summed over the grid, then the
     linear layer: the same change gives the same plan vector wherever it happens, in the

@@ -289,6 +289,22 @@ def agent_config_fields(name: str) -> list[tuple[str, str, Any]]:
     ]
 
 
+LATER_FIELD = "added_after_runs_were_stored"
+"""Config field metadata for a field added after runs were stored (``field(metadata=
+{LATER_FIELD: True})``): at its default, which keeps the old behaviour, it stays out of the
+unit key, so stored runs still count as the same config and are skipped and reported."""
+
+
+def key_config(name: str, values: Mapping[str, Any]) -> dict[str, Any]:
+    """The config values that identify a unit of agent ``name``: every field but the later
+    ones left at their defaults."""
+    later_defaults = {field.name: _field_default(field)
+                      for field in dataclasses.fields(get_agent(name).Config)
+                      if field.metadata.get(LATER_FIELD)}
+    return {key: value for key, value in values.items()
+            if key not in later_defaults or value != later_defaults[key]}
+
+
 _TRUE_WORDS = frozenset({"true", "yes", "on", "1"})
 _FALSE_WORDS = frozenset({"false", "no", "off", "0"})
 

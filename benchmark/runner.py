@@ -24,7 +24,13 @@ import pandas as pd
 import torch
 
 import benchmark
-from benchmark.agents import get_agent, load_checkpoint, make_config, save_checkpoint
+from benchmark.agents import (
+    get_agent,
+    key_config,
+    load_checkpoint,
+    make_config,
+    save_checkpoint,
+)
 from benchmark.claims import Heartbeat, logged, process_token, run_to_the_end, worker_failures
 from benchmark.craftworld.env import ENV_VERSION
 from benchmark.data.batches import BatchSampler, observation_shape
@@ -123,7 +129,8 @@ class Unit:
     config: dict[str, Any]
 
     def key(self, suite: Suite, preset: Preset, dataset_hash: str) -> str:
-        identity = {"agent": self.agent, "seed": self.seed, "config": self.config,
+        identity = {"agent": self.agent, "seed": self.seed,
+                    "config": key_config(self.agent, self.config),
                     "preset": preset.to_dict(), "protocols": list(suite.protocols),
                     "dataset": dataset_hash, "env": ENV_VERSION}
         if suite.environment != DEFAULT_ENVIRONMENT:  # CraftWorld keys stay what they were

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 import sys
 import textwrap
@@ -21,6 +23,7 @@ from benchmark.agents import (
     register_agent,
     save_checkpoint,
 )
+from benchmark.craftworld.env import ENV_VERSION
 from benchmark.data.batches import FRAME_KEYS as BATCH_FRAME_KEYS
 from benchmark.data.batches import MODES, PARTNER_KEYS
 from benchmark.errors import BenchError
@@ -235,6 +238,24 @@ def test_summed_plan_vectors_add_up_wherever_the_change_happens(pooling):
 def test_plan_pooling_must_be_known():
     with pytest.raises(BenchError, match="plan_pooling must be one of flatten, sum, got 'max'"):
         make_config("cpv-full", {"plan_pooling": "max"})
+
+
+def test_a_later_field_at_its_default_leaves_the_unit_key_as_it_was():
+    """plan_pooling came after runs were stored: at "flatten" the key is the one those runs
+    carry (computed here without the field); "sum" is another config."""
+    from benchmark.runner import Unit
+    from benchmark.suites import load_preset, load_suite
+
+    suite, preset = load_suite("sota"), load_preset("smoke")
+    values = vars(make_config("cpv-full"))
+    before = {key: value for key, value in values.items() if key != "plan_pooling"}
+    stored = hashlib.sha256(json.dumps(
+        {"agent": "cpv-full", "seed": 0, "config": before, "preset": preset.to_dict(),
+         "protocols": list(suite.protocols), "dataset": "d", "env": ENV_VERSION},
+        sort_keys=True).encode()).hexdigest()[:20]
+    assert Unit("cpv-full", 0, values).key(suite, preset, "d") == stored
+    summed = Unit("cpv-full", 0, {**values, "plan_pooling": "sum"})
+    assert summed.key(suite, preset, "d") != stored
 
 
 PLUGIN_MODULE = "skill_bench_test_plugin"
