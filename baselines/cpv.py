@@ -20,6 +20,7 @@ from benchmark.agents import LATER_FIELD, NUM_ACTIONS, Agent, register_agent
 from benchmark.errors import BenchError
 
 PLAN_POOLINGS = ("flatten", "sum")
+PLAN_INPUTS = ("stacked", "difference")
 
 
 @dataclass
@@ -41,11 +42,17 @@ class CPVConfig:
     layer over every grid position) or "sum" (the features summed over the grid, then the
     linear layer: the same change gives the same plan vector wherever it happens, in the
     reference's world or the agent's; the learning check's best on the one-hot grid, README)."""
+    plan_inputs: str = field(default="stacked", metadata={LATER_FIELD: True})
+    """What g reads: "stacked" (the reference: both frames stacked on channels, one CNN over
+    the pair) or "difference" (one CNN h per frame and g(a, b) = h(b) - h(a): plan vectors
+    add up exactly, g(a, b) + g(b, c) = g(a, c), so the to-do vector is exactly the plan of
+    what is left; with "sum" pooling h counts local patterns, so g measures what changed)."""
 
     def __post_init__(self) -> None:
-        if self.plan_pooling not in PLAN_POOLINGS:
-            raise BenchError(f"CPV config field plan_pooling must be one of "
-                             f"{', '.join(PLAN_POOLINGS)}, got {self.plan_pooling!r}")
+        for key, allowed in (("plan_pooling", PLAN_POOLINGS), ("plan_inputs", PLAN_INPUTS)):
+            if getattr(self, key) not in allowed:
+                raise BenchError(f"CPV config field {key} must be one of "
+                                 f"{', '.join(allowed)}, got {getattr(self, key)!r}")
         positive = {
             "learning_rate": self.learning_rate,
             "embedding_dim": self.embedding_dim,
@@ -131,7 +138,9 @@ class CPVNetwork(nn.Module):
         super().__init__()
         channels, height, width = observation_shape
         # Only g pools: the policy needs to know where things are from f(s_t).
-        self.plan_encoder = Encoder(2 * channels, height, width, config.embedding_dim,
+        self.plan_inputs = config.plan_inputs
+        plan_channels = channels if config.plan_inputs == "difference" else 2 * channels
+        self.plan_encoder = Encoder(plan_channels, height, width, config.embedding_dim,
                                     config.plan_pooling)
         self.state_encoder = Encoder(channels, height, width, config.embedding_dim)
         self.policy = nn.Sequential(
@@ -144,7 +153,22 @@ class CPVNetwork(nn.Module):
 
     def plan(self, first: torch.Tensor, last: torch.Tensor) -> torch.Tensor:
         """g(first, last): the plan vector of going from frame ``first`` to frame ``last``."""
-        return self.plan_encoder(torch.cat([first, last], dim=1))
+        return self.plans([(first, last)])[0]
+
+    def plans(self, pairs: list[tuple[torch.Tensor, torch.Tensor]]) -> list[torch.Tensor]:
+        """g of every (first, last) pair, in one pass of the plan encoder."""
+        if self.plan_inputs == "stacked":
+            stacked = torch.cat([torch.cat(pair, dim=1) for pair in pairs])
+            return list(self.plan_encoder(stacked).split([first.shape[0] for first, _ in pairs]))
+        # h(frame) once per distinct tensor: a training batch's 4 pairs hold 5 frames.
+        frames: dict[int, torch.Tensor] = {}
+        for pair in pairs:
+            for frame in pair:
+                frames.setdefault(id(frame), frame)
+        encoded = self.plan_encoder(torch.cat(list(frames.values())))
+        by_id = dict(zip(frames, encoded.split([f.shape[0] for f in frames.values()]),
+                         strict=True))
+        return [by_id[id(last)] - by_id[id(first)] for first, last in pairs]
 
     def act(
         self, task: torch.Tensor, progress: torch.Tensor, current: torch.Tensor
@@ -204,7 +228,6 @@ class CPVAgent(Agent):
             raise BenchError(f"batch lacks {', '.join(missing)}; a CPV batch has {BATCH_KEYS}")
         config = self.config
         self.model.train()
-        size = batch["action"].shape[0]
 
         # One pass of g over all the frame pairs the losses need.
         pairs = [(batch["ref_start"], batch["ref_end"]), (batch["start"], batch["current"])]
@@ -212,9 +235,7 @@ class CPVAgent(Agent):
             pairs.append((batch["start"], batch["end"]))
         if config.composition_loss_weight:
             pairs.append((batch["current"], batch["end"]))
-        plans = self.model.plan(
-            torch.cat([first for first, _ in pairs]), torch.cat([last for _, last in pairs])
-        ).split(size)
+        plans = self.model.plans(pairs)
         reference_plan, progress_plan = plans[0], plans[1]
 
         logits = self.model.act(reference_plan, progress_plan, batch["current"])

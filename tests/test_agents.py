@@ -198,8 +198,9 @@ def test_cpv_naive_trains_on_cross_entropy_only():
     assert {"losses/pair", "losses/composition"} <= set(full_metrics)
 
 
-def test_cpv_full_overfits_a_tiny_batch():
-    agent = build("cpv-full", IMAGE_SHAPE, seed=0)
+@pytest.mark.parametrize("plan_inputs", ["stacked", "difference"])
+def test_cpv_full_overfits_a_tiny_batch(plan_inputs):
+    agent = build("cpv-full", IMAGE_SHAPE, seed=0, plan_inputs=plan_inputs)
     batch = random_batch(IMAGE_SHAPE, size=32, seed=1)
     first = agent.train_step(batch)["losses/action"]
     for _ in range(149):
@@ -240,22 +241,45 @@ def test_plan_pooling_must_be_known():
         make_config("cpv-full", {"plan_pooling": "max"})
 
 
+@pytest.mark.parametrize("inputs", ["difference", "stacked"])
+def test_difference_plan_vectors_add_up_exactly_along_a_trajectory(inputs):
+    """Why plan_inputs="difference" exists: g(a, b) + g(b, c) = g(a, c) for any three frames,
+    so the to-do vector g(ref) - g(s_0, s_t) is exactly a plan; stacked frames do not give it."""
+    agent = build("cpv-full", SYMBOLIC_SHAPE, seed=4, plan_inputs=inputs, plan_pooling="sum")
+    generator = torch.Generator().manual_seed(0)
+    a, b, c = (torch.rand((3, *SYMBOLIC_SHAPE), generator=generator) for _ in range(3))
+    with torch.no_grad():
+        first, second, whole, still = agent.model.plans([(a, b), (b, c), (a, c), (a, a)])
+        alone = agent.model.plan(b, c)
+    assert torch.allclose(alone, second, atol=1e-5)  # one pass or several: the same plan
+    exact = torch.allclose(first + second, whole, atol=1e-4)
+    assert exact == (inputs == "difference")
+    assert torch.allclose(still, torch.zeros_like(still)) == (inputs == "difference")
+
+
+def test_plan_inputs_must_be_known():
+    with pytest.raises(BenchError, match="plan_inputs must be one of stacked, difference, "
+                                         "got 'sum'"):
+        make_config("cpv-full", {"plan_inputs": "sum"})
+
+
 def test_a_later_field_at_its_default_leaves_the_unit_key_as_it_was():
-    """plan_pooling came after runs were stored: at "flatten" the key is the one those runs
-    carry (computed here without the field); "sum" is another config."""
+    """plan_pooling and plan_inputs came after runs were stored: at their defaults the key is
+    the one those runs carry (computed here without them); any other value is another config."""
     from benchmark.runner import Unit
     from benchmark.suites import load_preset, load_suite
 
     suite, preset = load_suite("sota"), load_preset("smoke")
     values = vars(make_config("cpv-full"))
-    before = {key: value for key, value in values.items() if key != "plan_pooling"}
+    before = {key: value for key, value in values.items()
+              if key not in ("plan_pooling", "plan_inputs")}
     stored = hashlib.sha256(json.dumps(
         {"agent": "cpv-full", "seed": 0, "config": before, "preset": preset.to_dict(),
          "protocols": list(suite.protocols), "dataset": "d", "env": ENV_VERSION},
         sort_keys=True).encode()).hexdigest()[:20]
     assert Unit("cpv-full", 0, values).key(suite, preset, "d") == stored
-    summed = Unit("cpv-full", 0, {**values, "plan_pooling": "sum"})
-    assert summed.key(suite, preset, "d") != stored
+    for later in ({"plan_pooling": "sum"}, {"plan_inputs": "difference"}):
+        assert Unit("cpv-full", 0, {**values, **later}).key(suite, preset, "d") != stored
 
 
 PLUGIN_MODULE = "skill_bench_test_plugin"
