@@ -38,7 +38,15 @@ class TrainSettings:
     """'constant': the agent's learning rate throughout; 'cosine': decayed along a half cosine
     to 0 at ``steps`` (a fixed short budget ends on small, low-noise updates)"""
 
+    precision: str = "float32"
+    """'float32', or 'bfloat16': each train step under torch.autocast in bfloat16 (weights and
+    optimiser state stay float32). About 2x the samples/s on a CPU with AMX or AVX-512 BF16
+    (this machine, README); far slower on one without, so no CPU preset assumes it."""
+
     def __post_init__(self) -> None:
+        if self.precision not in PRECISIONS:
+            raise BenchError(f"unknown precision {self.precision!r}; allowed: "
+                             f"{', '.join(PRECISIONS)}")
         for name in ("steps", "batch_size", "checkpoint_every", "log_every"):
             if getattr(self, name) < 1:
                 raise BenchError(f"{name} must be a positive integer, got {getattr(self, name)}")
@@ -51,6 +59,14 @@ class TrainSettings:
 
 
 LR_SCHEDULES = ("constant", "cosine")
+PRECISIONS = ("float32", "bfloat16")
+
+
+def precision_context(device: torch.device, precision: str) -> torch.autocast:
+    """Where a train step runs in ``precision``: autocast to bfloat16, or a no-op for float32.
+    Around the agent's whole step, so it needs nothing from the agent (plugins included);
+    backward ops follow the dtypes of their forward ops either way."""
+    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bfloat16")
 
 
 def set_learning_rate(optimizer: torch.optim.Optimizer, schedule: str, step: int,
@@ -91,7 +107,9 @@ def train(agent: Agent, sampler: BatchSampler, settings: TrainSettings,
         for step in range(start_step, end_step):
             rng = step_rng(settings.seed, step)
             set_learning_rate(agent.optimizer, settings.lr_schedule, step, settings.steps)
-            metrics = agent.train_step(sampler.batch(rng, settings.batch_size))
+            batch = sampler.batch(rng, settings.batch_size)
+            with precision_context(agent.device, settings.precision):
+                metrics = agent.train_step(batch)
             window_samples += settings.batch_size
             bar.update(1)
             done = step + 1

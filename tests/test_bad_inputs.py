@@ -257,6 +257,10 @@ CASES: dict[str, tuple[Callable[[Place], list[str]], tuple[str, ...]]] = {
         suite_file(SUITE + 'preset = "tiny"\n[presets.tiny]\nobservation = "symbolic"\n'
                    "[presets.tiny.train]\nlr_schedule = \"warp\"\n", "--preset", "tiny"),
         ("'warp'", "cosine")),
+    "suite-own-preset-unknown-precision": (
+        suite_file(SUITE + 'preset = "tiny"\n[presets.tiny]\nobservation = "symbolic"\n'
+                   "[presets.tiny.train]\nprecision = \"float16\"\n", "--preset", "tiny"),
+        ("'float16'", "bfloat16")),
     # dataset folders
     "dataset-with-pickled-objects": (object_array_dataset, ("allow_pickle=False",)),
     "dataset-missing-array": (dataset_missing_array, ("reference/skills",)),

@@ -356,6 +356,26 @@ def test_interrupted_training_resumes_exactly(schedule, dataset, tmp_path):
         pd.testing.assert_frame_equal(got, expected)
 
 
+@pytest.mark.parametrize("name", available_agents())
+def test_bfloat16_training_is_seeded_and_really_bfloat16(name, dataset, tmp_path):
+    """precision="bfloat16" runs any agent's step under autocast: the same seed gives the same
+    losses, and they differ from float32's (so the autocast really is on)."""
+    sampler = BatchSampler(dataset, "train", "symbolic", partners=get_agent(name).needs_partners)
+
+    def losses(precision: str, run: int) -> list[float]:
+        logged: list[float] = []
+        settings = TrainSettings(steps=2, batch_size=16, checkpoint_every=2, log_every=1,
+                                 precision=precision)
+        train(new_agent(name), sampler, settings, tmp_path / f"{precision}-{run}.pt",
+              progress=False, log=lambda metrics, _: logged.append(metrics["losses/total"]))
+        return logged
+
+    first = losses("bfloat16", 0)
+    assert len(first) == 2 and all(math.isfinite(value) for value in first)
+    assert first == losses("bfloat16", 1)
+    assert first != losses("float32", 0)
+
+
 # 4. Every registered agent, both observations -------------------------------------------------
 @pytest.mark.parametrize("observation", ["image", "symbolic"])
 @pytest.mark.parametrize("name", available_agents())
