@@ -94,6 +94,9 @@ def _build_parser() -> argparse.ArgumentParser:
         sub.add_argument("--quick", action="store_true", help="smaller sizes, seconds")
         if name == "train":
             sub.add_argument("--agents", type=_csv, help="comma-separated agents (default all)")
+            # training.PRECISIONS, spelt out so that parsing does not import torch.
+            sub.add_argument("--precision", choices=("float32", "bfloat16"), default="float32",
+                             help="train steps in this precision, harness and bare loop alike")
     _register_extensions(commands)
     return parser
 
@@ -185,7 +188,7 @@ def _command_perf(args: argparse.Namespace) -> None:
 
             for name in args.agents:
                 get_agent(name)  # an unknown name is a one-line error before any timing
-        perf_train(args.output, quick=args.quick, agents=args.agents)
+        perf_train(args.output, quick=args.quick, agents=args.agents, precision=args.precision)
     else:
         perf_eval(args.output, quick=args.quick)
 

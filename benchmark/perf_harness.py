@@ -26,7 +26,7 @@ from benchmark.data.batches import (
 )
 from benchmark.data.dataset import CraftDataset, DatasetConfig, make_dataset
 from benchmark.protocols import PROTOCOLS, EvalSettings, run_protocol
-from benchmark.training import step_rng
+from benchmark.training import precision_context, step_rng
 
 PAPER_PROTOCOLS = [PROTOCOLS[name] for name in ("4-skills", "8-skills", "16-skills", "1,1", "2,2",
                                                "4,4")]
@@ -47,9 +47,9 @@ def _small_dataset(root: Path, samples: int) -> CraftDataset:
 
 
 def perf_train(output: Path | None, quick: bool = False,
-               agents: list[str] | None = None) -> dict:
+               agents: list[str] | None = None, precision: str = "float32") -> dict:
     """Training samples/s of every agent (or the listed ones): inside the harness vs a bare
-    torch loop."""
+    torch loop, both with their steps in ``precision``."""
     batch_size, steps, repeats = (64, 5, 3) if quick else (256, 20, 5)
     results = []
     with tempfile.TemporaryDirectory() as scratch:
@@ -69,11 +69,14 @@ def perf_train(output: Path | None, quick: bool = False,
 
                 def harness_steps(agent=agent, sampler=sampler, counter=counter) -> None:
                     for _ in range(steps):
-                        agent.train_step(sampler.batch(step_rng(0, next(counter)), batch_size))
+                        batch = sampler.batch(step_rng(0, next(counter)), batch_size)
+                        with precision_context(agent.device, precision):
+                            agent.train_step(batch)
 
                 def bare_steps(agent=agent, fixed=fixed) -> None:
                     for _ in range(steps):
-                        agent.train_step(fixed)
+                        with precision_context(agent.device, precision):
+                            agent.train_step(fixed)
 
                 bare_steps()  # warm-up
                 # Interleave the two so that machine noise hits both alike.
@@ -87,7 +90,7 @@ def perf_train(output: Path | None, quick: bool = False,
                 row["ratio"] = row["harness_samples_per_second"] / row["bare_samples_per_second"]
                 results.append(row)
     report = {"benchmark": "train", "quick": quick, "torch_threads": torch.get_num_threads(),
-              "results": results}
+              "precision": precision, "results": results}
     _table("bench perf train (medians)", results)
     _save(report, output)
     return report

@@ -19,10 +19,12 @@ def one_thread():
     torch.set_num_threads(threads)
 
 
-def test_perf_train_compares_the_harness_with_a_bare_loop(tmp_path):
+@pytest.mark.parametrize("precision", ["float32", "bfloat16"])
+def test_perf_train_compares_the_harness_with_a_bare_loop(tmp_path, precision):
     output = tmp_path / "train.json"
-    report = perf_train(output, quick=True, agents=["cpv-full", "skill-fs"])
+    report = perf_train(output, quick=True, agents=["cpv-full", "skill-fs"], precision=precision)
     assert json.loads(output.read_text()) == json.loads(json.dumps(report))
+    assert report["precision"] == precision
     rows = {(row["agent"], row["observation"]): row for row in report["results"]}
     assert set(rows) == {(a, o) for a in ("cpv-full", "skill-fs") for o in ("symbolic", "image")}
     for row in rows.values():
