@@ -40,8 +40,8 @@ class TrainSettings:
 
     precision: str = "float32"
     """'float32', or 'bfloat16': each train step under torch.autocast in bfloat16 (weights and
-    optimiser state stay float32). About 2x the samples/s on a CPU with AMX or AVX-512 BF16
-    (this machine, README); far slower on one without, so no CPU preset assumes it."""
+    optimiser state stay float32). 1.5-2.1x the samples/s on a CPU with AMX (this machine,
+    README); slower on one without AMX or AVX-512 BF16, so the ``cpu`` preset keeps float32."""
 
     def __post_init__(self) -> None:
         if self.precision not in PRECISIONS:
