@@ -26,7 +26,7 @@ from benchmark.data.batches import (
 )
 from benchmark.data.dataset import CraftDataset, DatasetConfig, make_dataset
 from benchmark.protocols import PROTOCOLS, EvalSettings, run_protocol
-from benchmark.training import precision_context, step_rng
+from benchmark.training import step_in_precision, step_rng
 
 PAPER_PROTOCOLS = [PROTOCOLS[name] for name in ("4-skills", "8-skills", "16-skills", "1,1", "2,2",
                                                "4,4")]
@@ -70,13 +70,11 @@ def perf_train(output: Path | None, quick: bool = False,
                 def harness_steps(agent=agent, sampler=sampler, counter=counter) -> None:
                     for _ in range(steps):
                         batch = sampler.batch(step_rng(0, next(counter)), batch_size)
-                        with precision_context(agent.device, precision):
-                            agent.train_step(batch)
+                        step_in_precision(agent, batch, precision)
 
                 def bare_steps(agent=agent, fixed=fixed) -> None:
                     for _ in range(steps):
-                        with precision_context(agent.device, precision):
-                            agent.train_step(fixed)
+                        step_in_precision(agent, fixed, precision)
 
                 bare_steps()  # warm-up
                 # Interleave the two so that machine noise hits both alike.

@@ -62,11 +62,14 @@ LR_SCHEDULES = ("constant", "cosine")
 PRECISIONS = ("float32", "bfloat16")
 
 
-def precision_context(device: torch.device, precision: str) -> torch.autocast:
-    """Where a train step runs in ``precision``: autocast to bfloat16, or a no-op for float32.
-    Around the agent's whole step, so it needs nothing from the agent (plugins included);
-    backward ops follow the dtypes of their forward ops either way."""
-    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bfloat16")
+def step_in_precision(agent: Agent, batch: dict[str, torch.Tensor],
+                      precision: str) -> dict[str, float]:
+    """One ``agent.train_step`` in ``precision``: under autocast to bfloat16, or as it is for
+    float32. Around the agent's whole step, so it needs nothing from the agent (plugins
+    included); backward ops follow the dtypes of their forward ops either way."""
+    with torch.autocast(agent.device.type, dtype=torch.bfloat16,
+                        enabled=precision == "bfloat16"):
+        return agent.train_step(batch)
 
 
 def set_learning_rate(optimizer: torch.optim.Optimizer, schedule: str, step: int,
@@ -107,9 +110,8 @@ def train(agent: Agent, sampler: BatchSampler, settings: TrainSettings,
         for step in range(start_step, end_step):
             rng = step_rng(settings.seed, step)
             set_learning_rate(agent.optimizer, settings.lr_schedule, step, settings.steps)
-            batch = sampler.batch(rng, settings.batch_size)
-            with precision_context(agent.device, settings.precision):
-                metrics = agent.train_step(batch)
+            metrics = step_in_precision(agent, sampler.batch(rng, settings.batch_size),
+                                        settings.precision)
             window_samples += settings.batch_size
             bar.update(1)
             done = step + 1
