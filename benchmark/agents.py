@@ -8,16 +8,16 @@ An agent has two sides that the harness drives separately (as in robomimic):
   a plan vector, and ``action_logits`` scores the 6 actions. The harness composes tasks by summing
   plan vectors and samples actions itself.
 
-Agents register under a name with ``@register_agent("cpv-full")``. The built-in ones live in
-``baselines`` and ``skill``; other installed packages add theirs through the entry-point group
-``skill_bench.agents`` (each entry point names a module whose import registers its agents).
+Agents register under a name with ``@register_agent("cpv-full")``. Every agent module is declared
+in the entry-point group ``skill_bench.agents`` (each entry point names a module whose import
+registers its agents): the built-in ``baselines.cpv`` and ``skill.agent`` in this package's
+pyproject.toml, other installed packages' agents in theirs.
 """
 
 from __future__ import annotations
 
 import abc
 import dataclasses
-import importlib
 import importlib.metadata
 import os
 import tempfile
@@ -215,26 +215,37 @@ def register_agent(name: str) -> Callable[[AgentType], AgentType]:
     return decorate
 
 
+BUILT_IN_DISTRIBUTION = "skill-bench"
+"""The distribution whose entry points declare the built-in agents (in its pyproject.toml)."""
+
+
 def _discover_agents() -> None:
-    """Import the built-in agents and the plugins' entry points, once."""
+    """Import every module declared under the entry-point group, once.
+
+    The built-in agents are declared there by this package itself, so the registry never names
+    the packages that import it; a broken built-in module raises, a broken plugin only warns.
+    """
     global _discovered
     if _discovered:
         return
     # Set first, so that a plugin asking for the registry while it is imported does not recurse.
     _discovered = True
     try:
-        importlib.import_module("baselines")
+        declared = list(importlib.metadata.entry_points(group=ENTRY_POINT_GROUP))
+        built_in = [entry_point for entry_point in declared if _is_built_in(entry_point)]
+        if not built_in:
+            raise BenchError(
+                f"no built-in agents are declared under the entry-point group {ENTRY_POINT_GROUP}:"
+                " install the package (pip install -e .) so that its entry points exist"
+            )
+        for entry_point in built_in:
+            entry_point.load()
     except BaseException:
         _discovered = False
         raise
-    try:
-        importlib.import_module("skill")
-    except ModuleNotFoundError as error:
-        if error.name != "skill":
-            warnings.warn(f"skill agents are unavailable: {error}", RuntimeWarning, stacklevel=3)
-    except Exception as error:
-        warnings.warn(f"skill agents are unavailable: {error!r}", RuntimeWarning, stacklevel=3)
-    for entry_point in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP):
+    for entry_point in declared:
+        if entry_point in built_in:
+            continue
         try:
             entry_point.load()
         except Exception as error:
@@ -243,6 +254,12 @@ def _discover_agents() -> None:
                 RuntimeWarning,
                 stacklevel=3,
             )
+
+
+def _is_built_in(entry_point: importlib.metadata.EntryPoint) -> bool:
+    distribution = entry_point.dist
+    name = distribution.name if distribution is not None else ""
+    return name.lower().replace("_", "-") == BUILT_IN_DISTRIBUTION
 
 
 def available_agents() -> list[str]:

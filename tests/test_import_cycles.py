@@ -184,8 +184,8 @@ def test_the_real_graph_holds_the_packages_known_imports():
     assert "benchmark.runner" in graph["benchmark.cli"]
 
 
-@pytest.mark.xfail(strict=True, reason="cycles not yet broken: benchmark.agents <-> baselines and "
-                   "skill (entry points), benchmark.cli <-> studies.cli, skill.agent <-> "
+@pytest.mark.xfail(strict=True, reason="cycles not yet broken: "
+                   "benchmark.cli <-> studies.cli, skill.agent <-> "
                    "skill.analysis")
 def test_no_import_cycles_between_our_modules():
     cycles = describe_cycles(import_graph(ROOT, PACKAGES))
