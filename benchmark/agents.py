@@ -41,7 +41,8 @@ class Agent(abc.ABC):
     """One imitation learner: a network, its optimiser and its configuration.
 
     A subclass sets ``self.model`` (every learnable weight in one ``torch.nn.Module``) and
-    ``self.optimizer`` in its ``__init__``; checkpoints are built from those two.
+    ``self.optimizer`` in its ``__init__``; checkpoints are built from those two. It acts on
+    ``self.device``: the harness renders the frames it feeds the agent there.
     """
 
     name: ClassVar[str]
@@ -94,6 +95,24 @@ class Agent(abc.ABC):
 
     def seed_acting(self, seed: int) -> None:  # noqa: B027 (a hook: most agents act greedily)
         """Reset any randomness of the acting side (a protocol calls this before its rollouts)."""
+
+    # Capabilities: what the harness and the analyses may ask of any agent, so that they never
+    # reach inside one (its model, its config or a method only some agents have).
+
+    @property
+    def can_embed(self) -> bool:
+        """Whether ``embed`` is implemented: True for agents that override it."""
+        return type(self).embed is not Agent.embed
+
+    def embed(self, first: torch.Tensor, last: torch.Tensor) -> torch.Tensor:
+        """Latent vectors (B, D) of demonstrations given by their first and last frames, for
+        analyses; an agent without such a latent (``can_embed`` False) refuses."""
+        raise BenchError(f"agent {self.name} has no latent to embed")
+
+    def latent_parts(self) -> tuple[int, int] | None:
+        """(skill size, knowledge size) when ``embed``'s latent is split in those two parts, in
+        that order; None when it is not split."""
+        return None
 
     def analyse(self, observation: str, settings: Mapping[str, Any]) -> (
             tuple[dict[str, float], dict[str, Any]] | None):

@@ -175,7 +175,7 @@ def run_protocol(agent: Agent, dataset: CraftDataset, protocol: Protocol,
     rng = np.random.default_rng([settings.seed, sum(map(ord, protocol.name))])
     torch_rng = torch.Generator(device="cpu").manual_seed(int(rng.integers(2**31)))
     agent.seed_acting(int(rng.integers(2**31)))
-    device = next(agent.model.parameters()).device
+    device = agent.device
     render = TorchRenderer(observation, device)
     count = settings.episodes(protocol)
     references = _episode_references(dataset, protocol, count, rng)

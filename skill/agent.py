@@ -419,6 +419,9 @@ class SkillAgent(Agent):
         self.model.eval()
         return self.model.encode(first.to(self.device), last.to(self.device))[0]
 
+    def latent_parts(self) -> tuple[int, int]:
+        return self.config.skill_size, self.config.latent_dim - self.config.skill_size
+
 
 # Variants (spec agents.md section 3): each a registered name with its own defaults.
 

@@ -13,9 +13,10 @@ import tomllib
 from pathlib import Path
 
 import pytest
+import torch
 
 from benchmark import agents
-from benchmark.agents import ENTRY_POINT_GROUP, available_agents
+from benchmark.agents import ENTRY_POINT_GROUP, available_agents, get_agent, make_config
 from benchmark.errors import BenchError
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -67,3 +68,29 @@ def test_without_the_built_in_entry_points_the_registry_says_how_to_install(monk
     with pytest.raises(BenchError, match=r"no built-in agents .*pip install -e \."):
         available_agents()
     assert agents._discovered is False
+
+
+@pytest.mark.parametrize("name", available_agents())
+def test_capabilities_agree_with_what_the_agent_does(name):
+    """The harness asks can_embed / latent_parts / device, never the agent's insides."""
+    shape = (9, 11, 10)
+    agent = get_agent(name)(make_config(name), shape, device="cpu", seed=0)
+    frames = torch.rand((4, *shape), generator=torch.Generator().manual_seed(0))
+    assert agent.device == torch.device("cpu")
+    parts = agent.latent_parts()
+    if not agent.can_embed:
+        assert parts is None
+        with pytest.raises(BenchError, match=f"agent {name} has no latent to embed"):
+            agent.embed(frames, frames)
+        return
+    latent = agent.embed(frames, frames)
+    assert latent.shape[0] == 4
+    if parts is not None:
+        assert all(size > 0 for size in parts) and sum(parts) == latent.shape[1]
+
+
+def test_the_skill_agents_embed_and_split_their_latent():
+    agent = get_agent("skill")(make_config("skill", {"latent_dim": 16, "skill_ratio": 0.25}),
+                               (9, 11, 10))
+    assert agent.can_embed and agent.latent_parts() == (4, 12)
+    assert not get_agent("cpv-full")(make_config("cpv-full"), (9, 11, 10)).can_embed

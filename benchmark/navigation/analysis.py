@@ -51,8 +51,7 @@ def disentanglement(agent, config: NavDatasetConfig, settings: AnalysisSettings
     rows = np.arange(len(free))
     first, goal = render(rows, start, target), render(rows, target, target)
     latent = agent.embed(first, goal).cpu()
-    size = agent.config.skill_size
-    skill_part, knowledge_part = latent.split([size, latent.shape[1] - size], 1)
+    skill_part, knowledge_part = latent.split(list(agent.latent_parts()), 1)
     labels = torch.as_tensor(direction_labels(target - start))
     train, test = slice(settings.held_out, None), slice(0, settings.held_out)
     generator = torch.Generator().manual_seed(settings.seed)

@@ -71,7 +71,7 @@ class Navigation:
     def analyse(self, agent, observation: str, settings: dict[str, Any]):
         """SKILL agents (those with a latent to split) get navigation's disentanglement
         analysis; SKILL's own would draw CraftWorld demonstrations."""
-        if not hasattr(agent, "embed") or self.config is None:
+        if not agent.can_embed or agent.latent_parts() is None or self.config is None:
             return None
         from benchmark.navigation.analysis import disentanglement
         from skill.analysis import AnalysisSettings

@@ -157,7 +157,7 @@ def run_protocol(agent: Agent, dataset: NavDataset, protocol: NavProtocol,
     free, map_names = _worlds(protocol, dataset, settings, count, rng)
     start, target, distance = sample_tasks(free, rng)
     caps = step_cap(distance, settings.step_cap_factor, settings.step_cap_floor)
-    device = next(agent.model.parameters()).device
+    device = agent.device
     render = FrameRenderer(free, device)
     worlds = np.arange(count)
     task = agent.encode_task(render(worlds, start, target), render(worlds, target, target))
