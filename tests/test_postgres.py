@@ -113,14 +113,15 @@ WORKER = textwrap.dedent("""
     import sys, time
     from pathlib import Path
     import optuna
-    from optuna.storages import RDBStorage, RetryFailedTrialCallback
+    from optuna.storages import RDBStorage, RetryHeartbeatStaleTrialCallback
 
     url, role, folder = sys.argv[1], sys.argv[2], Path(sys.argv[3])
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     # A worker that stops beating for grace_period seconds has its trial failed by the next
     # worker that starts a trial; the callback queues the same parameters again.
     storage = RDBStorage(url, heartbeat_interval=1, grace_period=3,
-                         failed_trial_callback=RetryFailedTrialCallback(max_retry=2))
+                         heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback(
+                             max_retry=2))
     study = optuna.load_study(study_name="shared", storage=storage)
 
     def objective(trial):
