@@ -20,6 +20,7 @@ from typing import Any
 
 from benchmark.claims import OWNER_TAG, STALE_TAG, Heartbeat, is_live, machine, owner_tags
 from benchmark.errors import BenchError
+from benchmark.storage import create_once
 
 DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
 KNOWN_SCHEMES = ("sqlite", "postgresql", "mysql", "mssql", "http", "https", "databricks")
@@ -80,6 +81,69 @@ def _check_reachable(uri: str) -> None:
                          f"{(reason or [type(error).__name__])[0][:200]}") from None
 
 
+def prepare_sqlite_store(path: Path) -> None:
+    """Make sure ``path`` is a whole MLflow store before MLflow opens it: a fresh one is
+    migrated under a scratch name and renamed into place (see storage.create_once), so that a
+    kill while MLflow creates its tables leaves no store or a whole one, never half of one; a
+    file that is not an SQLite database, or is another application's, is refused untouched."""
+    if _sqlite_tables(path):
+        _check_writable(path)
+        return
+    _check_writable(path.parent)
+    create_once(path, _migrate, exists=lambda found: bool(_sqlite_tables(found)))
+
+
+def _sqlite_tables(path: Path) -> set[str]:
+    """The tables of SQLite file ``path`` (none when it is absent or empty), read without
+    changing a byte; refused when it is not MLflow's."""
+    import sqlite3
+
+    if not path.is_file() or path.stat().st_size == 0:
+        return set()
+    try:
+        with contextlib.closing(sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True,
+                                                timeout=20)) as connection:
+            tables = {row[0] for row in connection.execute(
+                "SELECT name FROM sqlite_master WHERE type = 'table'")}
+    except sqlite3.DatabaseError as error:
+        raise BenchError(f"tracking store {path} is not an SQLite database ({error}); "
+                         "name a new file or an MLflow store") from None
+    if tables and not {"alembic_version", "experiments", "runs"} <= tables:
+        shown = ", ".join(sorted(tables)[:3]) + (", ..." if len(tables) > 3 else "")
+        raise BenchError(f"tracking store {path} is another application's SQLite database "
+                         f"(tables {shown}); refusing to write MLflow's tables into it: name a "
+                         "new file or an MLflow store")
+    return tables
+
+
+def _check_writable(path: Path) -> None:
+    """A store MLflow cannot write retries for half a minute before it says so: say it now."""
+    import stat
+
+    mode = path.stat().st_mode
+    writable = os.access(path, os.W_OK) and (os.geteuid() != 0 or mode & (
+        stat.S_IWUSR | stat.S_IWGRP | stat.S_IWOTH))
+    if not writable:
+        what = "folder" if path.is_dir() else "file"
+        raise BenchError(f"tracking store {what} {path} is read-only; bench writes its runs "
+                         "there (make it writable or name another --tracking-uri)")
+
+
+def _migrate(scratch: Path) -> None:
+    """Create MLflow's tables in the SQLite file ``scratch`` (as MlflowClient would), then let
+    go of it, so that it can be renamed into place."""
+    from mlflow.store.tracking import DEFAULT_LOCAL_FILE_AND_ARTIFACT_PATH
+    from mlflow.store.tracking.sqlalchemy_store import SqlAlchemyStore
+
+    uri = f"sqlite:///{scratch}"
+    try:
+        SqlAlchemyStore(uri, DEFAULT_LOCAL_FILE_AND_ARTIFACT_PATH)
+    finally:
+        engine = SqlAlchemyStore._engine_map.pop(uri, None)
+        if engine is not None:
+            engine.dispose()
+
+
 def _redact(uri: str) -> str:
     """A URI fit to print: any password replaced."""
     return re.sub(r"(://[^:/@]+):[^@]*@", r"\1:***@", uri)
@@ -101,6 +165,8 @@ class Tracker:
 
         self.uri = resolve_tracking_uri(uri)
         _check_reachable(self.uri)
+        if self.uri.startswith("sqlite:///"):
+            prepare_sqlite_store(Path(self.uri[len("sqlite:///"):]).expanduser())
         mlflow.set_tracking_uri(self.uri)
         try:
             self.client = _Retrying(MlflowClient(tracking_uri=self.uri))
@@ -117,9 +183,17 @@ class Tracker:
         found = self.find_experiment(name)
         if found is not None:
             return found
+        from mlflow.exceptions import MlflowException
+
         root = _artifact_root(self.uri)
         location = f"{root}/{name}" if root else None
-        return self.client.create_experiment(name, artifact_location=location)
+        try:
+            return self.client.create_experiment(name, artifact_location=location)
+        except MlflowException as error:
+            found = self.find_experiment(name)  # another process created it meanwhile
+            if found is None:
+                raise error from None
+            return found
 
     def _search_all(self, experiment_id: str, filter_string: str,
                     order_by: list[str] | None = None) -> list:
@@ -322,7 +396,8 @@ def _retried(call: Callable) -> Callable:
             try:
                 return call(*args, **kwargs)
             except MlflowException as error:
-                if error.error_code != "TEMPORARILY_UNAVAILABLE" or attempt == _RETRIES:
+                if (error.error_code != "TEMPORARILY_UNAVAILABLE" or attempt == _RETRIES
+                        or "readonly" in str(error)):  # read-only stays read-only
                     raise
             time.sleep(pause)
             pause *= 2

@@ -297,3 +297,85 @@ def test_only_abandoned_builds_of_this_machine_are_removed(tmp_path):
     _remove_abandoned_builds(folder)
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
         name for key, name in names.items() if key != "killed")
+
+
+# --- a store that survives its birth ----------------------------------------------------------
+# The crash suite at a few steps and one protocol: what matters is that it runs.
+TINY_SUITE = (SUITE.replace('"crash"', '"birth"').replace(f"steps = {STEPS}", "steps = 4")
+              .replace('["1,1", "2,2"]', '["1,1"]').replace("presets.crash", "presets.birth"))
+OPEN_STORE = "import sys; from benchmark.tracking import Tracker; Tracker(sys.argv[1])"
+
+
+def store_tables(db: Path) -> set[str]:
+    with contextlib.closing(sqlite3.connect(f"file:{db}?mode=ro", uri=True)) as connection:
+        return {row[0] for row in connection.execute(
+            "SELECT name FROM sqlite_master WHERE type = 'table'")}
+
+
+def store_scratch(folder: Path) -> list[Path]:
+    return [path for path in folder.iterdir() if ".tmp~" in path.name]
+
+
+def open_store_until(db: Path, reached: Callable[[], bool], timeout: float = 120) -> str:
+    """Start a process that creates the store ``db``; SIGKILL it once ``reached``."""
+    process = subprocess.Popen([sys.executable, "-c", OPEN_STORE, f"sqlite:///{db}"],
+                               cwd=db.parent, env=bench_env(), stdout=subprocess.DEVNULL,
+                               stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.monotonic() + timeout
+    try:
+        while process.poll() is None and time.monotonic() < deadline:
+            if reached():
+                process.kill()
+                process.wait()
+                return "killed"
+            time.sleep(0.005)
+        assert process.returncode == 0, "the store's creation failed without a kill"
+        return "finished first"
+    finally:
+        _end_session(process)
+
+
+@pytest.mark.slow
+def test_a_store_killed_at_its_birth_is_whole_or_absent(tmp_path, migrated_store, work_dir):
+    """SIGKILL while MLflow creates a fresh store's tables (as soon as it starts writing, part
+    way, and late), each on the store the last kill left: never half a store; then the next
+    `bench run` opens it and runs."""
+    whole = store_tables(migrated_store)
+    db = tmp_path / "mlflow.db"
+
+    def scratch_at_least(size: int) -> Callable[[], bool]:
+        return lambda: any(path.stat().st_size >= size for path in store_scratch(tmp_path)
+                           if path.exists())
+
+    outcomes = []
+    for point in (scratch_at_least(1), scratch_at_least(100_000), scratch_at_least(600_000)):
+        outcomes.append(open_store_until(db, point))
+        assert not db.exists() or store_tables(db) == whole, "a kill left half a store"
+    assert outcomes.count("killed") >= 2, outcomes
+    suite = tmp_path / "birth.toml"
+    suite.write_text(TINY_SUITE)
+    done = subprocess.run(bench_command(suite, f"sqlite:///{db}", work_dir), cwd=tmp_path,
+                          env=bench_env(), capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert store_tables(db) == whole
+    assert store_scratch(tmp_path) == []  # the killed creators' scratch files were removed
+    client = MlflowClient(tracking_uri=f"sqlite:///{db}")
+    experiment = client.get_experiment_by_name("skill-bench/birth")
+    runs = client.search_runs([experiment.experiment_id])
+    assert {run.info.status for run in runs} == {"FINISHED"}
+
+
+@pytest.mark.slow
+def test_two_processes_creating_one_store_agree(tmp_path, migrated_store):
+    """Two processes that open a fresh store at once both succeed, on one whole store."""
+    db = tmp_path / "mlflow.db"
+    command = [sys.executable, "-c", OPEN_STORE + "; print(Tracker(sys.argv[1]).experiment('x'))",
+               f"sqlite:///{db}"]
+    processes = [subprocess.Popen(command, cwd=tmp_path, env=bench_env(), text=True,
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+                 for _ in range(2)]
+    results = [process.communicate(timeout=300) for process in processes]
+    assert [process.returncode for process in processes] == [0, 0], results
+    assert {out.strip() for out, _ in results} == {"1"}  # both found the one experiment
+    assert store_tables(db) == store_tables(migrated_store)
+    assert store_scratch(tmp_path) == []

@@ -1,0 +1,265 @@
+"""Files and folders that appear whole or not at all, whatever kills the process writing them.
+
+Everything the harness caches or creates on disk (dataset folders, checkpoints, a fresh SQLite
+store) is written under a scratch name beside its target and renamed into place. A scratch name
+says who writes it (``.TARGET.tmp~MACHINE~PID~RANDOM``), so that a writer killed with SIGKILL,
+which cannot clean up, is recognised by the next one and its scratch removed. Scratch of another
+machine (a shared work folder) or of a live process is left alone.
+
+Also here, shared by every environment's datasets: the manifest file and its checksums (names
+confined to the dataset folder), and the hashed train/validation split.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import hashlib
+import json
+import os
+import shutil
+import signal
+import tempfile
+from collections.abc import Callable, Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from benchmark.claims import machine, process_token
+from benchmark.errors import BenchError
+
+MANIFEST = "manifest.json"
+SPLITS = ("train", "validation")
+_SCRATCH_MARK = ".tmp~"
+
+
+# --- scratch names and abandoned writers -------------------------------------------------------
+def scratch_prefix(target: Path) -> str:
+    """The name prefix of this process's scratch files and folders for ``target``."""
+    return f".{Path(target).name}{_SCRATCH_MARK}{machine()}~{os.getpid()}~"
+
+
+def _abandoned(scratch: Path) -> bool:
+    """Whether ``scratch`` (a scratch name) belongs to a process of this machine that is gone."""
+    parts = scratch.name.rsplit(_SCRATCH_MARK, 1)[-1].split("~")
+    if len(parts) < 3:
+        return False
+    builder, pid = parts[0], parts[1]
+    return builder == machine() and pid.isdigit() and process_token(int(pid)) is None
+
+
+def remove_abandoned(folder: Path, target_name: str = "*") -> int:
+    """Remove the scratch files and folders in ``folder`` (of ``target_name``, or of any target)
+    whose writer, on this machine, is gone; returns how many."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return 0
+    removed = 0
+    for scratch in folder.glob(f".{target_name}{_SCRATCH_MARK}*~*~*"):
+        if not _abandoned(scratch):
+            continue
+        if scratch.is_dir() and not scratch.is_symlink():
+            shutil.rmtree(scratch, ignore_errors=True)
+        else:
+            scratch.unlink(missing_ok=True)
+        removed += 1
+    return removed
+
+
+def new_scratch_file(target: Path, suffix: str = "") -> Path:
+    """A new empty scratch file beside ``target`` (abandoned scratch of it removed first)."""
+    target = Path(target)
+    remove_abandoned(target.parent, target.name)
+    handle, name = tempfile.mkstemp(prefix=scratch_prefix(target), suffix=suffix,
+                                    dir=target.parent)
+    os.close(handle)
+    return Path(name)
+
+
+@contextlib.contextmanager
+def signals_deferred() -> Iterator[None]:
+    """SIGINT and SIGTERM held back until the block ends (then delivered): a write that a
+    Python-level exception would leave half-done (torch's zip writer) runs to its end first.
+    Outside the main thread, where signals cannot be blocked here, the block simply runs."""
+    held = {signal.SIGINT, signal.SIGTERM}
+    try:
+        previous = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    except (ValueError, OSError):
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
+
+def _sync_folder(folder: Path) -> None:
+    """Make a rename in ``folder`` durable (best effort: not every file system allows it)."""
+    with contextlib.suppress(OSError):
+        handle = os.open(folder, os.O_RDONLY)
+        try:
+            os.fsync(handle)
+        finally:
+            os.close(handle)
+
+
+# --- a file created once ------------------------------------------------------------------------
+@contextlib.contextmanager
+def folder_lock(folder: Path) -> Iterator[None]:
+    """An exclusive lock on ``folder`` itself (flock on the directory: no lock file is left
+    behind, and the kernel releases it when its holder dies, even by SIGKILL)."""
+    handle = os.open(folder, os.O_RDONLY)
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(handle)
+
+
+def create_once(path: Path, create: Callable[[Path], None],
+                exists: Callable[[Path], bool] | None = None) -> bool:
+    """Make ``path`` with ``create(scratch)`` unless it exists: the file is made under a scratch
+    name and renamed into place, under a lock on its folder, so that a kill at any moment leaves
+    no file or a whole one, and processes that start at once agree on one. ``exists`` says
+    whether a file there is already made (default: it is not empty). Returns whether this call
+    made it."""
+    path = Path(path)
+    made = exists or (lambda found: found.is_file() and found.stat().st_size > 0)
+    if made(path):
+        return False
+    with folder_lock(path.parent):
+        if made(path):
+            return False  # another process made it while this one waited
+        scratch = new_scratch_file(path)
+        try:
+            os.chmod(scratch, 0o666 & ~_umask())  # as a plain open() would have made it
+            create(scratch)
+            os.replace(scratch, path)
+        except BaseException:
+            _remove_with_companions(scratch)
+            raise
+        _remove_with_companions(scratch)  # a journal that outlived its database, if any
+        _sync_folder(path.parent)
+    return True
+
+
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def _remove_with_companions(scratch: Path) -> None:
+    for suffix in ("", "-journal", "-wal", "-shm"):
+        Path(f"{scratch}{suffix}").unlink(missing_ok=True)
+
+
+# --- folders built atomically -------------------------------------------------------------------
+@contextlib.contextmanager
+def building(folder: Path) -> Iterator[Path]:
+    """A scratch folder beside ``folder`` for the block to fill; moved into place as the block
+    ends, removed if it raises. Abandoned builds of ``folder`` are removed first."""
+    folder = Path(folder)
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    remove_abandoned(folder.parent, folder.name)
+    scratch = Path(tempfile.mkdtemp(prefix=scratch_prefix(folder), dir=folder.parent))
+    try:
+        yield scratch
+        replace_folder(scratch, folder)
+    except BaseException:
+        shutil.rmtree(scratch, ignore_errors=True)
+        raise
+    _sync_folder(folder.parent)
+
+
+def replace_folder(new: Path, folder: Path) -> None:
+    """Move a finished build into place; an old dataset there is moved aside first and removed
+    only once the new one is in. Anything else in the way is refused, never deleted."""
+    if not folder.exists() and not folder.is_symlink():
+        os.rename(new, folder)
+        return
+    if folder.is_symlink() or not (folder / MANIFEST).is_file():
+        raise BenchError(f"{folder} exists and is not a dataset folder; refusing to replace it")
+    old = Path(tempfile.mkdtemp(prefix=scratch_prefix(folder), dir=folder.parent))
+    os.rename(folder, old / folder.name)
+    os.rename(new, folder)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+# --- manifests and checksums --------------------------------------------------------------------
+def sha256(path: Path) -> str:
+    """The SHA-256 hex digest of a file's bytes."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for piece in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(piece)
+    return digest.hexdigest()
+
+
+def write_manifest(folder: Path, manifest: Mapping[str, Any]) -> None:
+    (Path(folder) / MANIFEST).write_text(json.dumps(manifest, indent=2))
+
+
+def read_manifest_object(folder: Path, what: str = "dataset") -> dict[str, Any]:
+    """The JSON object of ``folder``'s manifest; BenchError when there is none or it is not one."""
+    path = Path(folder) / MANIFEST
+    if not path.is_file():
+        raise BenchError(f"{folder} is not a {what} folder: no {MANIFEST}")
+    try:
+        manifest = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        reason = getattr(error, "msg", None) or getattr(error, "reason", "")
+        raise BenchError(f"{path}: manifest is not valid JSON ({reason})") from None
+    except RecursionError:
+        raise BenchError(f"{path}: manifest is nested too deeply") from None
+    if not isinstance(manifest, dict):
+        raise BenchError(f"{path}: manifest must be a JSON object, got a "
+                         f"{type(manifest).__name__}")
+    return manifest
+
+
+def check_files(folder: Path, files: Any, names: tuple[str, ...], verify: bool = True) -> None:
+    """The manifest's ``files`` table names exactly ``names`` (plain names inside ``folder``,
+    never a path that leaves it) and, with ``verify``, each file's checksum matches. The error
+    says which file differs, never what its checksum is."""
+    folder = Path(folder)
+    path = folder / MANIFEST
+    if not isinstance(files, dict):
+        raise BenchError(f"{path}: files must be a table of file name -> sha256")
+    unexpected = sorted(set(files) - set(names))
+    if unexpected:
+        raise BenchError(f"{path}: unexpected file entry {unexpected[0][:80]!r}; allowed: "
+                         f"{', '.join(names)}")
+    missing = [name for name in names if name not in files]
+    if missing:
+        raise BenchError(f"{path}: no checksum for {missing[0]}")
+    if not verify:
+        return
+    root = folder.resolve()
+    for name in names:
+        file = folder / name
+        if file.is_symlink() or file.resolve().parent != root or not file.is_file():
+            raise BenchError(f"{folder}: {name} is missing (or not a plain file in the folder)")
+        if sha256(file) != files[name]:
+            raise BenchError(f"{folder}: checksum of {name} does not match the manifest")
+
+
+# --- splits -------------------------------------------------------------------------------------
+def hashed_split(num_samples: int, seed: int, fraction: float) -> np.ndarray:
+    """True for validation samples: decided by a hash of (seed, sample index), so a sample's
+    split never depends on how many samples were asked for."""
+    keys = np.arange(num_samples, dtype=np.uint64)
+    mixed = (keys + np.uint64(seed) * np.uint64(0x9E3779B97F4A7C15)) * np.uint64(
+        0xBF58476D1CE4E5B9)
+    mixed ^= mixed >> np.uint64(31)
+    return (mixed % np.uint64(1_000_000)) < int(fraction * 1_000_000)
+
+
+def split_indices(validation: np.ndarray, split: str) -> np.ndarray:
+    """The sample indices of ``split`` ('train' or 'validation') of a validation mask."""
+    if split == "train":
+        return np.nonzero(~validation)[0]
+    if split == "validation":
+        return np.nonzero(validation)[0]
+    raise BenchError(f"unknown split {split!r}; allowed: {', '.join(SPLITS)}")
