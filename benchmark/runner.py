@@ -43,6 +43,12 @@ from benchmark.protocols import (
     run_protocol,
     summarise,
 )
+from benchmark.run_records import (
+    describe_experiment,
+    log_dataset_input,
+    log_suite_results,
+    source_tags,
+)
 from benchmark.suites import DEFAULT_ENVIRONMENT, Preset, Suite
 from benchmark.tracking import UNIT_KEY_TAG, Tracker, flatten
 from benchmark.training import TrainSettings, train
@@ -233,20 +239,25 @@ def run_suite(suite: Suite, preset: Preset, tracking_uri: str | None = None,
         _check_checkpoints(todo, env, preset, dataset, Path(work_dir))
     experiment_id = found or tracker.experiment(experiment)
     tracker.fail_stale_runs(experiment_id)  # runs of a killed invocation: FAILED, not RUNNING
-    tags = {"suite": suite.name, "preset": preset.name, "git_commit": git_commit(),
+    commit = git_commit()
+    tags = {"suite": suite.name, "preset": preset.name, "git_commit": commit,
             "environment": env.name, "env_version": env.version,
-            "package_version": benchmark.__version__}
+            "package_version": benchmark.__version__, **source_tags(commit)}
+    describe_experiment(tracker, experiment_id, suite.name, suite.description, env.name,
+                        preset.name, list(suite.agents),
+                        [env.get_protocol(name).slug for name in suite.protocols])
     if not todo:
         return _summary_from_store(tracker, experiment_id, keys, env)
     with (Heartbeat(tracker.set_tag) as heartbeat,
           tracker.run(experiment_id, f"{suite.name}-{preset.name}",
                       {**tags, "skill_bench.kind": "suite"}, heartbeat=heartbeat) as parent_id):
-        tracker.log_params(parent_id, {"agents": [u.agent for u in units],
+        tracker.log_params(parent_id, {"agents": list(dict.fromkeys(u.agent for u in units)),
                                        "seeds": sorted({u.seed for u in units}),
                                        "protocols": list(suite.protocols),
                                        "dataset.folder": str(folder),
                                        "dataset.reused": reused, "workers": workers})
         _log_reference_results(tracker, parent_id, suite)
+        log_dataset_input(tracker, parent_id, folder, digest, data_config.to_dict())
         job = UnitJob(suite, preset, tracker.uri, Path(work_dir), str(torch_device),
                       experiment_id, parent_id, tuple(todo), tags, force, progress,
                       torch.get_num_threads())
@@ -254,7 +265,9 @@ def run_suite(suite: Suite, preset: Preset, tracking_uri: str | None = None,
             _run_in_processes(job, min(workers, len(todo)), tracker)
         else:
             _run_units(job, tracker, env, dataset, heartbeat)
-    return _summary_from_store(tracker, experiment_id, keys, env)
+        summary = _summary_from_store(tracker, experiment_id, keys, env)
+        log_suite_results(tracker, parent_id, summary, lambda p: env.get_protocol(p).slug)
+    return summary
 
 
 def _run_units(job: UnitJob, tracker: Tracker, env: Environment, dataset: Any,
@@ -383,6 +396,8 @@ def _run_unit(tracker: Tracker, experiment_id: str, parent_id: str, unit: Unit, 
                   **flatten("data", dataset.config.to_dict()),
                   "observation": preset.observation, "protocols": list(suite.protocols)}
         tracker.log_params(run_id, params)
+        log_dataset_input(tracker, run_id, getattr(dataset, "folder", work_dir / "data"),
+                          dataset.config.digest(), dataset.config.to_dict())
         started = time.perf_counter()
         train(agent, samplers["train"], settings, checkpoint,
               log=lambda metrics, step: tracker.log_metrics(run_id, metrics, step),

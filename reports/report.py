@@ -15,6 +15,7 @@ import matplotlib.pyplot as plt
 
 from benchmark.errors import BenchError
 from benchmark.protocols import slug
+from benchmark.run_records import REPORT_RUN_TAG
 from benchmark.tracking import Tracker
 from reports import figures
 from reports.aggregates import DEFAULT_REPS
@@ -99,10 +100,11 @@ def write_report(report: Report, folder: Path) -> list[Path]:
     return [folder / name for name in (MARKDOWN, LATEX, CELLS, AGGREGATES)]
 
 
-def _log_report_run(tracker: Tracker, report: Report, folder: Path) -> str:
+def _log_report_run(tracker: Tracker, report: Report, folder: Path, parents: list) -> str:
     experiment = tracker.experiment(f"skill-bench/{report.spec.suite}/reports")
     tags = {"skill_bench.kind": REPORT_KIND, "suite": report.spec.suite,
-            "preset": report.preset}
+            "preset": report.preset,
+            "skill_bench.suite_runs": ",".join(p.info.run_id for p in parents)}
     with tracker.run(experiment, f"report-{report.spec.suite}-{report.preset}", tags) as run_id:
         tracker.log_params(run_id, {"reps": report.reps, "seed": report.seed,
                                     "agents": report.agents, "protocols": report.protocols})
@@ -111,7 +113,17 @@ def _log_report_run(tracker: Tracker, report: Report, folder: Path) -> str:
                 cell.success.estimate for (agent, _), cell in report.cells.items()})
         for path in sorted(folder.iterdir()):
             tracker.log_artifact(run_id, path)
+    _link_suite_runs(tracker, parents, run_id, folder)
     return run_id
+
+
+def _link_suite_runs(tracker: Tracker, parents: list, report_run: str, folder: Path) -> None:
+    """Each suite run the report read carries the report (under ``report/``) and the report
+    run's id, so that the suite's own experiment page leads to its results."""
+    for parent in parents:
+        tracker.set_tag(parent.info.run_id, REPORT_RUN_TAG, report_run)
+        for path in sorted(folder.iterdir()):
+            tracker.log_artifact(parent.info.run_id, path, "report")
 
 
 def make_report(suite: str, out: Path, tracking_uri: str | None = None,
@@ -134,7 +146,8 @@ def make_report(suite: str, out: Path, tracking_uri: str | None = None,
         folder = Path(scratch)
         report.figures = _save_figures(report, tracker, results, folder)
         write_report(report, folder)
-        run_id = _log_report_run(tracker, report, folder) if log_run else None
+        run_id = (_log_report_run(tracker, report, folder, results.parents)
+                  if log_run else None)
         out.mkdir(parents=True, exist_ok=True)
         written = []
         for path in sorted(folder.iterdir()):

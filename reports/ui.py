@@ -66,7 +66,13 @@ def _experiment_address(store: str, suite: str | None, port: int) -> str:
     experiment = open_store(store).client.get_experiment_by_name(f"skill-bench/{suite}")
     if experiment is None:
         raise BenchError(f"suite {suite!r} has no experiment in {store}")
-    return f"{address}/#/experiments/{experiment.experiment_id}"
+    # The runs table itself (MLflow 3.18's route), not the experiment's overview page, in the
+    # results view `bench run` stored in the experiment (when it did).
+    from benchmark.run_records import SHARED_VIEW_PREFIX, VIEW_KEY
+
+    view = f"?viewStateShareKey={VIEW_KEY}" if SHARED_VIEW_PREFIX + VIEW_KEY in experiment.tags \
+        else ""
+    return f"{address}/#/experiments/{experiment.experiment_id}/runs{view}"
 
 
 def _stop(process: subprocess.Popen) -> None:

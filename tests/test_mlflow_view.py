@@ -1,0 +1,151 @@
+"""What a user sees of a fresh suite in MLflow: the experiment is a "Model training" one with a
+description and tags, the suite run carries aggregate metrics, the summary and (after `bench
+report`) the report, child runs carry their dataset, source and commit, and the link `bench ui`
+prints opens the runs table in a real (headless Chromium) browser."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import pytest
+
+from benchmark.run_records import (
+    EXPERIMENT_KIND_TAG,
+    MODEL_TRAINING,
+    NOTE_TAG,
+    REPORT_RUN_TAG,
+    SUMMARY_ARTIFACT,
+)
+from benchmark.runner import git_commit, run_suite
+from benchmark.suites import load_preset, load_suite
+from benchmark.tracking import Tracker
+from tests.test_ui import free_port, wait_for
+
+pytestmark = pytest.mark.usefixtures("torch_one_thread", "isolated_mlflow")
+ROOT = Path(__file__).resolve().parents[1]
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+# What Chromium needs here: no sandbox as root, and no background connections, which this
+# machine's closed network refuses many at a time.
+CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
+                  "--no-first-run", "--disable-background-networking",
+                  "--disable-component-update", "--disable-sync", "--hide-scrollbars"]
+SCREENSHOT = Path(os.environ.get("BENCH_UI_SCREENSHOT",
+                                Path(tempfile.gettempdir()) / "bench-ui-runs-table.png"))
+
+
+@pytest.fixture(scope="module")
+def smoke_store(tmp_path_factory, migrated_store, smoke_dataset):
+    """A fresh store with one smoke suite run of two units."""
+    folder = tmp_path_factory.mktemp("view")
+    shutil.copyfile(migrated_store, folder / "mlflow.db")
+    uri = f"sqlite:///{folder / 'mlflow.db'}"
+    work = folder / ".bench"
+    shutil.copytree(smoke_dataset, work / "data" / smoke_dataset.name)
+    run_suite(load_suite("sota"), load_preset("smoke"), uri, agents=["cpv-naive"],
+              seeds=[0, 1], work_dir=work, progress=False)
+    return uri, folder
+
+
+def _suite_runs(uri: str):
+    tracker = Tracker(uri)
+    experiment = tracker.client.get_experiment_by_name("skill-bench/sota")
+    runs = tracker.finished_runs(experiment.experiment_id)
+    parent = next(r for r in runs if r.data.tags.get("skill_bench.kind") == "suite")
+    children = [r for r in runs if r.data.tags.get("mlflow.parentRunId") == parent.info.run_id]
+    return tracker, experiment, parent, children
+
+
+def test_experiment_opens_as_model_training_with_description_and_tags(smoke_store):
+    _, experiment, _, _ = _suite_runs(smoke_store[0])
+    tags = experiment.tags
+    assert tags[EXPERIMENT_KIND_TAG] == MODEL_TRAINING
+    assert "sota" in tags[NOTE_TAG] and "bench report --suite sota" in tags[NOTE_TAG]
+    assert (tags["suite"], tags["environment"], tags["preset"]) == ("sota", "craftworld",
+                                                                     "smoke")
+
+
+def test_suite_run_carries_aggregates_and_summary(smoke_store):
+    tracker, _, parent, children = _suite_runs(smoke_store[0])
+    metrics = parent.data.metrics
+    seeds = [c.data.metrics["eval/4-skills/success_rate"] for c in children]
+    assert len(children) == 2
+    assert metrics["mean/cpv-naive/4-skills/success_rate"] == pytest.approx(sum(seeds) / 2)
+    assert "mean/cpv-naive/imitation_accuracy" in metrics
+    assert parent.data.params["agents"] == '["cpv-naive"]'  # each name once
+    files = {f.path for f in tracker.client.list_artifacts(parent.info.run_id)}
+    assert SUMMARY_ARTIFACT in files
+
+
+def test_child_runs_carry_dataset_source_and_commit(smoke_store):
+    tracker, _, _, children = _suite_runs(smoke_store[0])
+    for child in children:
+        tags = child.data.tags
+        assert tags["mlflow.source.git.commit"] == git_commit()
+        assert tags["mlflow.source.name"] == "bench run"
+        inputs = tracker.client.get_run(child.info.run_id).inputs.dataset_inputs
+        assert len(inputs) == 1
+        dataset = inputs[0].dataset
+        assert dataset.source_type == "local" and dataset.digest
+        assert inputs[0].tags[0].value == "train"
+
+
+def test_report_is_linked_from_the_suite_run(smoke_store, tmp_path):
+    from reports.report import make_report
+
+    uri = smoke_store[0]
+    _, _, run_id = make_report("sota", tmp_path / "out", uri, "smoke", 200, 0, True, False)
+    tracker, _, parent, _ = _suite_runs(uri)
+    assert parent.data.tags[REPORT_RUN_TAG] == run_id
+    files = {f.path for f in tracker.client.list_artifacts(parent.info.run_id, "report")}
+    assert "report/report.md" in files
+    report_run = tracker.client.get_run(run_id)
+    assert report_run.data.tags["skill_bench.suite_runs"] == parent.info.run_id
+
+
+def _rendered_page(url: str, seconds: int = 25) -> str:
+    """The page's DOM after Chromium has run its scripts for ``seconds`` (virtual time), and a
+    screenshot of it at SCREENSHOT."""
+    profile = tempfile.mkdtemp(prefix="chromium-")
+    try:
+        common = [CHROMIUM, *CHROMIUM_FLAGS, f"--user-data-dir={profile}",
+                  "--window-size=1920,1080", f"--virtual-time-budget={seconds * 1000}"]
+        dom = subprocess.run([*common, "--dump-dom", url], capture_output=True, text=True,
+                             timeout=seconds + 90).stdout
+        subprocess.run([*common, f"--screenshot={SCREENSHOT}", url], capture_output=True,
+                       timeout=seconds + 90)
+        return dom
+    finally:
+        shutil.rmtree(profile, ignore_errors=True)
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="Chromium is not installed (apt-get install -y "
+                    "chromium chromium-driver; .ci/run installs it)")
+def test_printed_link_opens_the_runs_table_in_a_browser(smoke_store):
+    uri, folder = smoke_store
+    port = free_port()
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "MLFLOW_DISABLE_TELEMETRY": "true"}
+    process = subprocess.Popen(
+        [sys.executable, "-m", "benchmark.cli", "ui", "--tracking-uri", uri, "--suite",
+         "sota", "--port", str(port)],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=folder)
+    try:
+        wait_for(f"http://127.0.0.1:{port}/api/2.0/mlflow/experiments/search",
+                 {"max_results": 1}, process)
+        link = process.stdout.readline().split()[2]
+        assert link.endswith("/runs?viewStateShareKey=skill-bench-results")
+        time.sleep(1)
+        page = _rendered_page(link)
+    finally:
+        process.terminate()
+        process.wait(timeout=30)
+    assert "sota-smoke" in page  # the suite run's row in the runs table
+    assert "Send your first trace" not in page  # not the GenAI page
+    assert "shared view state" not in page  # the stored view was found and read
+    assert "mean/cpv-naive/4-skills/success_rate" in page  # a key column, shown at once
+    assert SCREENSHOT.stat().st_size > 10_000
