@@ -7,6 +7,7 @@ so the ratio measures what the harness (sampling, rendering, logging) costs on t
 from __future__ import annotations
 
 import json
+import os
 import statistics
 import tempfile
 import time
@@ -15,8 +16,10 @@ from pathlib import Path
 import torch
 from rich.console import Console
 from rich.table import Table
+from torch.utils.flop_counter import FlopCounterMode
 
-from benchmark.agents import available_agents, get_agent, make_config
+from benchmark.acceleration import accelerate
+from benchmark.agents import Agent, available_agents, get_agent, make_config
 from benchmark.data.batches import (
     FRAME_KEYS,
     MODES,
@@ -46,52 +49,127 @@ def _small_dataset(root: Path, samples: int) -> CraftDataset:
     return CraftDataset.load(folder)
 
 
-def perf_train(output: Path | None, quick: bool = False,
-               agents: list[str] | None = None, precision: str = "float32") -> dict:
-    """Training samples/s of every agent (or the listed ones): inside the harness vs a bare
-    torch loop, both with their steps in ``precision``."""
-    batch_size, steps, repeats = (64, 5, 3) if quick else (256, 20, 5)
+TRAIN_PRECISIONS = ("float32", "bfloat16")
+PEAK_MATRIX_SIDE = 2048  # large enough that a matmul runs at the cores' GEMM peak
+
+
+def gemm_peak_gflops(dtype: torch.dtype, side: int = PEAK_MATRIX_SIDE, repeats: int = 5
+                     ) -> float:
+    """GFLOP/s of a square ``side`` x ``side`` matmul in ``dtype`` (median of ``repeats`` after
+    a warm-up): the roofline's ceiling for this machine and thread count."""
+    generator = torch.Generator().manual_seed(0)
+    left = torch.randn(side, side, generator=generator).to(dtype)
+    right = torch.randn(side, side, generator=generator).to(dtype)
+    left @ right
+    rates = []
+    for _ in range(repeats):
+        started = time.perf_counter()
+        left @ right
+        rates.append(2 * side**3 / (time.perf_counter() - started) / 1e9)
+    return statistics.median(rates)
+
+
+def train_step_flops(agent: Agent, batch: dict[str, torch.Tensor]) -> int:
+    """FLOPs of one real train step of ``agent`` on ``batch`` (forward, backward and the
+    optimiser update), counted by torch's FlopCounterMode (matmuls and convolutions)."""
+    with FlopCounterMode(display=False) as counter:
+        agent.train_step(batch)
+    return counter.get_total_flops()
+
+
+def _fixed_batch(shape: tuple[int, int, int], keys: tuple[str, ...], batch_size: int
+                 ) -> dict[str, torch.Tensor]:
+    """Random tensors of a training batch's shapes, already in memory (the bare loop's)."""
+    fixed = {key: torch.rand(batch_size, *shape) for key in keys}
+    fixed["action"] = torch.randint(0, 6, (batch_size,))
+    fixed["mode"] = fixed["ref_mode"] = torch.randint(0, len(MODES), (batch_size,))
+    return fixed
+
+
+def _time_step(agent: Agent, sampler: BatchSampler, fixed: dict[str, torch.Tensor],
+               precision: str, sizes: tuple[int, int, int]) -> dict[str, float]:
+    """Harness and bare samples/s of one (agent, precision), interleaved repeat by repeat so
+    that machine noise hits both alike; medians."""
+    batch_size, steps, repeats = sizes
+    counter = iter(range(10**9))
+
+    def harness_steps() -> None:
+        for _ in range(steps):
+            batch = sampler.batch(step_rng(0, next(counter)), batch_size)
+            step_in_precision(agent, batch, precision)
+
+    def bare_steps() -> None:
+        for _ in range(steps):
+            step_in_precision(agent, fixed, precision)
+
+    bare_steps()  # warm-up (oneDNN picks and caches its kernels on the first calls)
+    harness, bare = [], []
+    for _ in range(repeats):
+        harness.append(_median_rate(harness_steps, steps * batch_size, 1))
+        bare.append(_median_rate(bare_steps, steps * batch_size, 1))
+    return {"harness_samples_per_second": statistics.median(harness),
+            "bare_samples_per_second": statistics.median(bare)}
+
+
+def _roofline(row: dict, flops_per_sample: int, peaks: dict[str, float]) -> dict:
+    gflops = row["bare_samples_per_second"] * flops_per_sample / 1e9
+    return {"mflop_per_sample": flops_per_sample / 1e6, "bare_gflops": gflops,
+            "peak_share": gflops / peaks[row["precision"]]}
+
+
+def perf_train(output: Path | None, quick: bool = False, agents: list[str] | None = None,
+               precision: str = "both",
+               accelerations: tuple[str, ...] = ("plain", "channels-last")) -> dict:
+    """Training samples/s of every agent (or the listed ones) in each precision ("both":
+    float32 and bfloat16) and each acceleration: inside the harness vs a bare torch loop, and
+    the bare loop's GFLOP/s against this machine's GEMM peak in the same precision."""
+    precisions = TRAIN_PRECISIONS if precision == "both" else (precision,)
+    sizes = (64, 5, 3) if quick else (256, 20, 5)
+    peaks = {name: gemm_peak_gflops(getattr(torch, name)) for name in precisions}
     results = []
     with tempfile.TemporaryDirectory() as scratch:
         dataset = _small_dataset(Path(scratch), 2000 if quick else 10_000)
         for observation in ("symbolic", "image"):
             samplers = {partners: BatchSampler(dataset, "train", observation, partners=partners)
                         for partners in (False, True)}
-            shape = observation_shape(observation)
             for name in agents or available_agents():
-                agent = get_agent(name)(make_config(name), shape)
-                sampler = samplers[agent.needs_partners]
-                keys = FRAME_KEYS + (PARTNER_KEYS if agent.needs_partners else ())
-                fixed = {key: torch.rand(batch_size, *shape) for key in keys}
-                fixed["action"] = torch.randint(0, 6, (batch_size,))
-                fixed["mode"] = fixed["ref_mode"] = torch.randint(0, len(MODES), (batch_size,))
-                counter = iter(range(10**9))
-
-                def harness_steps(agent=agent, sampler=sampler, counter=counter) -> None:
-                    for _ in range(steps):
-                        batch = sampler.batch(step_rng(0, next(counter)), batch_size)
-                        step_in_precision(agent, batch, precision)
-
-                def bare_steps(agent=agent, fixed=fixed) -> None:
-                    for _ in range(steps):
-                        step_in_precision(agent, fixed, precision)
-
-                bare_steps()  # warm-up
-                # Interleave the two so that machine noise hits both alike.
-                harness, bare = [], []
-                for _ in range(repeats):
-                    harness.append(_median_rate(harness_steps, steps * batch_size, 1))
-                    bare.append(_median_rate(bare_steps, steps * batch_size, 1))
-                row = {"agent": name, "observation": observation, "batch_size": batch_size,
-                       "harness_samples_per_second": statistics.median(harness),
-                       "bare_samples_per_second": statistics.median(bare)}
-                row["ratio"] = row["harness_samples_per_second"] / row["bare_samples_per_second"]
-                results.append(row)
+                results += _agent_rows(name, observation, samplers, precisions, accelerations,
+                                       peaks, sizes)
     report = {"benchmark": "train", "quick": quick, "torch_threads": torch.get_num_threads(),
-              "precision": precision, "results": results}
-    _table("bench perf train (medians)", results)
+              "precisions": list(precisions), "accelerations": list(accelerations),
+              "gemm_peak_gflops": peaks, "gemm_peak_matrix_side": PEAK_MATRIX_SIDE,
+              "load_average": list(os.getloadavg()), "results": results}
+    _print_train_table(report)
     _save(report, output)
     return report
+
+
+def _agent_rows(name: str, observation: str, samplers: dict[bool, BatchSampler],
+                precisions: tuple[str, ...], accelerations: tuple[str, ...],
+                peaks: dict[str, float], sizes: tuple[int, int, int]) -> list[dict]:
+    shape = observation_shape(observation)
+    batch_size = sizes[0]
+    plain = get_agent(name)(make_config(name), shape)
+    keys = FRAME_KEYS + (PARTNER_KEYS if plain.needs_partners else ())
+    fixed = _fixed_batch(shape, keys, batch_size)
+    flops_per_sample = train_step_flops(plain, fixed) // batch_size
+    rows = []
+    for acceleration in accelerations:
+        agent = get_agent(name)(make_config(name), shape)
+        accelerate(agent, acceleration)
+        for chosen in precisions:
+            row = {"agent": name, "observation": observation, "precision": chosen,
+                   "acceleration": acceleration, "batch_size": batch_size}
+            row.update(_time_step(agent, samplers[agent.needs_partners], fixed, chosen,
+                                  sizes))
+            row["ratio"] = row["harness_samples_per_second"] / row["bare_samples_per_second"]
+            row.update(_roofline(row, flops_per_sample, peaks))
+            rows.append(row)
+    for row in rows:
+        base = next(r for r in rows if r["precision"] == row["precision"]
+                    and r["acceleration"] == accelerations[0])
+        row["speedup"] = row["bare_samples_per_second"] / base["bare_samples_per_second"]
+    return rows
 
 
 def perf_eval(output: Path | None, quick: bool = False) -> dict:
@@ -123,6 +201,31 @@ def perf_eval(output: Path | None, quick: bool = False) -> dict:
     _table("bench perf eval", results)
     _save(report, output)
     return report
+
+
+TRAIN_COLUMNS = (("agent", "agent", "{}"), ("observation", "input", "{}"),
+                 ("precision", "precision", "{}"), ("acceleration", "step", "{}"),
+                 ("mflop_per_sample", "MFLOP/sample", "{:.1f}"),
+                 ("bare_samples_per_second", "bare samples/s", "{:,.0f}"),
+                 ("bare_gflops", "GFLOP/s", "{:.1f}"), ("peak_share", "of peak", "{:.1%}"),
+                 ("harness_samples_per_second", "harness samples/s", "{:,.0f}"),
+                 ("ratio", "harness/bare", "{:.2f}"), ("speedup", "vs plain", "{:.2f}x"))
+
+
+TRAIN_TABLE_WIDTH = 160  # every column whole, also where stdout is not a terminal
+
+
+def _print_train_table(report: dict) -> None:
+    peaks = ", ".join(f"{name} {value:,.0f}" for name, value in
+                      report["gemm_peak_gflops"].items())
+    table = Table(title=f"bench perf train (medians, {report['torch_threads']} threads, load "
+                        f"{', '.join(f'{x:.1f}' for x in report['load_average'])}); "
+                        f"GEMM peak GFLOP/s: {peaks}")
+    for _, heading, _ in TRAIN_COLUMNS:
+        table.add_column(heading)
+    for row in report["results"]:
+        table.add_row(*(form.format(row[key]) for key, _, form in TRAIN_COLUMNS))
+    Console(width=TRAIN_TABLE_WIDTH).print(table)
 
 
 def _table(title: str, rows: list[dict]) -> None:

@@ -7,8 +7,11 @@ import json
 
 import pytest
 import torch
+from torch.utils.flop_counter import FlopCounterMode
 
-from benchmark.perf_harness import perf_eval, perf_train
+from benchmark.agents import get_agent, make_config
+from benchmark.data.batches import FRAME_KEYS, observation_shape
+from benchmark.perf_harness import perf_eval, perf_train, train_step_flops
 
 
 @pytest.fixture(autouse=True)
@@ -19,20 +22,50 @@ def one_thread():
     torch.set_num_threads(threads)
 
 
-@pytest.mark.parametrize("precision", ["float32", "bfloat16"])
-def test_perf_train_compares_the_harness_with_a_bare_loop(tmp_path, precision):
+@pytest.mark.slow
+def test_perf_train_compares_the_harness_with_a_bare_loop_against_the_gemm_peak(tmp_path):
     output = tmp_path / "train.json"
-    report = perf_train(output, quick=True, agents=["cpv-full", "skill-fs"], precision=precision)
+    report = perf_train(output, quick=True, agents=["cpv-full", "skill-fs"])
     assert json.loads(output.read_text()) == json.loads(json.dumps(report))
-    assert report["precision"] == precision
-    rows = {(row["agent"], row["observation"]): row for row in report["results"]}
-    assert set(rows) == {(a, o) for a in ("cpv-full", "skill-fs") for o in ("symbolic", "image")}
-    for row in rows.values():
+    assert report["precisions"] == ["float32", "bfloat16"]  # both by default (issue 16)
+    assert set(report["gemm_peak_gflops"]) == {"float32", "bfloat16"}
+    assert all(peak > 0 for peak in report["gemm_peak_gflops"].values())
+    rows = {(row["agent"], row["observation"], row["precision"], row["acceleration"]): row
+            for row in report["results"]}
+    assert set(rows) == {(a, o, p, s) for a in ("cpv-full", "skill-fs")
+                         for o in ("symbolic", "image") for p in ("float32", "bfloat16")
+                         for s in ("plain", "channels-last")}
+    for (_, _, precision, acceleration), row in rows.items():
         assert row["harness_samples_per_second"] > 0 and row["bare_samples_per_second"] > 0
         assert row["ratio"] == pytest.approx(
             row["harness_samples_per_second"] / row["bare_samples_per_second"])
+        assert row["bare_gflops"] == pytest.approx(
+            row["bare_samples_per_second"] * row["mflop_per_sample"] / 1e3)
+        assert row["peak_share"] == pytest.approx(
+            row["bare_gflops"] / report["gemm_peak_gflops"][precision])
+        if acceleration == "plain":
+            assert row["speedup"] == 1.0
+    # FLOPs are counted per agent and input, the same for every precision and step.
+    for agent in ("cpv-full", "skill-fs"):
+        for observation in ("symbolic", "image"):
+            counts = {row["mflop_per_sample"] for key, row in rows.items()
+                      if key[:2] == (agent, observation)}
+            assert len(counts) == 1 and counts.pop() > 1
 
 
+def test_flop_count_of_a_train_step_counts_forward_and_backward():
+    agent = get_agent("cpv-naive")(make_config("cpv-naive"), observation_shape("symbolic"))
+    batch = {key: torch.rand(8, *observation_shape("symbolic")) for key in FRAME_KEYS}
+    batch["action"] = torch.randint(0, 6, (8,))
+    with torch.no_grad(), FlopCounterMode(display=False) as forward_only:
+        agent.model.act(agent.model.plan(batch["ref_start"], batch["ref_end"]),
+                        agent.model.plan(batch["start"], batch["current"]),
+                        batch["current"])
+    # Backward costs about twice the forward (input and weight gradients).
+    assert 2.5 < train_step_flops(agent, batch) / forward_only.get_total_flops() < 3.5
+
+
+@pytest.mark.slow
 def test_perf_eval_times_the_six_protocols(tmp_path):
     report = perf_eval(tmp_path / "eval.json", quick=True)
     protocols = [row["protocol"] for row in report["results"]]
