@@ -223,6 +223,7 @@ def finished_children(uri: str) -> dict[str, object]:
     return {run.data.tags["seed"]: run for run in finished}
 
 
+@pytest.mark.slow
 def test_kills_land_in_each_phase(killed_chain):
     """The kills hit what they aimed at (a kill point the run outran would test nothing)."""
     outcomes = dict(zip(["data", "training", "evaluation", "logging"], killed_chain.outcomes,
@@ -238,6 +239,7 @@ def test_kills_land_in_each_phase(killed_chain):
     assert killed_chain.checkpoint_steps[2] == STEPS
 
 
+@pytest.mark.slow
 def test_one_finished_run_per_unit_and_none_running(killed_chain):
     runs = all_runs(killed_chain.uri)
     assert "RUNNING" not in {run.info.status for run in runs}
@@ -251,6 +253,7 @@ def test_one_finished_run_per_unit_and_none_running(killed_chain):
     assert sum(run.info.status == "FINISHED" for run in parents) >= 1
 
 
+@pytest.mark.slow
 def test_the_dataset_is_built_once_and_reused(killed_chain):
     folders = [p for p in (killed_chain.work / "data").iterdir() if not p.name.startswith(".")]
     assert len(folders) == 1
@@ -262,6 +265,7 @@ def test_the_dataset_is_built_once_and_reused(killed_chain):
     assert reused == {"true"}  # every invocation after the one that built it reused it
 
 
+@pytest.mark.slow
 def test_killed_runs_end_with_the_uninterrupted_metrics(killed_chain, uninterrupted):
     resumed, straight = finished_children(killed_chain.uri), finished_children(uninterrupted)
     assert set(resumed) == set(straight) == {"0"}
@@ -283,7 +287,7 @@ def test_killed_runs_end_with_the_uninterrupted_metrics(killed_chain, uninterrup
 
 def test_only_abandoned_builds_of_this_machine_are_removed(tmp_path):
     from benchmark.claims import machine
-    from benchmark.data.dataset import _remove_abandoned_builds
+    from benchmark.storage import remove_abandoned
 
     ended = subprocess.Popen([sys.executable, "-c", "pass"])
     ended.wait()
@@ -294,7 +298,7 @@ def test_only_abandoned_builds_of_this_machine_are_removed(tmp_path):
              "another dataset": f".craftworld-def.tmp~{machine()}~{ended.pid}~x4"}
     for name in names.values():
         (tmp_path / name).mkdir()
-    _remove_abandoned_builds(folder)
+    assert remove_abandoned(tmp_path, folder.name) == 1
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
         name for key, name in names.items() if key != "killed")
 

@@ -3,6 +3,11 @@ the keys the agents read; every agent trains on them."""
 
 from __future__ import annotations
 
+import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -73,6 +78,33 @@ def test_cache_is_reused_and_a_corrupt_file_rebuilt(tmp_path: Path) -> None:
         NavDataset.load(folder)
     assert make_dataset(config, tmp_path, progress=False) == (folder, False)
     NavDataset.load(folder)
+
+
+BUILD = ("import sys; from pathlib import Path; from benchmark.navigation.data import "
+         "NavDatasetConfig, make_dataset; make_dataset(NavDatasetConfig(num_samples=300, "
+         "num_maps=12, seed=3), Path(sys.argv[1]), progress=False)")
+
+
+def test_a_killed_build_leaves_no_scratch_after_the_next(tmp_path: Path) -> None:
+    """SIGKILL a navigation build as soon as its scratch folder appears; the next build of the
+    same dataset removes that scratch and builds the very dataset an unkilled build makes."""
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1]),
+           "OMP_NUM_THREADS": "1"}
+    process = subprocess.Popen([sys.executable, "-c", BUILD, str(tmp_path)], env=env,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    while process.poll() is None and time.monotonic() < deadline:
+        if any(path.name.startswith(".navigation-") for path in tmp_path.iterdir()):
+            process.kill()
+            break
+        time.sleep(0.002)
+    assert process.wait() == -signal.SIGKILL, "the build ended before its scratch was seen"
+    assert [path.name for path in tmp_path.iterdir() if ".tmp~" in path.name]
+    folder, reused = make_dataset(SMALL, tmp_path, progress=False)
+    assert not reused
+    assert sorted(path.name for path in tmp_path.iterdir()) == [folder.name]
+    fresh, _ = make_dataset(SMALL, tmp_path / "fresh", progress=False)
+    assert (folder / "manifest.json").read_text() == (fresh / "manifest.json").read_text()
 
 
 @pytest.mark.parametrize(("field", "value"), [("num_maps", 1), ("num_samples", 0),

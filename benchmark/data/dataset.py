@@ -11,9 +11,6 @@ from __future__ import annotations
 import hashlib
 import json
 import multiprocessing
-import os
-import shutil
-import tempfile
 import zipfile
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
@@ -22,12 +19,20 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from benchmark.claims import machine, process_token
 from benchmark.craftworld.env import ENV_VERSION
 from benchmark.craftworld.expert import EXPERT_STYLES
 from benchmark.data import generate
 from benchmark.data.generate import ROLES, DemoBlock
 from benchmark.errors import BenchError
+from benchmark.storage import (
+    building,
+    check_files,
+    hashed_split,
+    read_manifest_object,
+    sha256,
+    split_indices,
+    write_manifest,
+)
 
 FORMAT_VERSION = 1
 # Bumped whenever generation changes what a config produces, so that old caches are not reused.
@@ -153,22 +158,8 @@ def _test_blocks(config: DatasetConfig, workers: int, progress: bool) -> dict[in
 
 
 def _validation_split(config: DatasetConfig) -> np.ndarray:
-    """True for validation samples: decided by a hash of (seed, sample index), so a sample's
-    split never depends on how many samples were asked for."""
-    keys = np.arange(config.num_samples, dtype=np.uint64)
-    mixed = (keys + np.uint64(config.seed) * np.uint64(0x9E3779B97F4A7C15)) * np.uint64(
-        0xBF58476D1CE4E5B9)
-    mixed ^= mixed >> np.uint64(31)
-    return (mixed % np.uint64(1_000_000)) < int(config.validation_fraction * 1_000_000)
-
-
-def sha256(path: Path) -> str:
-    """The SHA-256 hex digest of a file's bytes."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for piece in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(piece)
-    return digest.hexdigest()
+    """True for validation samples (storage.hashed_split of the config's seed)."""
+    return hashed_split(config.num_samples, config.seed, config.validation_fraction)
 
 
 def _save_block_arrays(prefix: str, block: DemoBlock, arrays: dict[str, np.ndarray]) -> None:
@@ -178,16 +169,10 @@ def _save_block_arrays(prefix: str, block: DemoBlock, arrays: dict[str, np.ndarr
 
 def build_dataset(config: DatasetConfig, folder: Path, workers: int = 2,
                   progress: bool = True) -> Path:
-    """Generate the dataset into ``folder`` atomically: written under a temporary name in the
-    same parent, then renamed. A failure leaves nothing behind."""
+    """Generate the dataset into ``folder`` atomically (storage.building: a scratch folder
+    beside it, renamed into place). A failure or a kill leaves nothing behind."""
     folder = Path(folder)
-    folder.parent.mkdir(parents=True, exist_ok=True)
-    _remove_abandoned_builds(folder)
-    # The scratch name says who builds in it, so that a build killed with SIGKILL (which
-    # cannot clean up) is recognised and removed by the next one.
-    scratch = Path(tempfile.mkdtemp(prefix=f".{folder.name}.tmp~{machine()}~{os.getpid()}~",
-                                    dir=folder.parent))
-    try:
+    with building(folder) as scratch:
         training = _training_blocks(config, workers, progress)
         tests = _test_blocks(config, workers, progress)
         train_arrays: dict[str, np.ndarray] = {"validation": _validation_split(config)}
@@ -199,7 +184,7 @@ def build_dataset(config: DatasetConfig, folder: Path, workers: int = 2,
         np.savez(scratch / "train.npz", **train_arrays)
         np.savez(scratch / "test_references.npz", **test_arrays)
         validation = int(train_arrays["validation"].sum())
-        manifest = {
+        write_manifest(scratch, {
             "format_version": FORMAT_VERSION,
             "env_version": ENV_VERSION,
             "config": config.to_dict(),
@@ -214,36 +199,8 @@ def build_dataset(config: DatasetConfig, folder: Path, workers: int = 2,
                 "frames": int(sum(b.lengths().sum() + len(b.initial) for b in training.values())),
             },
             "files": {name: sha256(scratch / name) for name in DATA_FILES},
-        }
-        (scratch / "manifest.json").write_text(json.dumps(manifest, indent=2))
-        replace_folder(scratch, folder)
-    except BaseException:
-        shutil.rmtree(scratch, ignore_errors=True)
-        raise
+        })
     return folder
-
-
-def _remove_abandoned_builds(folder: Path) -> None:
-    """Remove the scratch folders of builds of ``folder`` whose process, on this machine, is
-    gone. Builds of other machines (a shared work folder) are left alone."""
-    for scratch in folder.parent.glob(f".{folder.name}.tmp~*~*~*"):
-        _, builder, pid, _ = scratch.name.split("~", 3)
-        if builder == machine() and pid.isdigit() and process_token(int(pid)) is None:
-            shutil.rmtree(scratch, ignore_errors=True)
-
-
-def replace_folder(new: Path, folder: Path) -> None:
-    """Move a finished build into place; an old dataset there is moved aside first and removed
-    only once the new one is in. Anything else in the way is refused, never deleted."""
-    if not folder.exists():
-        os.rename(new, folder)
-        return
-    if not (folder / "manifest.json").is_file():
-        raise BenchError(f"{folder} exists and is not a dataset folder; refusing to replace it")
-    old = Path(tempfile.mkdtemp(prefix=f".{folder.name}.old-", dir=folder.parent))
-    os.rename(folder, old / folder.name)
-    os.rename(new, folder)
-    shutil.rmtree(old, ignore_errors=True)
 
 
 def dataset_folder(config: DatasetConfig, root: Path) -> Path:
@@ -271,32 +228,17 @@ def read_manifest(folder: Path, verify: bool = True) -> dict:
     match (missing, another format, altered or truncated files)."""
     folder = Path(folder)
     path = folder / "manifest.json"
-    if not path.is_file():
-        raise BenchError(f"{folder} is not a dataset folder: no manifest.json")
-    try:
-        manifest = json.loads(path.read_text())
-    except json.JSONDecodeError as error:
-        raise BenchError(f"{path}: manifest is not valid JSON ({error.msg})") from None
+    manifest = read_manifest_object(folder)
     if manifest.get("format_version") != FORMAT_VERSION:
         raise BenchError(f"{path}: format_version {manifest.get('format_version')!r}; "
                          f"this version reads {FORMAT_VERSION}")
     try:
         config = DatasetConfig.from_dict(manifest["config"])
-    except (KeyError, TypeError) as error:
+    except (KeyError, TypeError, AttributeError) as error:
         raise BenchError(f"{path}: config does not match DatasetConfig ({error})") from None
     if manifest.get("config_hash") != config.digest():
         raise BenchError(f"{path}: config_hash does not match its config")
-    files = manifest.get("files", {})
-    missing = [name for name in DATA_FILES if name not in files]
-    if missing:
-        raise BenchError(f"{path}: no checksum for {missing[0]}")
-    if verify:
-        for name, expected in files.items():
-            file = folder / name
-            if not file.is_file():
-                raise BenchError(f"{folder}: {name} is missing")
-            if sha256(file) != expected:
-                raise BenchError(f"{folder}: checksum of {name} does not match the manifest")
+    check_files(folder, manifest.get("files", {}), DATA_FILES, verify)
     return manifest
 
 
@@ -349,8 +291,4 @@ class CraftDataset:
         return cls(folder, manifest, config, roles, validation, tests)
 
     def split_indices(self, split: str) -> np.ndarray:
-        if split == "train":
-            return np.nonzero(~self.validation)[0]
-        if split == "validation":
-            return np.nonzero(self.validation)[0]
-        raise BenchError(f"unknown split {split!r}; allowed: train, validation")
+        return split_indices(self.validation, split)

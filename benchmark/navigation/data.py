@@ -16,8 +16,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import shutil
-import tempfile
 import zipfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -26,12 +24,20 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from benchmark.data.dataset import replace_folder, sha256
 from benchmark.errors import BenchError
 from benchmark.navigation.core import MOVES, expert_paths, sample_tasks
 from benchmark.navigation.env import ENV_VERSION
 from benchmark.navigation.grid import GridSettings
 from benchmark.navigation.procedural import procedural_grid
+from benchmark.storage import (
+    building,
+    check_files,
+    hashed_split,
+    read_manifest_object,
+    sha256,
+    split_indices,
+    write_manifest,
+)
 
 FORMAT_VERSION = 1
 GENERATOR_VERSION = 1
@@ -242,23 +248,19 @@ def generate(config: NavDatasetConfig, progress: bool = False
 
 
 def _validation_split(config: NavDatasetConfig) -> np.ndarray:
-    """Validation samples by a hash of (seed, sample index): independent of num_samples."""
-    keys = np.arange(config.num_samples, dtype=np.uint64)
-    mixed = (keys + np.uint64(config.seed + 1) * np.uint64(0x9E3779B97F4A7C15)) * np.uint64(
-        0xBF58476D1CE4E5B9)
-    mixed ^= mixed >> np.uint64(31)
-    return (mixed % np.uint64(1_000_000)) < int(config.validation_fraction * 1_000_000)
+    """Validation samples by storage.hashed_split; seed + 1 keeps the split that stored
+    navigation datasets were built with."""
+    return hashed_split(config.num_samples, config.seed + 1, config.validation_fraction)
 
 
 _FIELDS = ("map_index", "start", "target", "actions", "offsets")
 
 
 def build_dataset(config: NavDatasetConfig, folder: Path, progress: bool = True) -> Path:
-    """Generate into ``folder`` atomically (a temporary sibling, then a rename)."""
+    """Generate into ``folder`` atomically (storage.building: a scratch folder beside it,
+    renamed into place; a killed build's scratch is removed by the next one)."""
     folder = Path(folder)
-    folder.parent.mkdir(parents=True, exist_ok=True)
-    scratch = Path(tempfile.mkdtemp(prefix=f".{folder.name}.tmp-", dir=folder.parent))
-    try:
+    with building(folder) as scratch:
         free, roles = generate(config, progress)
         validation = _validation_split(config)
         arrays = {"maps": free, "validation": validation}
@@ -266,7 +268,7 @@ def build_dataset(config: NavDatasetConfig, folder: Path, progress: bool = True)
             arrays.update({f"{role}/{name}": getattr(demos, name) for name in _FIELDS})
         np.savez(scratch / DATA_FILE, **arrays)
         lengths = roles["demonstration"].lengths()
-        manifest = {
+        write_manifest(scratch, {
             "format_version": FORMAT_VERSION, "environment": "navigation",
             "env_version": ENV_VERSION, "config": config.to_dict(),
             "config_hash": config.digest(), "seed": config.seed,
@@ -275,31 +277,21 @@ def build_dataset(config: NavDatasetConfig, folder: Path, progress: bool = True)
                        "train": int((~validation).sum()),
                        "mean_length": float(lengths.mean()), "max_length": int(lengths.max())},
             "files": {DATA_FILE: sha256(scratch / DATA_FILE)},
-        }
-        (scratch / "manifest.json").write_text(json.dumps(manifest, indent=2))
-        replace_folder(scratch, folder)
-    except BaseException:
-        shutil.rmtree(scratch, ignore_errors=True)
-        raise
+        })
     return folder
 
 
 def read_manifest(folder: Path, verify: bool = True) -> dict:
+    manifest = read_manifest_object(folder, "navigation dataset")
     path = Path(folder) / "manifest.json"
-    if not path.is_file():
-        raise BenchError(f"{folder} is not a navigation dataset folder: no manifest.json")
     try:
-        manifest = json.loads(path.read_text())
         config = NavDatasetConfig(**manifest["config"])
-    except (json.JSONDecodeError, KeyError, TypeError) as error:
+    except (KeyError, TypeError) as error:
         raise BenchError(f"{path}: not a navigation manifest ({error})") from None
     if (manifest.get("format_version") != FORMAT_VERSION
             or manifest.get("config_hash") != config.digest()):
         raise BenchError(f"{path}: format or config hash does not match this version")
-    if verify:
-        file = Path(folder) / DATA_FILE
-        if not file.is_file() or sha256(file) != manifest.get("files", {}).get(DATA_FILE):
-            raise BenchError(f"{folder}: {DATA_FILE} is missing or does not match its checksum")
+    check_files(folder, manifest.get("files", {}), (DATA_FILE,), verify)
     return manifest
 
 
@@ -342,11 +334,7 @@ class NavDataset:
         return cls(Path(folder), manifest, config, maps, roles, validation)
 
     def split_indices(self, split: str) -> np.ndarray:
-        if split == "train":
-            return np.nonzero(~self.validation)[0]
-        if split == "validation":
-            return np.nonzero(self.validation)[0]
-        raise BenchError(f"unknown split {split!r}; allowed: train, validation")
+        return split_indices(self.validation, split)
 
 
 class FrameRenderer:
