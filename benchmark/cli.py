@@ -9,6 +9,7 @@ import signal
 import sys
 from pathlib import Path
 
+from benchmark.cli_values import csv_items, int_csv
 from benchmark.errors import BenchError
 
 # Exit codes (a BenchError carries its own): 0 done; 2 bad input or a broken artefact, refused
@@ -23,19 +24,6 @@ class _Parser(argparse.ArgumentParser):
         raise BenchError(f"{self.prog}: {message}")
 
 
-def _csv(text: str) -> list[str]:
-    return [item.strip() for item in text.split(",") if item.strip()]
-
-
-def _int_csv(text: str) -> list[int]:
-    try:
-        return [int(item) for item in _csv(text)]
-    except ValueError:
-        # ArgumentTypeError keeps this message; a plain ValueError would be replaced by argparse.
-        raise argparse.ArgumentTypeError(
-            f"must be comma-separated integers, got {text!r}") from None
-
-
 def _build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="bench", description="SKILL-Bench: multi-task imitation learning.")
     commands = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -43,8 +31,9 @@ def _build_parser() -> argparse.ArgumentParser:
     run = commands.add_parser("run", help="train and evaluate a suite, tracked in MLflow")
     run.add_argument("--suite", required=True, help="built-in suite name or a .toml file")
     run.add_argument("--preset", help="smoke, cpu or paper (default: the suite's)")
-    run.add_argument("--agents", type=_csv, help="comma-separated subset of the suite's agents")
-    run.add_argument("--seeds", type=_int_csv, help="comma-separated seeds")
+    run.add_argument("--agents", type=csv_items,
+                     help="comma-separated subset of the suite's agents")
+    run.add_argument("--seeds", type=int_csv, help="comma-separated seeds")
     run.add_argument("--tracking-uri", help="MLflow store (default sqlite:///mlflow.db)")
     run.add_argument("--work-dir", type=Path, default=Path(".bench"),
                      help="datasets and checkpoints (default .bench)")
@@ -93,7 +82,8 @@ def _build_parser() -> argparse.ArgumentParser:
         sub.add_argument("--output", type=Path, default=Path(f"perf-results/{name}.json"))
         sub.add_argument("--quick", action="store_true", help="smaller sizes, seconds")
         if name == "train":
-            sub.add_argument("--agents", type=_csv, help="comma-separated agents (default all)")
+            sub.add_argument("--agents", type=csv_items,
+                             help="comma-separated agents (default all)")
             # training.PRECISIONS, spelt out so that parsing does not import torch.
             sub.add_argument("--precision", choices=("float32", "bfloat16"), default="float32",
                              help="train steps in this precision, harness and bare loop alike")

@@ -6,6 +6,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from benchmark.cli_values import int_csv
+
 # name -> (default agent, field, low, high, log): the paper's two knobs.
 STUDIES = {
     "partition-ratio": ("skill-fs", "skill_ratio", 0.1, 0.9, False),
@@ -15,14 +17,13 @@ DEFAULT_PROTOCOLS = "4-skills,1_1,2_2"
 
 
 def _common(parser: argparse.ArgumentParser) -> None:
-    from benchmark.cli import _int_csv  # loaded: it is benchmark.cli that builds this parser
     from studies.storage import DEFAULT_STORAGE
 
     parser.add_argument("--preset", default="cpu", help="training budget (default cpu)")
     parser.add_argument("--protocols", default=DEFAULT_PROTOCOLS,
                         help="comma-separated protocols of the objective; 1_1 for 1,1 "
                         f"(default {DEFAULT_PROTOCOLS})")
-    parser.add_argument("--seeds", type=_int_csv, default=[0],
+    parser.add_argument("--seeds", type=int_csv, default=[0],
                         help="comma-separated training seeds per trial (default 0)")
     parser.add_argument("--storage", default=DEFAULT_STORAGE,
                         help=f"Optuna storage URL or a journal file path (default "

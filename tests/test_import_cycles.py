@@ -184,10 +184,15 @@ def test_the_real_graph_holds_the_packages_known_imports():
     assert "benchmark.runner" in graph["benchmark.cli"]
 
 
-@pytest.mark.xfail(strict=True, reason="cycles not yet broken: "
-                   "benchmark.cli <-> studies.cli, skill.agent <-> "
-                   "skill.analysis")
+# Being broken in skill/ (analysis reads the agent through its interface, not its module); until
+# that lands, this one cycle is an expected failure and any other fails the test.
+PENDING = "skill.agent -> skill.analysis -> skill.agent"
+
+
 def test_no_import_cycles_between_our_modules():
     cycles = describe_cycles(import_graph(ROOT, PACKAGES))
+    others = [cycle for cycle in cycles if cycle != PENDING]
+    if others:
+        pytest.fail("import cycles:\n" + "\n".join(others), pytrace=False)
     if cycles:
-        pytest.fail("import cycles:\n" + "\n".join(cycles), pytrace=False)
+        pytest.xfail(f"the cycle being broken: {PENDING}")
