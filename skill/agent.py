@@ -14,7 +14,7 @@ Reads top to bottom: config, networks, gating and losses, train step, acting sid
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 import torch
@@ -22,12 +22,15 @@ import torch.nn.functional as F
 from torch import nn
 
 from baselines.cpv import Encoder, kaiming_init, triplet_loss
-from benchmark.agents import NUM_ACTIONS, Agent, register_agent
+from benchmark.agents import LATER_FIELD, NUM_ACTIONS, Agent, register_agent
 from benchmark.errors import BenchError
+from skill.losses import Decoder, info_nce, masked_l1, relative_distance, weighted_bce
 
 DL_READINGS = ("equation", "prose")
 COMPOSITION_FORMS = ("reference", "demonstration")
 RECONSTRUCTION_LOSSES = ("bce", "l1")
+GATE_SCOPES = ("reconstruction", "all")
+TRAINING_MODES = ("target", "acting")
 MODE_ORIGINAL, MODE_SKILL, MODE_KNOWLEDGE = 0, 1, 2
 
 
@@ -95,6 +98,35 @@ class SkillConfig:
     decoder_channels: int = 16
     """Channels of the 4-layer decoders. The paper gives no width; the four decoders' convs
     are most of a SKILL step on a CPU, and 16 channels cost about 0.6x of 32 per step."""
+    gate_scope: str = field(default="reconstruction", metadata={LATER_FIELD: True})
+    """Which losses the gate of equation 7 applies to. 'reconstruction': only the gated VAEs'
+    reconstruction (each branch by its own pair type). 'all': every loss that passes through
+    the latent, each gated by the type of the pair it reads (the paper: "for each training
+    pair, gradient flow and parameter updates only occur for the subdivision of the latent
+    space which is shared"): L_a, L_P and L_C read the reference against the episode the agent
+    acts in, a skill pair (same skill list, another world) unless that episode is the knowledge
+    partner (training_modes 'acting', knowledge mode: a knowledge pair); the partner similarity
+    loss reads only the shared part by construction. The forward pass, the policy's input
+    included, still uses the whole latent."""
+    training_modes: str = field(default="target", metadata={LATER_FIELD: True})
+    """What a sample's current-branch mode changes. 'target': only the reconstruction target
+    (the sample's own frames, its skill partner's or its knowledge partner's); the policy always
+    acts in the demonstration. 'acting', as the paper's Figure 3 and section IV-A: the mode
+    picks the episode the current branch acts in against the original reference (the
+    demonstration, its skill partner: same skill list, another world; or its knowledge partner:
+    same world, another skill list), with that episode's frames and expert action at its time t;
+    the current branch then reconstructs the demonstration's (first frame, frame t), so its
+    pair (acting episode, demonstration) has the mode's type, and the dynamic loss weights by
+    the mode the policy really saw."""
+    similarity_weight: float = field(default=0.0, metadata={LATER_FIELD: True})
+    """Weight of the partner similarity loss (our choice beyond the paper, which only says the
+    latent is "updated by similarity loss between pairs"): InfoNCE of the demonstration's skill
+    part against its skill partner's and of its knowledge part against its knowledge
+    partner's, the batch's other samples as negatives (skill.losses.info_nce). A margin-1
+    triplet between partners is met within ~100 steps and stops pulling; InfoNCE does not
+    saturate. 0 turns it off."""
+    similarity_temperature: float = field(default=0.1, metadata={LATER_FIELD: True})
+    """Temperature of the partner similarity loss's cosine similarities."""
 
     def __post_init__(self) -> None:
         skill_size = round(self.latent_dim * self.skill_ratio)
@@ -108,16 +140,21 @@ class SkillConfig:
         if self.reconstruction_loss not in RECONSTRUCTION_LOSSES:
             raise BenchError(f"unknown reconstruction_loss {self.reconstruction_loss!r}; "
                              f"allowed: {', '.join(RECONSTRUCTION_LOSSES)}")
+        for name, allowed in (("gate_scope", GATE_SCOPES), ("training_modes", TRAINING_MODES)):
+            if getattr(self, name) not in allowed:
+                raise BenchError(f"unknown {name} {getattr(self, name)!r}; allowed: "
+                                 f"{', '.join(allowed)}")
         if self.dynamic_loss_reading not in DL_READINGS:
             raise BenchError(f"unknown dynamic_loss_reading {self.dynamic_loss_reading!r}; "
                              f"allowed: {', '.join(DL_READINGS)}")
-        for name in ("learning_rate", "latent_dim", "hidden_dim", "decoder_channels"):
+        for name in ("learning_rate", "latent_dim", "hidden_dim", "decoder_channels",
+                     "similarity_temperature"):
             if not getattr(self, name) > 0:
                 raise BenchError(f"SKILL config field {name} must be > 0, got "
                                  f"{getattr(self, name)!r}")
         for name in ("epsilon", "action_weight", "reconstruction_weight", "kl_weight",
                      "pair_loss_weight", "composition_loss_weight", "margin",
-                     "empty_pixel_weight"):
+                     "empty_pixel_weight", "similarity_weight"):
             if not getattr(self, name) >= 0:
                 raise BenchError(f"SKILL config field {name} must be >= 0, got "
                                  f"{getattr(self, name)!r}")
@@ -128,36 +165,6 @@ class SkillConfig:
 
 
 # Networks.
-
-
-class Decoder(nn.Module):
-    """4 layers from one latent part to the logits of a frame pair (2C channels).
-
-    A linear layer onto the 11 x 10 cell grid, two convs, and a last conv after upsampling to
-    the frame size (3 x 3 pixels per cell for images, none for the one-hot view)."""
-
-    def __init__(self, part_dim: int, out_channels: int, height: int, width: int,
-                 channels: int) -> None:
-        super().__init__()
-        self.cells = (11, 10)
-        self.channels = channels
-        self.out_size = (height, width)
-        self.linear = nn.Linear(part_dim, channels * self.cells[0] * self.cells[1])
-        self.body = nn.Sequential(
-            nn.ReLU(),
-            nn.Conv2d(channels, channels, kernel_size=3, padding=1),
-            nn.ReLU(),
-            nn.Conv2d(channels, channels, kernel_size=3, padding=1),
-            nn.ReLU(),
-        )
-        self.out = nn.Conv2d(channels, out_channels, kernel_size=3, padding=1)
-
-    def forward(self, part: torch.Tensor) -> torch.Tensor:
-        grid = self.linear(part).view(-1, self.channels, *self.cells)
-        grid = self.body(grid)
-        if self.out_size != self.cells:
-            grid = F.interpolate(grid, size=self.out_size, mode="nearest")
-        return self.out(grid)
 
 
 class GatedVAEDecoder(nn.Module):
@@ -231,24 +238,6 @@ def gate(latent: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return frozen + mask * (latent - frozen)
 
 
-def masked_l1(logits: torch.Tensor, target: torch.Tensor, empty_weight: float) -> torch.Tensor:
-    """Per-sample L1 between sigmoid(logits) and the target, over the target's non-zero pixels
-    (empty pixels weighted by ``empty_weight``)."""
-    weight = torch.where(target > 0, 1.0, empty_weight)
-    error = (torch.sigmoid(logits) - target).abs() * weight
-    return error.flatten(1).sum(1) / weight.flatten(1).sum(1).clamp_min(1e-6)
-
-
-def weighted_bce(logits: torch.Tensor, target: torch.Tensor, empty_weight: float) -> torch.Tensor:
-    """Per-sample binary cross-entropy of the logits against the target, with masked_l1's
-    weights (1 on the target's non-zero pixels, ``empty_weight`` on its empty ones) and its
-    per-sample normalisation. What the decoders train on by default (see
-    SkillConfig.reconstruction_loss), and the analysis decoders always."""
-    weight = torch.where(target > 0, 1.0, empty_weight)
-    error = F.binary_cross_entropy_with_logits(logits, target, reduction="none") * weight
-    return error.flatten(1).sum(1) / weight.flatten(1).sum(1).clamp_min(1e-6)
-
-
 def reconstruction_losses(logits: torch.Tensor, target: torch.Tensor, config: SkillConfig
                           ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Per-sample (trained, masked L1, weighted BCE) reconstruction losses of one branch's
@@ -283,6 +272,59 @@ def kl_to_standard_normal(mean: torch.Tensor, log_variance: torch.Tensor) -> tor
 BATCH_KEYS = ("ref_start", "ref_end", "start", "current", "end", "action", "mode", "ref_mode",
               "ref_target_start", "ref_target_end", "target_start", "target_current",
               "ref_current")
+# The demonstration's partners' (first, last) frames (benchmark.data.batches.PARTNER_PAIR_KEYS):
+# what the similarity loss and the partner distances read.
+PARTNER_PAIR_KEYS = ("skill_start", "skill_end", "knowledge_start", "knowledge_end")
+# The episode the current branch acts in under training_modes "acting" (ACTING_KEYS there).
+ACTING_KEYS = ("acting_start", "acting_current", "acting_end", "acting_action")
+PARTS = ("skill", "knowledge")
+
+
+def policy_pair_modes(modes: torch.Tensor, config: SkillConfig) -> torch.Tensor:
+    """Pair type of the losses that read the reference against the acting episode (L_a, L_P,
+    L_C), for gate_scope 'all': a skill pair (same skill list, another world), except where the
+    agent acts in the knowledge partner (training_modes 'acting'), a knowledge pair."""
+    skill = torch.full_like(modes, MODE_SKILL)
+    if config.training_modes == "acting":
+        return torch.where(modes == MODE_KNOWLEDGE, MODE_KNOWLEDGE, skill)
+    return skill
+
+
+def acting_episode(batch: dict[str, torch.Tensor], config: SkillConfig
+                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(first frame, frame t, last frame, expert action at t) of the episode the current
+    branch acts in: the demonstration, or under training_modes 'acting' the episode its mode
+    picks."""
+    if config.training_modes == "acting":
+        return tuple(batch[key] for key in ACTING_KEYS)  # type: ignore[return-value]
+    return batch["start"], batch["current"], batch["end"], batch["action"]
+
+
+def split_parts(latent: torch.Tensor, skill_size: int) -> tuple[torch.Tensor, torch.Tensor]:
+    return latent[:, :skill_size], latent[:, skill_size:]
+
+
+def partner_terms(demo: torch.Tensor, skill_partner: torch.Tensor,
+                  knowledge_partner: torch.Tensor, config: SkillConfig
+                  ) -> dict[str, torch.Tensor]:
+    """The partner similarity loss (InfoNCE: skill part against the skill partner, knowledge
+    part against the knowledge partner) and the partner distances of both parts to both
+    partners relative to a random sample (detached; watchable in MLflow while a run trains:
+    a disentangled latent has skill-part-to-skill-partner and knowledge-part-to-knowledge-
+    partner well below 1, the other two about 1)."""
+    size = config.skill_size
+    parts = {"demo": split_parts(demo, size), "skill": split_parts(skill_partner, size),
+             "knowledge": split_parts(knowledge_partner, size)}
+    similarity = (info_nce(parts["demo"][0], parts["skill"][0], config.similarity_temperature)
+                  + info_nce(parts["demo"][1], parts["knowledge"][1],
+                             config.similarity_temperature))
+    terms = {"losses/similarity": similarity}
+    for index, part in enumerate(PARTS):
+        for partner in PARTS:
+            terms[f"metrics/partner_distance_{part}_part_to_{partner}_partner"] = (
+                relative_distance(parts["demo"][index].detach(),
+                                  parts[partner][index].detach()))
+    return terms
 
 
 @register_agent("skill")
@@ -321,51 +363,54 @@ class SkillAgent(Agent):
 
     def losses(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Every loss of one batch (tensors, the total included); train_step minimises it."""
-        missing = [key for key in BATCH_KEYS if key not in batch]
-        if missing:
-            raise BenchError(f"batch lacks {', '.join(missing)}; a SKILL batch needs partner "
-                             "targets (BatchSampler(..., partners=True))")
+        self._check_batch(batch)
         config, model = self.config, self.model
         size = batch["action"].shape[0]
+        start, current, end, action = acting_episode(batch, config)
         # The rest of the task for L_C: from the reference (the paper's form) or, as CPV, from
-        # the demonstration itself.
+        # the acting episode itself.
         rest_from = (batch["ref_current"], batch["ref_end"]) if (
-            config.composition_form == "reference") else (batch["current"], batch["end"])
-        firsts = torch.cat([batch["ref_start"], batch["start"], batch["start"], rest_from[0]])
-        lasts = torch.cat([batch["ref_end"], batch["current"], batch["end"], rest_from[1]])
-        means, log_variances = model.encode(firsts, lasts)
-        mean_ref, mean_progress, mean_full, mean_rest = means.split(size)
-        logvar_ref, logvar_progress = log_variances.split(size)[:2]
+            config.composition_form == "reference") else (current, end)
+        pairs = [(batch["ref_start"], batch["ref_end"]), (start, current), (start, end),
+                 rest_from]
+        train_partners = config.similarity_weight > 0
+        if train_partners:
+            pairs += self._partner_pairs(batch)
+        means, log_variances = model.encode(torch.cat([pair[0] for pair in pairs]),
+                                            torch.cat([pair[1] for pair in pairs]))
+        means, log_variances = means.split(size), log_variances.split(size)
+        mean_ref, mean_progress, mean_full, mean_rest = means[:4]
+        logvar_ref, logvar_progress = log_variances[:2]
         latent_ref = self._latent(mean_ref, logvar_ref)
         latent_progress = self._latent(mean_progress, logvar_progress)
 
-        logits = model.act(latent_ref - latent_progress, batch["current"])
-        action_loss = F.cross_entropy(logits, batch["action"], reduction="none")
-
-        # Each branch is gated by its own pair type (the grouping is per branch).
-        modes, ref_modes = batch["mode"], batch["ref_mode"]
-        reference_rec, reference_l1, reference_bce = reconstruction_losses(
-            model.reference_decoder(gate(latent_ref, partition_mask(
-                ref_modes, config.latent_dim, config.skill_size))),
-            torch.cat([batch["ref_target_start"], batch["ref_target_end"]], 1), config)
-        current_rec, current_l1, current_bce = reconstruction_losses(
-            model.current_decoder(gate(latent_progress, partition_mask(
-                modes, config.latent_dim, config.skill_size))),
-            torch.cat([batch["target_start"], batch["target_current"]], 1), config)
+        # Under gate_scope "all" the losses of the (reference, acting episode) pair reach only
+        # the part that pair shares; the values (and so the policy's input) are unchanged.
+        policy_gate = self._policy_gate(batch["mode"])
+        logits = model.act(policy_gate(latent_ref) - policy_gate(latent_progress), current)
+        action_loss = F.cross_entropy(logits, action, reduction="none")
+        reconstruction = self._reconstruction(batch, latent_ref, latent_progress)
         # L_G: beta by each branch's mode; alpha by the current branch's, whose trajectory the
         # policy continues.
-        alpha, beta = mode_weights(modes, config)
-        _, beta_ref = mode_weights(ref_modes, config)
-        weighted = (alpha * action_loss + beta_ref * reference_rec + beta * current_rec).mean()
+        alpha, beta = mode_weights(batch["mode"], config)
+        _, beta_ref = mode_weights(batch["ref_mode"], config)
+        weighted = (alpha * action_loss + beta_ref * reconstruction["reference"][0]
+                    + beta * reconstruction["current"][0]).mean()
 
-        # Regularisers on the means (CPV's margin losses).
-        pair = triplet_loss(mean_ref, mean_full, config.margin)
+        # Regularisers on the means (CPV's margin losses), gated like L_a.
+        pair = triplet_loss(policy_gate(mean_ref), policy_gate(mean_full), config.margin)
         composition_target = mean_ref if config.composition_form == "reference" else mean_full
-        composition = triplet_loss(mean_progress + mean_rest, composition_target, config.margin)
+        composition = triplet_loss(policy_gate(mean_progress) + policy_gate(mean_rest),
+                                   policy_gate(composition_target), config.margin)
         kl = kl_to_standard_normal(mean_ref, logvar_ref) + kl_to_standard_normal(
             mean_progress, logvar_progress)
+        partners = self._partner_terms(batch, means, mean_full)
         total = (weighted + config.pair_loss_weight * pair
                  + config.composition_loss_weight * composition + config.kl_weight * kl)
+        if train_partners:
+            total = total + config.similarity_weight * partners["losses/similarity"]
+        (reference_l1, reference_bce), (current_l1, current_bce) = (
+            reconstruction["reference"][1:], reconstruction["current"][1:])
         return {"losses/total": total, "losses/action": action_loss.mean(),
                 # masked L1 whatever is trained (the paper's metric; curves stay comparable),
                 # kept in the graph so that tests can follow its gradient through the gates
@@ -375,7 +420,73 @@ class SkillAgent(Agent):
                 # the weighted cross-entropy, the trained objective by default
                 "losses/reconstruction_bce": (reference_bce + current_bce).mean(),
                 "losses/pair": pair, "losses/composition": composition, "losses/kl": kl,
-                "metrics/accuracy": (logits.argmax(1) == batch["action"]).float().mean()}
+                **partners,
+                "metrics/accuracy": (logits.argmax(1) == action).float().mean()}
+
+    def _check_batch(self, batch: dict[str, torch.Tensor]) -> None:
+        needed = BATCH_KEYS + (ACTING_KEYS if self.config.training_modes == "acting" else ())
+        needed += PARTNER_PAIR_KEYS if self.config.similarity_weight > 0 else ()
+        missing = [key for key in needed if key not in batch]
+        if missing:
+            raise BenchError(f"batch lacks {', '.join(missing)}; a SKILL batch needs partner "
+                             "targets (BatchSampler(..., partners=True))")
+
+    def _partner_pairs(self, batch: dict[str, torch.Tensor]
+                       ) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """(first, last) frame pairs of the demonstration (when the agent acts in another
+        episode) and of its skill and knowledge partners."""
+        demo = [(batch["start"], batch["end"])] if self.config.training_modes == "acting" else []
+        return [*demo, (batch["skill_start"], batch["skill_end"]),
+                (batch["knowledge_start"], batch["knowledge_end"])]
+
+    def _partner_terms(self, batch: dict[str, torch.Tensor], means: tuple[torch.Tensor, ...],
+                       mean_full: torch.Tensor) -> dict[str, torch.Tensor]:
+        """partner_terms of the demonstration's latent: from this step's encoding when the
+        similarity loss trains, else encoded apart without gradient for the metrics alone
+        (nothing when the batch has no partner pairs, as navigation's)."""
+        if self.config.similarity_weight > 0:
+            demo = means[4] if self.config.training_modes == "acting" else mean_full
+            return partner_terms(demo, means[-2], means[-1], self.config)
+        if any(key not in batch for key in PARTNER_PAIR_KEYS):
+            return {}
+        with torch.no_grad():
+            pairs = [(batch["start"], batch["end"]), *self._partner_pairs(batch)[-2:]]
+            encoded = self.model.encode(torch.cat([pair[0] for pair in pairs]),
+                                        torch.cat([pair[1] for pair in pairs]))[0]
+            terms = partner_terms(*encoded.split(len(batch["start"])), self.config)
+        return terms
+
+    def _policy_gate(self, modes: torch.Tensor):
+        """latent -> latent gated by the (reference, acting episode) pair's type under
+        gate_scope 'all'; unchanged otherwise."""
+        config = self.config
+        if config.gate_scope != "all":
+            return lambda latent: latent
+        mask = partition_mask(policy_pair_modes(modes, config), config.latent_dim,
+                              config.skill_size)
+        return lambda latent: gate(latent, mask)
+
+    def _reconstruction(self, batch: dict[str, torch.Tensor], latent_ref: torch.Tensor,
+                        latent_progress: torch.Tensor
+                        ) -> dict[str, tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        """Per branch, reconstruction_losses of its gated VAE, each gated by its own pair type
+        (the grouping is per branch). Under training_modes 'acting' the current branch, which
+        read the acting episode, rebuilds the demonstration's (first frame, frame t)."""
+        config, model = self.config, self.model
+        current_target = (batch["start"], batch["current"]) if (
+            config.training_modes == "acting") else (batch["target_start"],
+                                                     batch["target_current"])
+        branches = {
+            "reference": (model.reference_decoder, latent_ref, batch["ref_mode"],
+                          (batch["ref_target_start"], batch["ref_target_end"])),
+            "current": (model.current_decoder, latent_progress, batch["mode"],
+                        current_target)}
+        out = {}
+        for name, (decoder, latent, modes, target) in branches.items():
+            mask = partition_mask(modes, config.latent_dim, config.skill_size)
+            out[name] = reconstruction_losses(decoder(gate(latent, mask)),
+                                              torch.cat(target, 1), config)
+        return out
 
     def train_step(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
         self.model.train()

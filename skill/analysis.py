@@ -2,14 +2,21 @@
 
 With the encoder frozen, every single-skill demonstration of a fresh set is embedded (the mean
 latent of its first and last frames). A small classifier learns the skill from u_s alone and
-from u_k alone (accuracy on held-out embeddings; the paper: 99.2 % vs 12.7 %), and a decoder
-learns to rebuild the frame pair from each part alone (the paper: the knowledge part's loss about
-300 times lower). Task labels: the 5 skills (the paper counts 6 task labels; its task set is not
-published).
+from u_k alone (accuracy on held-out embeddings; the paper: 99.2 % vs 12.7 %), with and without
+per-dimension standardisation of its input, and a decoder learns to rebuild the frame pair from
+each part alone, to its best loss on a validation split (the paper: "trained until they reach
+their peak accuracy"; the knowledge part's loss about 300 times lower). Beside every ratio
+stands its ceiling: the same analysis of a hand-built, perfectly split encoder of the same
+frames (hand_built_parts), what this analysis can show at best. Task labels: the 5 skills (the
+paper counts 6 task labels; its task set is not published).
+
+The agent is read through its ``embed``, ``config.skill_size``, ``device`` and
+``observation_shape``; skill.agent runs this module and is not imported by it.
 """
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
 import matplotlib
@@ -21,13 +28,16 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from benchmark.agents import Agent
 from benchmark.craftworld import render
 from benchmark.craftworld.core import random_worlds
 from benchmark.craftworld.rules import NUM_SKILLS, SKILL_NAMES, required_counts
 from benchmark.data.batches import TorchRenderer
 from benchmark.data.generate import demo_block, run_expert
 from benchmark.data.replay import replay_final
-from skill.agent import Decoder, SkillAgent, masked_l1, weighted_bce
+from skill.losses import Decoder, masked_l1, weighted_bce
+
+CELL_ROWS = render.SYMBOLIC_SHAPE[0] - 1  # symbolic rows 0-9 are cells; row 10 is the status
 
 
 @dataclass(frozen=True)
@@ -37,7 +47,18 @@ class AnalysisSettings:
     held_out: int = 500
     """embeddings kept for evaluation (the paper: 500)"""
     probe_steps: int = 400
-    decoder_steps: int = 600
+    decoder_steps: int = 3000
+    """the most steps a part decoder trains (it stops earlier once its validation loss has not
+    improved for decoder_patience checks; the best checkpoint is evaluated)"""
+    decoder_check_every: int = 100
+    """steps between two validation checks of a part decoder"""
+    decoder_patience: int = 3
+    """checks without a better validation loss before a part decoder stops"""
+    validation: int = 250
+    """embeddings of the training rows held back to pick each decoder's best step"""
+    ceiling: bool = True
+    """also analyse the hand-built, perfectly split encoder of the same frames (the ceiling
+    reported beside every ratio)"""
     batch_size: int = 128
     decoder_channels: int = 16
     """the analysis decoder's width (skill.agent.Decoder channels); 16 matches the agent's
@@ -72,9 +93,12 @@ def standardise(features: torch.Tensor, train: slice) -> torch.Tensor:
 
 
 def train_probe(features: torch.Tensor, labels: torch.Tensor, train: slice, test: slice,
-                steps: int, generator: torch.Generator, num_classes: int | None = None) -> float:
+                steps: int, generator: torch.Generator, num_classes: int | None = None,
+                standardised: bool = True) -> float:
     """Held-out accuracy of a small classifier of ``labels`` (0 .. num_classes - 1; default:
-    the largest label + 1) from ``features``, trained on the ``train`` rows."""
+    the largest label + 1) from ``features``, trained on the ``train`` rows; with
+    ``standardised`` False the features go in as they are (a part whose dimensions differ
+    in scale then shows what a plain reader of it would find)."""
     classes = int(labels.max()) + 1 if num_classes is None else num_classes
     probe = nn.Sequential(nn.Linear(features.shape[1], 64), nn.ReLU(), nn.Linear(64, classes))
     for layer in probe:
@@ -82,7 +106,7 @@ def train_probe(features: torch.Tensor, labels: torch.Tensor, train: slice, test
             nn.init.kaiming_normal_(layer.weight, generator=generator)
             nn.init.zeros_(layer.bias)
     optimiser = torch.optim.Adam(probe.parameters(), lr=3e-3)
-    inputs = standardise(features, train)
+    inputs = standardise(features, train) if standardised else features
     for _ in range(steps):
         loss = F.cross_entropy(probe(inputs[train]), labels[train])
         optimiser.zero_grad()
@@ -92,11 +116,58 @@ def train_probe(features: torch.Tensor, labels: torch.Tensor, train: slice, test
         return float((probe(inputs[test]).argmax(1) == labels[test]).float().mean())
 
 
+def _validation_rows(train: slice, count: int, settings: AnalysisSettings
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+    """(fit rows, validation rows) of the ``train`` rows: the first ``settings.validation`` of
+    them (at most half) pick the decoder's best step, the rest train it."""
+    rows = torch.arange(count)[train]
+    held = min(settings.validation, len(rows) // 2)
+    return rows[held:], rows[:held]
+
+
+def fit_decoder(part: torch.Tensor, targets: torch.Tensor, train: slice,
+                settings: AnalysisSettings, shape: tuple[int, int, int], empty_weight: float,
+                generator: torch.Generator) -> tuple[Decoder, int]:
+    """(the decoder at its best validation masked L1, the steps it trained) of ``part`` ->
+    ``targets``: trained on the weighted cross-entropy until its validation loss has not
+    improved for ``decoder_patience`` checks, or ``decoder_steps``."""
+    channels, height, width = shape
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(int(torch.randint(2**31, (1,), generator=generator)))
+        decoder = Decoder(part.shape[1], 2 * channels, height, width,
+                          settings.decoder_channels)
+    optimiser = torch.optim.Adam(decoder.parameters(), lr=1e-3)
+    fit_rows, validation_rows = _validation_rows(train, part.shape[0], settings)
+    best, best_state, best_step, stale = float("inf"), None, 0, 0
+    for step in range(1, settings.decoder_steps + 1):
+        pick = fit_rows[torch.randint(len(fit_rows), (settings.batch_size,),
+                                      generator=generator)]
+        loss = weighted_bce(decoder(part[pick]), targets[pick], empty_weight).mean()
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+        if step % settings.decoder_check_every and step != settings.decoder_steps:
+            continue
+        with torch.no_grad():
+            validation = float(masked_l1(decoder(part[validation_rows]),
+                                         targets[validation_rows], empty_weight).mean())
+        if validation < best:
+            best, best_state, best_step, stale = validation, copy.deepcopy(
+                decoder.state_dict()), step, 0
+        else:
+            stale += 1
+            if stale >= settings.decoder_patience:
+                break
+    if best_state is not None:
+        decoder.load_state_dict(best_state)
+    return decoder, best_step
+
+
 def train_decoder(part: torch.Tensor, targets: torch.Tensor, train: slice, test: slice,
                   settings: AnalysisSettings, shape: tuple[int, int, int], empty_weight: float,
                   generator: torch.Generator) -> tuple[float, torch.Tensor]:
     """(held-out masked L1 loss, reconstructions) of a decoder rebuilding ``targets`` from
-    ``part`` alone.
+    ``part`` alone (fit_decoder: its best step on a validation split of the train rows).
 
     The decoder is trained on the cross-entropy with masked_l1's pixel weights, not on
     masked_l1 itself. Trained on masked_l1, whose gradient through the sigmoid vanishes once a
@@ -106,23 +177,55 @@ def train_decoder(part: torch.Tensor, targets: torch.Tensor, train: slice, test:
     by construction, even for a perfectly disentangled latent. The weighted cross-entropy keeps
     its gradient, and its best sigmoid is above 0.5 exactly where masked_l1's best call is
     "object". The reported loss is still masked_l1."""
-    channels, height, width = shape
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(int(torch.randint(2**31, (1,), generator=generator)))
-        decoder = Decoder(part.shape[1], 2 * channels, height, width,
-                          settings.decoder_channels)
-    optimiser = torch.optim.Adam(decoder.parameters(), lr=1e-3)
-    train_rows = torch.arange(part.shape[0])[train]
-    for _ in range(settings.decoder_steps):
-        pick = train_rows[torch.randint(len(train_rows), (settings.batch_size,),
-                                        generator=generator)]
-        loss = weighted_bce(decoder(part[pick]), targets[pick], empty_weight).mean()
-        optimiser.zero_grad()
-        loss.backward()
-        optimiser.step()
+    decoder, _ = fit_decoder(part, targets, train, settings, shape, empty_weight, generator)
     with torch.no_grad():
         logits = decoder(part[test])
         return float(masked_l1(logits, targets[test], empty_weight).mean()), torch.sigmoid(logits)
+
+
+def hand_built_parts(first: torch.Tensor, last: torch.Tensor) -> torch.Tensor:
+    """A perfectly split latent of symbolic CraftWorld frame pairs (N, 9, 11, 10), as
+    [skill part (9 dims), knowledge part (900)]: the skill part is what changed (the per-type
+    count difference between the last and the first frame, nothing of where things are), the
+    knowledge part the world before the skill (the first frame's cells; in a single-skill world
+    every type is present once or more whatever the skill, so the first frame does not tell the
+    skill). What the analysis reports for it is the best a split latent can show (the
+    ceiling)."""
+    skill = (last[:, :, :CELL_ROWS] - first[:, :, :CELL_ROWS]).sum((2, 3))
+    return torch.cat([skill, first[:, :, :CELL_ROWS].flatten(1)], 1)
+
+
+HAND_BUILT_SKILL_SIZE = render.SYMBOLIC_SHAPE[2]  # one count per symbolic plane
+
+
+def part_metrics(skill_part: torch.Tensor, knowledge_part: torch.Tensor, labels: torch.Tensor,
+                 targets: torch.Tensor, settings: AnalysisSettings,
+                 shape: tuple[int, int, int], empty_weight: float, prefix: str = "analysis/"
+                 ) -> tuple[dict[str, float], dict[str, torch.Tensor]]:
+    """Probe accuracies (standardised and not) and part decoders' held-out losses and their
+    ratio for one split latent, with the held-out reconstructions of each part."""
+    train, test = slice(settings.held_out, None), slice(0, settings.held_out)
+    generator = torch.Generator().manual_seed(settings.seed)
+    metrics, reconstructions = {}, {}
+    for name, part in (("skill", skill_part), ("knowledge", knowledge_part)):
+        for standardised, suffix in ((True, ""), (False, "_unstandardised")):
+            metrics[f"{prefix}probe_accuracy_{name}{suffix}"] = train_probe(
+                part, labels, train, test, settings.probe_steps, generator, NUM_SKILLS,
+                standardised)
+    for name, part in (("full", torch.cat([skill_part, knowledge_part], 1)),
+                       ("skill", skill_part), ("knowledge", knowledge_part)):
+        decoder, steps = fit_decoder(part, targets, train, settings, shape, empty_weight,
+                                     generator)
+        with torch.no_grad():
+            logits = decoder(part[test])
+        metrics[f"{prefix}reconstruction_loss_{name}"] = float(
+            masked_l1(logits, targets[test], empty_weight).mean())
+        metrics[f"{prefix}decoder_best_step_{name}"] = float(steps)
+        reconstructions[name] = torch.sigmoid(logits)
+    metrics[f"{prefix}reconstruction_ratio_skill_to_knowledge"] = (
+        metrics[f"{prefix}reconstruction_loss_skill"]
+        / max(metrics[f"{prefix}reconstruction_loss_knowledge"], 1e-12))
+    return metrics, reconstructions
 
 
 def _picture(frame: torch.Tensor, observation: str) -> np.ndarray:
@@ -140,41 +243,33 @@ def _picture(frame: torch.Tensor, observation: str) -> np.ndarray:
     return render.readable_picture(image, scale=4)
 
 
-def disentanglement(agent: SkillAgent, observation: str,
+def disentanglement(agent: Agent, observation: str,
                     settings: AnalysisSettings | None = None) -> tuple[dict[str, float],
                                                                       plt.Figure]:
-    """Probe accuracies, decoder losses and their ratio, and the reconstruction figure."""
+    """Probe accuracies, decoder losses and their ratio, each beside the hand-built encoder's
+    (analysis/ceiling_*), and the reconstruction figure."""
     settings = settings or AnalysisSettings()
     first, last, labels = _single_skill_frames(settings)
     renderer = TorchRenderer(observation, agent.device)
     frames_first, frames_last = renderer(first).cpu(), renderer(last).cpu()
     latent = agent.embed(frames_first, frames_last).cpu()
-    skill_part, knowledge_part = latent.split(list(agent.latent_parts()), 1)
+    skill_size = agent.config.skill_size
     labels_t = torch.as_tensor(labels)
-    train, test = slice(settings.held_out, None), slice(0, settings.held_out)
-    generator = torch.Generator().manual_seed(settings.seed)
-    metrics = {
-        "analysis/probe_accuracy_skill": train_probe(skill_part, labels_t, train, test,
-                                                     settings.probe_steps, generator, NUM_SKILLS),
-        "analysis/probe_accuracy_knowledge": train_probe(knowledge_part, labels_t, train, test,
-                                                         settings.probe_steps, generator,
-                                                         NUM_SKILLS),
-    }
     targets = torch.cat([frames_first, frames_last], 1)
-    shape = agent.observation_shape
-    empty = agent.config.empty_pixel_weight
-    reconstructions = {}
-    for name, part in (("full", latent), ("skill", skill_part), ("knowledge", knowledge_part)):
-        loss, pictures = train_decoder(part, targets, train, test, settings, shape, empty,
-                                        generator)
-        metrics[f"analysis/reconstruction_loss_{name}"] = loss
-        reconstructions[name] = pictures
-    metrics["analysis/reconstruction_ratio_skill_to_knowledge"] = (
-        metrics["analysis/reconstruction_loss_skill"]
-        / max(metrics["analysis/reconstruction_loss_knowledge"], 1e-12))
+    shape, empty = agent.observation_shape, agent.config.empty_pixel_weight
+    metrics, reconstructions = part_metrics(latent[:, :skill_size], latent[:, skill_size:],
+                                            labels_t, targets, settings, shape, empty)
+    if settings.ceiling:
+        symbolic = TorchRenderer("symbolic")
+        hand_built = hand_built_parts(symbolic(first), symbolic(last))
+        ceiling, _ = part_metrics(hand_built[:, :HAND_BUILT_SKILL_SIZE],
+                                  hand_built[:, HAND_BUILT_SKILL_SIZE:], labels_t, targets,
+                                  settings, shape, empty, "analysis/ceiling_")
+        metrics.update(ceiling)
     metrics["analysis/chance_accuracy"] = 1.0 / NUM_SKILLS
-    figure = _figure(targets[test], reconstructions, labels[test.start : test.stop],
-                     observation, shape[0])
+    held_out = slice(0, settings.held_out)
+    figure = _figure(targets[held_out], reconstructions, labels[held_out], observation,
+                     shape[0])
     return metrics, figure
 
 

@@ -9,48 +9,46 @@ report that. Swapping the parts has to flip what it reports.
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
 
 from benchmark.agents import get_agent, make_config
-from benchmark.craftworld import render
-from skill.analysis import AnalysisSettings, disentanglement
+from skill.analysis import (
+    HAND_BUILT_SKILL_SIZE,
+    AnalysisSettings,
+    disentanglement,
+    hand_built_parts,
+)
 
+# Every analysis here trains probes and decoders: minutes in all, so `make check` runs them.
+pytestmark = pytest.mark.slow
 SHAPE = (9, 11, 10)  # symbolic frames (C, H, W): plane 0 the agent, plane c objects of code c
-CELL_ROWS = render.SYMBOLIC_SHAPE[0] - 1  # rows 0-9 are cells; row 10 is the status row
-SKILL_DIM = SHAPE[0]
-KNOWLEDGE_DIM = SHAPE[0] * CELL_ROWS * SHAPE[2]
+LATENT = hand_built_parts(torch.zeros(1, *SHAPE), torch.zeros(1, *SHAPE)).shape[1]
 # Small enough for about 8 s per analysis on one busy core, large enough for the decoder of
 # the first frame to learn more than the empty pair.
 SETTINGS = AnalysisSettings(demonstrations=400, held_out=100, probe_steps=200,
-                            decoder_steps=300, batch_size=32, decoder_channels=8)
-
-
-def skill_features(first: torch.Tensor, last: torch.Tensor) -> torch.Tensor:
-    """What changed: the per-type count difference between the last and the first frame (the
-    skill, and nothing of where things are)."""
-    return (last[:, :, :CELL_ROWS] - first[:, :, :CELL_ROWS]).sum((2, 3))
-
-
-def knowledge_features(first: torch.Tensor, last: torch.Tensor) -> torch.Tensor:
-    """The world before the skill: the first frame's cells (in a single-skill world every type
-    is present once or more whatever the skill, so the first frame does not tell the skill)."""
-    return first[:, :, :CELL_ROWS].flatten(1)
+                            decoder_steps=300, batch_size=32, decoder_channels=8,
+                            validation=60, decoder_check_every=50)
+NO_CEILING = dataclasses.replace(SETTINGS, ceiling=False)
 
 
 def hand_made_agent(skill_first: bool):
-    """A real SKILL agent whose latent is [skill features, knowledge features] (or, with
-    ``skill_first`` False, the parts swapped: its u_s holds the world and its u_k the
-    skill)."""
-    sizes = (SKILL_DIM, KNOWLEDGE_DIM) if skill_first else (KNOWLEDGE_DIM, SKILL_DIM)
-    config = make_config("skill-fs", {"latent_dim": sum(sizes),
-                                      "skill_ratio": sizes[0] / sum(sizes), "hidden_dim": 8})
+    """A real SKILL agent whose latent is skill.analysis.hand_built_parts, [skill features,
+    knowledge features] (or, with ``skill_first`` False, the parts swapped: its u_s holds the
+    world and its u_k the skill)."""
+    skill_dim = HAND_BUILT_SKILL_SIZE
+    first_size = skill_dim if skill_first else LATENT - skill_dim
+    config = make_config("skill-fs", {"latent_dim": LATENT,
+                                      "skill_ratio": first_size / LATENT, "hidden_dim": 8})
     agent = get_agent("skill-fs")(config, SHAPE, seed=0)
-    assert agent.config.skill_size == sizes[0]
+    assert agent.config.skill_size == first_size
 
     def embed(first: torch.Tensor, last: torch.Tensor) -> torch.Tensor:
-        parts = [skill_features(first, last), knowledge_features(first, last)]
-        return torch.cat(parts if skill_first else parts[::-1], 1)
+        latent = hand_built_parts(first, last)
+        return latent if skill_first else torch.cat([latent[:, skill_dim:],
+                                                     latent[:, :skill_dim]], 1)
 
     agent.embed = embed
     return agent
@@ -59,9 +57,12 @@ def hand_made_agent(skill_first: bool):
 @pytest.fixture(scope="module")
 def results(torch_one_thread):
     out = {}
-    for skill_first in (True, False):
-        metrics, _ = disentanglement(hand_made_agent(skill_first), "symbolic", SETTINGS)
+    # The ceiling is the same hand-built encoder's whatever the agent: analysed once.
+    for skill_first, settings in ((True, SETTINGS), (False, NO_CEILING)):
+        metrics, _ = disentanglement(hand_made_agent(skill_first), "symbolic", settings)
         out[skill_first] = metrics
+    untrained = get_agent("skill-fs")(make_config("skill-fs"), SHAPE, seed=0)
+    out["untrained"], _ = disentanglement(untrained, "symbolic", NO_CEILING)
     return out
 
 
@@ -98,6 +99,34 @@ def test_swapping_the_parts_flips_the_verdict(results):
     assert metrics["analysis/reconstruction_ratio_skill_to_knowledge"] <= 1 / 1.3
 
 
+def test_the_ceiling_is_the_hand_built_encoders_own_analysis(results):
+    """Beside every number stands the hand-built encoder's (analysis/ceiling_*): analysing that
+    very encoder gives its own ceiling back, number for number."""
+    metrics = results[True]
+    ours = {key: value for key, value in metrics.items()
+            if key.startswith("analysis/") and "ceiling" not in key and "chance" not in key}
+    assert len(ours) == 11  # 4 probes, 3 losses, 3 best steps, the ratio
+    for key, value in ours.items():
+        assert metrics[key.replace("analysis/", "analysis/ceiling_")] == value, key
+
+
+def test_an_untrained_encoder_is_not_reported_as_split(results):
+    """A real SKILL agent's untrained (random) encoder: both parts hold a little of the skill
+    and rebuild the frames alike. Measured (seed 0): probes 0.28 / 0.34, ratio 1.02."""
+    metrics = results["untrained"]
+    assert 0.77 < metrics["analysis/reconstruction_ratio_skill_to_knowledge"] < 1.3
+    assert (metrics["analysis/probe_accuracy_skill"]
+            - metrics["analysis/probe_accuracy_knowledge"]) < 0.3
+    assert "analysis/ceiling_reconstruction_ratio_skill_to_knowledge" not in metrics
+
+
+def test_the_probe_without_standardisation_is_reported(results):
+    metrics = results[True]
+    # Measured 0.92 and 0.21: the hand-built parts' scales do not hide what they hold.
+    assert metrics["analysis/probe_accuracy_skill_unstandardised"] >= 0.85
+    assert metrics["analysis/probe_accuracy_knowledge_unstandardised"] <= 0.35
+
+
 def test_a_preset_sets_the_decoder_width(monkeypatch):
     """decoder_channels from a preset's [*.analysis] table reaches the analysis decoder (the
     table goes to AnalysisSettings(**table) unchanged)."""
@@ -114,7 +143,7 @@ def test_a_preset_sets_the_decoder_width(monkeypatch):
     agent = get_agent("skill-fs")(make_config("skill-fs"), SHAPE, seed=0)
     agent.analyse("symbolic", {"demonstrations": 40, "held_out": 10, "probe_steps": 1,
                                "decoder_steps": 1, "batch_size": 8, "decoder_channels": 4})
-    assert widths == [4, 4, 4]
+    assert widths == [4] * 6  # full, skill and knowledge parts, of the agent and the ceiling
     assert AnalysisSettings().decoder_channels == 16
 
 

@@ -9,7 +9,13 @@ import torch
 
 from benchmark.agents import available_agents, get_agent, make_config
 from benchmark.craftworld.core import pack_states, random_worlds
-from benchmark.data.batches import FRAME_KEYS, PARTNER_KEYS, TorchRenderer
+from benchmark.data.batches import (
+    ACTING_KEYS,
+    FRAME_KEYS,
+    PARTNER_KEYS,
+    PARTNER_PAIR_KEYS,
+    TorchRenderer,
+)
 from benchmark.errors import BenchError
 from skill.agent import (
     MODE_KNOWLEDGE,
@@ -32,19 +38,20 @@ def batch_of(mode: int, size: int = 6, seed: int = 0,
              ref_mode: int | None = None) -> dict[str, torch.Tensor]:
     generator = torch.Generator().manual_seed(seed)
     batch = {key: (torch.rand((size, *SHAPE), generator=generator) > 0.7).float()
-             for key in FRAME_KEYS + PARTNER_KEYS}
+             for key in FRAME_KEYS + PARTNER_KEYS + PARTNER_PAIR_KEYS + ACTING_KEYS}
     batch["action"] = torch.randint(0, 6, (size,), generator=generator)
+    batch["acting_action"] = torch.randint(0, 6, (size,), generator=generator)
     batch["mode"] = torch.full((size,), mode, dtype=torch.int64)
     batch["ref_mode"] = torch.full((size,), mode if ref_mode is None else ref_mode,
                                    dtype=torch.int64)
     return batch
 
 
-def latent_gradients(name: str, mode: int, loss: str,
-                     ref_mode: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+def latent_gradients(name: str, mode: int, loss: str, ref_mode: int | None = None,
+                     overrides: dict | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Gradient norms of one loss on the encoder rows that produce u_s and u_k (mean and
     log-variance rows alike): the weights that only produce one part of the latent."""
-    agent = get_agent(name)(make_config(name), SHAPE, seed=0)
+    agent = get_agent(name)(make_config(name, overrides or {}), SHAPE, seed=0)
     agent.model.train()
     torch.manual_seed(0)
     agent.losses(batch_of(mode, ref_mode=ref_mode))[loss].backward()
@@ -101,6 +108,149 @@ def test_trained_cross_entropy_is_gated_like_masked_l1(mode, skill_open, knowled
 def test_policy_loss_always_reaches_both_parts(mode):
     skill, knowledge = latent_gradients("skill-fs", mode, "losses/action")
     assert skill > 0 and knowledge > 0
+
+
+POLICY_LOSSES = ("losses/action", "losses/pair", "losses/composition")
+
+
+@pytest.mark.parametrize("loss", POLICY_LOSSES)
+@pytest.mark.parametrize("mode", [MODE_ORIGINAL, MODE_SKILL, MODE_KNOWLEDGE])
+def test_gate_scope_all_gates_the_policy_losses_to_their_pairs_part(loss, mode):
+    """L_a, L_P and L_C read the reference against the demonstration (the same skill list in
+    another world): a skill pair whatever mode picks the reconstruction target."""
+    skill, knowledge = latent_gradients("skill-fs", mode, loss,
+                                        overrides={"gate_scope": "all"})
+    assert skill > 0 and knowledge == 0
+
+
+@pytest.mark.parametrize("loss", POLICY_LOSSES)
+@pytest.mark.parametrize(("mode", "skill_open", "knowledge_open"), [
+    (MODE_ORIGINAL, True, False), (MODE_SKILL, True, False), (MODE_KNOWLEDGE, False, True)])
+def test_gate_scope_all_with_acting_modes_gates_by_the_acting_episode(loss, mode, skill_open,
+                                                                     knowledge_open):
+    """Acting in the knowledge partner (same world, another skill list) makes the pair a
+    knowledge pair; the demonstration and the skill partner share the reference's skills."""
+    skill, knowledge = latent_gradients("skill-fs", mode, loss, overrides={
+        "gate_scope": "all", "training_modes": "acting"})
+    assert (skill > 0) == skill_open and (knowledge > 0) == knowledge_open
+
+
+@pytest.mark.parametrize("training_modes", ["target", "acting"])
+@pytest.mark.parametrize(("mode", "skill_open", "knowledge_open"), [
+    (MODE_ORIGINAL, True, True), (MODE_SKILL, True, False), (MODE_KNOWLEDGE, False, True)])
+def test_gate_scope_all_keeps_the_reconstruction_gates(training_modes, mode, skill_open,
+                                                       knowledge_open):
+    skill, knowledge = latent_gradients("skill-fs", mode, "losses/reconstruction", overrides={
+        "gate_scope": "all", "training_modes": training_modes})
+    assert (skill > 0) == skill_open and (knowledge > 0) == knowledge_open
+
+
+@pytest.mark.parametrize("loss", POLICY_LOSSES)
+def test_gate_scope_reconstruction_leaves_the_policy_losses_ungated(loss):
+    skill, knowledge = latent_gradients("skill-fs", MODE_KNOWLEDGE, loss, overrides={
+        "training_modes": "acting"})
+    assert skill > 0 and knowledge > 0
+
+
+def test_gate_scope_all_changes_no_value():
+    """The gate masks gradients only: the losses' values (the policy's input) are the same."""
+    batch = batch_of(MODE_SKILL)
+    values = {}
+    for scope in ("reconstruction", "all"):
+        agent = get_agent("skill-fs")(make_config("skill-fs", {"gate_scope": scope}), SHAPE,
+                                      seed=0)
+        values[scope] = {key: float(value.detach()) for key, value in agent.losses(batch).items()}
+    assert values["all"] == values["reconstruction"]
+
+
+def test_similarity_loss_pulls_each_part_to_its_own_partner():
+    """The skill part of the demonstration's latent meets its skill partner's, the knowledge
+    part its knowledge partner's: the partners' other parts get no gradient."""
+    from skill.agent import partner_terms
+
+    config = SkillConfig(latent_dim=8, skill_ratio=0.5)
+    generator = torch.Generator().manual_seed(0)
+    demo, skill_partner, knowledge_partner = (
+        torch.randn(16, 8, generator=generator, requires_grad=True) for _ in range(3))
+    partner_terms(demo, skill_partner, knowledge_partner, config)["losses/similarity"].backward()
+    assert demo.grad[:, :4].abs().sum() > 0 and demo.grad[:, 4:].abs().sum() > 0
+    assert skill_partner.grad[:, :4].abs().sum() > 0
+    assert torch.equal(skill_partner.grad[:, 4:], torch.zeros(16, 4))
+    assert torch.equal(knowledge_partner.grad[:, :4], torch.zeros(16, 4))
+    assert knowledge_partner.grad[:, 4:].abs().sum() > 0
+
+
+def test_similarity_loss_does_not_saturate():
+    """InfoNCE keeps a gradient when every partner is already nearer than every negative by a
+    wide margin (where a margin-1 triplet has none)."""
+    from skill.losses import info_nce
+
+    anchors = torch.eye(8) * 3
+    positives = (anchors + 0.1 * torch.randn(8, 8, generator=torch.Generator().manual_seed(0))
+                 ).requires_grad_()
+    info_nce(anchors, positives, 0.5).backward()
+    assert positives.grad.abs().sum() > 1e-4
+
+
+def test_partner_distances_are_relative_to_a_random_sample():
+    from skill.losses import relative_distance
+
+    generator = torch.Generator().manual_seed(0)
+    part = torch.randn(512, 6, generator=generator)
+    assert float(relative_distance(part, part)) == 0.0
+    stranger = torch.randn(512, 6, generator=generator)
+    assert 0.9 < float(relative_distance(part, stranger)) < 1.1
+    assert float(relative_distance(part, part + 0.1 * stranger)) < 0.1
+
+
+def test_partner_distances_and_similarity_are_logged_with_partner_pairs():
+    agent = get_agent("skill-fs")(make_config("skill-fs"), SHAPE, seed=0)
+    values = agent.train_step(batch_of(MODE_ORIGINAL))
+    for part in ("skill", "knowledge"):
+        for partner in ("skill", "knowledge"):
+            assert values[f"metrics/partner_distance_{part}_part_to_{partner}_partner"] > 0
+    assert values["losses/similarity"] > 0
+    navigation_like = {key: value for key, value in batch_of(MODE_ORIGINAL).items()
+                       if key not in PARTNER_PAIR_KEYS}
+    assert "losses/similarity" not in agent.train_step(navigation_like)
+
+
+@pytest.mark.parametrize(("training_modes", "read", "ignored"), [
+    ("target", ("current", "action"), ("acting_current", "acting_action")),
+    ("acting", ("acting_current", "acting_action"), ("current", "action"))])
+def test_training_modes_pick_the_frames_and_label_the_policy_reads(training_modes, read,
+                                                                   ignored):
+    agent = get_agent("skill-fs")(make_config("skill-fs", {"training_modes": training_modes}),
+                                  SHAPE, seed=0)
+    batch = batch_of(MODE_SKILL)
+    base = float(agent.losses(batch)["losses/action"])
+    for frame_key, label_key, changes in ((*read, True), (*ignored, False)):
+        changed = dict(batch, **{frame_key: 1 - batch[frame_key],
+                                 label_key: (batch[label_key] + 1) % 6})
+        assert (float(agent.losses(changed)["losses/action"]) != base) == changes
+
+
+def test_acting_modes_need_the_acting_episode_in_the_batch():
+    agent = get_agent("skill-fs")(make_config("skill-fs", {"training_modes": "acting"}),
+                                  SHAPE, seed=0)
+    batch = {key: value for key, value in batch_of(MODE_SKILL).items()
+             if key not in ACTING_KEYS}
+    with pytest.raises(BenchError, match="acting_start"):
+        agent.losses(batch)
+
+
+def test_new_options_at_their_defaults_keep_stored_unit_keys():
+    """gate_scope, training_modes and the similarity loss are later fields: at the defaults
+    that keep the old behaviour they stay out of a unit's key; set otherwise, they are in it."""
+    from dataclasses import asdict
+
+    from benchmark.agents import key_config
+
+    new = {"gate_scope", "training_modes", "similarity_weight", "similarity_temperature"}
+    for name in ("skill-fs", "skill-fs-kl"):
+        assert not new & set(key_config(name, asdict(make_config(name))))
+    changed = asdict(make_config("skill-fs", {"gate_scope": "all", "similarity_weight": 0.3}))
+    assert {"gate_scope", "similarity_weight"} <= set(key_config("skill-fs", changed))
 
 
 def test_gate_mixes_modes_per_sample_inside_one_batch():

@@ -25,6 +25,14 @@ FRAME_KEYS = ("ref_start", "ref_end", "start", "current", "end")
 PARTNER_KEYS = ("ref_target_start", "ref_target_end", "target_start", "target_current",
                 "ref_current")
 MODES = ("original", "skill", "knowledge")
+# The demonstration's skill and knowledge partners' (first, last) frames: what SKILL's partner
+# similarity loss and partner distances read.
+PARTNER_PAIR_KEYS = ("skill_start", "skill_end", "knowledge_start", "knowledge_end")
+# The episode the current branch acts in when a sample's mode picks it (SKILL's training_modes
+# "acting", the paper's Figure 3): the demonstration (mode 0), its skill partner (1) or its
+# knowledge partner (2), with its frames at its own time t and its expert's action there.
+ACTING_KEYS = ("acting_start", "acting_current", "acting_end")
+MODE_SUFFIXES = ("", "_skill", "_knowledge")
 
 
 def observation_shape(observation: str) -> tuple[int, int, int]:
@@ -100,7 +108,9 @@ class BatchSampler:
         roles = ROLES if partners else ("current", "reference")
         self.frames = {role: replay_frames(dataset.roles[role]) for role in roles}
         self.actions = {role: (dataset.roles[role].actions, dataset.roles[role].offsets)
-                        for role in ("current", "reference")}
+                        for role in roles}
+        self.frame_keys = FRAME_KEYS + (
+            PARTNER_KEYS + PARTNER_PAIR_KEYS + ACTING_KEYS if partners else ())
 
     def __len__(self) -> int:
         return len(self.indices)
@@ -108,9 +118,11 @@ class BatchSampler:
     def packed_batch(self, rng: np.random.Generator, size: int) -> dict[str, np.ndarray]:
         samples = self.indices[rng.integers(0, len(self.indices), size=size)]
         swap = rng.random(size) < 0.5
-        keys = FRAME_KEYS + (PARTNER_KEYS if self.partners else ())
-        out = {key: np.empty((size, PACKED_SIZE), np.uint8) for key in keys}
+        out = {key: np.empty((size, PACKED_SIZE), np.uint8) for key in self.frame_keys}
         out["action"] = np.empty(size, np.int64)
+        if self.partners:
+            out["acting_action"] = np.empty(size, np.int64)
+        out["sample"], out["swapped"] = samples, swap  # which episodes (for tests)
         draws = rng.random(size)
         modes = rng.integers(0, len(MODES), size=(2, size)) if self.partners else None
         for demo_role, ref_role, rows in (("current", "reference", ~swap),
@@ -120,11 +132,7 @@ class BatchSampler:
             ref_frames, ref_offsets = self.frames[ref_role]
             actions, action_offsets = self.actions[demo_role]
             lengths = offsets[picked + 1] - offsets[picked] - 1
-            # The reference draws t from 0..len-3 of its frames (exit frame included): every
-            # action but the last one, its expert's random closing move. The clean expert makes
-            # no such move, so there every action is a label.
-            choices = np.maximum(lengths - self.skip_last, 1)
-            t = np.minimum((draws[rows] * choices).astype(np.int64), choices - 1)
+            t = self._label_times(lengths, draws[rows])
             out["start"][rows] = frames[offsets[picked]]
             out["current"][rows] = frames[offsets[picked] + t]
             out["end"][rows] = frames[offsets[picked + 1] - 1]
@@ -137,9 +145,46 @@ class BatchSampler:
                 out["ref_current"][rows] = ref_frames[ref_offsets[picked] + ref_t.astype(int)]
                 self._targets(out, rows, picked, demo_role, share, modes[1][rows], "target")
                 self._targets(out, rows, picked, ref_role, share, modes[0][rows], "ref_target")
+                self._partner_pairs(out, rows, picked, demo_role)
+                self._acting(out, rows, picked, demo_role, draws[rows], modes[1][rows])
         if self.partners:
             out["ref_mode"], out["mode"] = modes
         return out
+
+    def _label_times(self, lengths: np.ndarray, draws: np.ndarray) -> np.ndarray:
+        """The time t of each draw in [0, 1) in episodes of ``lengths`` actions. The reference
+        expert draws t from 0..len-3 of its frames (exit frame included): every action but the
+        last one, its expert's random closing move. The clean expert makes no such move, so
+        there every action is a label."""
+        choices = np.maximum(lengths - self.skip_last, 1)
+        return np.minimum((draws * choices).astype(np.int64), choices - 1)
+
+    def _partner_pairs(self, out: dict[str, np.ndarray], rows: np.ndarray, picked: np.ndarray,
+                       demo_role: str) -> None:
+        """The (first, last) frames of the demonstration's skill and knowledge partners."""
+        for kind in ("skill", "knowledge"):
+            frames, offsets = self.frames[f"{demo_role}_{kind}"]
+            out[f"{kind}_start"][rows] = frames[offsets[picked]]
+            out[f"{kind}_end"][rows] = frames[offsets[picked + 1] - 1]
+
+    def _acting(self, out: dict[str, np.ndarray], rows: np.ndarray, picked: np.ndarray,
+                demo_role: str, draws: np.ndarray, modes: np.ndarray) -> None:
+        """ACTING_KEYS and "acting_action": the episode each sample's current-branch mode picks,
+        at the time the sample's draw gives in that episode's own length (mode 0: the
+        demonstration's own t, frame and label)."""
+        row_ids = np.nonzero(rows)[0]
+        for mode, suffix in enumerate(MODE_SUFFIXES):
+            chosen = modes == mode
+            if not chosen.any():
+                continue
+            where, samples = row_ids[chosen], picked[chosen]
+            frames, offsets = self.frames[demo_role + suffix]
+            actions, action_offsets = self.actions[demo_role + suffix]
+            t = self._label_times(offsets[samples + 1] - offsets[samples] - 1, draws[chosen])
+            out["acting_start"][where] = frames[offsets[samples]]
+            out["acting_current"][where] = frames[offsets[samples] + t]
+            out["acting_end"][where] = frames[offsets[samples + 1] - 1]
+            out["acting_action"][where] = actions[action_offsets[samples] + t]
 
     def _targets(self, out: dict[str, np.ndarray], rows: np.ndarray, picked: np.ndarray,
                  role: str, share: np.ndarray, modes: np.ndarray, prefix: str) -> None:
@@ -147,7 +192,7 @@ class BatchSampler:
         (first frame, frame t): a partner's frame at the same share of its own length stands in
         for t (partners differ in length). The reference branch wants (first, last)."""
         row_ids = np.nonzero(rows)[0]
-        for mode, suffix in enumerate(("", "_skill", "_knowledge")):
+        for mode, suffix in enumerate(MODE_SUFFIXES):
             chosen = modes == mode
             if not chosen.any():
                 continue
@@ -163,14 +208,15 @@ class BatchSampler:
 
     def batch(self, rng: np.random.Generator, size: int) -> dict[str, torch.Tensor]:
         packed = self.packed_batch(rng, size)
-        keys = FRAME_KEYS + (PARTNER_KEYS if self.partners else ())
+        keys = self.frame_keys
         images = self.render(np.concatenate([packed[key] for key in keys])).split(size)
         batch = dict(zip(keys, images, strict=True))
-        for key in ("action", "mode", "ref_mode"):
+        labels = ("action", "mode", "ref_mode", "acting_action") if self.partners else ("action",)
+        for key in labels:
             if key in packed:
                 batch[key] = torch.as_tensor(packed[key], device=self.render.device)
         return batch
 
 
-__all__ = ["FRAME_KEYS", "MODES", "PARTNER_KEYS", "BatchSampler", "TorchRenderer",
-           "observation_shape", "replay_final"]
+__all__ = ["ACTING_KEYS", "FRAME_KEYS", "MODES", "PARTNER_KEYS", "PARTNER_PAIR_KEYS",
+           "BatchSampler", "TorchRenderer", "observation_shape", "replay_final"]
