@@ -199,6 +199,7 @@ def test_cpv_naive_trains_on_cross_entropy_only():
 
 
 @pytest.mark.parametrize("plan_inputs", ["stacked", "difference"])
+@pytest.mark.slow
 def test_cpv_full_overfits_a_tiny_batch(plan_inputs):
     agent = build("cpv-full", IMAGE_SHAPE, seed=0, plan_inputs=plan_inputs)
     batch = random_batch(IMAGE_SHAPE, size=32, seed=1)

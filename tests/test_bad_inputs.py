@@ -337,6 +337,7 @@ def test_the_corpus_is_broad():
 
 
 # --- safe by default ---------------------------------------------------------------------------
+@pytest.mark.slow
 def test_pickled_checkpoint_is_refused_in_a_real_process(place):
     """The same refusal from `python -m benchmark.cli`: one line, exit 2, nothing unpickled."""
     args = pickled_checkpoint(place)

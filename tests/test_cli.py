@@ -177,6 +177,7 @@ def test_bad_tracking_uri_is_one_line_and_creates_no_store(uri, tmp_path, monkey
     assert not Path("/nonexistent").exists()
 
 
+@pytest.mark.slow
 def test_bad_input_in_a_real_process(tmp_path):
     for args, named in ((("run", "--suite", "nope"), "'nope'"),
                         (("run", "--suite", "sota", "--preset", "smoke", "--tracking-uri",

@@ -152,6 +152,7 @@ def sota_run(tmp_path_factory, migrated_store, smoke_dataset, torch_one_thread) 
 
 
 # 1. `bench run` end to end ----------------------------------------------------------------------
+@pytest.mark.slow
 def test_sota_smoke_run_is_tracked(sota_run):
     assert sota_run.code == 0
     suite, preset = load_suite("sota"), load_preset("smoke")
@@ -273,6 +274,7 @@ def reruns(sota_run, tmp_path_factory, torch_one_thread) -> Reruns:
     mlflow.set_tracking_uri(None)
 
 
+@pytest.mark.slow
 def test_rerun_skips_finished_units(reruns):
     assert reruns.counts["identical"] == reruns.counts["subset"] == len(reruns.before)
     for name in ("identical", "subset"):
@@ -282,6 +284,7 @@ def test_rerun_skips_finished_units(reruns):
         assert re.search(r"cpv-full\s*│\s*3\s*│", out), out
 
 
+@pytest.mark.slow
 def test_force_reruns_the_unit(reruns):
     assert reruns.counts["force"] == len(reruns.before) + 2
     new = reruns.after[~reruns.after["run_id"].isin(set(reruns.before["run_id"]))]
@@ -304,6 +307,7 @@ def test_force_reruns_the_unit(reruns):
         assert child[column] == pytest.approx(original[column], nan_ok=True), column
 
 
+@pytest.mark.slow
 def test_forced_rerun_records_training(reruns):
     """A forced rerun is a complete record of the unit, its training included."""
     new = reruns.after[~reruns.after["run_id"].isin(set(reruns.before["run_id"]))]
@@ -314,6 +318,7 @@ def test_forced_rerun_records_training(reruns):
             metric)
 
 
+@pytest.mark.slow
 def test_summary_after_force_counts_each_seed_once(reruns):
     """The summary is a mean over seeds: the forced rerun replaces seed 0, it is no 4th seed."""
     out = reruns.outputs["force"]
@@ -323,6 +328,7 @@ def test_summary_after_force_counts_each_seed_once(reruns):
 
 # 3. Exact resume ----------------------------------------------------------------------------------
 @pytest.mark.parametrize("schedule", LR_SCHEDULES)
+@pytest.mark.slow
 def test_interrupted_training_resumes_exactly(schedule, dataset, tmp_path):
     sampler = BatchSampler(dataset, "train", "symbolic")
     settings = TrainSettings(steps=20, batch_size=32, checkpoint_every=5, log_every=5, seed=3,

@@ -50,6 +50,7 @@ def _one_line_error(code: int, err: str, fragment: str) -> None:
     assert fragment in err, err
 
 
+@pytest.mark.slow
 def test_nav_suite_smoke_end_to_end(tmp_path, tracking_uri, monkeypatch, capsys,
                                     torch_one_thread) -> None:
     monkeypatch.chdir(tmp_path)  # the default map set is ./.bench/maps
@@ -167,6 +168,7 @@ def _metres(grid, cell) -> tuple[float, float]:
 
 
 @needs_maps
+@pytest.mark.slow
 def test_inference_moves_toward_the_goal_on_a_real_map(trained_policy: Policy) -> None:
     map_file = MAPS / "willow-full-0.05.yaml"
     grid = quantise(load_map(map_file), GridSettings(largest_region=False))

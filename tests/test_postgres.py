@@ -28,7 +28,7 @@ import pytest
 from benchmark import cli
 from benchmark.tracking import UNIT_KEY_TAG
 
-pytestmark = pytest.mark.usefixtures("isolated_mlflow")
+pytestmark = [pytest.mark.usefixtures("isolated_mlflow"), pytest.mark.slow]
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 USER = "bench"

@@ -51,6 +51,7 @@ def smoke_store(tmp_path_factory, migrated_store, smoke_dataset, torch_one_threa
     return uri
 
 
+@pytest.mark.slow
 def test_report_from_a_smoke_suite(smoke_store, tmp_path):
     out = tmp_path / "out"
     report, written, run_id = make_report("sota", out, smoke_store, reps=300, progress=False)
@@ -77,6 +78,7 @@ def test_report_from_a_smoke_suite(smoke_store, tmp_path):
     assert names <= artifacts
 
 
+@pytest.mark.slow
 def test_report_command_line(smoke_store, tmp_path, capsys):
     out = tmp_path / "cli-out"
     code = cli.main(["report", "--suite", "sota", "--tracking-uri", smoke_store, "--out",
@@ -88,6 +90,7 @@ def test_report_command_line(smoke_store, tmp_path, capsys):
 
 
 @pytest.mark.parametrize("case", ["no runs", "no store", "bad preset", "few reps"])
+@pytest.mark.slow
 def test_bad_report_input_is_one_line_and_writes_nothing(case, smoke_store, tmp_path, capsys):
     uri = {"no store": f"sqlite:///{tmp_path / 'absent.db'}"}.get(case, smoke_store)
     suite = "nav" if case == "no runs" else "sota"

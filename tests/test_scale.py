@@ -63,6 +63,7 @@ def check_one_finished_run_per_unit(runs: list, units: int) -> list:
     return children
 
 
+@pytest.mark.slow
 def test_two_workers_share_one_sqlite_store(tmp_path, tracking_uri, work_dir, migrated_store,
                                             torch_one_thread):
     suite = tmp_path / "pair.toml"
@@ -118,6 +119,7 @@ def running_children(db: Path) -> int:
 
 
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux /proc")
+@pytest.mark.slow
 def test_workers_of_a_killed_run_leave_and_a_rerun_finishes(tmp_path, tracking_uri, work_dir,
                                                             torch_one_thread, monkeypatch):
     """SIGKILL to `bench run --workers 2` alone (not its workers): the workers see their
@@ -191,6 +193,7 @@ def check_failed_workers_line(done: subprocess.CompletedProcess, uri: str, faile
     return lines[0]
 
 
+@pytest.mark.slow
 def test_a_unit_that_raises_in_a_worker_is_one_line_naming_it_and_its_log(tmp_path,
                                                                            tracking_uri,
                                                                            work_dir):
@@ -214,6 +217,7 @@ def test_a_unit_that_raises_in_a_worker_is_one_line_naming_it_and_its_log(tmp_pa
 
 
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux /proc")
+@pytest.mark.slow
 def test_a_worker_killed_by_a_signal_is_one_line_and_leaves_no_run_running(tmp_path,
                                                                            tracking_uri,
                                                                            work_dir):

@@ -41,6 +41,7 @@ def trial_runs(tracking_uri: str, name: str) -> list:
     return [run for run in runs if run.data.tags.get("skill_bench.kind") == "trial"]
 
 
+@pytest.mark.slow
 def test_sqlite_study_tracks_every_trial_and_resumes(tracking_uri, work_dir, tmp_path):
     storage = f"sqlite:///{tmp_path / 'optuna.db'}"
     first = study(tracking_uri, work_dir, storage, "lr", 2)
@@ -77,6 +78,7 @@ def test_sqlite_study_tracks_every_trial_and_resumes(tracking_uri, work_dir, tmp
     assert len(trial_runs(tracking_uri, "lr")) == 3
 
 
+@pytest.mark.slow
 def test_journal_study_with_two_workers(tracking_uri, work_dir, tmp_path):
     journal = tmp_path / "study.log"
     result = study(tracking_uri, work_dir, str(journal), "lr-parallel", 2, workers=2)
@@ -88,6 +90,7 @@ def test_journal_study_with_two_workers(tracking_uri, work_dir, tmp_path):
     assert sorted(int(r.data.tags["optuna.trial_number"]) for r in runs) == [0, 1]
 
 
+@pytest.mark.slow
 def test_pruned_trial_is_pruned_in_optuna_and_mlflow(tracking_uri, work_dir, tmp_path, capsys):
     # Through the command line. Smoke agents succeed on no validation episode: a threshold of
     # 0.5 prunes at the first report.
@@ -129,6 +132,7 @@ def test_trial_run_ends_as_the_harness_ends_runs(error, status, state, tracking_
     assert run.data.tags["mlflow.parentRunId"] == parent_id and OWNER_TAG in run.data.tags
 
 
+@pytest.mark.slow
 def test_failed_study_workers_are_a_one_line_error(tracking_uri, tmp_path):
     """Worker processes that fail (here: no such study in the storage) are a WorkerFailed, which
     the command line prints as one line."""

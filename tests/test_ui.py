@@ -52,6 +52,7 @@ def port_is_free(port: int) -> bool:
         return probe.connect_ex(("127.0.0.1", port)) != 0
 
 
+@pytest.mark.slow
 def test_ui_serves_the_suite_runs_and_stops_by_pid(tracking_uri, work_dir):
     run_suite(load_suite("sota"), load_preset("smoke"), tracking_uri, agents=["cpv-naive"],
               seeds=[0], work_dir=work_dir, progress=False)
