@@ -1,12 +1,13 @@
-# Two entry points on a fresh machine with only Python 3: `make run` and `make test`.
-# Each creates the virtual environment when it is missing. torch comes first and pinned,
+# Entry points on a fresh machine with only Python 3: `make run`, `make test` (the fast tests,
+# for between edits) and `make check` (every test; what CI runs). Each creates the virtual
+# environment when it is missing. torch comes first and pinned,
 # so that the CPU wheel is used and nothing later resolves a CUDA build.
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 SUITE ?= sota
 
-.PHONY: setup run test lint perf clean
+.PHONY: setup run test check lint perf clean
 
 $(BIN)/bench: pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -19,7 +20,11 @@ setup: $(BIN)/bench
 run: setup
 	$(BIN)/bench run --suite $(SUITE)
 
+# The tests marked slow (end-to-end runs, crashes, workers, PostgreSQL, studies) stay out.
 test: setup
+	MLFLOW_DISABLE_TELEMETRY=true $(BIN)/python -m pytest -m "not slow"
+
+check: setup
 	MLFLOW_DISABLE_TELEMETRY=true $(BIN)/python -m pytest
 
 lint: setup
