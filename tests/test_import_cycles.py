@@ -184,15 +184,7 @@ def test_the_real_graph_holds_the_packages_known_imports():
     assert "benchmark.runner" in graph["benchmark.cli"]
 
 
-# Being broken in skill/ (analysis reads the agent through its interface, not its module); until
-# that lands, this one cycle is an expected failure and any other fails the test.
-PENDING = "skill.agent -> skill.analysis -> skill.agent"
-
-
 def test_no_import_cycles_between_our_modules():
     cycles = describe_cycles(import_graph(ROOT, PACKAGES))
-    others = [cycle for cycle in cycles if cycle != PENDING]
-    if others:
-        pytest.fail("import cycles:\n" + "\n".join(others), pytrace=False)
     if cycles:
-        pytest.xfail(f"the cycle being broken: {PENDING}")
+        pytest.fail("import cycles:\n" + "\n".join(cycles), pytrace=False)
