@@ -9,7 +9,7 @@ import signal
 import sys
 from pathlib import Path
 
-from benchmark.cli_values import csv_items, int_csv
+from benchmark.cli_values import csv_items, int_csv, named_csv
 from benchmark.errors import BenchError
 
 # Exit codes (a BenchError carries its own): 0 done; 2 bad input or a broken artefact, refused
@@ -85,8 +85,13 @@ def _build_parser() -> argparse.ArgumentParser:
             sub.add_argument("--agents", type=csv_items,
                              help="comma-separated agents (default all)")
             # training.PRECISIONS, spelt out so that parsing does not import torch.
-            sub.add_argument("--precision", choices=("float32", "bfloat16"), default="float32",
-                             help="train steps in this precision, harness and bare loop alike")
+            sub.add_argument("--precision", choices=("float32", "bfloat16", "both"),
+                             default="both", help="train steps in this precision, harness and "
+                             "bare loop alike (default both, side by side)")
+            sub.add_argument("--accelerations", type=named_csv,
+                             default=["plain", "channels-last"],
+                             help="comma-separated steps to compare (benchmark.acceleration; "
+                                  "default plain,channels-last: before and after)")
     _register_extensions(commands)
     return parser
 
@@ -178,7 +183,12 @@ def _command_perf(args: argparse.Namespace) -> None:
 
             for name in args.agents:
                 get_agent(name)  # an unknown name is a one-line error before any timing
-        perf_train(args.output, quick=args.quick, agents=args.agents, precision=args.precision)
+        from benchmark.acceleration import check_acceleration
+
+        for acceleration in args.accelerations:
+            check_acceleration(acceleration)
+        perf_train(args.output, quick=args.quick, agents=args.agents, precision=args.precision,
+                   accelerations=tuple(args.accelerations))
     else:
         perf_eval(args.output, quick=args.quick)
 

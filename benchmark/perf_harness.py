@@ -18,7 +18,7 @@ from rich.console import Console
 from rich.table import Table
 from torch.utils.flop_counter import FlopCounterMode
 
-from benchmark.acceleration import accelerate
+from benchmark.acceleration import ACTING_METHODS, accelerate
 from benchmark.agents import Agent, available_agents, get_agent, make_config
 from benchmark.data.batches import (
     FRAME_KEYS,
@@ -172,35 +172,87 @@ def _agent_rows(name: str, observation: str, samplers: dict[bool, BatchSampler],
     return rows
 
 
-def perf_eval(output: Path | None, quick: bool = False) -> dict:
+class PolicyMeter:
+    """Times an agent's acting calls (``encode_task``, ``action_logits``) and counts their
+    FLOPs: FlopCounterMode counts each call's FLOPs per row once, on a small batch (every row is
+    one episode, computed on its own), and each call adds its rows times that."""
+
+    def __init__(self, agent: Agent, observation: str) -> None:
+        self.seconds, self.flops = 0.0, 0
+        self.per_row = self._flops_per_row(agent, observation_shape(observation))
+        for name in ACTING_METHODS:
+            setattr(agent, name, self._timed(name, getattr(agent, name)))
+
+    @staticmethod
+    def _flops_per_row(agent: Agent, shape: tuple[int, int, int], rows: int = 4
+                       ) -> dict[str, int]:
+        frames = torch.zeros(rows, *shape)
+        with FlopCounterMode(display=False) as encode:
+            task = agent.encode_task(frames, frames)
+        with FlopCounterMode(display=False) as act:
+            agent.action_logits(task, frames, frames)
+        return {"encode_task": encode.get_total_flops() // rows,
+                "action_logits": act.get_total_flops() // rows}
+
+    def _timed(self, name: str, method):
+        def timed(rows: torch.Tensor, *rest: torch.Tensor) -> torch.Tensor:
+            started = time.perf_counter()
+            result = method(rows, *rest)
+            self.seconds += time.perf_counter() - started
+            self.flops += self.per_row[name] * rows.shape[0]
+            return result
+
+        return timed
+
+
+def perf_eval(output: Path | None, quick: bool = False,
+              accelerations: tuple[str, ...] = ("plain", "channels-last")) -> dict:
     """Episodes/s of the six protocols for one untrained agent (every episode runs to its cap:
-    the slowest case)."""
+    the slowest case), per acceleration of its acting side, with the policy's share of the
+    time (its encode_task and action_logits calls; the rest is the environments, rendering and
+    checks) and its GFLOP/s."""
     results = []
     with tempfile.TemporaryDirectory() as scratch:
         dataset = _small_dataset(Path(scratch), 300)
         for observation in ("symbolic",) if quick else ("symbolic", "image"):
-            agent = get_agent("cpv-full")(make_config("cpv-full"), observation_shape(observation))
-            agent.model.eval()
-            settings = EvalSettings(episodes_scale=0.1 if quick else 1.0)
-            total_episodes, started = 0, time.perf_counter()
-            for protocol in PAPER_PROTOCOLS:
-                t0 = time.perf_counter()
-                table = run_protocol(agent, dataset, protocol, settings, observation)
-                seconds = time.perf_counter() - t0
-                total_episodes += len(table)
-                results.append({"observation": observation, "protocol": protocol.name,
-                                "episodes": len(table), "steps": int(table["length"].sum()),
-                                "seconds": seconds, "episodes_per_second": len(table) / seconds})
-            seconds = time.perf_counter() - started
-            steps = sum(r["steps"] for r in results if r["observation"] == observation)
-            results.append({"observation": observation, "protocol": "all six",
-                            "episodes": total_episodes, "steps": int(steps), "seconds": seconds,
-                            "episodes_per_second": total_episodes / seconds})
+            for acceleration in accelerations:
+                results += _eval_rows(dataset, observation, acceleration, quick)
     report = {"benchmark": "eval", "quick": quick, "agent": "cpv-full (untrained)",
+              "torch_threads": torch.get_num_threads(), "load_average": list(os.getloadavg()),
               "results": results}
     _table("bench perf eval", results)
     _save(report, output)
     return report
+
+
+def _eval_rows(dataset: CraftDataset, observation: str, acceleration: str, quick: bool
+               ) -> list[dict]:
+    agent = get_agent("cpv-full")(make_config("cpv-full"), observation_shape(observation))
+    accelerate(agent, acceleration)
+    agent.model.eval()
+    meter = PolicyMeter(agent, observation)
+    settings = EvalSettings(episodes_scale=0.1 if quick else 1.0)
+    rows = []
+    for protocol in PAPER_PROTOCOLS:
+        seconds_before, flops_before = meter.seconds, meter.flops
+        started = time.perf_counter()
+        table = run_protocol(agent, dataset, protocol, settings, observation)
+        rows.append(_eval_row(observation, acceleration, protocol.name, len(table),
+                              int(table["length"].sum()), time.perf_counter() - started,
+                              meter.seconds - seconds_before, meter.flops - flops_before))
+    rows.append(_eval_row(observation, acceleration, "all six",
+                          sum(row["episodes"] for row in rows),
+                          sum(row["steps"] for row in rows),
+                          sum(row["seconds"] for row in rows), meter.seconds, meter.flops))
+    return rows
+
+
+def _eval_row(observation: str, acceleration: str, protocol: str, episodes: int, steps: int,
+              seconds: float, policy_seconds: float, policy_flops: int) -> dict:
+    return {"observation": observation, "acceleration": acceleration, "protocol": protocol,
+            "episodes": episodes, "steps": steps, "seconds": seconds,
+            "episodes_per_second": episodes / seconds, "policy_share": policy_seconds / seconds,
+            "policy_gflops": policy_flops / max(policy_seconds, 1e-9) / 1e9}
 
 
 TRAIN_COLUMNS = (("agent", "agent", "{}"), ("observation", "input", "{}"),
@@ -212,7 +264,7 @@ TRAIN_COLUMNS = (("agent", "agent", "{}"), ("observation", "input", "{}"),
                  ("ratio", "harness/bare", "{:.2f}"), ("speedup", "vs plain", "{:.2f}x"))
 
 
-TRAIN_TABLE_WIDTH = 160  # every column whole, also where stdout is not a terminal
+TABLE_WIDTH = 160  # every column whole, also where stdout is not a terminal
 
 
 def _print_train_table(report: dict) -> None:
@@ -225,7 +277,7 @@ def _print_train_table(report: dict) -> None:
         table.add_column(heading)
     for row in report["results"]:
         table.add_row(*(form.format(row[key]) for key, _, form in TRAIN_COLUMNS))
-    Console(width=TRAIN_TABLE_WIDTH).print(table)
+    Console(width=TABLE_WIDTH).print(table)
 
 
 def _table(title: str, rows: list[dict]) -> None:
@@ -234,7 +286,7 @@ def _table(title: str, rows: list[dict]) -> None:
         table.add_column(column)
     for row in rows:
         table.add_row(*(f"{v:,.2f}" if isinstance(v, float) else str(v) for v in row.values()))
-    Console().print(table)
+    Console(width=TABLE_WIDTH).print(table)
 
 
 def _save(report: dict, output: Path | None) -> None:

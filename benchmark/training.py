@@ -17,6 +17,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from benchmark.acceleration import accelerate, check_acceleration
 from benchmark.agents import Agent, load_checkpoint, save_checkpoint
 from benchmark.data.batches import BatchSampler
 from benchmark.errors import BenchError
@@ -43,7 +44,14 @@ class TrainSettings:
     optimiser state stay float32). 1.5-2.1x the samples/s on a CPU with AMX (this machine,
     README); slower on one without AMX or AVX-512 BF16, so the ``cpu`` preset keeps float32."""
 
+    acceleration: str = "channels-last"
+    """How each train step runs, never what it computes (``benchmark.acceleration``):
+    'channels-last' (conv weights and frames in NHWC order, which oneDNN's convolutions use:
+    1.1-1.5x the samples/s of 'plain' on this CPU, bench perf train) or 'plain'. Not in unit
+    keys, like the thread count: results differ from 'plain' only by float rounding."""
+
     def __post_init__(self) -> None:
+        check_acceleration(self.acceleration)
         if self.precision not in PRECISIONS:
             raise BenchError(f"unknown precision {self.precision!r}; allowed: "
                              f"{', '.join(PRECISIONS)}")
@@ -99,6 +107,7 @@ def train(agent: Agent, sampler: BatchSampler, settings: TrainSettings,
     start_step = 0
     if checkpoint.exists():
         start_step = int(load_checkpoint(agent, checkpoint).get("step", 0))
+    accelerate(agent, settings.acceleration)
     agent.model.train()
     last: dict[str, float] = {}
     window_samples, window_start = 0, time.perf_counter()

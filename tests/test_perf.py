@@ -11,7 +11,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from benchmark.agents import get_agent, make_config
 from benchmark.data.batches import FRAME_KEYS, observation_shape
-from benchmark.perf_harness import perf_eval, perf_train, train_step_flops
+from benchmark.perf_harness import PolicyMeter, perf_eval, perf_train, train_step_flops
 
 
 @pytest.fixture(autouse=True)
@@ -66,10 +66,26 @@ def test_flop_count_of_a_train_step_counts_forward_and_backward():
 
 
 @pytest.mark.slow
-def test_perf_eval_times_the_six_protocols(tmp_path):
+def test_perf_eval_times_the_six_protocols_and_the_policy_in_them(tmp_path):
     report = perf_eval(tmp_path / "eval.json", quick=True)
-    protocols = [row["protocol"] for row in report["results"]]
-    assert protocols == ["4-skills", "8-skills", "16-skills", "1,1", "2,2", "4,4", "all six"]
-    total = report["results"][-1]
-    assert total["episodes"] == sum(row["episodes"] for row in report["results"][:-1])
-    assert all(row["episodes_per_second"] > 0 for row in report["results"])
+    for acceleration in ("plain", "channels-last"):
+        rows = [row for row in report["results"] if row["acceleration"] == acceleration]
+        assert [row["protocol"] for row in rows] == [
+            "4-skills", "8-skills", "16-skills", "1,1", "2,2", "4,4", "all six"]
+        total = rows[-1]
+        assert total["episodes"] == sum(row["episodes"] for row in rows[:-1])
+        assert all(row["episodes_per_second"] > 0 for row in rows)
+        assert all(0 < row["policy_share"] < 1 and row["policy_gflops"] > 0 for row in rows)
+
+
+@pytest.mark.parametrize("observation", ["symbolic", "image"])
+def test_policy_meter_counts_what_flop_counter_counts_on_each_call(observation):
+    shape = observation_shape(observation)
+    agent = get_agent("skill")(make_config("skill"), shape)
+    meter = PolicyMeter(agent, observation)
+    frames = torch.rand(7, *shape)
+    with FlopCounterMode(display=False) as counter:
+        task = agent.encode_task(frames, frames)
+        agent.action_logits(task, frames, frames)
+    assert meter.flops == counter.get_total_flops() > 0
+    assert meter.seconds > 0
