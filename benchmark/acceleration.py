@@ -62,14 +62,20 @@ def _with_channels_last_inputs(method: Callable[..., Any]) -> Callable[..., Any]
     return wrapped
 
 
+def check_acceleration(acceleration: str) -> str:
+    """``acceleration`` if it is one of ACCELERATIONS, else a one-line BenchError."""
+    if acceleration not in ACCELERATIONS:
+        raise BenchError(f"unknown acceleration {acceleration!r}; allowed: "
+                         f"{', '.join(ACCELERATIONS)}")
+    return acceleration
+
+
 def accelerate(agent: Agent, acceleration: str) -> Accelerated:
     """Make ``agent``'s train steps (and its acting side) run ``acceleration``, in place.
 
     Idempotent: an agent already running ``acceleration`` is left as it is; switching an
     accelerated agent to another acceleration is refused (build a fresh agent instead)."""
-    if acceleration not in ACCELERATIONS:
-        raise BenchError(f"unknown acceleration {acceleration!r}; allowed: "
-                         f"{', '.join(ACCELERATIONS)}")
+    check_acceleration(acceleration)
     current: Accelerated | None = getattr(agent, "acceleration", None)
     if current is not None:
         if current.requested != acceleration:
@@ -87,4 +93,4 @@ def accelerate(agent: Agent, acceleration: str) -> Accelerated:
     return done
 
 
-__all__ = ["ACCELERATIONS", "Accelerated", "accelerate", "to_channels_last"]
+__all__ = ["ACCELERATIONS", "Accelerated", "accelerate", "check_acceleration", "to_channels_last"]

@@ -10,7 +10,7 @@ stands its ceiling: the same analysis of a hand-built, perfectly split encoder o
 frames (hand_built_parts), what this analysis can show at best. Task labels: the 5 skills (the
 paper counts 6 task labels; its task set is not published).
 
-The agent is read through its ``embed``, ``config.skill_size``, ``device`` and
+The agent is read through its ``embed``, ``latent_parts()``, ``device`` and
 ``observation_shape``; skill.agent runs this module and is not imported by it.
 """
 
@@ -253,7 +253,7 @@ def disentanglement(agent: Agent, observation: str,
     renderer = TorchRenderer(observation, agent.device)
     frames_first, frames_last = renderer(first).cpu(), renderer(last).cpu()
     latent = agent.embed(frames_first, frames_last).cpu()
-    skill_size = agent.config.skill_size
+    skill_size, _ = agent.latent_parts()
     labels_t = torch.as_tensor(labels)
     targets = torch.cat([frames_first, frames_last], 1)
     shape, empty = agent.observation_shape, agent.config.empty_pixel_weight
