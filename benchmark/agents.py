@@ -20,7 +20,6 @@ import abc
 import dataclasses
 import importlib.metadata
 import os
-import tempfile
 import typing
 import warnings
 from collections.abc import Callable, Mapping
@@ -30,6 +29,7 @@ from typing import Any, ClassVar, TypeVar
 import torch
 
 from benchmark.errors import BenchError
+from benchmark.storage import new_scratch_file, signals_deferred
 
 ENTRY_POINT_GROUP = "skill_bench.agents"
 NUM_ACTIONS = 6
@@ -181,15 +181,18 @@ def save_checkpoint(
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     state = {**agent.state_dict(), "extra": dict(extra or {})}
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    # The scratch name says who writes it: one left by a writer killed with SIGKILL is removed
+    # by the next write (or run). Ctrl-C and SIGTERM wait for the write to end: an exception
+    # inside torch.save leaves its zip writer broken and replaces the interrupt with its error.
+    temporary = new_scratch_file(path, suffix=".tmp")
     try:
-        with os.fdopen(handle, "wb") as file:
+        with signals_deferred(), open(temporary, "wb") as file:
             torch.save(state, file)
             file.flush()
             os.fsync(file.fileno())
         os.replace(temporary, path)
     except BaseException:
-        Path(temporary).unlink(missing_ok=True)
+        temporary.unlink(missing_ok=True)
         raise
 
 

@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 from benchmark.cli_values import csv_items, int_csv, named_csv
-from benchmark.errors import BenchError
+from benchmark.errors import BenchError, Terminated
 
 # Exit codes (a BenchError carries its own): 0 done; 2 bad input or a broken artefact, refused
 # (BenchError); 1 the input was accepted but a worker process of --workers N raised or was
@@ -210,8 +210,8 @@ COMMANDS = {"analyze": _command_analyze, "run": _command_run, "agents": _command
 
 
 def _exit_on_sigterm(signum: int, _frame: object) -> None:
-    # SystemExit unwinds like Ctrl-C: MLflow runs end KILLED, temporary folders are removed.
-    raise SystemExit(128 + signum)
+    # Terminated (a SystemExit) unwinds like Ctrl-C: MLflow runs end KILLED, scratch is removed.
+    raise Terminated(signum)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -226,6 +226,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except Terminated as ended:
+        print("terminated (SIGTERM)", file=sys.stderr)
+        return int(ended.code)
     return 0
 
 

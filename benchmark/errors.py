@@ -13,3 +13,11 @@ class WorkerFailed(BenchError):
     it ended, its unit or trial and where its traceback was written."""
 
     exit_code = 1
+
+
+class Terminated(SystemExit):
+    """SIGTERM in the main process, raised where it lands: it unwinds like Ctrl-C (runs end
+    KILLED, scratch files are removed) and the command line says so in one line."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(128 + signum)

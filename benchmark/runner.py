@@ -49,6 +49,7 @@ from benchmark.run_records import (
     log_suite_results,
     source_tags,
 )
+from benchmark.storage import remove_abandoned
 from benchmark.suites import DEFAULT_ENVIRONMENT, Preset, Suite
 from benchmark.tracking import UNIT_KEY_TAG, Tracker, flatten
 from benchmark.training import TrainSettings, train
@@ -224,7 +225,7 @@ def run_suite(suite: Suite, preset: Preset, tracking_uri: str | None = None,
         raise BenchError("the preset's dataset needs a validation split "
                          "(validation_fraction > 0) for imitation accuracy")
     env.check(suite.protocols, preset.observation, eval_settings, data_config)
-    tracker = Tracker(tracking_uri)
+    tracker = Tracker(tracking_uri, create=False)  # a fresh store is made once input is good
     experiment = f"skill-bench/{suite.name}"
     dataset, folder, reused = env.load_dataset(data_config, Path(work_dir) / "data", progress)
     # Bad input (a dataset or checkpoint) is refused before this invocation writes to the store.
@@ -235,6 +236,7 @@ def run_suite(suite: Suite, preset: Preset, tracking_uri: str | None = None,
     digest = data_config.digest()
     keys = {u.key(suite, preset, digest) for u in units + plan_units(suite, None, None)}
     todo = [(u, key) for u in units if (key := u.key(suite, preset, digest)) not in done]
+    remove_abandoned(Path(work_dir) / "checkpoints")  # scratch of writers SIGKILLed
     if not force:
         _check_checkpoints(todo, env, preset, dataset, Path(work_dir))
     experiment_id = found or tracker.experiment(experiment)

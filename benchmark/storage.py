@@ -79,19 +79,26 @@ def new_scratch_file(target: Path, suffix: str = "") -> Path:
 
 @contextlib.contextmanager
 def signals_deferred() -> Iterator[None]:
-    """SIGINT and SIGTERM held back until the block ends (then delivered): a write that a
-    Python-level exception would leave half-done (torch's zip writer) runs to its end first.
-    Outside the main thread, where signals cannot be blocked here, the block simply runs."""
-    held = {signal.SIGINT, signal.SIGTERM}
+    """SIGINT and SIGTERM held back until the block ends, then delivered: a write that an
+    exception would leave half-done (torch's zip writer) runs to its end first. (Python-level
+    handlers, not a signal mask: a mask is per thread, and a signal taken by another thread
+    would still interrupt this one.) Outside the main thread the block simply runs."""
+    held = (signal.SIGINT, signal.SIGTERM)
+    arrived: list[int] = []
     try:
-        previous = signal.pthread_sigmask(signal.SIG_BLOCK, held)
-    except (ValueError, OSError):
+        previous = {signum: signal.signal(signum, lambda got, _: arrived.append(got))
+                    for signum in held}
+    except ValueError:  # not the main thread: signals cannot be handled here
         yield
         return
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+        for signum, handler in previous.items():
+            if handler is not None:  # None: a handler not set from Python, left as it was
+                signal.signal(signum, handler)
+        for signum in dict.fromkeys(arrived):
+            signal.raise_signal(signum)  # now handled as it would have been
 
 
 def _sync_folder(folder: Path) -> None:
@@ -250,7 +257,9 @@ def hashed_split(num_samples: int, seed: int, fraction: float) -> np.ndarray:
     """True for validation samples: decided by a hash of (seed, sample index), so a sample's
     split never depends on how many samples were asked for."""
     keys = np.arange(num_samples, dtype=np.uint64)
-    mixed = (keys + np.uint64(seed) * np.uint64(0x9E3779B97F4A7C15)) * np.uint64(
+    # The scalar product wraps modulo 2**64 by design; Python ints wrap it without numpy's
+    # overflow warning (the array operations below wrap silently).
+    mixed = (keys + np.uint64(seed * 0x9E3779B97F4A7C15 % 2**64)) * np.uint64(
         0xBF58476D1CE4E5B9)
     mixed ^= mixed >> np.uint64(31)
     return (mixed % np.uint64(1_000_000)) < int(fraction * 1_000_000)

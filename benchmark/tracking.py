@@ -159,23 +159,47 @@ def _artifact_root(uri: str) -> str | None:
 class Tracker:
     """A thin wrapper over ``MlflowClient`` with explicit run ids."""
 
-    def __init__(self, uri: str | None = None) -> None:
+    def __init__(self, uri: str | None = None, create: bool = True) -> None:
+        """Open the store at ``uri``. With ``create`` False a SQLite store that does not exist
+        yet is checked (its folder, its name) but made only when first written to, so that
+        an invocation refused for bad input leaves no store behind."""
+        self.uri = resolve_tracking_uri(uri)
+        _check_reachable(self.uri)
+        self._sqlite = (Path(self.uri[len("sqlite:///"):]).expanduser()
+                        if self.uri.startswith("sqlite:///") else None)
+        self._client: _Retrying | None = None
+        if self._sqlite is not None and not _sqlite_tables(self._sqlite):
+            _check_writable(self._sqlite.parent)
+            if not create:
+                return
+        self._open()
+
+    @property
+    def client(self) -> Any:
+        """The MlflowClient (retrying), the store made first if it is not yet."""
+        if self._client is None:
+            self._open()
+        return self._client
+
+    def _open(self) -> None:
         import mlflow
         from mlflow.tracking import MlflowClient
 
-        self.uri = resolve_tracking_uri(uri)
-        _check_reachable(self.uri)
-        if self.uri.startswith("sqlite:///"):
-            prepare_sqlite_store(Path(self.uri[len("sqlite:///"):]).expanduser())
+        if self._sqlite is not None:
+            prepare_sqlite_store(self._sqlite)
         mlflow.set_tracking_uri(self.uri)
         try:
-            self.client = _Retrying(MlflowClient(tracking_uri=self.uri))
-            self.client.search_experiments(max_results=1)
+            client = _Retrying(MlflowClient(tracking_uri=self.uri))
+            client.search_experiments(max_results=1)
         except Exception as error:  # any backend failure is the URI's fault at this point
             raise BenchError(f"cannot open tracking store {_redact(self.uri)!r}: "
                              f"{str(error).splitlines()[0][:200]}") from None
+        self._client = client
 
     def find_experiment(self, name: str) -> str | None:
+        if self._client is None and self._sqlite is not None and not _sqlite_tables(
+                self._sqlite):
+            return None  # a store not made yet holds no experiment
         found = self.client.get_experiment_by_name(name)
         return None if found is None else found.experiment_id
 

@@ -383,3 +383,98 @@ def test_two_processes_creating_one_store_agree(tmp_path, migrated_store):
     assert {out.strip() for out, _ in results} == {"1"}  # both found the one experiment
     assert store_tables(db) == store_tables(migrated_store)
     assert store_scratch(tmp_path) == []
+
+
+# --- Ctrl-C and SIGTERM at every phase -------------------------------------------------------
+def scratch_anywhere(work: Path) -> list[Path]:
+    return [path for path in work.rglob("*") if ".tmp~" in path.name] if work.is_dir() else []
+
+
+def signal_at(command: list[str], point: KillPoint, signum: int, timeout: float = 240
+              ) -> tuple[str, int, str]:
+    """Start `bench run`, send ``signum`` once ``point`` is reached (Ctrl-C to the whole
+    process group, as a terminal does; SIGTERM to the main process, as `kill` does); returns
+    (outcome, exit code, stderr)."""
+    process = subprocess.Popen(command, cwd=REPO_ROOT, env=bench_env(), start_new_session=True,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + timeout
+    outcome = "finished first"
+    try:
+        while process.poll() is None and time.monotonic() < deadline:
+            if point.reached():
+                if signum == signal.SIGINT:
+                    os.killpg(process.pid, signum)
+                else:
+                    process.send_signal(signum)
+                outcome = "signalled"
+                break
+            time.sleep(0.001)
+        _, err = process.communicate(timeout=120)  # it must end by itself, and soon
+        return outcome, process.returncode, err
+    finally:
+        _end_session(process)
+
+
+PHASES = {
+    "dataset build, Ctrl-C": (signal.SIGINT, "data"),
+    "training, SIGTERM": (signal.SIGTERM, "training"),
+    "checkpoint write, SIGTERM": (signal.SIGTERM, "checkpoint"),
+    "evaluation, Ctrl-C": (signal.SIGINT, "evaluation"),
+    "logging, SIGTERM": (signal.SIGTERM, "logging"),
+}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("phase", list(PHASES))
+def test_a_signal_at_any_phase_ends_the_run_killed_in_one_line(phase, tmp_path, migrated_store,
+                                                               smoke_dataset):
+    signum, where = PHASES[phase]
+    db, work = tmp_path / "mlflow.db", tmp_path / "work"
+    shutil.copyfile(migrated_store, db)
+    if where != "data":
+        shutil.copytree(smoke_dataset, work / "data" / smoke_dataset.name)
+    suite = tmp_path / "crash.toml"
+    # Checkpoints every 2 steps: a signal sent when a scratch checkpoint appears lands in a write.
+    suite.write_text(SUITE.replace("checkpoint_every = 20", "checkpoint_every = 2")
+                     if where == "checkpoint" else SUITE)
+    store, checkpoints = Store(db), work / "checkpoints"
+    reached = {
+        "data": lambda: bool(scratch_folders(work)),
+        "training": lambda: any(checkpoints.glob("*.pt")),
+        "checkpoint": lambda: checkpoints.is_dir() and bool(scratch_anywhere(checkpoints)),
+        "evaluation": lambda: evaluating(store, checkpoints, 0),
+        "logging": lambda: store.running_metric(0, "eval/imitation_accuracy") is not None,
+    }[where]
+    uri = f"sqlite:///{db}"
+    outcome, code, err = signal_at(bench_command(suite, uri, work), KillPoint(where, reached),
+                                   signum)
+    assert outcome == "signalled", (phase, code, err[-2000:])
+    assert code == 128 + signum, (code, err[-2000:])
+    assert err.strip().splitlines() == [
+        "interrupted" if signum == signal.SIGINT else "terminated (SIGTERM)"], err[-2000:]
+    statuses = {run.info.status for run in all_runs(uri)} if where != "data" else set()
+    assert "RUNNING" not in statuses and "FAILED" not in statuses, statuses
+    if where != "data":
+        assert "KILLED" in statuses
+    assert scratch_anywhere(work) == [], "a signal left scratch behind"
+    checkpoint_steps(work)  # every checkpoint left loads: none was cut short by the signal
+
+
+@pytest.mark.slow
+def test_a_checkpoint_scratch_of_a_killed_writer_is_removed_at_the_next_start(
+        tmp_path, tracking_uri, work_dir, torch_one_thread):
+    """A SIGKILL inside a checkpoint write leaves its scratch file; the next run removes it."""
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    from benchmark.claims import machine
+
+    checkpoints = work_dir / "checkpoints"
+    checkpoints.mkdir(parents=True)
+    left = checkpoints / f".abc.pt.tmp~{machine()}~{dead.pid}~x1.tmp"
+    live = checkpoints / f".abc.pt.tmp~{machine()}~{os.getpid()}~x2.tmp"
+    left.write_bytes(b"half a checkpoint")
+    live.write_bytes(b"a write in progress")
+    suite = tmp_path / "birth.toml"
+    suite.write_text(TINY_SUITE)
+    assert cli.main(bench_command(suite, tracking_uri, work_dir)[3:]) == 0
+    assert not left.exists() and live.exists()

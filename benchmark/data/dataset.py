@@ -8,9 +8,11 @@ stored as initial state plus actions; frames are replayed through the batched co
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import multiprocessing
+import signal
 import zipfile
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
@@ -106,16 +108,29 @@ class DatasetConfig:
 
 
 # --- building ------------------------------------------------------------------------------
-def _parallel(function, jobs: Iterator, workers: int):
+@contextlib.contextmanager
+def _parallel(function, jobs: Iterator, workers: int) -> Iterator[Iterator]:
+    """``map(function, jobs)`` over ``workers`` processes, as a block: the pool is ended when
+    the block ends (not when a garbage collector gets round to it, where a Ctrl-C would be
+    swallowed as "Exception ignored"). Workers ignore Ctrl-C: it reaches the whole process
+    group, and only this process should answer it (they are terminated as the block unwinds)."""
     if workers <= 1:
-        yield from map(function, jobs)
+        yield map(function, jobs)
         return
     # Not "fork": forking a process whose torch or BLAS threads hold a lock can deadlock the
     # child (seen here in the test suite). A fork server starts clean and forks from there.
     method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
     context = multiprocessing.get_context(method)
-    with context.Pool(workers) as pool:
-        yield from pool.imap(function, jobs)
+    pool = context.Pool(workers, initializer=_ignore_interrupts)
+    try:
+        yield pool.imap(function, jobs)
+    finally:
+        pool.terminate()
+        pool.join()
+
+
+def _ignore_interrupts() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _training_blocks(config: DatasetConfig, workers: int, progress: bool) -> dict[str, DemoBlock]:
@@ -126,19 +141,26 @@ def _training_blocks(config: DatasetConfig, workers: int, progress: bool) -> dic
             chunk += 1
 
     pieces: dict[str, list[DemoBlock]] = {role: [] for role in ROLES}
-    kept = 0
-    with tqdm(total=config.num_samples, desc="training samples", unit="sample",
-              disable=not progress) as bar:
-        for result in _parallel(generate.training_chunk, jobs(), workers):
-            for role in ROLES:
-                pieces[role].append(result[role])
-            got = len(result["current"].initial)
-            bar.update(min(got, config.num_samples - kept))
-            kept += got
-            if kept >= config.num_samples:
-                break
+    with (tqdm(total=config.num_samples, desc="training samples", unit="sample",
+               disable=not progress) as bar,
+          _parallel(generate.training_chunk, jobs(), workers) as results):
+        _take_training(results, pieces, bar, config.num_samples)
     rows = np.arange(config.num_samples)
     return {role: DemoBlock.concatenate(pieces[role]).take(rows) for role in ROLES}
+
+
+def _take_training(results: Iterator, pieces: dict[str, list[DemoBlock]], bar: tqdm,
+                   wanted: int) -> None:
+    """Collect training chunks into ``pieces`` until they hold ``wanted`` samples."""
+    kept = 0
+    for result in results:
+        for role in ROLES:
+            pieces[role].append(result[role])
+        got = len(result["current"].initial)
+        bar.update(min(got, wanted - kept))
+        kept += got
+        if kept >= wanted:
+            return
 
 
 def _test_blocks(config: DatasetConfig, workers: int, progress: bool) -> dict[int, DemoBlock]:
@@ -149,9 +171,10 @@ def _test_blocks(config: DatasetConfig, workers: int, progress: bool) -> dict[in
         pieces, kept, chunk = [], 0, 0
         while kept < wanted:
             batch = [(config.seed, n, chunk + i, config.expert_style) for i in range(workers)]
-            for block in _parallel(generate.test_reference_chunk, iter(batch), workers):
-                pieces.append(block)
-                kept += len(block.initial)
+            with _parallel(generate.test_reference_chunk, iter(batch), workers) as made:
+                for block in made:
+                    pieces.append(block)
+                    kept += len(block.initial)
             chunk += workers
         blocks[n] = DemoBlock.concatenate(pieces).take(np.arange(wanted))
     return blocks
