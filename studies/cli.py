@@ -4,6 +4,7 @@ imported on use)."""
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from benchmark.cli_values import int_csv
@@ -80,10 +81,15 @@ def _command_study(args: argparse.Namespace) -> None:
                        args.seeds, args.storage, name, args.tracking_uri,
                        args.n_trials, args.timeout, args.workers, args.work_dir, args.pruner,
                        args.sampler_seed, args.threads, not args.no_progress)
-    print(f"study {result.study_name}: {result.trials} trials in the storage; MLflow parent "
-          f"run {result.parent_run_id}")
+    print(f"study {result.study_name} (preset {result.preset}): {result.trials} trials in the "
+          f"storage; MLflow parent run {result.parent_run_id}")
     if result.best_value is None:
         print("no trial completed yet")
         return
     params = ", ".join(f"{k} = {v:.6g}" for k, v in result.best_params.items())
     print(f"best validation success {100 * result.best_value:.1f} %: {params}")
+    if result.tied:
+        print(f"warning: all {result.tied} completed trials tied at "
+              f"{100 * result.best_value:.1f} %: the search tells the values apart nowhere; "
+              "this 'best' is only the first trial (more seeds, protocols or a larger preset "
+              "may separate them)", file=sys.stderr)

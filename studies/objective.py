@@ -23,6 +23,10 @@ from benchmark.errors import BenchError
 from benchmark.tracking import flatten
 from studies.space import SearchSpace
 
+MLFLOW_RUN_ATTR = "mlflow_run_id"
+"""the trial's user attribute that holds the id of its MLflow run"""
+OBJECTIVE_NAME = "mean validation success"
+"""the objective's name in Optuna (study.set_metric_names): the dashboard's axis label"""
 STUDY_NAME_TAG, TRIAL_NUMBER_TAG, TRIAL_STATE_TAG = (
     "optuna.study_name", "optuna.trial_number", "optuna.trial_state")
 
@@ -116,6 +120,8 @@ class Objective:
         space = self.settings.space
         value = space.suggest(trial)
         with trial_run(tracker, self.settings, self.parent_id, trial, self.heartbeat) as run_id:
+            # optuna-dashboard shows user attributes beside each trial: its MLflow run.
+            trial.set_user_attr(MLFLOW_RUN_ATTR, run_id)
             config = dataclasses.asdict(_config(space, value))
             tracker.log_params(run_id, {space.field: value, "agent": space.agent,
                                         "protocols": list(self.settings.protocols),

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmark.errors import BenchError
-from studies.objective import STUDY_NAME_TAG, Objective, StudySettings
+from studies.objective import OBJECTIVE_NAME, STUDY_NAME_TAG, Objective, StudySettings
 from studies.space import SearchSpace
 from studies.storage import check_storage, open_storage, redact
 
@@ -38,6 +38,10 @@ class StudyResult:
     best_value: float | None
     best_params: dict
     plots: list[str]
+    preset: str = ""
+    tied: int = 0
+    """how many completed trials share one value when all of them do (0: they differ, or
+    fewer than two completed): a "best" of tied trials is only the first of them"""
 
 
 def make_pruner(name: str):
@@ -192,6 +196,9 @@ def _create_study(settings: StudySettings, space: SearchSpace):
     study = optuna.create_study(storage=open_storage(settings.storage),
                                 study_name=settings.study_name, direction="maximize",
                                 load_if_exists=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # set_metric_names is marked experimental in Optuna 5
+        study.set_metric_names([OBJECTIVE_NAME])
     recorded = study.user_attrs.get("space")
     if recorded is not None and recorded != asdict(space):
         raise BenchError(f"study {settings.study_name!r} already searches {recorded}; name a "
@@ -248,6 +255,18 @@ def _log_best(study, tracker, run_id: str) -> tuple[float | None, dict]:
         "best.trial_number": str(best.number)})
     tracker.log_metrics(run_id, {"best_value": best.value})
     return float(best.value), dict(best.params)
+
+
+def all_tied(study) -> int:
+    """The number of completed trials when there are at least two and all have one value;
+    else 0."""
+    import optuna
+
+    values = {trial.value for trial in study.get_trials(
+        deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))}
+    complete = len(study.get_trials(deepcopy=False,
+                                    states=(optuna.trial.TrialState.COMPLETE,)))
+    return complete if complete >= 2 and len(values) == 1 else 0
 
 
 def _check_inputs(protocols: list[str], seeds: list[int], storage: str, study_name: str,
@@ -310,5 +329,9 @@ def run_study(space: SearchSpace, preset: str, protocols: list[str], seeds: list
                      Path(work_dir) / "logs", heartbeat)
         study = optuna.load_study(study_name=study_name, storage=open_storage(storage))
         best_value, best_params = _log_best(study, tracker, parent_id)
+        tied = all_tied(study)
+        if tied:
+            tracker.set_tag(parent_id, "warning", f"all {tied} completed trials tied")
         plots = _save_plots(study, tracker, parent_id)
-    return StudyResult(study_name, parent_id, len(study.trials), best_value, best_params, plots)
+    return StudyResult(study_name, parent_id, len(study.trials), best_value, best_params, plots,
+                       preset, tied)

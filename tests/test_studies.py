@@ -55,6 +55,14 @@ def test_sqlite_study_tracks_every_trial_and_resumes(tracking_uri, work_dir, tmp
     assert all("learning_rate" in r.data.params and "value" in r.data.metrics for r in runs)
     parent = MlflowClient(tracking_uri).get_run(first.parent_run_id)
     assert "best.learning_rate" in parent.data.tags
+    assert {"history.png", "importances.png"} <= {  # the study's figures on its parent run
+        f.path.removeprefix("plots/") for f in MlflowClient(tracking_uri).list_artifacts(
+            first.parent_run_id, "plots")}
+    loaded = optuna.load_study(study_name="lr", storage=storage)
+    assert loaded.metric_names == ["mean validation success"]
+    by_number = {int(r.data.tags["optuna.trial_number"]): r.info.run_id for r in runs}
+    assert {t.number: t.user_attrs["mlflow_run_id"] for t in loaded.trials} == by_number
+    assert first.preset == "smoke"
 
     assert all(OWNER_TAG in r.data.tags and HEARTBEAT_TAG in r.data.tags for r in runs)
     assert parent.info.status == "FINISHED" and OWNER_TAG in parent.data.tags
@@ -188,3 +196,19 @@ def test_storage_checks():
     assert check_storage("sqlite:///optuna.db") == "sqlite:///optuna.db"
     with pytest.raises(BenchError, match="unknown storage scheme"):
         check_storage("ftp://host/x")
+
+
+def test_all_tied_trials_are_told_apart_from_a_best():
+    from studies.study import all_tied
+
+    def study_of(values: list[float]):
+        made = optuna.create_study(direction="maximize")
+        space = {"x": optuna.distributions.FloatDistribution(0, 10)}
+        for x, value in enumerate(values):
+            made.add_trial(optuna.trial.create_trial(params={"x": float(x)},
+                                                     distributions=space, value=value))
+        return made
+
+    assert all_tied(study_of([0.0, 0.0, 0.0])) == 3
+    assert all_tied(study_of([0.1, 0.2])) == 0
+    assert all_tied(study_of([0.3])) == 0  # one trial ties with nothing
