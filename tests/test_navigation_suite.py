@@ -213,14 +213,20 @@ def test_plan_command_and_its_bad_input(tmp_path, capsys, untrained_checkpoint) 
     assert out.startswith("move: ") and (tmp_path / "plan.png").is_file()
     wall = np.argwhere(occupancy.classes == OCCUPIED)[0]
     wall_xy = occupancy.pixel_to_world(*wall)
-    blocked = (f"{wall_xy[0]},{wall_xy[1]}", "lies in an obstacle")
-    outside = ("500,500", "outside the map")
+    blocked = f"{wall_xy[0]},{wall_xy[1]}"
+    # A pose in an obstacle plans from the nearest free cell, and says so.
+    code, out, err = _bench(capsys, *base, f"--pose={blocked}", "--goal={},{}".format(*goal))
+    assert code == 0, err
+    assert out.startswith("pose (") and "planning from the nearest free cell" in out
+    # A goal in one is refused, naming the nearest free cell to give instead.
+    code, _, err = _bench(capsys, *base, "--pose={},{}".format(*pose), f"--goal={blocked}")
+    _one_line_error(code, err, "lies in an obstacle")
+    assert "the nearest free cell is at --goal=" in err
     for flag in ("--pose", "--goal"):
-        for value, fragment in (blocked, outside):
-            other = "--goal" if flag == "--pose" else "--pose"
-            fine = "{},{}".format(*(goal if other == "--goal" else pose))
-            code, _, err = _bench(capsys, *base, f"{flag}={value}", f"{other}={fine}")
-            _one_line_error(code, err, fragment)
+        other = "--goal" if flag == "--pose" else "--pose"
+        fine = "{},{}".format(*(goal if other == "--goal" else pose))
+        code, _, err = _bench(capsys, *base, f"{flag}=500,500", f"{other}={fine}")
+        _one_line_error(code, err, "outside the map")
     code, _, err = _bench(capsys, *base, "--pose", "1,2,3,4", "--goal", "1,2")
     _one_line_error(code, err, "X,Y")
     code, _, err = _bench(capsys, "maps", "plan", "--map", str(map_file), "--checkpoint",
@@ -232,10 +238,12 @@ def test_plan_command_and_its_bad_input(tmp_path, capsys, untrained_checkpoint) 
 def test_plan_picture_is_drawn_at_the_policy_cell_size(tmp_path, capsys, monkeypatch,
                                                         untrained_checkpoint) -> None:
     """A run's policy brings its own cell size (0.25 m here); the picture is drawn on the map
-    at that size, the grid the plan was made on, not at --cell-size (default 0.5 m)."""
+    at that size, the grid the plan was made on, not at --cell-size (default 0.5 m), in metres
+    with a legend: the agent's path beside the shortest."""
+    import matplotlib.pyplot as plt
+
     from benchmark.navigation import inference
-    from benchmark.navigation.core import readable_picture
-    from benchmark.navigation.grid import crop
+    from benchmark.navigation.cli import plan_figure
 
     map_file = write_procedural_map(tmp_path)
     policy = inference.load_policy(untrained_checkpoint, cell_size=0.25)
@@ -247,10 +255,61 @@ def test_plan_picture_is_drawn_at_the_policy_cell_size(tmp_path, capsys, monkeyp
                           "--pose={},{}".format(*pose), "--goal={},{}".format(*goal),
                           "--picture", str(tmp_path / "plan.png"))
     assert code == 0, err
-    result = plan(map_file, pose, goal, policy)
-    top, left = result.window
-    unlimited = quantise(load_map(map_file), GridSettings(cell_size=0.25, largest_region=False))
-    local = np.array([(r - top, c - left) for r, c in result.path])
-    expected = readable_picture(crop(unlimited.free, top, left, policy.grid_size), local[0],
-                                np.array(result.target_cell) - (top, left), path=local)
-    assert np.array_equal(np.asarray(Image.open(tmp_path / "plan.png")), expected)
+    with Image.open(tmp_path / "plan.png") as picture:
+        assert picture.width > 600
+    figure = plan_figure(plan(map_file, pose, goal, policy), policy.grid_size)
+    axis = figure.axes[0]
+    mesh = axis.collections[0]
+    labels = [text.get_text() for text in axis.get_legend().get_texts()]
+    xs = np.unique(np.round(mesh.get_coordinates()[..., 0], 6))
+    plt.close(figure)
+    assert (axis.get_xlabel(), axis.get_ylabel()) == ("x (m)", "y (m)")
+    assert mesh.get_array().size == policy.grid_size ** 2
+    assert np.allclose(np.diff(xs), 0.25)  # cells of the policy's size, in metres
+    assert any(label.startswith("shortest path") for label in labels)
+    assert any(label.startswith("agent's planned path") for label in labels)
+
+
+def test_compact_path_writes_a_repeated_cell_once():
+    from benchmark.navigation.cli import compact_path
+
+    points = [(1.0, 2.0), (1.5, 2.0)] + [(1.5, 2.5)] * 47
+    assert compact_path(points) == "(1.00,2.00) (1.50,2.00) (1.50,2.50) x47"
+
+
+def test_show_without_a_display_says_where_the_file_is(tmp_path, capsys, monkeypatch) -> None:
+    from PIL import Image as PILImage
+
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    opened = []
+    monkeypatch.setattr(PILImage.Image, "show", lambda self, *a, **k: opened.append(1))
+    source = write_procedural_map(tmp_path)
+    code, out, err = _bench(capsys, "maps", "import", str(source), "--map-set",
+                            str(tmp_path / "set"), "--show")
+    assert code == 0 and not opened and err == ""
+    assert f"the preview is the file {(tmp_path / 'set').resolve()}" in out
+
+
+@needs_maps
+def test_readme_plan_example_runs_as_written(tmp_path, tracking_uri, capsys, monkeypatch,
+                                             untrained_checkpoint, isolated_mlflow) -> None:
+    """The README's `bench maps plan --map ../shared/maps/willow-full-0.05.yaml --pose=20,15
+    --goal=24,18 --run RUN_ID`, word for word, on a navigation run in a real MLflow store (its
+    checkpoint untrained: the command's path, not the policy's skill, is under test)."""
+    from benchmark.tracking import Tracker
+
+    tracker = Tracker(tracking_uri)
+    experiment = tracker.experiment("skill-bench/nav")
+    with tracker.run(experiment, "cpv-full-seed0", {"environment": "navigation"}) as run_id:
+        tracker.log_params(run_id, {"data.cell_size": 0.5})
+        tracker.log_artifact(run_id, untrained_checkpoint)
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", tracking_uri)
+    (tmp_path / "main").mkdir()
+    (tmp_path / "shared").symlink_to(MAPS.parent)  # ../shared/maps, as from the checkout
+    monkeypatch.chdir(tmp_path / "main")
+    line = ("maps plan --map ../shared/maps/willow-full-0.05.yaml --pose=20,15 --goal=24,18 "
+            f"--run {run_id}")
+    code, out, err = _bench(capsys, *line.split())
+    assert code == 0, err
+    assert "move: " in out and "path (x, y m): " in out

@@ -35,9 +35,12 @@ def register(commands: argparse._SubParsersAction) -> None:
     add.add_argument("--map-set", type=Path, default=DEFAULT_MAP_SET,
                      help=f"map set folder (default {DEFAULT_MAP_SET})")
     add.add_argument("--cell-size", type=float, default=0.5, help="metres per navigation cell")
-    add.add_argument("--show", action="store_true", help="also open the preview picture")
+    add.add_argument("--show", action="store_true",
+                     help="also open the preview picture (without a display: says where the "
+                     "file is)")
     listing = sub.add_parser("list", help="the maps of a map set")
-    listing.add_argument("--map-set", type=Path, default=DEFAULT_MAP_SET)
+    listing.add_argument("--map-set", type=Path, default=DEFAULT_MAP_SET,
+                         help=f"map set folder (default {DEFAULT_MAP_SET})")
     route = sub.add_parser("plan", help="next move and planned cells of a trained run")
     route.add_argument("--map", required=True, type=Path, help="map YAML file")
     route.add_argument("--pose", required=True, type=_pair,
@@ -49,7 +52,9 @@ def register(commands: argparse._SubParsersAction) -> None:
     route.add_argument("--cell-size", type=float, default=0.5,
                        help="metres per cell for --checkpoint (a run records its own)")
     route.add_argument("--tracking-uri", help="MLflow store (default sqlite:///mlflow.db)")
-    route.add_argument("--picture", type=Path, help="write the window and path as a PNG")
+    route.add_argument("--picture", type=Path,
+                       help="write a PNG of the window in metres: the agent's planned path "
+                       "beside the shortest one")
 
 
 def command_maps(args: argparse.Namespace) -> None:
@@ -110,9 +115,23 @@ def import_map(yaml_path: Path, map_set: Path, cell_size: float = 0.5,
     _write_atomically(map_set / f"{name}.yaml", yaml.safe_dump(raw, sort_keys=False).encode())
     preview = map_set / f"{name}{PREVIEW_SUFFIX}"
     Image.fromarray(picture).save(preview)
-    if show:
+    if show and has_display():
         Image.fromarray(picture).show()
+    elif show:
+        print(f"no display to show it on (DISPLAY and WAYLAND_DISPLAY unset): the preview is "
+              f"the file {preview.resolve()}")
     return f"imported {summary}; preview {preview}"
+
+
+def has_display() -> bool:
+    """Whether a picture viewer could open a window here (Linux: an X or Wayland display;
+    macOS and Windows always have one). Without it PIL's show() runs xdg-open, which fails
+    noisily and leaves temporary files."""
+    import sys
+
+    if sys.platform in ("darwin", "win32"):
+        return True
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
 def _write_atomically(path: Path, data: bytes) -> None:
@@ -134,30 +153,92 @@ def _command_plan(args: argparse.Namespace) -> None:
     else:
         policy = load_run(args.run, args.tracking_uri)
     result = plan(args.map, args.pose, args.goal, policy)
+    if result.moved_pose is not None:
+        print(f"pose ({args.pose[0]:g}, {args.pose[1]:g}) m lies in an obstacle or unknown "
+              f"space: planning from the nearest free cell, ({result.moved_pose[0]:.2f}, "
+              f"{result.moved_pose[1]:.2f}) m")
     print(f"move: {result.move_name} ({result.move})")
     print(f"robot cell {result.robot_cell}, goal cell {result.goal_cell}, window target "
           f"{result.target_cell}; planned {len(result.path) - 1} moves "
           f"({'reaches' if result.reached else 'does not reach'} it), shortest "
           f"{len(result.shortest_path) - 1}")
-    print("path (x, y m): " + " ".join(f"({x:.2f},{y:.2f})" for x, y in result.path_metres))
+    print("path (x, y m): " + compact_path(result.path_metres))
     if args.picture:
         _save_plan_picture(args.picture, result, policy.grid_size)
 
 
-def _save_plan_picture(picture: Path, result, size: int) -> None:
-    """The policy's window and planned path, drawn on the grid the plan was made on (the map
-    at the policy's cell size, not --cell-size, which a run's own cell size overrides)."""
-    from PIL import Image
+def compact_path(points: list[tuple[float, float]]) -> str:
+    """Cells in order, a cell the agent stays on (a move into a wall) written once with its
+    count: "(1.00,2.00) (1.50,2.00) x47"."""
+    groups: list[list] = []
+    for point in points:
+        if groups and groups[-1][0] == point:
+            groups[-1][1] += 1
+        else:
+            groups.append([point, 1])
+    return " ".join(f"({x:.2f},{y:.2f})" + (f" x{count}" if count > 1 else "")
+                    for (x, y), count in groups)
 
-    from benchmark.navigation.core import readable_picture
+
+def plan_figure(result, size: int):
+    """The policy's window in world metres (free cells light, blocked dark), the agent's planned
+    path beside the shortest path, the robot, the window's target and the goal, with a legend
+    and a title. Cells are drawn at their world centres, so a rotated map stays true."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
     from benchmark.navigation.grid import crop
 
+    grid = result.grid
     top, left = result.window
-    window = crop(result.grid.free, top, left, size)
-    local = np.array([(r - top, c - left) for r, c in result.path])
-    target = np.array(result.target_cell) - (top, left)
-    Image.fromarray(readable_picture(window, local[0], target, path=local)).save(picture)
+    window = crop(grid.free, top, left, size)
+    rows, cols = np.mgrid[top : top + size, left : left + size]
+    centres = np.array([grid.cell_to_world(r, c) for r, c in zip(rows.ravel(), cols.ravel(),
+                                                                    strict=True)])
+    xs, ys = centres[:, 0].reshape(size, size), centres[:, 1].reshape(size, size)
+    figure, axis = plt.subplots(figsize=(7.0, 6.2))
+    axis.pcolormesh(xs, ys, window.astype(float), cmap="gray", vmin=-0.3, vmax=1.0,
+                    shading="nearest")
+    inside = [(r, c) for r, c in result.shortest_path
+              if top <= r < top + size and left <= c < left + size]
+    shortest = np.array([grid.cell_to_world(r, c) for r, c in inside])
+    agent = np.array(result.path_metres)
+    axis.plot(shortest[:, 0], shortest[:, 1], "--", color="tab:blue", lw=2,
+              label=f"shortest path ({len(result.shortest_path) - 1} moves to the goal)")
+    axis.plot(agent[:, 0], agent[:, 1], "-", color="tab:orange", lw=2, alpha=0.9,
+              label=f"agent's planned path ({len(result.path) - 1} moves, "
+                    f"{'reaches' if result.reached else 'does not reach'} the target)")
+    target = grid.cell_to_world(*result.target_cell)
+    goal = grid.cell_to_world(*result.goal_cell)
+    axis.plot(*agent[0], "o", color="tab:green", ms=9, label="robot")
+    axis.plot(*target, "X", color="tab:red", ms=10, label="window target")
+    if result.goal_cell != result.target_cell:
+        axis.plot(*goal, "*", color="tab:purple", ms=12, label="goal (beyond the window)")
+    if result.moved_pose is not None:
+        axis.set_title("plan from the nearest free cell to the pose (it lay in an obstacle)",
+                       fontsize=9, loc="left")
+    axis.set_xlabel("x (m)")
+    axis.set_ylabel("y (m)")
+    axis.set_aspect("equal")
+    figure.suptitle(f"next move: {result.move_name}; window {size} x {size} cells of "
+                    f"{grid.cell_size:g} m")
+    axis.legend(fontsize=7, loc="upper left", bbox_to_anchor=(0, -0.1), ncol=2)
+    figure.tight_layout()
+    return figure
+
+
+def _save_plan_picture(picture: Path, result, size: int) -> None:
+    """The plan's picture, drawn on the grid the plan was made on (the map at the policy's cell
+    size, not --cell-size, which a run's own cell size overrides)."""
+    import matplotlib.pyplot as plt
+
+    figure = plan_figure(result, size)
+    figure.savefig(picture, dpi=110)
+    plt.close(figure)
     print(f"picture {picture}")
 
 
-__all__ = ["command_maps", "import_map", "preview_picture", "register"]
+__all__ = ["command_maps", "compact_path", "has_display", "import_map", "plan_figure",
+           "preview_picture", "register"]

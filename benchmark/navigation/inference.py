@@ -5,7 +5,9 @@ of the nav suite, or a checkpoint file), ``plan`` rasterises the map the way tra
 (quantised cells, a grid_size x grid_size window, occupancy / agent / target channels), asks the
 policy for its next move and rolls the policy on in the grid to give its planned cell path. When
 the goal lies farther than one window, the window's target is a waypoint: the farthest cell of
-the BFS shortest path that still fits in the window with the robot.
+the BFS shortest path that still fits in the window with the robot. A pose that falls in an
+obstacle or unknown space (a robot's localisation is never cell-exact) moves to the nearest free
+cell from which the goal can be reached, and the plan says so.
 """
 
 from __future__ import annotations
@@ -66,6 +68,9 @@ class Plan:
     """(top, left) of the window in the map grid"""
     grid: NavGrid | None = field(default=None, repr=False, compare=False)
     """the map quantised at the policy's cell size: the grid the cells above index"""
+    moved_pose: tuple[float, float] | None = None
+    """where the pose was moved to (the nearest free cell's centre) when it lay in an
+    obstacle or unknown space; None when it stood on a free cell"""
 
 
 def load_policy(checkpoint: str | Path, cell_size: float = 0.5) -> Policy:
@@ -108,14 +113,41 @@ def load_run(run_id: str, tracking_uri: str | None = None) -> Policy:
         return load_policy(path, cell_size)
 
 
-def _cell_of(grid: NavGrid, what: str, x: float, y: float) -> tuple[int, int]:
+def _inside(grid: NavGrid, what: str, x: float, y: float) -> tuple[int, int]:
     row, col = grid.world_to_cell(x, y)
     if not (0 <= row < grid.shape[0] and 0 <= col < grid.shape[1]):
         raise BenchError(f"{what} ({x:g}, {y:g}) m is outside the map")
-    if not grid.free[row, col]:
-        raise BenchError(f"{what} ({x:g}, {y:g}) m lies in an obstacle or unknown space "
-                         f"(cell {row}, {col})")
     return row, col
+
+
+def nearest_free(free: np.ndarray, cell: tuple[int, int]) -> tuple[int, int]:
+    """The free cell nearest to ``cell`` (Euclidean distance in cells; ties: the first in
+    row-major order, as the distance transform picks it)."""
+    _, (rows, cols) = ndimage.distance_transform_edt(~free, return_indices=True)
+    return int(rows[cell]), int(cols[cell])
+
+
+def _goal_cell(grid: NavGrid, goal: tuple[float, float]) -> tuple[int, int]:
+    x, y = float(goal[0]), float(goal[1])
+    cell = _inside(grid, "goal", x, y)
+    if not grid.free[cell]:
+        near = grid.cell_to_world(*nearest_free(grid.free, cell))
+        raise BenchError(f"goal ({x:g}, {y:g}) m lies in an obstacle or unknown space "
+                         f"(cell {cell[0]}, {cell[1]}); the nearest free cell is at "
+                         f"--goal={near[0]:.2f},{near[1]:.2f}")
+    return cell
+
+
+def _robot_cell(grid: NavGrid, pose: tuple[float, ...], region: np.ndarray
+                ) -> tuple[tuple[int, int], tuple[float, float] | None]:
+    """The robot's cell, moved to the nearest cell of the goal's free region when the pose
+    lies off it in an obstacle or unknown space; and where it moved (None: it did not)."""
+    x, y = float(pose[0]), float(pose[1])
+    cell = _inside(grid, "pose", x, y)
+    if grid.free[cell]:
+        return cell, None
+    moved = nearest_free(region, cell)
+    return moved, grid.cell_to_world(*moved)
 
 
 def _waypoint(path: np.ndarray, size: int) -> int:
@@ -134,13 +166,13 @@ def plan(map_file: str | Path, pose: tuple[float, ...], goal: tuple[float, float
     """The policy's next move and planned path from ``pose`` (x, y[, yaw]) to ``goal`` (x, y)."""
     grid = quantise(load_map(map_file), GridSettings(cell_size=policy.cell_size,
                                                      largest_region=False))
-    robot = _cell_of(grid, "pose", float(pose[0]), float(pose[1]))
-    goal_cell = _cell_of(grid, "goal", float(goal[0]), float(goal[1]))
+    goal_cell = _goal_cell(grid, goal)
     labels, _ = ndimage.label(grid.free, structure=FOUR_NEIGHBOURS)
-    if labels[robot] != labels[goal_cell]:
+    region = labels == labels[goal_cell]
+    robot, moved_pose = _robot_cell(grid, pose, region)
+    if not region[robot]:
         raise BenchError(f"goal ({goal[0]:g}, {goal[1]:g}) m cannot be reached from the pose: "
                          "no free path joins them")
-    region = labels == labels[robot]
     rng = np.random.default_rng(0)
     _, cells = expert_paths(region[None], np.array([robot]), np.array([goal_cell]), rng)
     shortest = cells[0]
@@ -158,7 +190,8 @@ def plan(map_file: str | Path, pose: tuple[float, ...], goal: tuple[float, float
     return Plan(move=move, move_name=ACTION_NAMES[move] if moves else "arrived", path=path,
                 path_metres=[grid.cell_to_world(r, c) for r, c in path], reached=reached,
                 shortest_path=[(int(r), int(c)) for r, c in shortest], robot_cell=robot,
-                goal_cell=goal_cell, target_cell=target, window=(top, left), grid=grid)
+                goal_cell=goal_cell, target_cell=target, window=(top, left), grid=grid,
+                moved_pose=moved_pose)
 
 
 def _roll_out(agent: Agent, window: np.ndarray, start: np.ndarray, target: np.ndarray,
@@ -186,4 +219,4 @@ def _roll_out(agent: Agent, window: np.ndarray, start: np.ndarray, target: np.nd
     return moves, visited, bool(batch.reached[0])
 
 
-__all__ = ["Plan", "Policy", "load_policy", "load_run", "plan"]
+__all__ = ["Plan", "Policy", "load_policy", "load_run", "nearest_free", "plan"]
