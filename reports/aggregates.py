@@ -6,6 +6,10 @@
   episodes. One statistic serves success rates and mean episode lengths: a ratio of sums
   (sum(weight * value) / sum(weight)); success is value=success, weight=1, the mean length of
   successes is value=length, weight=success.
+- ``success_interval``: a success cell's interval, the bootstrap widened to contain at least the
+  95 % Wilson score interval of all its episodes pooled. A bootstrap of a handful of episodes
+  that all failed (or all succeeded) has zero width ("0.0 [0.0, 0.0]"); the Wilson interval of
+  0 successes in 9 episodes reaches 30 %, which is the uncertainty such a count really leaves.
 - ``iqm``, ``optimality_gap`` and ``probability_of_improvement`` across protocols, with
   stratified-bootstrap intervals (seeds redrawn independently within each protocol), as rliable
   computes them but reproducible: rliable draws from numpy's global generator.
@@ -17,6 +21,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+
+from benchmark.protocols import wilson_interval
 
 DEFAULT_REPS = 2000
 CONFIDENCE = 0.95
@@ -96,6 +102,20 @@ def episode_interval(values: Sequence[np.ndarray], weights: Sequence[np.ndarray]
     return Interval(estimate, low, high)
 
 
+def success_interval(successes: Sequence[np.ndarray], reps: int = DEFAULT_REPS,
+                     seed: Seed = 0, confidence: float = CONFIDENCE) -> Interval:
+    """Success rate over the episodes of every seed: the seeds-then-episodes bootstrap
+    interval, floored by the Wilson interval of the pooled episodes (never narrower)."""
+    booted = episode_interval(successes, reps=reps, seed=seed, confidence=confidence)
+    pooled = np.concatenate([np.asarray(s, dtype=float) for s in successes] or [np.zeros(0)])
+    if not len(pooled) or np.isnan(booted.estimate):
+        return booted
+    if confidence != CONFIDENCE:
+        raise ValueError("the Wilson floor is the 95 % interval")
+    low, high = wilson_interval(int(pooled.sum()), len(pooled))
+    return Interval(booted.estimate, min(booted.low, low), max(booted.high, high))
+
+
 def interquartile_mean(scores: np.ndarray) -> np.ndarray:
     """Mean of the middle 50 % of the scores along the last axis (scipy's trim_mean(x, 0.25):
     int(0.25 n) scores cut from each end)."""
@@ -152,4 +172,5 @@ def probability_of_improvement(x: np.ndarray, y: np.ndarray, reps: int = DEFAULT
 
 
 __all__ = ["NAN_INTERVAL", "Interval", "episode_interval", "interquartile_mean",
-           "optimality_gap", "probability_of_improvement", "stratified_interval"]
+           "optimality_gap", "probability_of_improvement", "stratified_interval",
+           "success_interval"]

@@ -20,7 +20,6 @@ from benchmark.tracking import Tracker
 from reports import figures
 from reports.aggregates import DEFAULT_REPS
 from reports.store import (
-    CURVE_METRIC,
     SuiteResults,
     load_results,
     open_store,
@@ -72,10 +71,11 @@ def provenance(results: SuiteResults) -> dict[str, str]:
 
 def _save_figures(report: Report, tracker: Tracker, results: SuiteResults,
                   folder: Path) -> list[str]:
+    curves = {term: training_curves(tracker, results, term) for term in figures.LOSS_TERMS}
     drawn = {"success-vs-skills.png": figures.success_by_skills(report),
+             "success.png": figures.success_by_protocol(report),
              "episode-length.png": figures.episode_lengths(report),
-             "training-curves.png": figures.training_curves(
-                 training_curves(tracker, results), report.agents, CURVE_METRIC)}
+             "training-curves.png": figures.training_curves(curves, report.agents)}
     names = []
     for name, figure in drawn.items():
         if figure is None:
@@ -83,9 +83,13 @@ def _save_figures(report: Report, tracker: Tracker, results: SuiteResults,
         figure.savefig(folder / name, dpi=120)
         plt.close(figure)
         names.append(name)
-    grid = reconstruction_grid(tracker, results, folder / "downloads")
-    if grid is not None:
-        shutil.move(grid, folder / "reconstruction.png")
+    found = reconstruction_grid(tracker, results, folder / "downloads")
+    if found is not None:
+        path, run = found
+        figure = figures.reconstruction(plt.imread(path), run.data.tags["agent"],
+                                        int(run.data.tags["seed"]), run.info.run_id)
+        figure.savefig(folder / "reconstruction.png", dpi=100)
+        plt.close(figure)
         names.append("reconstruction.png")
     shutil.rmtree(folder / "downloads", ignore_errors=True)
     return names

@@ -234,13 +234,14 @@ def training_curves(tracker: Tracker, results: SuiteResults,
     return pd.DataFrame(rows, columns=["agent", "seed", "step", "value"])
 
 
-def reconstruction_grid(tracker: Tracker, results: SuiteResults, folder: Path) -> Path | None:
+def reconstruction_grid(tracker: Tracker, results: SuiteResults,
+                        folder: Path) -> tuple[Path, object] | None:
     """The reconstruction figure of the first reported run that logged one, downloaded into
-    ``folder`` (SKILL runs log it from their disentanglement analysis)."""
+    ``folder`` (SKILL runs log it from their disentanglement analysis), and that run."""
     for run in results.runs:
         names = {item.path for item in tracker.client.list_artifacts(run.info.run_id)}
         if RECONSTRUCTION_ARTIFACT in names:
             with _quiet_downloads():
                 return Path(tracker.client.download_artifacts(
-                    run.info.run_id, RECONSTRUCTION_ARTIFACT, str(folder)))
+                    run.info.run_id, RECONSTRUCTION_ARTIFACT, str(folder))), run
     return None

@@ -23,6 +23,7 @@ from reports.aggregates import (
     optimality_gap,
     probability_of_improvement,
     stratified_interval,
+    success_interval,
 )
 from reports.paper import PRIMARY, TABLE_I, TABLE_II, TABLE_III, PaperRow, PaperTable
 from reports.store import ANALYSIS_COLUMNS
@@ -121,7 +122,7 @@ def _cell(agent: str, protocol: str, episodes: pd.DataFrame, reps: int,
     success = [group["success"].to_numpy(float) for group in by_seed]
     lengths = [group["length"].to_numpy(float) for group in by_seed]
     return Cell(agent, protocol,
-                episode_interval(success, reps=reps, seed=[*seed, 0]),
+                success_interval(success, reps=reps, seed=[*seed, 0]),
                 episode_interval(lengths, success, reps=reps, seed=[*seed, 1]),
                 len(by_seed), len(episodes))
 
@@ -302,7 +303,9 @@ def to_markdown(report: Report) -> str:
     lines += [
         "Each cell: success % [95 % interval] / mean episode length of successes [95 % "
         "interval] (seeds, episodes). Intervals: percentile bootstrap over seeds, then over "
-        f"episodes within each seed ({report.reps} resamples, seed {report.seed}). Checkpoint: "
+        f"episodes within each seed ({report.reps} resamples, seed {report.seed}); a success "
+        "interval is widened to at least the Wilson score interval of its episodes pooled, so "
+        "a few episodes never give a zero-width interval. Checkpoint: "
         "the last of training. Imitation accuracy: mean over seeds [bootstrap over seeds].", ""]
     if spec.note:
         lines += [spec.note, ""]

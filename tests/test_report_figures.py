@@ -1,0 +1,102 @@
+"""Figures and intervals a reviewer accepts: success intervals never narrower than Wilson's,
+the paper's figures as labelled markers, readable legends, an episode-length figure that says
+when nothing succeeded, a success figure for any environment, loss curves compared one term at
+a time, and a reconstruction grid that names its run and seed."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import matplotlib.pyplot as plt
+import numpy as np
+import pandas as pd
+import pytest
+
+from benchmark.protocols import wilson_interval
+from reports import figures
+from reports.aggregates import episode_interval, success_interval
+from reports.tables import build_report, spec_for
+from tests.test_reports import golden_report, synthetic
+
+
+def test_few_failed_episodes_keep_the_wilson_width():
+    failures = [np.zeros(3), np.zeros(3), np.zeros(3)]
+    booted = episode_interval(failures, reps=500)
+    floored = success_interval(failures, reps=500)
+    assert (booted.low, booted.high) == (0.0, 0.0)  # what the bare bootstrap claims
+    assert floored.estimate == 0.0 and floored.low == 0.0
+    assert floored.high == pytest.approx(wilson_interval(0, 9)[1]) and floored.high > 0.29
+
+
+def test_wide_bootstrap_is_kept():
+    spread = [np.ones(20), np.zeros(20)]  # seeds disagree: wider than the pooled Wilson
+    floored = success_interval(spread, reps=500)
+    booted = episode_interval(spread, reps=500)
+    assert (floored.low, floored.high) == (booted.low, booted.high)
+
+
+def _labels(figure) -> list[str]:
+    return [text.get_text() for axis in figure.axes if axis.get_legend()
+            for text in axis.get_legend().get_texts()]
+
+
+def test_success_vs_skills_draws_the_paper_with_readable_legend():
+    figure = figures.success_by_skills(golden_report())
+    labels = _labels(figure)
+    plt.close(figure)
+    assert "cpv-naive: two tasks composed (a,a)" in labels
+    assert "paper Table III: CPV-FULL, n skills in a row" in labels
+    assert "paper Table III: SKILL, two tasks composed (a,a)" in labels
+    assert not any(label.endswith(" (a,a)") and ":" not in label for label in labels)
+
+
+def _failed_report():
+    episodes, runs = synthetic(["cpv-naive"], ["4-skills", "1,1"])
+    episodes = episodes.assign(success=False)
+    return build_report(spec_for("sota"), "smoke", episodes, runs, reps=200, seed=0)
+
+
+def test_episode_length_figure_says_nothing_succeeded():
+    figure = figures.episode_lengths(_failed_report())
+    texts = [text.get_text() for text in figure.axes[0].texts]
+    plt.close(figure)
+    assert any("no episode succeeded" in text for text in texts)
+
+
+def test_success_per_protocol_for_navigation():
+    report = _failed_report()
+    nav = dataclasses.replace(report, protocols=["nav-a", "nav-b"], cells={
+        ("cpv-naive", "nav-a"): report.cells["cpv-naive", "4-skills"],
+        ("cpv-naive", "nav-b"): dataclasses.replace(report.cells["cpv-naive", "1,1"],
+                                                    protocol="nav-b")})
+    assert figures.success_by_skills(nav) is None  # no skill counts to draw against
+    figure = figures.success_by_protocol(nav)
+    ticks = [tick.get_text() for tick in figure.axes[0].get_xticklabels()]
+    bars = figure.axes[0].patches
+    plt.close(figure)
+    assert ticks == ["nav-a", "nav-b"] and len(bars) == 2
+
+
+def test_training_curves_compare_one_term_at_a_time():
+    def curve(agent, scale):
+        return pd.DataFrame({"agent": agent, "seed": 0, "step": [1, 2, 3],
+                             "value": scale * np.array([3.0, 2.0, 1.0])})
+
+    curves = {"losses/action": pd.concat([curve("cpv-full", 1), curve("skill", 2)]),
+              "losses/reconstruction": curve("skill", 5),
+              "losses/total": pd.concat([curve("cpv-full", 9), curve("skill", 9)])}
+    figure = figures.training_curves(curves, ["cpv-full", "skill"])
+    shown = [axis for axis in figure.axes if axis.get_visible()]
+    titles = [axis.get_title() for axis in shown]
+    per_panel = [len(axis.get_lines()) for axis in shown]
+    plt.close(figure)
+    assert titles == ["losses/action", "losses/reconstruction"]  # never losses/total
+    assert per_panel == [2, 1]
+
+
+def test_reconstruction_names_agent_seed_and_rows():
+    figure = figures.reconstruction(np.zeros((300, 500, 3)), "skill", 2, "abcdef0123456789")
+    texts = " ".join(text.get_text() for text in figure.texts)
+    plt.close(figure)
+    assert "skill, seed 2 (run abcdef012345)" in texts
+    assert "knowledge part only" in texts and "skill part only" in texts
