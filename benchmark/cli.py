@@ -30,7 +30,8 @@ def _build_parser() -> argparse.ArgumentParser:
 
     run = commands.add_parser("run", help="train and evaluate a suite, tracked in MLflow")
     run.add_argument("--suite", required=True, help="built-in suite name or a .toml file")
-    run.add_argument("--preset", help="smoke, cpu or paper (default: the suite's)")
+    run.add_argument("--preset", help=f"{_preset_names()} (default: the suite's; a "
+                     "navigation suite may carry its own)")
     run.add_argument("--agents", type=csv_items,
                      help="comma-separated subset of the suite's agents")
     run.add_argument("--seeds", type=int_csv, help="comma-separated seeds")
@@ -44,7 +45,11 @@ def _build_parser() -> argparse.ArgumentParser:
                      help="torch CPU threads (default: torch's; 1 when sharing the machine)")
     run.add_argument("--workers", type=int, default=1,
                      help="units run at once, each in its own process (default 1)")
-    run.add_argument("--no-progress", action="store_true")
+    run.add_argument("--map-set", type=Path,
+                     help="navigation suites: the folder of map_server maps for the "
+                          "real-maps protocol (default .bench/maps, as `bench maps import`)")
+    run.add_argument("--no-progress", action="store_true",
+                     help="no progress bars (they are shown only on a terminal anyway)")
 
     commands.add_parser("agents", help="list registered agents and their config fields")
     commands.add_parser("suites", help="list built-in suites, presets and protocols")
@@ -52,17 +57,22 @@ def _build_parser() -> argparse.ArgumentParser:
     data = commands.add_parser("data", help="make or inspect datasets")
     data_commands = data.add_subparsers(dest="data_command", required=True, parser_class=_Parser)
     make = data_commands.add_parser("make", help="generate a dataset (cached by config hash)")
-    make.add_argument("--samples", type=int, default=50_000)
-    make.add_argument("--min-skills", type=int, default=1)
-    make.add_argument("--max-skills", type=int, default=3)
+    make.add_argument("--samples", type=int, default=50_000,
+                      help="demonstrations to generate (default 50000)")
+    make.add_argument("--min-skills", type=int, default=1,
+                      help="fewest skills in a task (default 1)")
+    make.add_argument("--max-skills", type=int, default=3,
+                      help="most skills in a task (default 3)")
     make.add_argument("--style", default="reference", help="expert style: reference or clean")
-    make.add_argument("--seed", type=int, default=0)
-    make.add_argument("--root", type=Path, default=Path(".bench/data"))
-    make.add_argument("--workers", type=int, default=2)
+    make.add_argument("--seed", type=int, default=0, help="generation seed (default 0)")
+    make.add_argument("--root", type=Path, default=Path(".bench/data"),
+                      help="folder of cached datasets (default .bench/data)")
+    make.add_argument("--workers", type=int, default=2,
+                      help="generator processes (default 2)")
     make.add_argument("--force", action="store_true", help="rebuild even when cached")
     info = data_commands.add_parser("info", help="summarise a dataset folder")
-    info.add_argument("path", type=Path)
-    info.add_argument("--json", action="store_true")
+    info.add_argument("path", type=Path, help="a dataset folder (under .bench/data)")
+    info.add_argument("--json", action="store_true", help="print the summary as JSON")
 
     analyze = commands.add_parser("analyze", help="analyses of tracked runs")
     analyses = analyze.add_subparsers(dest="analysis", required=True, parser_class=_Parser)
@@ -70,8 +80,10 @@ def _build_parser() -> argparse.ArgumentParser:
         "disentanglement", help="probe and decoder tests of a SKILL run's latent parts")
     disentangle.add_argument("--run", required=True, help="MLflow run id of a SKILL unit")
     disentangle.add_argument("--tracking-uri", help="MLflow store (default sqlite:///mlflow.db)")
-    disentangle.add_argument("--demonstrations", type=int, default=2500)
-    disentangle.add_argument("--held-out", type=int, default=500)
+    disentangle.add_argument("--demonstrations", type=int, default=2500,
+                             help="demonstrations the probes see (default 2500)")
+    disentangle.add_argument("--held-out", type=int, default=500,
+                             help="of those, held out to score the probes (default 500)")
 
     perf = commands.add_parser("perf", help="benchmarks (speed and memory)")
     perf_commands = perf.add_subparsers(dest="perf_command", required=True, parser_class=_Parser)
@@ -79,7 +91,8 @@ def _build_parser() -> argparse.ArgumentParser:
                        ("train", "training samples/s vs a bare torch loop"),
                        ("eval", "evaluation episodes/s of the six protocols")):
         sub = perf_commands.add_parser(name, help=text)
-        sub.add_argument("--output", type=Path, default=Path(f"perf-results/{name}.json"))
+        sub.add_argument("--output", type=Path, default=Path(f"perf-results/{name}.json"),
+                         help=f"JSON report file (default perf-results/{name}.json)")
         sub.add_argument("--quick", action="store_true", help="smaller sizes, seconds")
         if name == "train":
             sub.add_argument("--agents", type=csv_items,
@@ -109,10 +122,34 @@ def _register_extensions(commands: argparse._SubParsersAction) -> None:
     study_cli.register(commands)
 
 
+def _preset_names() -> str:
+    """The built-in presets, read from presets.toml without importing the harness."""
+    import tomllib
+    from importlib import resources
+
+    text = (resources.files("benchmark") / "suites" / "presets.toml").read_text()
+    return ", ".join(sorted(tomllib.loads(text)))
+
+
+def _with_map_set(suite, preset, map_set: Path | None):
+    """The preset with --map-set as its evaluation's map set (navigation suites only)."""
+    import dataclasses
+
+    if map_set is None:
+        return preset
+    if suite.environment != "navigation":
+        raise BenchError(f"--map-set is for navigation suites; suite {suite.name!r} is "
+                         f"{suite.environment}")
+    if not map_set.is_dir():
+        raise BenchError(f"--map-set {map_set}: no such folder (bench maps import --map-set "
+                         f"{map_set} FILE.yaml makes one)")
+    return dataclasses.replace(preset, eval={**preset.eval, "map_set": str(map_set)})
+
+
 def _command_run(args: argparse.Namespace) -> None:
-    from benchmark.reporting import print_summary
     from benchmark.runner import run_suite
     from benchmark.suites import load_suite, preset_for
+    from reports.console import next_commands, print_summary
 
     if args.threads is not None:
         if args.threads < 1:
@@ -121,12 +158,16 @@ def _command_run(args: argparse.Namespace) -> None:
 
         torch.set_num_threads(args.threads)
     suite = load_suite(args.suite)
-    preset = preset_for(suite, args.preset, args.observation)
+    preset = _with_map_set(suite, preset_for(suite, args.preset, args.observation),
+                           args.map_set)
     summary = run_suite(suite, preset, tracking_uri=args.tracking_uri, agents=args.agents,
                         seeds=args.seeds, work_dir=args.work_dir, force=args.force,
-                        device=args.device, progress=not args.no_progress,
+                        device=args.device,
+                        # bars redraw with carriage returns: only a terminal shows them right
+                        progress=not args.no_progress and sys.stderr.isatty(),
                         workers=args.workers)
-    print_summary(summary, f"{suite.name} / {preset.name}")
+    print_summary(summary, f"{suite.name} / {preset.name}", suite.agents, suite.protocols,
+                  next_commands(args.suite, preset.name, args.tracking_uri))
 
 
 def _command_agents(_: argparse.Namespace) -> None:

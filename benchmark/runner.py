@@ -13,6 +13,7 @@ import multiprocessing
 import os
 import signal
 import subprocess
+import sys
 import tempfile
 import time
 import warnings
@@ -248,6 +249,9 @@ def run_suite(suite: Suite, preset: Preset, tracking_uri: str | None = None,
     describe_experiment(tracker, experiment_id, suite.name, suite.description, env.name,
                         preset.name, list(suite.agents),
                         [env.get_protocol(name).slug for name in suite.protocols])
+    if len(todo) < len(units):
+        print(f"bench run: {len(units) - len(todo)} of {len(units)} units already finished, "
+              "skipped (--force runs them again)", file=sys.stderr, flush=True)
     if not todo:
         return _summary_from_store(tracker, experiment_id, keys, env)
     with (Heartbeat(tracker.set_tag) as heartbeat,
@@ -273,19 +277,37 @@ def run_suite(suite: Suite, preset: Preset, tracking_uri: str | None = None,
 
 
 def _run_units(job: UnitJob, tracker: Tracker, env: Environment, dataset: Any,
-               heartbeat: Heartbeat, first: int = 0) -> None:
+               heartbeat: Heartbeat, first: int = 0, announce: bool = True) -> None:
     """Run the job's units, starting at index ``first`` and wrapping round; a unit that
-    another process has finished or holds meanwhile is skipped."""
+    another process has finished or holds meanwhile is skipped. With ``announce``, a line
+    on stderr as each unit starts: unit k/n, elapsed time, ETA."""
     device = torch.device(job.device)
     partners = any(get_agent(unit.agent).needs_partners for unit, _ in job.todo)
     observation = job.preset.observation
     samplers = {"train": env.sampler(dataset, "train", observation, device, partners=partners),
                 "validation": env.sampler(dataset, "validation", observation, device)}
     eval_settings = env.eval_settings(job.preset.eval)
-    for unit, key in job.todo[first:] + job.todo[:first]:
+    started = time.monotonic()
+    for index, (unit, key) in enumerate(job.todo[first:] + job.todo[:first]):
+        if announce:
+            print(progress_line(index, len(job.todo), unit, time.monotonic() - started),
+                  file=sys.stderr, flush=True)
         _run_unit(tracker, job.experiment_id, job.parent_id, unit, key, job.suite, job.preset,
                   dataset, samplers, eval_settings, device, job.tags, job.work_dir,
                   job.progress, job.force, env, heartbeat)
+
+
+def _clock(seconds: float) -> str:
+    minutes, rest = divmod(int(seconds), 60)
+    return f"{minutes // 60}:{minutes % 60:02d}:{rest:02d}"
+
+
+def progress_line(done: int, total: int, unit: Unit, elapsed: float) -> str:
+    """'unit 3/6: skill seed 0; elapsed 0:01:10, ETA 0:01:10': the ETA assumes the units left
+    take as long on average as those done (none done: unknown)."""
+    eta = _clock(elapsed / done * (total - done)) if done else "unknown"
+    return (f"unit {done + 1}/{total}: {unit.agent} seed {unit.seed}; elapsed "
+            f"{_clock(elapsed)}, ETA {eta}")
 
 
 def _run_in_processes(job: UnitJob, workers: int, tracker: Tracker) -> None:
@@ -321,7 +343,7 @@ def _worker(job: UnitJob, first: int, parent: tuple[int, str | None]) -> None:
     dataset, _, _ = env.load_dataset(data_config, job.work_dir / "data", False)
     with Heartbeat(tracker.set_tag, watch=parent) as heartbeat:
         _run_units(dataclasses.replace(job, progress=False), tracker, env, dataset, heartbeat,
-                   first)
+                   first, announce=False)
 
 
 def _exit_on_sigterm(signum: int, _frame: object) -> None:
@@ -475,7 +497,8 @@ def _summary_from_store(tracker: Tracker, experiment_id: str, keys: set[str],
                          "protocol": env.get_protocol(protocol).name,
                          "success_rate": metrics.get(f"eval/{protocol}/success_rate"),
                          "episode_length": metrics.get(f"eval/{protocol}/episode_length"),
-                         "imitation_accuracy": metrics.get("eval/imitation_accuracy")})
+                         "imitation_accuracy": metrics.get("eval/imitation_accuracy"),
+                         "episodes": metrics.get(f"eval/{protocol}/episodes")})
     return pd.DataFrame(rows)
 
 

@@ -278,6 +278,10 @@ PARTNER_PAIR_KEYS = ("skill_start", "skill_end", "knowledge_start", "knowledge_e
 # The episode the current branch acts in under training_modes "acting" (ACTING_KEYS there).
 ACTING_KEYS = ("acting_start", "acting_current", "acting_end", "acting_action")
 PARTS = ("skill", "knowledge")
+# The partner terms read the batch's first samples only (the batch is drawn at random): on all
+# 128 the three extra encodings cost 1.4x a step, over issue 15's 1.3x budget. The similarity
+# loss keeps 63 negatives a sample; the distances, only watched, are means over 32 samples.
+SIMILARITY_ROWS, WATCH_ROWS = 64, 32
 
 
 def policy_pair_modes(modes: torch.Tensor, config: SkillConfig) -> torch.Tensor:
@@ -365,7 +369,6 @@ class SkillAgent(Agent):
         """Every loss of one batch (tensors, the total included); train_step minimises it."""
         self._check_batch(batch)
         config, model = self.config, self.model
-        size = batch["action"].shape[0]
         start, current, end, action = acting_episode(batch, config)
         # The rest of the task for L_C: from the reference (the paper's form) or, as CPV, from
         # the acting episode itself.
@@ -375,10 +378,11 @@ class SkillAgent(Agent):
                  rest_from]
         train_partners = config.similarity_weight > 0
         if train_partners:
-            pairs += self._partner_pairs(batch)
+            pairs += self._partner_pairs(batch, SIMILARITY_ROWS)
         means, log_variances = model.encode(torch.cat([pair[0] for pair in pairs]),
                                             torch.cat([pair[1] for pair in pairs]))
-        means, log_variances = means.split(size), log_variances.split(size)
+        sizes = [len(pair[0]) for pair in pairs]
+        means, log_variances = means.split(sizes), log_variances.split(sizes)
         mean_ref, mean_progress, mean_full, mean_rest = means[:4]
         logvar_ref, logvar_progress = log_variances[:2]
         latent_ref = self._latent(mean_ref, logvar_ref)
@@ -431,13 +435,16 @@ class SkillAgent(Agent):
             raise BenchError(f"batch lacks {', '.join(missing)}; a SKILL batch needs partner "
                              "targets (BatchSampler(..., partners=True))")
 
-    def _partner_pairs(self, batch: dict[str, torch.Tensor]
-                       ) -> list[tuple[torch.Tensor, torch.Tensor]]:
-        """(first, last) frame pairs of the demonstration (when the agent acts in another
-        episode) and of its skill and knowledge partners."""
-        demo = [(batch["start"], batch["end"])] if self.config.training_modes == "acting" else []
-        return [*demo, (batch["skill_start"], batch["skill_end"]),
-                (batch["knowledge_start"], batch["knowledge_end"])]
+    def _partner_pairs(self, batch: dict[str, torch.Tensor], rows: int,
+                       with_demo: bool | None = None) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """(first, last) frame pairs of the first ``rows`` samples: the demonstration's (by
+        default when the agent acts in another episode, where mean_full is not its), then its
+        skill and knowledge partners'."""
+        if with_demo is None:
+            with_demo = self.config.training_modes == "acting"
+        keys = ((("start", "end"),) if with_demo else ()) + (
+            ("skill_start", "skill_end"), ("knowledge_start", "knowledge_end"))
+        return [(batch[first][:rows], batch[last][:rows]) for first, last in keys]
 
     def _partner_terms(self, batch: dict[str, torch.Tensor], means: tuple[torch.Tensor, ...],
                        mean_full: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -446,14 +453,14 @@ class SkillAgent(Agent):
         (nothing when the batch has no partner pairs, as navigation's)."""
         if self.config.similarity_weight > 0:
             demo = means[4] if self.config.training_modes == "acting" else mean_full
-            return partner_terms(demo, means[-2], means[-1], self.config)
+            return partner_terms(demo[: len(means[-1])], means[-2], means[-1], self.config)
         if any(key not in batch for key in PARTNER_PAIR_KEYS):
             return {}
         with torch.no_grad():
-            pairs = [(batch["start"], batch["end"]), *self._partner_pairs(batch)[-2:]]
+            pairs = self._partner_pairs(batch, WATCH_ROWS, with_demo=True)
             encoded = self.model.encode(torch.cat([pair[0] for pair in pairs]),
                                         torch.cat([pair[1] for pair in pairs]))[0]
-            terms = partner_terms(*encoded.split(len(batch["start"])), self.config)
+            terms = partner_terms(*encoded.split(len(pairs[0][0])), self.config)
         return terms
 
     def _policy_gate(self, modes: torch.Tensor):

@@ -223,11 +223,11 @@ def test_training_modes_pick_the_frames_and_label_the_policy_reads(training_mode
     agent = get_agent("skill-fs")(make_config("skill-fs", {"training_modes": training_modes}),
                                   SHAPE, seed=0)
     batch = batch_of(MODE_SKILL)
-    base = float(agent.losses(batch)["losses/action"])
+    base = float(agent.losses(batch)["losses/action"].detach())
     for frame_key, label_key, changes in ((*read, True), (*ignored, False)):
         changed = dict(batch, **{frame_key: 1 - batch[frame_key],
                                  label_key: (batch[label_key] + 1) % 6})
-        assert (float(agent.losses(changed)["losses/action"]) != base) == changes
+        assert (float(agent.losses(changed)["losses/action"].detach()) != base) == changes
 
 
 def test_acting_modes_need_the_acting_episode_in_the_batch():
