@@ -17,6 +17,7 @@ import fcntl
 import hashlib
 import json
 import os
+import re
 import shutil
 import signal
 import tempfile
@@ -32,6 +33,46 @@ from benchmark.errors import BenchError
 MANIFEST = "manifest.json"
 SPLITS = ("train", "validation")
 _SCRATCH_MARK = ".tmp~"
+
+
+# --- names that become paths ---------------------------------------------------------------------
+_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,99}")
+
+
+def confined_name(value: object, what: str) -> str:
+    """``value`` as a name that becomes one path component (a suite's, a preset's): letters,
+    digits and ``._-``, not starting with a dot, so that it never leaves its folder."""
+    if not isinstance(value, str) or not _NAME.fullmatch(value) or ".." in value:
+        raise BenchError(f"{what} {str(value)[:80]!r} is not a plain name; allowed: up to 100 "
+                         "letters, digits, '.', '_' and '-', starting with a letter or digit "
+                         "(no '/' and no '..')")
+    return value
+
+
+def inside(folder: Path, path: Path, what: str) -> Path:
+    """``path`` resolved, refused unless it lies inside ``folder``."""
+    resolved, root = Path(path).resolve(), Path(folder).resolve()
+    if resolved != root and root not in resolved.parents:
+        raise BenchError(f"{what} {path} leaves its folder {root}")
+    return resolved
+
+
+def sqlite_tables(path: Path) -> set[str]:
+    """The tables of the SQLite file ``path`` (none when it is absent or empty), read without
+    changing a byte; BenchError when it is not an SQLite database."""
+    import sqlite3
+
+    path = Path(path)
+    if not path.is_file() or path.stat().st_size == 0:
+        return set()
+    try:
+        with contextlib.closing(sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True,
+                                                timeout=20)) as connection:
+            return {row[0] for row in connection.execute(
+                "SELECT name FROM sqlite_master WHERE type = 'table'")}
+    except sqlite3.DatabaseError as error:
+        raise BenchError(f"{path} is not an SQLite database ({error}); name a new file or "
+                         "a store made by this tool") from None
 
 
 # --- scratch names and abandoned writers -------------------------------------------------------

@@ -11,6 +11,7 @@ from typing import Any
 
 from benchmark.errors import BenchError
 from benchmark.protocols import get_protocol
+from benchmark.storage import confined_name
 
 SUITE_KEYS = {"name", "description", "agents", "protocols", "seeds", "preset", "agent_config",
               "observation", "environment", "presets", "reference_results"}
@@ -106,7 +107,7 @@ def load_suite(name_or_path: str) -> Suite:
                          f"{', '.join(sorted(SUITE_KEYS))}")
     try:
         suite = Suite(
-            name=str(data.get("name", path.stem)),
+            name=confined_name(data.get("name", path.stem), f"suite file {path}: name"),
             agents=tuple(_strings(data["agents"], "agents", path)),
             protocols=tuple(_strings(data["protocols"], "protocols", path)),
             seeds=tuple(_integers(data.get("seeds", [0]), path)),
@@ -176,6 +177,7 @@ def builtin_presets() -> list[str]:
 def load_preset(name: str, presets: dict[str, Any] | None = None) -> Preset:
     """A preset of presets.toml, or of ``presets`` (a suite's own) when given."""
     presets = presets or _read_toml(_suite_folder() / "presets.toml")
+    confined_name(name, "preset name")  # it names runs and folders
     if name not in presets:
         raise BenchError(f"unknown preset {name!r}; allowed: {', '.join(sorted(presets))}")
     data = presets[name]

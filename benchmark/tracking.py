@@ -20,7 +20,7 @@ from typing import Any
 
 from benchmark.claims import OWNER_TAG, STALE_TAG, Heartbeat, is_live, machine, owner_tags
 from benchmark.errors import BenchError
-from benchmark.storage import create_once
+from benchmark.storage import confined_name, create_once, inside, sqlite_tables
 
 DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
 KNOWN_SCHEMES = ("sqlite", "postgresql", "mysql", "mssql", "http", "https", "databricks")
@@ -94,20 +94,8 @@ def prepare_sqlite_store(path: Path) -> None:
 
 
 def _sqlite_tables(path: Path) -> set[str]:
-    """The tables of SQLite file ``path`` (none when it is absent or empty), read without
-    changing a byte; refused when it is not MLflow's."""
-    import sqlite3
-
-    if not path.is_file() or path.stat().st_size == 0:
-        return set()
-    try:
-        with contextlib.closing(sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True,
-                                                timeout=20)) as connection:
-            tables = {row[0] for row in connection.execute(
-                "SELECT name FROM sqlite_master WHERE type = 'table'")}
-    except sqlite3.DatabaseError as error:
-        raise BenchError(f"tracking store {path} is not an SQLite database ({error}); "
-                         "name a new file or an MLflow store") from None
+    """The tables of SQLite file ``path`` (none when absent or empty), refused unless MLflow's."""
+    tables = sqlite_tables(path)
     if tables and not {"alembic_version", "experiments", "runs"} <= tables:
         shown = ", ".join(sorted(tables)[:3]) + (", ..." if len(tables) > 3 else "")
         raise BenchError(f"tracking store {path} is another application's SQLite database "
@@ -210,7 +198,11 @@ class Tracker:
         from mlflow.exceptions import MlflowException
 
         root = _artifact_root(self.uri)
-        location = f"{root}/{name}" if root else None
+        location = None
+        if root:  # the experiment's artifacts stay under the store's artifact folder
+            folder = Path(self.uri[len("sqlite:///"):]).resolve().parent / "mlartifacts"
+            inside(folder, folder / name, f"experiment {name!r}: artifact folder")
+            location = f"{root}/{name}"
         try:
             return self.client.create_experiment(name, artifact_location=location)
         except MlflowException as error:
@@ -394,6 +386,9 @@ class Tracker:
         self.client.log_batch(run_id, tags=[RunTag(k, str(v)) for k, v in tags.items()])
 
     def log_artifact(self, run_id: str, path: Path, folder: str | None = None) -> None:
+        if folder is not None:
+            for part in folder.split("/"):
+                confined_name(part, "artifact folder")
         self.client.log_artifact(run_id, str(path), artifact_path=folder)
 
 

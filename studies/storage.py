@@ -7,11 +7,13 @@ machines.
 
 from __future__ import annotations
 
+import json
 import re
 import warnings
 from pathlib import Path
 
 from benchmark.errors import BenchError
+from benchmark.storage import sqlite_tables
 
 DEFAULT_STORAGE = "sqlite:///optuna.db"
 RDB_SCHEMES = ("sqlite", "postgresql", "mysql", "mssql", "oracle")
@@ -33,6 +35,7 @@ def check_storage(spec: str) -> str:
             raise BenchError(f"journal storage {spec!r} must be a file path")
         if not parent.is_dir():
             raise BenchError(f"journal storage {spec!r}: folder {parent} does not exist")
+        _check_journal(Path(spec).expanduser())
         return spec
     if scheme not in RDB_SCHEMES:
         raise BenchError(f"unknown storage scheme {scheme!r} in {redact(spec)!r}; allowed: "
@@ -42,9 +45,38 @@ def check_storage(spec: str) -> str:
         if not path or not Path(path).expanduser().resolve().parent.is_dir():
             raise BenchError(f"bad SQLite storage {spec!r}; expected sqlite:///PATH in an "
                              "existing folder")
+        _check_optuna_database(Path(path).expanduser())
     else:
         _check_reachable(spec, scheme)
     return spec
+
+
+def _check_journal(path: Path) -> None:
+    """An existing journal holds Optuna's records, one JSON object a line (a last line cut
+    short by a killed writer excepted, as Optuna reads it): anything else is refused before
+    Optuna appends to it or fails on it with a traceback."""
+    if not path.is_file():
+        return
+    with path.open("rb") as journal:
+        for number, line in enumerate(journal, 1):
+            if not line.endswith(b"\n") and line.startswith(b"{"):
+                return  # a record cut short: Optuna skips it
+            try:
+                record = json.loads(line)
+            except (ValueError, RecursionError):
+                record = None
+            if not isinstance(record, dict):
+                raise BenchError(f"journal storage {path}: line {number} is not an Optuna "
+                                 "journal record; name a new file or an Optuna journal")
+
+
+def _check_optuna_database(path: Path) -> None:
+    """An existing SQLite storage is Optuna's (or empty): another application's database or a
+    file that is not a database is refused untouched."""
+    tables = sqlite_tables(path)
+    if tables and not {"studies", "trials"} <= tables:
+        raise BenchError(f"study storage {path} is another application's SQLite database; "
+                         "refusing to write Optuna's tables into it")
 
 
 def _check_reachable(spec: str, scheme: str) -> None:

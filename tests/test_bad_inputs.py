@@ -14,6 +14,7 @@ to them rather than repeating them.)
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -302,6 +303,236 @@ CASES: dict[str, tuple[Callable[[Place], list[str]], tuple[str, ...]]] = {
 }
 
 
+# --- more builders: paths, manifests, stores, suites -----------------------------------------
+def with_uri(uri_of: Callable[[Place], str], build: Callable[[Place], list[str]] | None = None
+             ) -> Callable[[Place], list[str]]:
+    """``build`` (default: a plain run) with --tracking-uri replaced by ``uri_of(place)``."""
+    def make(place: Place) -> list[str]:
+        args = (build or command())(place)
+        uri = uri_of(place)
+        index = args.index("--tracking-uri") if "--tracking-uri" in args else None
+        if index is None:
+            return [*args, "--tracking-uri", uri]
+        return [*args[:index + 1], uri, *args[index + 2:]]
+
+    return make
+
+
+def fresh_store(place: Place) -> str:
+    """A store that does not exist yet: a refusal must not create it."""
+    return f"sqlite:///{place.root / 'fresh' / 'mlflow.db'}"
+
+
+def _fresh_folder(build: Callable[[Place], list[str]]) -> Callable[[Place], list[str]]:
+    def make(place: Place) -> list[str]:
+        (place.root / "fresh").mkdir(exist_ok=True)
+        return with_uri(fresh_store, build)(place)
+
+    return make
+
+
+def file_store(content: bytes) -> Callable[[Place], str]:
+    def uri(place: Place) -> str:
+        return f"sqlite:///{place.write('store.db', content)}"
+
+    return uri
+
+
+def foreign_database(place: Place, name: str = "shop.db") -> Path:
+    import sqlite3
+
+    path = place.root / "inputs" / name
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with contextlib.closing(sqlite3.connect(path)) as connection:
+        connection.execute("CREATE TABLE customers (id INTEGER PRIMARY KEY, name TEXT)")
+        connection.execute("INSERT INTO customers (name) VALUES ('Ada')")
+        connection.commit()
+    return path
+
+
+def read_only_store(place: Place) -> str:
+    path = Path(place.uri[len("sqlite:///"):])
+    path.chmod(0o444)
+    return place.uri
+
+
+def read_only_folder(place: Place) -> str:
+    folder = place.root / "locked"
+    folder.mkdir()
+    folder.chmod(0o555)
+    return f"sqlite:///{folder / 'mlflow.db'}"
+
+
+def journal(content: bytes) -> Callable[[Place], list[str]]:
+    return lambda place: study(place, str(place.write("journal.log", content)))
+
+
+def study_sqlite(path_of: Callable[[Place], Path]) -> Callable[[Place], list[str]]:
+    return lambda place: study(place, f"sqlite:///{path_of(place)}")
+
+
+def _files_entry(name: str) -> Callable[[dict], None]:
+    return lambda manifest: manifest["files"].update({name: "0" * 64})
+
+
+def _replace_manifest(text: str | bytes) -> Callable[[Path], None]:
+    def change(folder: Path) -> None:
+        path = folder / "manifest.json"
+        path.write_bytes(text if isinstance(text, bytes) else text.encode())
+
+    return change
+
+
+def _symlinked_data_file(folder: Path) -> None:
+    """train.npz moved outside the folder and linked back: the checksum still matches."""
+    outside = folder.parent / "elsewhere.npz"
+    (folder / "train.npz").rename(outside)
+    (folder / "train.npz").symlink_to(outside)
+
+
+def _data_file_is_a_folder(folder: Path) -> None:
+    (folder / "test_references.npz").unlink()
+    (folder / "test_references.npz").mkdir()
+
+
+def checkpoint_bytes(cut: Callable[[bytes], bytes] | None) -> Callable[[Place], list[str]]:
+    def build(place: Place) -> list[str]:
+        path = unit_checkpoint(place)
+        agent = get_agent("cpv-full")(make_config("cpv-full"), observation_shape("symbolic"),
+                                      "cpu", 0)
+        save_checkpoint(agent, path, extra={"step": 5})
+        if cut is None:
+            path.unlink()
+            path.mkdir()
+        else:
+            path.write_bytes(cut(path.read_bytes()))
+        return place.run()
+
+    return build
+
+
+def suite_preset(table: str, *extra: str) -> Callable[[Place], list[str]]:
+    """A suite file with its own preset ``tiny`` (``table``: the lines of [presets.tiny])."""
+    text = SUITE + 'preset = "tiny"\n[presets.tiny]\n' + table
+    return suite_file(text, "--preset", "tiny", *extra)
+
+
+TINY = 'observation = "symbolic"\n'
+CHECKSUM = "0" * 64
+
+MORE_CASES: dict[str, tuple[Callable[[Place], list[str]], tuple[str, ...]]] = {
+    # paths confined: suite names, preset names, manifest entries, data files
+    "suite-name-climbs-out": (suite_file(SUITE.replace('"mine"', '"../../../x"')),
+                              ("name", "'../../../x'")),
+    "suite-name-absolute": (suite_file(SUITE.replace('"mine"', '"/tmp/x"')), ("name",)),
+    "suite-name-with-a-slash": (suite_file(SUITE.replace('"mine"', '"a/b"')), ("name",)),
+    "suite-name-hidden": (suite_file(SUITE.replace('"mine"', '".."')), ("name",)),
+    "suite-name-not-a-string": (suite_file(SUITE.replace('"mine"', "3")), ("name",)),
+    "suite-own-preset-name-climbs-out": (
+        suite_file(SUITE + '[presets."../p"]\n' + TINY, "--preset", "../p"), ("preset",)),
+    "info-manifest-entry-climbs-out": (info_of(_manifest_edit(_files_entry(
+        "../../../../etc/passwd"))), ("unexpected file entry",)),
+    "info-manifest-entry-absolute": (info_of(_manifest_edit(_files_entry("/etc/passwd"))),
+                                     ("unexpected file entry",)),
+    "info-data-file-is-a-symlink": (info_of(_symlinked_data_file), ("train.npz",)),
+    "info-data-file-is-a-folder": (info_of(_data_file_is_a_folder), ("test_references.npz",)),
+    # dataset manifests of the wrong shape
+    "info-manifest-a-list": (info_of(_replace_manifest("[1, 2]")), ("JSON object",)),
+    "info-manifest-a-number": (info_of(_replace_manifest("42")), ("JSON object",)),
+    "info-manifest-empty": (info_of(_replace_manifest("")), ("manifest",)),
+    "info-manifest-deeply-nested": (info_of(_replace_manifest("[" * 100_000)), ("manifest",)),
+    "info-manifest-not-utf8": (info_of(_replace_manifest(b"\xff\xfe{}")), ("manifest",)),
+    "info-manifest-files-not-a-table": (
+        info_of(_manifest_edit(lambda m: m.update(files="x"))), ("files",)),
+    "info-manifest-config-not-a-table": (
+        info_of(_manifest_edit(lambda m: m.update(config=[1]))), ("config",)),
+    "info-manifest-checksum-missing": (
+        info_of(_manifest_edit(lambda m: m["files"].pop("train.npz"))), ("train.npz",)),
+    "info-no-manifest": (info_of(lambda folder: (folder / "manifest.json").unlink()),
+                         ("manifest.json",)),
+    "info-data-file-missing": (info_of(lambda folder: (folder / "train.npz").unlink()),
+                               ("train.npz",)),
+    "info-not-a-folder": (lambda place: ["data", "info", str(place.write("x.txt", "x"))],
+                          ("x.txt",)),
+    # stores: a refusal creates none; foreign, broken and read-only stores are refused untouched
+    "tracking-fresh-store-unknown-agent": (
+        _fresh_folder(command("--agents", "cpv-huge")), ("'cpv-huge'",)),
+    "tracking-fresh-store-garbage-checkpoint": (_fresh_folder(garbage_checkpoint),
+                                                ("checkpoint",)),
+    "tracking-fresh-store-dataset-wrong-counts": (_fresh_folder(dataset_wrong_counts),
+                                                  ("samples = 256",)),
+    "tracking-fresh-store-pickled-checkpoint": (_fresh_folder(pickled_checkpoint),
+                                                ("weights",)),
+    "tracking-not-a-database": (with_uri(file_store(b"hello, this is text\n" * 100)),
+                                ("not an SQLite database",)),
+    "tracking-another-applications-database": (
+        with_uri(lambda place: f"sqlite:///{foreign_database(place)}"),
+        ("another application's", "customers")),
+    "tracking-read-only-file": (with_uri(read_only_store), ("read-only",)),
+    "tracking-read-only-folder": (with_uri(read_only_folder), ("read-only",)),
+    "tracking-unknown-scheme": (command("--tracking-uri", "ftp://example.org/x"), ("'ftp",)),
+    "tracking-file-store": (command("--tracking-uri", "./mlruns"), ("mlruns",)),
+    "tracking-sqlite-folder-missing": (
+        with_uri(lambda place: f"sqlite:///{place.root / 'absent' / 'mlflow.db'}"),
+        ("does not exist",)),
+    "tracking-sqlite-no-path": (command("--tracking-uri", "sqlite://"), ("sqlite://",)),
+    "study-journal-garbage": (journal(b"garbage\n"), ("journal", "line 1")),
+    "study-journal-json-not-a-record": (journal(b"[1, 2]\n"), ("journal",)),
+    "study-journal-garbage-after-a-record": (journal(b'{"op_code": 0}\nnot json\n'),
+                                             ("line 2",)),
+    "study-sqlite-not-a-database": (
+        study_sqlite(lambda place: place.write("optuna.db", b"not a database" * 100)),
+        ("not an SQLite database",)),
+    "study-sqlite-another-applications-database": (
+        study_sqlite(lambda place: foreign_database(place, "optuna.db")),
+        ("another application's",)),
+    "study-unknown-scheme": (lambda place: study(place, "ftp://example.org/x"), ("'ftp'",)),
+    # checkpoints
+    "checkpoint-empty-file": (checkpoint_bytes(lambda data: b""), ("checkpoint",)),
+    "checkpoint-truncated": (checkpoint_bytes(lambda data: data[: len(data) // 2]),
+                             ("checkpoint",)),
+    "checkpoint-is-a-folder": (checkpoint_bytes(None), ("checkpoint",)),
+    # suite files
+    "suite-malformed-toml": (suite_file("name = \n"), ("suite.toml",)),
+    "suite-unknown-key": (suite_file(SUITE + "colour = 1\n"), ("'colour'",)),
+    "suite-agents-missing": (suite_file(SUITE.replace('agents = ["cpv-full"]\n', "")),
+                             ("agents",)),
+    "suite-protocols-empty": (suite_file(SUITE.replace('["1,1"]', "[]")), ("protocols",)),
+    "suite-protocol-unknown": (suite_file(SUITE.replace('["1,1"]', '["9,9"]')), ("9,9",)),
+    "suite-seed-negative": (suite_file(SUITE.replace("[0]", "[-1]")), ("seeds",)),
+    "suite-seed-a-boolean": (suite_file(SUITE.replace("[0]", "[true]")), ("seeds",)),
+    "suite-observation-unknown": (suite_file(SUITE + 'observation = "smell"\n'), ("'smell'",)),
+    "suite-agent-config-not-a-table": (suite_file(SUITE + "agent_config = 3\n"),
+                                       ("agent_config",)),
+    "suite-presets-entry-not-a-table": (suite_file(SUITE + "[presets]\ntiny = 3\n"),
+                                        ("presets.tiny",)),
+    "suite-reference-results-not-tables": (suite_file(SUITE + "reference_results = [1]\n"),
+                                           ("reference_results",)),
+    "suite-file-missing": (lambda place: place.run(suite=str(place.root / "absent.toml")),
+                           ("absent.toml",)),
+    "suite-builtin-unknown": (lambda place: place.run(suite="nosuch"), ("'nosuch'",)),
+    "suite-own-preset-unknown-key": (suite_preset(TINY + "colour = 1\n"), ("'colour'",)),
+    "suite-own-preset-observation-missing": (suite_preset('device = "cpu"\n'),
+                                             ("observation",)),
+    "suite-own-preset-imitation-samples-zero": (suite_preset(TINY + "imitation_samples = 0\n"),
+                                                ("imitation_samples",)),
+    "suite-own-preset-dataset-not-a-table": (suite_preset(TINY + "dataset = 3\n"),
+                                             ("dataset",)),
+    "suite-own-preset-device-not-a-string": (suite_preset(TINY + "device = 3\n"), ("device",)),
+    "suite-own-preset-unknown": (suite_preset(TINY, "--preset", "huge"), ("'huge'",)),
+    # command line
+    "command-unknown-option": (command("--colour", "red"), ("--colour",)),
+    "command-seeds-not-numbers": (command("--seeds", "a,b"), ("'a,b'",)),
+    "command-device-unknown": (command("--device", "tpu"), ("'tpu'",)),
+    "command-observation-unknown": (command("--observation", "smell"), ("'smell'",)),
+    "command-preset-unknown": (command("--preset", "huge"), ("'huge'",)),
+    "command-workers-negative": (command("--workers", "-1"), ("-1",)),
+    "command-no-suite": (lambda place: ["run", "--preset", "smoke"], ("--suite",)),
+    "command-unknown-command": (lambda place: ["fly"], ("'fly'",)),
+}
+CASES.update(MORE_CASES)
+
+
 @pytest.fixture
 def place(tmp_path, tracking_uri, work_dir, smoke_dataset, monkeypatch) -> Place:
     monkeypatch.chdir(tmp_path)  # a stray ./mlflow.db or ./.bench would show in the snapshot
@@ -331,9 +562,10 @@ def test_bad_input_is_one_line_and_changes_nothing(case, place, capsys):
 
 
 def test_the_corpus_is_broad():
-    assert len(CASES) >= 20
+    assert len(CASES) >= 100
     kinds = {name.split("-")[0] for name in CASES}
-    assert {"suite", "dataset", "info", "checkpoint", "tracking", "study", "map"} <= kinds
+    assert {"suite", "dataset", "info", "checkpoint", "tracking", "study", "map",
+            "command"} <= kinds
 
 
 # --- safe by default ---------------------------------------------------------------------------
