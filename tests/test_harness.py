@@ -465,6 +465,7 @@ def test_step_caps_are_recorded_and_honoured(trained_agent, dataset):
 # 6. Failures end runs as FAILED or KILLED, never RUNNING ---------------------------------------
 @pytest.mark.parametrize("fault, status", [(RuntimeError, "FAILED"),
                                            (KeyboardInterrupt, "KILLED")])
+@pytest.mark.slow
 def test_fault_marks_runs(fault, status, tmp_path, tracking_uri, work_dir, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
 

@@ -27,7 +27,8 @@ from benchmark.suites import load_preset, load_suite
 from benchmark.tracking import Tracker
 from tests.test_ui import free_port, wait_for
 
-pytestmark = pytest.mark.usefixtures("torch_one_thread", "isolated_mlflow")
+# Every test reads one smoke-suite run (and one opens a browser): `make check` runs them.
+pytestmark = [pytest.mark.usefixtures("torch_one_thread", "isolated_mlflow"), pytest.mark.slow]
 ROOT = Path(__file__).resolve().parents[1]
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 # What Chromium needs here: no sandbox as root, and no background connections, which this

@@ -106,6 +106,7 @@ def test_bad_report_input_is_one_line_and_writes_nothing(case, smoke_store, tmp_
 
 
 @pytest.mark.parametrize("change", ["agent config", "preset", "suite without a file"])
+@pytest.mark.slow
 def test_report_holds_only_the_current_config(change, tracking_uri, work_dir):
     """Two smoke runs of one suite with different configs in one store: seeds 0 and 1 at the
     old config, then seed 0 at the new one. The report holds seed 0 of the new config only,
