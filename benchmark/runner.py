@@ -362,7 +362,12 @@ def _check_checkpoints(todo: list[tuple[Unit, str]], env: Environment, preset: P
         agent = get_agent(unit.agent)(make_config(unit.agent, unit.config), shape, "cpu",
                                       unit.seed)
         try:
-            load_checkpoint(agent, path)
+            step = load_checkpoint(agent, path).get("step", 0)
+            steps = TrainSettings(**preset.train).steps
+            # A stored step the preset could not have written (the key holds the preset).
+            if not isinstance(step, int) or isinstance(step, bool) or not 0 <= step <= steps:
+                raise BenchError(f"it holds step {step!r}; allowed: 0..{steps}, the preset's "
+                                 "steps")
         except BenchError as error:
             raise BenchError(f"checkpoint {path} of {unit.agent} seed {unit.seed}: "
                              f"{str(error).replace(str(path), 'it')} (--force trains afresh)"

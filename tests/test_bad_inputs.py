@@ -411,6 +411,17 @@ def checkpoint_bytes(cut: Callable[[bytes], bytes] | None) -> Callable[[Place], 
     return build
 
 
+def checkpoint_step(step: object) -> Callable[[Place], list[str]]:
+    """The unit's own checkpoint, with a stored step it could not have written."""
+    def build(place: Place) -> list[str]:
+        agent = get_agent("cpv-full")(make_config("cpv-full"), observation_shape("symbolic"),
+                                      "cpu", 0)
+        save_checkpoint(agent, unit_checkpoint(place), extra={"step": step})
+        return place.run()
+
+    return build
+
+
 def suite_preset(table: str, *extra: str) -> Callable[[Place], list[str]]:
     """A suite file with its own preset ``tiny`` (``table``: the lines of [presets.tiny])."""
     text = SUITE + 'preset = "tiny"\n[presets.tiny]\n' + table
@@ -492,6 +503,9 @@ MORE_CASES: dict[str, tuple[Callable[[Place], list[str]], tuple[str, ...]]] = {
     "checkpoint-truncated": (checkpoint_bytes(lambda data: data[: len(data) // 2]),
                              ("checkpoint",)),
     "checkpoint-is-a-folder": (checkpoint_bytes(None), ("checkpoint",)),
+    "checkpoint-step-negative": (checkpoint_step(-3), ("step -3", "0..20")),
+    "checkpoint-step-not-a-number": (checkpoint_step("ten"), ("step 'ten'",)),
+    "checkpoint-step-beyond-the-preset": (checkpoint_step(10**6), ("step 1000000", "0..20")),
     # suite files
     "suite-malformed-toml": (suite_file("name = \n"), ("suite.toml",)),
     "suite-unknown-key": (suite_file(SUITE + "colour = 1\n"), ("'colour'",)),
