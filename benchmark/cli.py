@@ -143,6 +143,11 @@ def _with_map_set(suite, preset, map_set: Path | None):
     if not map_set.is_dir():
         raise BenchError(f"--map-set {map_set}: no such folder (bench maps import --map-set "
                          f"{map_set} FILE.yaml makes one)")
+    from benchmark.navigation.protocols import DEFAULT_MAP_SET
+
+    if Path(preset.eval.get("map_set", DEFAULT_MAP_SET)) == map_set:
+        return preset  # the map set the preset names already: unit keys stay the same
+    # Another map set is another evaluation: it is part of the units' keys, as it should be.
     return dataclasses.replace(preset, eval={**preset.eval, "map_set": str(map_set)})
 
 

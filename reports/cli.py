@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 DEFAULT_REPS = 2000
@@ -20,7 +21,8 @@ def register(commands: argparse._SubParsersAction) -> None:
     parser.add_argument("--reps", type=int, default=DEFAULT_REPS, help="bootstrap resamples")
     parser.add_argument("--seed", type=int, default=0, help="bootstrap seed")
     parser.add_argument("--no-mlflow", action="store_true", help="do not log a report run")
-    parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--no-progress", action="store_true",
+                        help="no progress bars (they are shown only on a terminal anyway)")
     parser.set_defaults(handler=_command_report)
 
 
@@ -31,7 +33,7 @@ def _command_report(args: argparse.Namespace) -> None:
     out = args.out or Path("bench-reports") / Path(args.suite).stem
     report, written, run_id = make_report(args.suite, out, args.tracking_uri, args.preset,
                                           args.reps, args.seed, not args.no_mlflow,
-                                          not args.no_progress)
+                                          not args.no_progress and sys.stderr.isatty())
     print(to_markdown(report).split("\n## ")[0].rstrip())
     print(f"\nwrote {len(written)} files to {out}"
           + (f"; logged as MLflow run {run_id}" if run_id else ""))
@@ -42,10 +44,12 @@ def register_ui(commands: argparse._SubParsersAction) -> None:
     parser = commands.add_parser("ui", help="the MLflow UI (and Optuna dashboard) on 127.0.0.1")
     parser.add_argument("--tracking-uri", help="MLflow store (default sqlite:///mlflow.db)")
     parser.add_argument("--suite", help="print the address of this suite's experiment")
-    parser.add_argument("--port", type=int, default=5000)
+    parser.add_argument("--port", type=int, default=5000,
+                        help="port of the MLflow UI on 127.0.0.1 (default 5000)")
     parser.add_argument("--study-storage", help="also serve optuna-dashboard on this Optuna "
                         "storage (URL or journal file), if installed")
-    parser.add_argument("--dashboard-port", type=int, default=8080)
+    parser.add_argument("--dashboard-port", type=int, default=8080,
+                        help="port of optuna-dashboard (default 8080)")
     parser.set_defaults(handler=_command_ui)
 
 

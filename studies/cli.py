@@ -20,7 +20,9 @@ DEFAULT_PROTOCOLS = "4-skills,1_1,2_2"
 def _common(parser: argparse.ArgumentParser) -> None:
     from studies.storage import DEFAULT_STORAGE
 
-    parser.add_argument("--preset", default="cpu", help="training budget (default cpu)")
+    parser.add_argument("--preset", default="cpu",
+                        help="training budget per trial: smoke, cpu, paper or prototype "
+                        "(default cpu; the output names the preset used)")
     parser.add_argument("--protocols", default=DEFAULT_PROTOCOLS,
                         help="comma-separated protocols of the objective; 1_1 for 1,1 "
                         f"(default {DEFAULT_PROTOCOLS})")
@@ -36,11 +38,13 @@ def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=1, help="local processes")
     parser.add_argument("--pruner", default="wilcoxon",
                         help="wilcoxon, median, none or threshold:LOW")
-    parser.add_argument("--sampler-seed", type=int, default=0)
+    parser.add_argument("--sampler-seed", type=int, default=0,
+                        help="seed of the TPE sampler (default 0)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per worker")
     parser.add_argument("--tracking-uri", help="MLflow store (default sqlite:///mlflow.db)")
-    parser.add_argument("--work-dir", type=Path, default=Path(".bench"))
-    parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--work-dir", type=Path, default=Path(".bench"),
+                        help="datasets and checkpoints (default .bench)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
 def register(commands: argparse._SubParsersAction) -> None:
@@ -51,16 +55,20 @@ def register(commands: argparse._SubParsersAction) -> None:
     for name, (agent, field, low, high, log) in STUDIES.items():
         sub = kinds.add_parser(name, help=f"search {field} of {agent} "
                                f"({'log ' if log else ''}{low} .. {high})")
-        sub.add_argument("--agent", default=agent)
-        sub.add_argument("--low", type=float, default=low)
-        sub.add_argument("--high", type=float, default=high)
+        sub.add_argument("--agent", default=agent,
+                         help=f"the agent whose {field} is searched (default {agent})")
+        sub.add_argument("--low", type=float, default=low,
+                         help=f"lowest value tried (default {low})")
+        sub.add_argument("--high", type=float, default=high,
+                         help=f"highest value tried (default {high})")
         sub.set_defaults(field=field, log=log)
         _common(sub)
     generic = kinds.add_parser("field", help="search any numeric config field of an agent")
-    generic.add_argument("--agent", required=True)
-    generic.add_argument("--field", required=True)
-    generic.add_argument("--low", type=float, required=True)
-    generic.add_argument("--high", type=float, required=True)
+    generic.add_argument("--agent", required=True, help="a registered agent (bench agents)")
+    generic.add_argument("--field", required=True,
+                         help="a numeric config field of that agent (bench agents lists them)")
+    generic.add_argument("--low", type=float, required=True, help="lowest value tried")
+    generic.add_argument("--high", type=float, required=True, help="highest value tried")
     generic.add_argument("--log", action="store_true", help="sample on a log scale")
     _common(generic)
     study.set_defaults(handler=_command_study)
