@@ -11,8 +11,8 @@ so it serves every registered agent (plugins included) without touching their co
   same tensors, only laid out differently; sums may run in another order, so losses agree to
   float rounding (tests/test_acceleration.py states the tolerances).
 
-Where the hardware lacks what an acceleration needs it falls back to "plain" and says so in
-``Accelerated.applied``; channels-last needs nothing, so today it always applies.
+An acceleration applies on the devices where it was measured faster (MEASURED_DEVICES); on any
+other device the agent stays plain and ``Accelerated.applied`` says so.
 """
 
 from __future__ import annotations
@@ -30,6 +30,9 @@ from benchmark.errors import BenchError
 ACCELERATIONS = ("plain", "channels-last")
 IMAGE_DIMS = 4  # (N, C, H, W): the tensors that have a memory format to choose
 ACTING_METHODS = ("encode_task", "action_logits")
+MEASURED_DEVICES = {"channels-last": ("cpu",)}
+"""Device types where an acceleration measured faster than "plain" (bench perf train); cuDNN
+has its own layout preferences, unmeasured here."""
 
 
 @dataclass(frozen=True)
@@ -62,6 +65,14 @@ def _with_channels_last_inputs(method: Callable[..., Any]) -> Callable[..., Any]
     return wrapped
 
 
+def _run_channels_last(agent: Agent) -> None:
+    # Module.to converts each parameter's data in place: the optimiser keeps its tensors.
+    agent.model.to(memory_format=torch.channels_last)
+    # Instance attributes shadow the class's methods, so only this agent changes.
+    for name in ("train_step", *ACTING_METHODS):
+        setattr(agent, name, _with_channels_last_inputs(getattr(agent, name)))
+
+
 def check_acceleration(acceleration: str) -> str:
     """``acceleration`` if it is one of ACCELERATIONS, else a one-line BenchError."""
     if acceleration not in ACCELERATIONS:
@@ -82,13 +93,12 @@ def accelerate(agent: Agent, acceleration: str) -> Accelerated:
             raise BenchError(f"agent {agent.name} already runs acceleration "
                              f"{current.requested!r}; build a fresh agent for {acceleration!r}")
         return current
-    if acceleration == "channels-last":
-        # Module.to converts each parameter's data in place: the optimiser keeps its tensors.
-        agent.model.to(memory_format=torch.channels_last)
-        # Instance attributes shadow the class's methods, so only this agent changes.
-        for name in ("train_step", *ACTING_METHODS):
-            setattr(agent, name, _with_channels_last_inputs(getattr(agent, name)))
-    done = Accelerated(requested=acceleration, applied=acceleration)
+    applied = acceleration
+    if agent.device.type not in MEASURED_DEVICES.get(acceleration, (agent.device.type,)):
+        applied = "plain"
+    if applied == "channels-last":
+        _run_channels_last(agent)
+    done = Accelerated(requested=acceleration, applied=applied)
     agent.acceleration = done  # type: ignore[attr-defined]
     return done
 

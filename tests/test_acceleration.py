@@ -73,7 +73,7 @@ def _assert_gradients_close(plain, fast, precision: str) -> None:
 def test_accelerated_step_gives_the_plain_losses_and_gradients(dataset, name, observation,
                                                                precision):
     plain, fast = _agent(name, observation), _agent(name, observation)
-    accelerate(fast, "channels-last")
+    assert accelerate(fast, "channels-last").applied == "channels-last"
     batch = _batch(dataset, observation, plain.needs_partners)
     expected, actual = _step(plain, batch, precision), _step(fast, batch, precision)
     assert actual.keys() == expected.keys()
@@ -115,6 +115,16 @@ def test_accelerate_is_idempotent_and_refuses_unknown_or_conflicting_values():
     with pytest.raises(BenchError, match="unknown acceleration 'fast'; allowed: "
                                          + ", ".join(ACCELERATIONS)):
         accelerate(_agent("cpv-naive", "symbolic"), "fast")
+
+
+def test_an_unmeasured_device_stays_plain():
+    agent = _agent("cpv-full", "symbolic")
+    agent.device = torch.device("cuda")  # only the decision is tested: nothing runs there
+    done = accelerate(agent, "channels-last")
+    assert (done.requested, done.applied) == ("channels-last", "plain")
+    assert "train_step" not in vars(agent)
+    assert not any(p.is_contiguous(memory_format=torch.channels_last) and not p.is_contiguous()
+                   for p in agent.model.parameters())
 
 
 def test_to_channels_last_reorders_only_image_shaped_tensors():
