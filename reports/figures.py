@@ -170,8 +170,10 @@ def reconstruction(image: np.ndarray, agent: str, seed: int, run_id: str):
     legend of what its rows show."""
     height, width = image.shape[:2]
     total = height + 120  # pixels at dpi 100: 80 above the grid for the title, 40 below
-    figure = plt.figure(figsize=(width / 100, total / 100))
-    axis = figure.add_axes((0, 40 / total, 1, height / total))
+    across = max(width, 900)  # room for the title and the legend line on a narrow grid
+    figure = plt.figure(figsize=(across / 100, total / 100))
+    axis = figure.add_axes(((1 - width / across) / 2, 40 / total, width / across,
+                            height / total))
     axis.imshow(image)
     axis.axis("off")
     figure.text(0.5, 0.985, f"{agent}, seed {seed} (run {run_id[:12]}): reconstructions of "
