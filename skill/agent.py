@@ -104,8 +104,10 @@ class SkillConfig:
     the latent, each gated by the type of the pair it reads (the paper: "for each training
     pair, gradient flow and parameter updates only occur for the subdivision of the latent
     space which is shared"): L_a, L_P and L_C read the reference against the episode the agent
-    acts in, a skill pair (same skill list, another world) unless that episode is the knowledge
-    partner (training_modes 'acting', knowledge mode: a knowledge pair); the partner similarity
+    acts in: in CraftWorld a skill pair (same skill list, another world) unless that episode is
+    the knowledge partner (training_modes 'acting', knowledge mode: a knowledge pair); in
+    navigation, whose reference is the episode's own task, a pair that shares both, so there
+    'all' gates only the reconstruction, like 'reconstruction' (policy_pair_modes); the similarity
     loss reads only the shared part by construction. The forward pass, the policy's input
     included, still uses the whole latent."""
     training_modes: str = field(default="target", metadata={LATER_FIELD: True})
@@ -284,14 +286,18 @@ PARTS = ("skill", "knowledge")
 SIMILARITY_ROWS, WATCH_ROWS = 64, 32
 
 
-def policy_pair_modes(modes: torch.Tensor, config: SkillConfig) -> torch.Tensor:
+def policy_pair_modes(batch: dict[str, torch.Tensor], config: SkillConfig) -> torch.Tensor:
     """Pair type of the losses that read the reference against the acting episode (L_a, L_P,
-    L_C), for gate_scope 'all': a skill pair (same skill list, another world), except where the
-    agent acts in the knowledge partner (training_modes 'acting'), a knowledge pair."""
-    skill = torch.full_like(modes, MODE_SKILL)
+    L_C), for gate_scope 'all'. The batch's "policy_pair" says what the reference shares with
+    the demonstration: CraftWorld's sampler gives a skill pair (the same skill list in another
+    world); a batch that does not say shares both (navigation, whose reference is the episode's
+    own task), and nothing is gated. Where the agent acts in the knowledge partner
+    (training_modes 'acting'), a knowledge pair."""
+    modes = batch["mode"]
+    shared = batch.get("policy_pair", torch.full_like(modes, MODE_ORIGINAL))
     if config.training_modes == "acting":
-        return torch.where(modes == MODE_KNOWLEDGE, MODE_KNOWLEDGE, skill)
-    return skill
+        return torch.where(modes == MODE_KNOWLEDGE, MODE_KNOWLEDGE, shared)
+    return shared
 
 
 def acting_episode(batch: dict[str, torch.Tensor], config: SkillConfig
@@ -390,7 +396,7 @@ class SkillAgent(Agent):
 
         # Under gate_scope "all" the losses of the (reference, acting episode) pair reach only
         # the part that pair shares; the values (and so the policy's input) are unchanged.
-        policy_gate = self._policy_gate(batch["mode"])
+        policy_gate = self._policy_gate(batch)
         logits = model.act(policy_gate(latent_ref) - policy_gate(latent_progress), current)
         action_loss = F.cross_entropy(logits, action, reduction="none")
         reconstruction = self._reconstruction(batch, latent_ref, latent_progress)
@@ -463,13 +469,13 @@ class SkillAgent(Agent):
             terms = partner_terms(*encoded.split(len(pairs[0][0])), self.config)
         return terms
 
-    def _policy_gate(self, modes: torch.Tensor):
+    def _policy_gate(self, batch: dict[str, torch.Tensor]):
         """latent -> latent gated by the (reference, acting episode) pair's type under
         gate_scope 'all'; unchanged otherwise."""
         config = self.config
         if config.gate_scope != "all":
             return lambda latent: latent
-        mask = partition_mask(policy_pair_modes(modes, config), config.latent_dim,
+        mask = partition_mask(policy_pair_modes(batch, config), config.latent_dim,
                               config.skill_size)
         return lambda latent: gate(latent, mask)
 

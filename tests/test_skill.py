@@ -41,6 +41,7 @@ def batch_of(mode: int, size: int = 6, seed: int = 0,
              for key in FRAME_KEYS + PARTNER_KEYS + PARTNER_PAIR_KEYS + ACTING_KEYS}
     batch["action"] = torch.randint(0, 6, (size,), generator=generator)
     batch["acting_action"] = torch.randint(0, 6, (size,), generator=generator)
+    batch["policy_pair"] = torch.full((size,), MODE_SKILL, dtype=torch.int64)  # CraftWorld's
     batch["mode"] = torch.full((size,), mode, dtype=torch.int64)
     batch["ref_mode"] = torch.full((size,), mode if ref_mode is None else ref_mode,
                                    dtype=torch.int64)
@@ -143,6 +144,18 @@ def test_gate_scope_all_keeps_the_reconstruction_gates(training_modes, mode, ski
     skill, knowledge = latent_gradients("skill-fs", mode, "losses/reconstruction", overrides={
         "gate_scope": "all", "training_modes": training_modes})
     assert (skill > 0) == skill_open and (knowledge > 0) == knowledge_open
+
+
+@pytest.mark.parametrize("loss", POLICY_LOSSES)
+def test_gate_scope_all_gates_nothing_where_the_reference_shares_both(loss):
+    """Navigation's reference is the episode's own task (its batches carry no policy_pair):
+    an original pair, whose losses reach both parts."""
+    agent = get_agent("skill-fs")(make_config("skill-fs", {"gate_scope": "all"}), SHAPE, seed=0)
+    batch = {key: value for key, value in batch_of(MODE_SKILL).items() if key != "policy_pair"}
+    agent.losses(batch)[loss].backward()
+    rows = agent.model.plan_encoder.linear.weight.grad[: agent.config.latent_dim]
+    size = agent.config.skill_size
+    assert rows[:size].abs().sum() > 0 and rows[size:].abs().sum() > 0
 
 
 @pytest.mark.parametrize("loss", POLICY_LOSSES)

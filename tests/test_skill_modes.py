@@ -77,3 +77,15 @@ def test_the_batch_renders_the_acting_episode(drawn):
     assert batch["acting_action"].dtype == batch["action"].dtype
     original = batch["mode"] == 0
     assert (batch["acting_current"][original] == batch["current"][original]).all()
+
+
+def test_the_reference_and_the_demonstration_are_a_skill_pair(drawn):
+    """What SKILL's gate_scope 'all' gates the policy losses by: CraftWorld's reference has the
+    demonstration's skill list in another world."""
+    dataset, _, packed = drawn
+    assert (packed["policy_pair"] == MODES.index("skill")).all()
+    for row in range(len(packed["mode"])):
+        sample = packed["sample"][row]
+        assert np.array_equal(dataset.roles["current"].skills[sample],
+                              dataset.roles["reference"].skills[sample])
+        assert not np.array_equal(packed["start"][row], packed["ref_start"][row])

@@ -149,6 +149,9 @@ class BatchSampler:
                 self._acting(out, rows, picked, demo_role, draws[rows], modes[1][rows])
         if self.partners:
             out["ref_mode"], out["mode"] = modes
+            # what the reference shares with the demonstration: the skill list, in another
+            # world (a skill pair: SKILL gates the losses that read the two by it)
+            out["policy_pair"] = np.full(size, MODES.index("skill"), np.int64)
         return out
 
     def _label_times(self, lengths: np.ndarray, draws: np.ndarray) -> np.ndarray:
@@ -211,7 +214,8 @@ class BatchSampler:
         keys = self.frame_keys
         images = self.render(np.concatenate([packed[key] for key in keys])).split(size)
         batch = dict(zip(keys, images, strict=True))
-        labels = ("action", "mode", "ref_mode", "acting_action") if self.partners else ("action",)
+        labels = ("action", "mode", "ref_mode", "acting_action", "policy_pair") if (
+            self.partners) else ("action",)
         for key in labels:
             if key in packed:
                 batch[key] = torch.as_tensor(packed[key], device=self.render.device)
