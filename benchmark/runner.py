@@ -87,7 +87,7 @@ class CraftWorld:
     name, version = "craftworld", ENV_VERSION
 
     def data_config(self, values: dict[str, Any]) -> DatasetConfig:
-        return DatasetConfig(**values)
+        return DatasetConfig.from_dict(values, "the preset's [dataset]")
 
     def load_dataset(self, config: DatasetConfig, root: Path, progress: bool
                      ) -> tuple[CraftDataset, Path, bool]:

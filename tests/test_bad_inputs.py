@@ -429,6 +429,7 @@ def suite_preset(table: str, *extra: str) -> Callable[[Place], list[str]]:
 
 
 TINY = 'observation = "symbolic"\n'
+DATASET = "[presets.tiny.dataset]\n"
 CHECKSUM = "0" * 64
 
 MORE_CASES: dict[str, tuple[Callable[[Place], list[str]], tuple[str, ...]]] = {
@@ -534,6 +535,32 @@ MORE_CASES: dict[str, tuple[Callable[[Place], list[str]], tuple[str, ...]]] = {
                                              ("dataset",)),
     "suite-own-preset-device-not-a-string": (suite_preset(TINY + "device = 3\n"), ("device",)),
     "suite-own-preset-unknown": (suite_preset(TINY, "--preset", "huge"), ("'huge'",)),
+    # preset [dataset] values: types, ranges and the limits of benchmark/limits.py
+    "dataset-unknown-setting": (suite_preset(TINY + DATASET + "colour = 1\n"),
+                                ("[dataset]", "'colour'")),
+    "dataset-samples-a-string": (suite_preset(TINY + DATASET + 'num_samples = "2000"\n'),
+                                 ("num_samples", "'2000'")),
+    "dataset-samples-a-fraction": (suite_preset(TINY + DATASET + "num_samples = 20.5\n"),
+                                   ("num_samples", "20.5")),
+    "dataset-samples-beyond-the-limit": (
+        suite_preset(TINY + DATASET + "num_samples = 1_000_000_000_000\n"),
+        ("num_samples", "10000000")),
+    "dataset-samples-a-table": (suite_preset(TINY + DATASET + "num_samples = { a = 1 }\n"),
+                                ("num_samples",)),
+    "dataset-validation-fraction-infinite": (
+        suite_preset(TINY + DATASET + "validation_fraction = inf\n"), ("validation_fraction",)),
+    "dataset-validation-fraction-nan": (
+        suite_preset(TINY + DATASET + "validation_fraction = nan\n"), ("validation_fraction",)),
+    "dataset-seed-negative": (suite_preset(TINY + DATASET + "seed = -1\n"), ("seed", "-1")),
+    "dataset-test-references-beyond-the-limit": (
+        suite_preset(TINY + DATASET + "test_references_per_skill = 100_000_000\n"),
+        ("test_references_per_skill", "10000")),
+    "dataset-test-lengths-not-a-list": (suite_preset(TINY + DATASET + 'test_lengths = "x"\n'),
+                                        ("test_lengths",)),
+    "dataset-test-length-a-string": (suite_preset(TINY + DATASET + 'test_lengths = ["1"]\n'),
+                                     ("test list length",)),
+    "dataset-expert-style-a-list": (suite_preset(TINY + DATASET + "expert_style = [1]\n"),
+                                    ("expert style",)),
     # command line
     "command-unknown-option": (command("--colour", "red"), ("--colour",)),
     "command-seeds-not-numbers": (command("--seeds", "a,b"), ("'a,b'",)),

@@ -234,7 +234,7 @@ MANIFEST_EDITS = {
     "format_version": (lambda m: m.update(format_version=99), "format_version 99"),
     "checksum": (lambda m: m["files"].update({"train.npz": "0" * 64}), "checksum of train.npz"),
     "unknown_field": (lambda m: m["config"].update(colour="red"),
-                      "config does not match DatasetConfig"),
+                      "config: unknown setting 'colour'"),
     "no_config": (lambda m: m.pop("config"), "config does not match DatasetConfig"),
 }
 
@@ -304,8 +304,8 @@ def test_missing_manifest(scratch_root: Path, tmp_path: Path) -> None:
 @pytest.mark.parametrize(("values", "problem"), [
     ({"num_samples": 0}, "num_samples"),
     ({"num_samples": -5}, "num_samples"),
-    ({"min_skills": 0}, "skill list lengths"),
-    ({"max_skills": 17}, "skill list lengths"),
+    ({"min_skills": 0}, r"min_skills must be an integer in 1\.\.16, got 0"),
+    ({"max_skills": 17}, r"max_skills must be an integer in 1\.\.16, got 17"),
     ({"min_skills": 3, "max_skills": 2}, "skill list lengths"),
     ({"expert_style": "fancy"}, "unknown expert style 'fancy'"),
     ({"validation_fraction": 1.0}, "validation_fraction"),
@@ -313,7 +313,11 @@ def test_missing_manifest(scratch_root: Path, tmp_path: Path) -> None:
     ({"test_references_per_skill": 0}, "test_references_per_skill"),
     ({"test_lengths": (0,)}, "test list length"),
     ({"test_lengths": (17,)}, "test list length"),
-    ({"test_lengths": ()}, "test list length"),
+    ({"test_lengths": ()}, "test_lengths must be a non-empty list"),
+    ({"num_samples": 10**12}, r"num_samples must be an integer in 1\.\.10000000"),
+    ({"num_samples": "2000"}, "num_samples must be an integer"),
+    ({"seed": 2**64}, "seed must be an integer"),
+    ({"validation_fraction": float("nan")}, "validation_fraction"),
 ])
 def test_bad_config_is_a_bench_error(values: dict, problem: str) -> None:
     with pytest.raises(BenchError, match=problem):

@@ -15,12 +15,13 @@ import multiprocessing
 import signal
 import zipfile
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
+from benchmark import limits
 from benchmark.craftworld.env import ENV_VERSION
 from benchmark.craftworld.expert import EXPERT_STYLES
 from benchmark.data import generate
@@ -66,28 +67,26 @@ class DatasetConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.num_samples < 1:
-            raise BenchError(f"num_samples must be a positive integer, got {self.num_samples}")
-        if not 1 <= self.min_skills <= self.max_skills <= MAX_LIST_LENGTH:
+        limits.integer("num_samples", self.num_samples, 1, limits.MAX_DATASET_SAMPLES)
+        limits.integer("min_skills", self.min_skills, 1, MAX_LIST_LENGTH)
+        limits.integer("max_skills", self.max_skills, 1, MAX_LIST_LENGTH)
+        if not self.min_skills <= self.max_skills:
             raise BenchError(
                 f"skill list lengths {self.min_skills}..{self.max_skills} out of range; "
                 f"allowed: 1 <= min_skills <= max_skills <= {MAX_LIST_LENGTH}"
             )
         if self.expert_style not in EXPERT_STYLES:
-            raise BenchError(f"unknown expert style {self.expert_style!r}; "
+            raise BenchError(f"unknown expert style {self.expert_style!r:.60}; "
                              f"allowed: {', '.join(EXPERT_STYLES)}")
-        if self.seed < 0:
-            raise BenchError(f"seed must be a non-negative integer, got {self.seed}")
-        if not 0.0 <= self.validation_fraction < 1.0:
-            raise BenchError(f"validation_fraction must be in [0, 1), got "
-                             f"{self.validation_fraction}")
-        if self.test_references_per_skill < 1:
-            raise BenchError("test_references_per_skill must be a positive integer, got "
-                             f"{self.test_references_per_skill}")
-        bad = [n for n in self.test_lengths if not 1 <= n <= MAX_LIST_LENGTH]
-        if bad or not self.test_lengths:
-            raise BenchError(f"test list length {bad[0] if bad else '(none)'} out of range; "
-                             f"allowed: 1..{MAX_LIST_LENGTH}")
+        limits.integer("seed", self.seed, 0, limits.MAX_SEED)
+        limits.fraction("validation_fraction", self.validation_fraction)
+        limits.integer("test_references_per_skill", self.test_references_per_skill, 1,
+                       limits.MAX_TEST_REFERENCES)
+        if not isinstance(self.test_lengths, tuple) or not self.test_lengths:
+            raise BenchError(f"test_lengths must be a non-empty list of list lengths, got "
+                             f"{self.test_lengths!r:.60}")
+        for n in self.test_lengths:
+            limits.integer("test list length", n, 1, MAX_LIST_LENGTH)
 
     def to_dict(self) -> dict:
         values = asdict(self)
@@ -95,9 +94,11 @@ class DatasetConfig:
         return values
 
     @classmethod
-    def from_dict(cls, values: dict) -> DatasetConfig:
-        values = dict(values)
-        if "test_lengths" in values:
+    def from_dict(cls, values: dict, what: str = "dataset") -> DatasetConfig:
+        """A config from a table of settings (a preset's [dataset], a manifest's config):
+        unknown settings and values of the wrong type or range are one-line errors."""
+        values = limits.known_keys(what, values, {f.name for f in fields(cls)})
+        if isinstance(values.get("test_lengths"), list):
             values["test_lengths"] = tuple(values["test_lengths"])
         return cls(**values)
 
@@ -256,7 +257,7 @@ def read_manifest(folder: Path, verify: bool = True) -> dict:
         raise BenchError(f"{path}: format_version {manifest.get('format_version')!r}; "
                          f"this version reads {FORMAT_VERSION}")
     try:
-        config = DatasetConfig.from_dict(manifest["config"])
+        config = DatasetConfig.from_dict(manifest["config"], f"{path}: config")
     except (KeyError, TypeError, AttributeError) as error:
         raise BenchError(f"{path}: config does not match DatasetConfig ({error})") from None
     if manifest.get("config_hash") != config.digest():

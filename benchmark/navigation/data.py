@@ -17,13 +17,14 @@ from __future__ import annotations
 import hashlib
 import json
 import zipfile
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
+from benchmark import limits
 from benchmark.errors import BenchError
 from benchmark.navigation.core import MOVES, expert_paths, sample_tasks
 from benchmark.navigation.env import ENV_VERSION
@@ -67,20 +68,20 @@ class NavDatasetConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("num_samples", "min_distance"):
-            if getattr(self, name) < 1:
-                raise BenchError(f"{name} must be a positive integer, got {getattr(self, name)}")
-        if self.num_maps < 2:
-            raise BenchError(f"num_maps must be at least 2 (skill partners need another map), "
-                             f"got {self.num_maps}")
-        if self.grid_size < 4:
-            raise BenchError(f"grid_size must be at least 4, got {self.grid_size}")
+        limits.integer("num_samples", self.num_samples, 1, limits.MAX_DATASET_SAMPLES)
+        # Skill partners need another map than their sample's.
+        limits.integer("num_maps", self.num_maps, 2, limits.MAX_MAPS)
+        limits.integer("grid_size", self.grid_size, 4, limits.MAX_GRID_CELLS)
+        limits.integer("min_distance", self.min_distance, 1, 2 * limits.MAX_GRID_CELLS)
+        limits.positive("cell_size", self.cell_size)
         GridSettings(cell_size=self.cell_size)
-        if not 0.0 <= self.validation_fraction < 1.0:
-            raise BenchError(f"validation_fraction must be in [0, 1), got "
-                             f"{self.validation_fraction}")
-        if self.seed < 0:
-            raise BenchError(f"seed must be a non-negative integer, got {self.seed}")
+        limits.fraction("validation_fraction", self.validation_fraction)
+        limits.integer("seed", self.seed, 0, limits.MAX_SEED - 1)  # the split hashes seed + 1
+
+    @classmethod
+    def from_dict(cls, values: dict, what: str = "navigation dataset") -> NavDatasetConfig:
+        """A config from a table of settings: unknown settings are one-line errors."""
+        return cls(**limits.known_keys(what, values, {f.name for f in fields(cls)}))
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -285,8 +286,8 @@ def read_manifest(folder: Path, verify: bool = True) -> dict:
     manifest = read_manifest_object(folder, "navigation dataset")
     path = Path(folder) / "manifest.json"
     try:
-        config = NavDatasetConfig(**manifest["config"])
-    except (KeyError, TypeError) as error:
+        config = NavDatasetConfig.from_dict(manifest["config"], f"{path}: config")
+    except KeyError as error:
         raise BenchError(f"{path}: not a navigation manifest ({error})") from None
     if (manifest.get("format_version") != FORMAT_VERSION
             or manifest.get("config_hash") != config.digest()):

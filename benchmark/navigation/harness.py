@@ -26,10 +26,7 @@ class Navigation:
         """the loaded dataset's config (the analysis draws its maps alike)"""
 
     def data_config(self, values: dict[str, Any]) -> NavDatasetConfig:
-        try:
-            return NavDatasetConfig(**values)
-        except TypeError as error:
-            raise BenchError(f"bad navigation dataset settings: {error}") from None
+        return NavDatasetConfig.from_dict(values, "the preset's [dataset]")
 
     def load_dataset(self, config: NavDatasetConfig, root: Path, progress: bool
                      ) -> tuple[NavDataset, Path, bool]:
