@@ -22,6 +22,7 @@ import re
 import shutil
 import subprocess
 import sys
+import time
 import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -657,3 +658,14 @@ def test_servers_listen_on_loopback_unless_told():
     assert ui.HOST == "127.0.0.1"
     command_line = ui.mlflow_command("sqlite:///x.db", 5000)
     assert command_line[command_line.index("--host") + 1] == "127.0.0.1"
+
+
+def test_a_read_only_store_is_refused_at_once(place, capsys):
+    """MLflow retries a store it cannot write for half a minute, logging each try; the harness
+    says so at once, in one line."""
+    read_only_store(place)
+    started = time.monotonic()
+    assert cli.main(place.run()) == 2
+    assert time.monotonic() - started < 15
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and "read-only" in lines[0], lines[:3]
