@@ -142,6 +142,22 @@ def signals_deferred() -> Iterator[None]:
             signal.raise_signal(signum)  # now handled as it would have been
 
 
+@contextlib.contextmanager
+def scratch_directory(folder: Path | None = None) -> Iterator[Path]:
+    """A scratch folder (in ``folder``, by default the system's temporary folder) removed as
+    the block ends. Unlike tempfile.TemporaryDirectory, one that a SIGKILL left behind (a
+    checkpoint on its way to the store, say) is removed by the next call: its name says whose
+    it is."""
+    folder = Path(folder or tempfile.gettempdir())
+    target = folder / "skill-bench"
+    remove_abandoned(folder, target.name)
+    path = Path(tempfile.mkdtemp(prefix=scratch_prefix(target), dir=folder))
+    try:
+        yield path
+    finally:
+        shutil.rmtree(path, ignore_errors=True)
+
+
 def _sync_folder(folder: Path) -> None:
     """Make a rename in ``folder`` durable (best effort: not every file system allows it)."""
     with contextlib.suppress(OSError):

@@ -1,0 +1,98 @@
+"""benchmark/storage: scratch names of dead writers are removed, names and manifest entries stay
+inside their folder, signals wait for a write to end."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from benchmark.claims import machine
+from benchmark.errors import BenchError
+from benchmark.storage import (
+    check_files,
+    confined_name,
+    create_once,
+    scratch_directory,
+    sha256,
+    signals_deferred,
+)
+
+
+def dead_pid() -> int:
+    ended = subprocess.Popen([sys.executable, "-c", "pass"])
+    ended.wait()
+    return ended.pid
+
+
+def test_a_scratch_directory_of_a_dead_process_goes_at_the_next_one(tmp_path):
+    left = tmp_path / f".skill-bench.tmp~{machine()}~{dead_pid()}~abc"
+    mine = tmp_path / f".skill-bench.tmp~{machine()}~{os.getpid()}~def"
+    left.mkdir()
+    mine.mkdir()
+    (left / "checkpoint.pt").write_bytes(b"x" * 100)
+    with scratch_directory(tmp_path) as scratch:
+        assert scratch.is_dir() and not left.exists() and mine.exists()
+    assert sorted(tmp_path.iterdir()) == [mine]
+
+
+def test_create_once_makes_a_file_once_and_cleans_up_a_failure(tmp_path):
+    target = tmp_path / "store.db"
+    calls = []
+    assert create_once(target, lambda scratch: calls.append(scratch.write_text("made")))
+    assert not create_once(target, lambda scratch: calls.append(1))
+    assert target.read_text() == "made" and len(calls) == 1
+
+    def fails(scratch: Path) -> None:
+        scratch.write_text("half")
+        raise RuntimeError("killed half way")
+
+    other = tmp_path / "other.db"
+    with pytest.raises(RuntimeError):
+        create_once(other, fails)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["store.db"]
+
+
+@pytest.mark.parametrize("name", ["../x", "/etc", "a/b", "..", ".hidden", "", "a" * 101, 3])
+def test_names_that_would_leave_their_folder_are_refused(name):
+    with pytest.raises(BenchError, match="not a plain name"):
+        confined_name(name, "suite name")
+
+
+def test_names_of_the_built_in_suites_are_plain():
+    for name in ("sota", "learning-check", "nav", "ablation", "v1.2_x"):
+        assert confined_name(name, "suite name") == name
+
+
+def test_manifest_entries_are_the_folders_own_files_and_no_checksum_is_shown(tmp_path):
+    outside = tmp_path / "secret.txt"
+    outside.write_text("secret")
+    folder = tmp_path / "data"
+    folder.mkdir()
+    (folder / "a.npz").write_text("a")
+    good = {"a.npz": sha256(folder / "a.npz")}
+    check_files(folder, good, ("a.npz",))
+    with pytest.raises(BenchError, match="unexpected file entry") as refused:
+        check_files(folder, {**good, "../secret.txt": sha256(outside)}, ("a.npz",))
+    assert sha256(outside) not in str(refused.value)
+    (folder / "a.npz").unlink()
+    (folder / "a.npz").symlink_to(outside)
+    with pytest.raises(BenchError, match="not a plain file"):
+        check_files(folder, {"a.npz": sha256(outside)}, ("a.npz",))
+    with pytest.raises(BenchError, match="does not match") as refused:
+        (folder / "a.npz").unlink()
+        (folder / "a.npz").write_text("b")
+        check_files(folder, good, ("a.npz",))
+    assert good["a.npz"] not in str(refused.value)
+
+
+def test_a_signal_during_a_deferred_block_arrives_after_it():
+    order = []
+    with pytest.raises(KeyboardInterrupt), signals_deferred():
+        os.kill(os.getpid(), signal.SIGINT)
+        order.append("the block ran to its end")
+    assert order == ["the block ran to its end"]
