@@ -1,4 +1,5 @@
-"""The CPV baselines; importing the package registers the agents cpv-naive and cpv-full."""
+"""The CPV baselines; importing the package registers the agents cpv-naive, cpv-full and
+cpv-additive."""
 
 from baselines import cpv
 

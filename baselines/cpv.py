@@ -1,9 +1,11 @@
-"""CPV (compositional plan vectors): the baselines CPV-full and CPV-naive.
+"""CPV (compositional plan vectors): the baselines CPV-full and CPV-naive, and our CPV-additive.
 
 A plan encoder g maps a pair of frames (first, last) to a plan vector; a state encoder f maps the
 current frame to a state vector. The policy sees f(s_t) and what is left to do,
 g(ref_0, ref_T) - g(s_0, s_t). CPV-full adds two triplet margin losses that make plan vectors
-additive; CPV-naive is the same network trained on cross-entropy only.
+additive; CPV-naive is the same network trained on cross-entropy only. CPV-additive is CPV-full
+with our plan encoder (not the paper's): g(a, b) = h(b) - h(a), h summing its features over the
+grid, so plan vectors add up exactly.
 
 Reads top to bottom: config, networks, losses, train step, acting side.
 """
@@ -77,6 +79,14 @@ class CPVNaiveConfig(CPVConfig):
     """Off for CPV-naive; a loss term with weight 0 is neither computed nor reported."""
     composition_loss_weight: float = 0.0
     """Off for CPV-naive."""
+
+
+@dataclass
+class CPVAdditiveConfig(CPVConfig):
+    plan_pooling: str = "sum"
+    """"sum": the plan encoder's conv features summed over the grid (see CPVConfig)."""
+    plan_inputs: str = "difference"
+    """"difference": g(a, b) = h(b) - h(a), one encoder h per frame (see CPVConfig)."""
 
 
 # Networks.
@@ -287,4 +297,13 @@ class CPVNaiveAgent(CPVAgent):
     Config = CPVNaiveConfig
 
 
-__all__ = ["CPVAgent", "CPVConfig", "CPVNaiveAgent", "CPVNaiveConfig"]
+@register_agent("cpv-additive")
+class CPVAdditiveAgent(CPVAgent):
+    """CPV-additive (beyond the paper): CPV-full's losses with the difference plan encoder and
+    summed features, the learning check's best CPV (README)."""
+
+    Config = CPVAdditiveConfig
+
+
+__all__ = ["CPVAdditiveAgent", "CPVAdditiveConfig", "CPVAgent", "CPVConfig", "CPVNaiveAgent",
+           "CPVNaiveConfig"]

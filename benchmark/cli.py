@@ -5,11 +5,18 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 from pathlib import Path
 
-from benchmark.cli_values import csv_items, int_csv, named_csv
+# Before torch is first imported (its OpenMP reads these once, when it loads): threads that
+# finish a parallel region sleep instead of spinning for their next one. Spinning threads of
+# two `bench` processes on the same cores take each other's time (measured: `bench perf
+# contention`); a user's own setting wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+from benchmark.cli_values import csv_items, int_csv, named_csv, non_empty
 from benchmark.errors import BenchError, Terminated
 
 # Exit codes (a BenchError carries its own): 0 done; 2 bad input or a broken artefact, refused
@@ -29,22 +36,27 @@ def _build_parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     run = commands.add_parser("run", help="train and evaluate a suite, tracked in MLflow")
-    run.add_argument("--suite", required=True, help="built-in suite name or a .toml file")
-    run.add_argument("--preset", help=f"{_preset_names()} (default: the suite's; a "
-                     "navigation suite may carry its own)")
-    run.add_argument("--agents", type=csv_items,
+    run.add_argument("--suite", required=True, type=non_empty,
+                     help="built-in suite name or a .toml file")
+    run.add_argument("--preset", type=non_empty,
+                     help=f"{_preset_names()} (default: the suite's; a navigation suite may "
+                          "carry its own)")
+    run.add_argument("--agents", type=named_csv,
                      help="comma-separated subset of the suite's agents")
     run.add_argument("--seeds", type=int_csv, help="comma-separated seeds")
-    run.add_argument("--tracking-uri", help="MLflow store (default sqlite:///mlflow.db)")
-    run.add_argument("--work-dir", type=Path, default=Path(".bench"),
-                     help="datasets and checkpoints (default .bench)")
-    run.add_argument("--device", help="cpu or cuda (default: the preset's)")
+    run.add_argument("--tracking-uri", type=non_empty,
+                     help="MLflow store (default sqlite:///mlflow.db)")
+    run.add_argument("--work-dir", type=lambda text: Path(non_empty(text)),
+                     default=Path(".bench"), help="datasets and checkpoints (default .bench)")
+    run.add_argument("--device", type=non_empty, help="cpu or cuda (default: the preset's)")
     run.add_argument("--force", action="store_true", help="rerun units already FINISHED")
-    run.add_argument("--observation", help="image or symbolic (default: suite, then preset)")
+    run.add_argument("--observation", type=non_empty,
+                     help="image or symbolic (default: suite, then preset)")
     run.add_argument("--threads", type=int,
-                     help="torch CPU threads (default: torch's; 1 when sharing the machine)")
-    run.add_argument("--workers", type=int, default=1,
-                     help="units run at once, each in its own process (default 1)")
+                     help="torch CPU threads per worker (default: the cores left per worker)")
+    run.add_argument("--workers", type=int,
+                     help="units run at once, each in its own process (default: one per "
+                          "core, as far as there are units)")
     run.add_argument("--map-set", type=Path,
                      help="navigation suites: the folder of map_server maps for the "
                           "real-maps protocol (default .bench/maps, as `bench maps import`)")
@@ -105,6 +117,16 @@ def _build_parser() -> argparse.ArgumentParser:
                              default=["plain", "channels-last"],
                              help="comma-separated steps to compare (benchmark.acceleration; "
                                   "default plain,channels-last: before and after)")
+    contention = perf_commands.add_parser(
+        "contention", help="two `bench run` side by side against one alone, per wait policy")
+    contention.add_argument("--output", type=Path,
+                            default=Path("perf-results/contention.json"),
+                            help="JSON report file (default perf-results/contention.json)")
+    contention.add_argument("--scenarios", type=named_csv, default=["unit", "suite"],
+                            help="comma-separated: unit (one unit), suite (the smoke suite); "
+                                 "default both")
+    contention.add_argument("--policies", type=named_csv, default=["PASSIVE", "ACTIVE"],
+                            help="comma-separated OpenMP wait policies (default both)")
     _register_extensions(commands)
     return parser
 
@@ -152,16 +174,10 @@ def _with_map_set(suite, preset, map_set: Path | None):
 
 
 def _command_run(args: argparse.Namespace) -> None:
-    from benchmark.runner import run_suite
+    from benchmark.runner import AUTO, run_suite
     from benchmark.suites import load_suite, preset_for
     from reports.console import next_commands, print_summary
 
-    if args.threads is not None:
-        if args.threads < 1:
-            raise BenchError(f"--threads must be a positive integer, got {args.threads}")
-        import torch
-
-        torch.set_num_threads(args.threads)
     suite = load_suite(args.suite)
     preset = _with_map_set(suite, preset_for(suite, args.preset, args.observation),
                            args.map_set)
@@ -170,7 +186,8 @@ def _command_run(args: argparse.Namespace) -> None:
                         device=args.device,
                         # bars redraw with carriage returns: only a terminal shows them right
                         progress=not args.no_progress and sys.stderr.isatty(),
-                        workers=args.workers)
+                        workers=AUTO if args.workers is None else args.workers,
+                        threads=AUTO if args.threads is None else args.threads)
     print_summary(summary, f"{suite.name} / {preset.name}", suite.agents, suite.protocols,
                   next_commands(args.suite, preset.name, args.tracking_uri))
 
@@ -220,6 +237,11 @@ def _command_perf(args: argparse.Namespace) -> None:
         from benchmark.perf import perf_env
 
         perf_env(args.output, quick=args.quick)
+        return
+    if args.perf_command == "contention":
+        from benchmark.perf_contention import perf_contention
+
+        perf_contention(args.output, args.scenarios, args.policies)
         return
     from benchmark.perf_harness import perf_eval, perf_train
 

@@ -6,6 +6,7 @@ rerun skips units already FINISHED, and an interrupted unit resumes from its che
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -16,10 +17,10 @@ import subprocess
 import sys
 import tempfile
 import time
-import warnings
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Literal, Protocol
 
 import pandas as pd
 import torch
@@ -37,6 +38,13 @@ from benchmark.craftworld.env import ENV_VERSION
 from benchmark.data.batches import BatchSampler, observation_shape
 from benchmark.data.dataset import CraftDataset, DatasetConfig, make_dataset
 from benchmark.errors import BenchError, WorkerFailed
+from benchmark.machine import (
+    Parallelism,
+    check_count,
+    choose_parallelism,
+    env_threads,
+    usable_cores,
+)
 from benchmark.protocols import (
     EvalSettings,
     get_protocol,
@@ -53,9 +61,11 @@ from benchmark.run_records import (
 from benchmark.storage import remove_abandoned
 from benchmark.suites import DEFAULT_ENVIRONMENT, Preset, Suite
 from benchmark.tracking import UNIT_KEY_TAG, Tracker, flatten
-from benchmark.training import TrainSettings, train
+from benchmark.training import TrainSettings, resolve_precision, train
 
 DEFAULT_WORK_DIR = Path(".bench")
+AUTO = "auto"
+"""``workers`` / ``threads`` of run_suite: chosen for the machine's cores (machine.py)."""
 
 
 class Environment(Protocol):
@@ -139,7 +149,7 @@ class Unit:
     def key(self, suite: Suite, preset: Preset, dataset_hash: str) -> str:
         identity = {"agent": self.agent, "seed": self.seed,
                     "config": key_config(self.agent, self.config),
-                    "preset": preset.to_dict(), "protocols": list(suite.protocols),
+                    "preset": _key_preset(preset), "protocols": list(suite.protocols),
                     "dataset": dataset_hash, "env": ENV_VERSION}
         if suite.environment != DEFAULT_ENVIRONMENT:  # CraftWorld keys stay what they were
             identity.update(environment=suite.environment,
@@ -147,16 +157,27 @@ class Unit:
         return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:20]
 
 
+def _key_preset(preset: Preset) -> dict[str, Any]:
+    """The preset as a unit key holds it: the precision it asks for spelt out (a preset that
+    names none asks for the default, 'auto'; before 'auto' existed that meant float32, so
+    those stored runs are not taken for today's). The resolved precision is a param and a tag,
+    not part of the key: a machine without fast bfloat16 computes the same keys."""
+    values = preset.to_dict()
+    train = values["train"]
+    values["train"] = {**train, "precision": train.get("precision",
+                                                       TrainSettings.precision)}
+    return values
+
+
 def resolve_device(requested: str) -> torch.device:
-    """cpu, cuda or cuda:N. The paper preset names cuda; on a machine without a GPU it runs on
-    the CPU (with a warning) rather than refusing."""
+    """cpu, cuda or cuda:N; a GPU asked for where none is present is refused (the paper
+    preset names cuda: `--device cpu` runs it on the CPU, at its GPU-sized budget)."""
     if requested != "cpu" and requested != "cuda" and not (
             requested.startswith("cuda:") and requested[5:].isdigit()):
         raise BenchError(f"unknown device {requested!r}; allowed: cpu, cuda, cuda:N")
     if requested.startswith("cuda") and not torch.cuda.is_available():
-        warnings.warn(f"device {requested} asked for but no GPU is present: using the CPU",
-                      RuntimeWarning, stacklevel=2)
-        return torch.device("cpu")
+        raise BenchError(f"device {requested!r} asked for but no CUDA GPU is available here "
+                         "(--device cpu runs on the CPU)")
     if requested.startswith("cuda:") and int(requested[5:]) >= torch.cuda.device_count():
         raise BenchError(f"device {requested}: only {torch.cuda.device_count()} GPU(s) here")
     return torch.device(requested)
@@ -207,20 +228,23 @@ def run_suite(suite: Suite, preset: Preset, tracking_uri: str | None = None,
               agents: list[str] | None = None, seeds: list[int] | None = None,
               work_dir: Path = DEFAULT_WORK_DIR, force: bool = False,
               device: str | None = None, progress: bool = True,
-              workers: int = 1) -> pd.DataFrame:
+              workers: int | Literal["auto"] = 1,
+              threads: int | Literal["auto"] | None = None) -> pd.DataFrame:
     """Run a suite; returns the summary table (one row per unit and protocol).
 
     ``workers`` > 1 runs units in that many processes on the one store; the store and the
-    dataset are made here first, so that workers never race to create either."""
-    if workers < 1:
-        raise BenchError(f"--workers must be a positive integer, got {workers}")
+    dataset are made here first, so that workers never race to create either. ``threads``:
+    torch threads per process (None: as torch is set now). AUTO picks either for the cores
+    this process may use and the units left to run (threads: OMP_NUM_THREADS when set), and
+    prints what it chose."""
+    cores = _check_parallelism(workers, threads)
     env = environment(suite.environment)
     units = plan_units(suite, agents, seeds)
     for protocol in suite.protocols:
         env.get_protocol(protocol)
     torch_device = resolve_device(device or preset.device)
     eval_settings = env.eval_settings(preset.eval)
-    TrainSettings(**preset.train)  # validate before touching the store
+    precision = resolve_precision(TrainSettings(**preset.train).precision, torch_device)
     data_config = env.data_config(preset.dataset)
     if data_config.validation_fraction <= 0:  # every environment's imitation accuracy needs it
         raise BenchError("the preset's dataset needs a validation split "
@@ -254,26 +278,71 @@ def run_suite(suite: Suite, preset: Preset, tracking_uri: str | None = None,
               "skipped (--force runs them again)", file=sys.stderr, flush=True)
     if not todo:
         return _summary_from_store(tracker, experiment_id, keys, env)
-    with (Heartbeat(tracker.set_tag) as heartbeat,
+    parallelism = _parallelism(len(todo), workers, threads, cores)
+    with (torch_threads(parallelism.threads),
+          Heartbeat(tracker.set_tag) as heartbeat,
           tracker.run(experiment_id, f"{suite.name}-{preset.name}",
                       {**tags, "skill_bench.kind": "suite"}, heartbeat=heartbeat) as parent_id):
         tracker.log_params(parent_id, {"agents": list(dict.fromkeys(u.agent for u in units)),
                                        "seeds": sorted({u.seed for u in units}),
                                        "protocols": list(suite.protocols),
                                        "dataset.folder": str(folder),
-                                       "dataset.reused": reused, "workers": workers})
+                                       "dataset.reused": reused,
+                                       "workers": parallelism.workers,
+                                       "threads": parallelism.threads,
+                                       "precision": precision})
         _log_reference_results(tracker, parent_id, suite)
         log_dataset_input(tracker, parent_id, folder, digest, data_config.to_dict())
         job = UnitJob(suite, preset, tracker.uri, Path(work_dir), str(torch_device),
                       experiment_id, parent_id, tuple(todo), tags, force, progress,
-                      torch.get_num_threads())
-        if workers > 1 and len(todo) > 1:
-            _run_in_processes(job, min(workers, len(todo)), tracker)
+                      parallelism.threads)
+        if parallelism.workers > 1 and len(todo) > 1:
+            _run_in_processes(job, min(parallelism.workers, len(todo)), tracker)
         else:
             _run_units(job, tracker, env, dataset, heartbeat)
         summary = _summary_from_store(tracker, experiment_id, keys, env)
         log_suite_results(tracker, parent_id, summary, lambda p: env.get_protocol(p).slug)
     return summary
+
+
+def _check_parallelism(workers: int | str, threads: int | str | None) -> int:
+    """Given --workers / --threads within 1 .. the usable cores (before anything is written);
+    returns those cores."""
+    cores = usable_cores()
+    for flag, value in (("--workers", workers), ("--threads", threads)):
+        if value is None or value == AUTO:
+            continue
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise BenchError(f"{flag} must be a positive integer or {AUTO!r}, got {value!r}")
+        check_count(flag, value, cores)
+    return cores
+
+
+def _parallelism(units: int, workers: int | str, threads: int | str | None,
+                 cores: int) -> Parallelism:
+    """The workers and threads of this invocation (printed when any was chosen here)."""
+    from_env = env_threads(cores) if threads == AUTO else None
+    given_threads = (torch.get_num_threads() if threads is None
+                     else from_env if threads == AUTO else int(threads))
+    chosen = choose_parallelism(units, None if workers == AUTO else int(workers),
+                                given_threads, cores)
+    if AUTO in (workers, threads):
+        chosen = dataclasses.replace(chosen, chosen=True)
+        note = "; threads as OMP_NUM_THREADS says" if from_env else ""
+        print(f"bench run: {chosen.describe()}{note}", flush=True)
+    return chosen
+
+
+@contextlib.contextmanager
+def torch_threads(threads: int) -> Iterator[None]:
+    """This process's torch threads set to ``threads`` for the block, then put back (a caller
+    in the same process, a test or a notebook, keeps its own setting)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def _run_units(job: UnitJob, tracker: Tracker, env: Environment, dataset: Any,
@@ -407,11 +476,13 @@ def _run_unit(tracker: Tracker, experiment_id: str, parent_id: str, unit: Unit, 
     config = make_config(unit.agent, unit.config)
     agent = agent_class(config, env.observation_shape(preset.observation, dataset), device,
                         unit.seed)
-    settings = TrainSettings(**{**preset.train, "seed": unit.seed})
+    requested = TrainSettings(**preset.train).precision
+    precision = resolve_precision(requested, device)
+    settings = TrainSettings(**{**preset.train, "seed": unit.seed, "precision": precision})
     unit_eval = dataclasses.replace(eval_settings, seed=unit.seed)
     checkpoint = work_dir / "checkpoints" / f"{key}.pt"
     run_tags = {**tags, "agent": unit.agent, "seed": str(unit.seed), UNIT_KEY_TAG: key,
-                "device": str(device)}
+                "device": str(device), "precision": precision}
     with tracker.unit_run(experiment_id, f"{unit.agent}-seed{unit.seed}", run_tags, key,
                           parent_id, heartbeat, force) as run_id:
         if run_id is None:
@@ -423,6 +494,7 @@ def _run_unit(tracker: Tracker, experiment_id: str, parent_id: str, unit: Unit, 
         params = {**flatten("agent", unit.config), **flatten("train", settings.to_dict()),
                   **flatten("eval", unit_eval.to_dict()),
                   **flatten("data", dataset.config.to_dict()),
+                  "train.precision_requested": requested,
                   "observation": preset.observation, "protocols": list(suite.protocols)}
         tracker.log_params(run_id, params)
         log_dataset_input(tracker, run_id, getattr(dataset, "folder", work_dir / "data"),

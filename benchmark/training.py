@@ -7,6 +7,7 @@ uninterrupted run would have used: the final weights and metrics are identical.
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Callable
@@ -39,11 +40,12 @@ class TrainSettings:
     """'constant': the agent's learning rate throughout; 'cosine': decayed along a half cosine
     to 0 at ``steps`` (a fixed short budget ends on small, low-noise updates)"""
 
-    precision: str = "float32"
-    """'float32', or 'bfloat16': each train step under torch.autocast in bfloat16 (weights and
-    optimiser state stay float32). 1.5-2.1x the samples/s on a CPU with AMX (this machine,
-    README); slower on one without AMX or AVX-512 BF16, so the ``cpu`` preset keeps float32."""
-
+    precision: str = "auto"
+    """'float32', 'bfloat16' (each train step under torch.autocast in bfloat16; weights and
+    optimiser state stay float32) or 'auto': bfloat16 where the device runs it fast (a CPU with
+    AMX or AVX-512 BF16, a GPU with bf16 support), float32 elsewhere (``resolve_precision``).
+    bfloat16 gave 1.5-2.1x the samples/s on a CPU with AMX (README); it is slower on a CPU
+    without either."""
     acceleration: str = "channels-last"
     """How each train step runs, never what it computes (``benchmark.acceleration``):
     'channels-last' (conv weights and frames in NHWC order, which oneDNN's convolutions use:
@@ -67,14 +69,58 @@ class TrainSettings:
 
 
 LR_SCHEDULES = ("constant", "cosine")
-PRECISIONS = ("float32", "bfloat16")
+PRECISIONS = ("auto", "float32", "bfloat16")
+FAST_BF16_CPU_FLAGS = frozenset({"amx_bf16", "avx512_bf16"})
+"""x86 CPU flags (/proc/cpuinfo) of hardware bfloat16 matrix maths: AMX tiles or AVX-512 BF16
+dot products. Without one, oneDNN emulates bfloat16 and a step is slower than in float32."""
+
+
+@functools.cache
+def cpu_flags() -> frozenset[str]:
+    """The CPU's feature flags from /proc/cpuinfo (empty where there is none: not Linux)."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return frozenset()
+    for line in text.splitlines():
+        if line.startswith("flags"):
+            return frozenset(line.partition(":")[2].split())
+    return frozenset()
+
+
+def cuda_bf16_fast(device: torch.device) -> bool:
+    """Whether the GPU of ``device`` runs bfloat16 natively (Ampere and later)."""
+    with torch.cuda.device(device):
+        return torch.cuda.is_bf16_supported(including_emulation=False)
+
+
+def resolve_precision(requested: str, device: torch.device | str,
+                      flags: frozenset[str] | None = None,
+                      cuda_bf16: bool | None = None) -> str:
+    """The precision train steps use: ``requested`` unless it is 'auto', which picks bfloat16
+    where the hardware runs it fast and float32 elsewhere. ``flags`` and ``cuda_bf16`` stand in
+    for the machine's own capabilities (tests)."""
+    if requested not in PRECISIONS:
+        raise BenchError(f"unknown precision {requested!r}; allowed: {', '.join(PRECISIONS)}")
+    if requested != "auto":
+        return requested
+    device = torch.device(device)
+    if device.type == "cuda":
+        fast = cuda_bf16_fast(device) if cuda_bf16 is None else cuda_bf16
+    elif device.type == "cpu":
+        fast = bool(FAST_BF16_CPU_FLAGS & (cpu_flags() if flags is None else flags))
+    else:  # a device this harness has not measured: the safe choice
+        fast = False
+    return "bfloat16" if fast else "float32"
 
 
 def step_in_precision(agent: Agent, batch: dict[str, torch.Tensor],
                       precision: str) -> dict[str, float]:
     """One ``agent.train_step`` in ``precision``: under autocast to bfloat16, or as it is for
-    float32. Around the agent's whole step, so it needs nothing from the agent (plugins
-    included); backward ops follow the dtypes of their forward ops either way."""
+    float32 ('auto' is resolved for the agent's device). Around the agent's whole step, so it
+    needs nothing from the agent (plugins included); backward ops follow the dtypes of their
+    forward ops either way."""
+    precision = resolve_precision(precision, agent.device)
     with torch.autocast(agent.device.type, dtype=torch.bfloat16,
                         enabled=precision == "bfloat16"):
         return agent.train_step(batch)
@@ -104,6 +150,7 @@ def train(agent: Agent, sampler: BatchSampler, settings: TrainSettings,
 
     ``stop_after`` ends the call early after that many steps (for tests of interruption).
     Returns the last logged metrics plus throughput."""
+    precision = resolve_precision(settings.precision, agent.device)
     start_step = 0
     if checkpoint.exists():
         start_step = int(load_checkpoint(agent, checkpoint).get("step", 0))
@@ -120,7 +167,7 @@ def train(agent: Agent, sampler: BatchSampler, settings: TrainSettings,
             rng = step_rng(settings.seed, step)
             set_learning_rate(agent.optimizer, settings.lr_schedule, step, settings.steps)
             metrics = step_in_precision(agent, sampler.batch(rng, settings.batch_size),
-                                        settings.precision)
+                                        precision)
             window_samples += settings.batch_size
             bar.update(1)
             done = step + 1

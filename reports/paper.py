@@ -93,6 +93,14 @@ TABLE_I = PaperTable(
     CRAFTWORLD_DISENTANGLEMENT,
 )
 
+BEYOND_PAPER = {
+    "cpv-additive": "CPV-full's losses with our plan encoder, g(a, b) = h(b) - h(a) with h's "
+                    "features summed over the grid (plan vectors add up exactly); not in the "
+                    "paper, which has no figure for it",
+}
+"""Agents of ours that no table of the paper has: the report marks their rows and says why."""
+
+
 def _agent_label(agent: str) -> str:
     """skill-fs-dl -> SKILL+FS+DL: the paper's name of a SKILL variant."""
     return agent.upper().replace("-", "+")

@@ -62,6 +62,8 @@ def provenance(results: SuiteResults) -> dict[str, str]:
         "commit": ", ".join(sorted(set(runs["git_commit"]) - {""})) or "unknown",
         "runs": f"{len(runs)} (agent, seed) units, latest FINISHED run of each",
         "device": ", ".join(sorted(set(runs["device"]) - {""})) or "unknown",
+        # Runs stored before precision "auto" carry no tag: they trained in float32.
+        "train precision": ", ".join(sorted({tag or "float32" for tag in runs["precision"]})),
         "wall time of the suite runs": _duration(wall),
         "training time, all units": _duration(float(runs["train_seconds"].sum())),
         "report made on": f"{platform.platform()}, {os.cpu_count()} CPUs, "

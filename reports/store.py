@@ -189,6 +189,7 @@ def _run_row(run) -> dict:
     return {"agent": run.data.tags["agent"], "seed": int(run.data.tags["seed"]),
             "run_id": run.info.run_id, "git_commit": run.data.tags.get("git_commit", ""),
             "device": run.data.tags.get("device", ""),
+            "precision": run.data.tags.get("precision", ""),
             **{column: metrics.get(key, float("nan")) for column, key in METRIC_COLUMNS.items()}}
 
 

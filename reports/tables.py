@@ -25,7 +25,15 @@ from reports.aggregates import (
     stratified_interval,
     success_interval,
 )
-from reports.paper import PRIMARY, TABLE_I, TABLE_II, TABLE_III, PaperRow, PaperTable
+from reports.paper import (
+    BEYOND_PAPER,
+    PRIMARY,
+    TABLE_I,
+    TABLE_II,
+    TABLE_III,
+    PaperRow,
+    PaperTable,
+)
 from reports.store import ANALYSIS_COLUMNS
 
 
@@ -237,13 +245,28 @@ def _paper_label(row: PaperRow) -> str:
     return f"paper: {row.label}{note}"
 
 
+BEYOND_MARK = "†"
+"""Marks an agent row that is beyond the paper (reports.paper.BEYOND_PAPER)."""
+
+
+def agent_label(agent: str) -> str:
+    """An agent's name in a table, marked when the paper has no such model."""
+    return f"{agent} {BEYOND_MARK}" if agent in BEYOND_PAPER else agent
+
+
+def beyond_paper_notes(report: Report) -> list[str]:
+    """One footnote per marked agent of the report."""
+    return [f"{BEYOND_MARK} {agent}: beyond the paper. {BEYOND_PAPER[agent]}."
+            for agent in report.agents if agent in BEYOND_PAPER]
+
+
 def table_rows(report: Report) -> tuple[list[str], list[list[str]]]:
     """(header, rows) of the main table: our agents, then the paper's rows."""
     header = ["agent", "imitation acc. %", *report.protocols]
     rows = []
     for agent in report.agents:
         summary = report.summaries[agent]
-        rows.append([agent,
+        rows.append([agent_label(agent),
                      f"{_interval(summary.imitation_accuracy, 100)} ({summary.seeds} seeds)",
                      *(cell_text(report.cells.get((agent, p))) for p in report.protocols)])
     for row in report.spec.paper.rows if report.spec.paper else ():
@@ -310,6 +333,9 @@ def to_markdown(report: Report) -> str:
     if spec.note:
         lines += [spec.note, ""]
     lines += _markdown_table(*table_rows(report))
+    notes = beyond_paper_notes(report)
+    if notes:
+        lines += ["", *notes]
     lines += ["", "## Aggregates over protocols", "",
               "IQM and optimality gap of per-seed success rates over the protocols "
               f"{', '.join(report.protocols)}, with stratified-bootstrap intervals (seeds "
@@ -340,7 +366,7 @@ def to_markdown(report: Report) -> str:
 
 _LATEX_SPECIAL = {"\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#",
                   "_": r"\_", "{": r"\{", "}": r"\}", "~": r"\textasciitilde{}",
-                  "^": r"\textasciicircum{}"}
+                  "^": r"\textasciicircum{}", BEYOND_MARK: r"\dag{}"}
 
 
 def _latex(text: str) -> str:
@@ -358,7 +384,8 @@ def to_latex(report: Report) -> str:
     lines += [" & ".join(_latex(cell) for cell in row) + r" \\" for row in rows]
     lines += [r"\hline", r"\end{tabular}%", "}",
               r"\caption{" + _latex(caption) + ". Success \\% [95 \\% interval] / episode "
-              "length [95 \\% interval] (seeds, episodes).}",
+              "length [95 \\% interval] (seeds, episodes)."
+              + "".join(" " + _latex(note) for note in beyond_paper_notes(report)) + "}",
               r"\label{tab:skill-bench-" + report.spec.suite + "}", r"\end{table*}"]
     return "\n".join(lines) + "\n"
 

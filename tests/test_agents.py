@@ -274,8 +274,10 @@ def test_a_later_field_at_its_default_leaves_the_unit_key_as_it_was():
     values = vars(make_config("cpv-full"))
     before = {key: value for key, value in values.items()
               if key not in ("plan_pooling", "plan_inputs")}
+    # The preset as keys hold it since precision "auto": the requested precision spelt out.
+    keyed_preset = {**preset.to_dict(), "train": {**preset.train, "precision": "auto"}}
     stored = hashlib.sha256(json.dumps(
-        {"agent": "cpv-full", "seed": 0, "config": before, "preset": preset.to_dict(),
+        {"agent": "cpv-full", "seed": 0, "config": before, "preset": keyed_preset,
          "protocols": list(suite.protocols), "dataset": "d", "env": ENV_VERSION},
         sort_keys=True).encode()).hexdigest()[:20]
     assert Unit("cpv-full", 0, values).key(suite, preset, "d") == stored

@@ -112,7 +112,8 @@ def test_agents_lists_agents_and_config_fields(capsys):
 def test_suites_lists_builtin_suites_presets_and_protocols(capsys):
     code, out, err = bench(capsys, "suites")
     assert code == 0 and err == ""
-    assert re.search(r"^suite sota: agents cpv-naive, cpv-full, skill; seeds \[0, 1, 2\]", out,
+    assert re.search(r"^suite sota: agents cpv-naive, cpv-full, skill, cpv-additive; seeds "
+                     r"\[0, 1, 2\]", out,
                      flags=re.MULTILINE)
     for preset in ("smoke", "cpu", "paper"):
         assert re.search(rf"^preset {preset}: ", out, flags=re.MULTILINE)
