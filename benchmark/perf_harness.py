@@ -6,6 +6,7 @@ so the ratio measures what the harness (sampling, rendering, logging) costs on t
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import statistics
@@ -86,35 +87,43 @@ def _fixed_batch(shape: tuple[int, int, int], keys: tuple[str, ...], batch_size:
     return fixed
 
 
-def _time_step(agent: Agent, sampler: BatchSampler, fixed: dict[str, torch.Tensor],
-               precision: str, sizes: tuple[int, int, int]) -> dict[str, float]:
-    """Harness and bare samples/s of one (agent, precision), interleaved repeat by repeat so
-    that machine noise hits both alike; medians."""
+def _time_steps(agents: dict[str, Agent], sampler: BatchSampler,
+                fixed: dict[str, torch.Tensor], precision: str, sizes: tuple[int, int, int]
+                ) -> dict[str, dict[str, float]]:
+    """Harness and bare samples/s of each agent (one per acceleration) in ``precision``: every
+    repeat times each agent's harness and bare loop in turn, so that machine noise hits all of
+    them alike; medians per agent."""
     batch_size, steps, repeats = sizes
     counter = iter(range(10**9))
 
-    def harness_steps() -> None:
+    def harness_steps(agent: Agent) -> None:
         for _ in range(steps):
             batch = sampler.batch(step_rng(0, next(counter)), batch_size)
             step_in_precision(agent, batch, precision)
 
-    def bare_steps() -> None:
+    def bare_steps(agent: Agent) -> None:
         for _ in range(steps):
             step_in_precision(agent, fixed, precision)
 
-    bare_steps()  # warm-up (oneDNN picks and caches its kernels on the first calls)
-    harness, bare = [], []
+    rates: dict[str, dict[str, list[float]]] = {}
+    for name, agent in agents.items():
+        bare_steps(agent)  # warm-up (oneDNN picks and caches its kernels on the first calls)
+        rates[name] = {"harness_samples_per_second": [], "bare_samples_per_second": []}
     for _ in range(repeats):
-        harness.append(_median_rate(harness_steps, steps * batch_size, 1))
-        bare.append(_median_rate(bare_steps, steps * batch_size, 1))
-    return {"harness_samples_per_second": statistics.median(harness),
-            "bare_samples_per_second": statistics.median(bare)}
+        for name, agent in agents.items():
+            for key, loop in (("harness_samples_per_second", harness_steps),
+                              ("bare_samples_per_second", bare_steps)):
+                rates[name][key].append(
+                    _median_rate(functools.partial(loop, agent), steps * batch_size, 1))
+    return {name: {key: statistics.median(values) for key, values in by_key.items()}
+            for name, by_key in rates.items()}
 
 
-def _roofline(row: dict, flops_per_sample: int, peaks: dict[str, float]) -> dict:
-    gflops = row["bare_samples_per_second"] * flops_per_sample / 1e9
-    return {"mflop_per_sample": flops_per_sample / 1e6, "bare_gflops": gflops,
-            "peak_share": gflops / peaks[row["precision"]]}
+def _roofline(row: dict, flops_per_sample: int) -> dict:
+    """FLOPs per sample and the bare loop's GFLOP/s (its share of the peak is added once the
+    peak is known)."""
+    return {"mflop_per_sample": flops_per_sample / 1e6,
+            "bare_gflops": row["bare_samples_per_second"] * flops_per_sample / 1e9}
 
 
 def perf_train(output: Path | None, quick: bool = False, agents: list[str] | None = None,
@@ -125,7 +134,8 @@ def perf_train(output: Path | None, quick: bool = False, agents: list[str] | Non
     the bare loop's GFLOP/s against this machine's GEMM peak in the same precision."""
     precisions = TRAIN_PRECISIONS if precision == "both" else (precision,)
     sizes = (64, 5, 3) if quick else (256, 20, 5)
-    peaks = {name: gemm_peak_gflops(getattr(torch, name)) for name in precisions}
+    # The peak is a ceiling: measured before and after the steps, the higher one counts.
+    peak_runs = {name: [gemm_peak_gflops(getattr(torch, name))] for name in precisions}
     results = []
     with tempfile.TemporaryDirectory() as scratch:
         dataset = _small_dataset(Path(scratch), 2000 if quick else 10_000)
@@ -134,10 +144,16 @@ def perf_train(output: Path | None, quick: bool = False, agents: list[str] | Non
                         for partners in (False, True)}
             for name in agents or available_agents():
                 results += _agent_rows(name, observation, samplers, precisions, accelerations,
-                                       peaks, sizes)
+                                       sizes)
+    for name, runs in peak_runs.items():
+        runs.append(gemm_peak_gflops(getattr(torch, name)))
+    peaks = {name: max(runs) for name, runs in peak_runs.items()}
+    for row in results:
+        row["peak_share"] = row["bare_gflops"] / peaks[row["precision"]]
     report = {"benchmark": "train", "quick": quick, "torch_threads": torch.get_num_threads(),
               "precisions": list(precisions), "accelerations": list(accelerations),
-              "gemm_peak_gflops": peaks, "gemm_peak_matrix_side": PEAK_MATRIX_SIDE,
+              "gemm_peak_gflops": peaks, "gemm_peak_runs": peak_runs,
+              "gemm_peak_matrix_side": PEAK_MATRIX_SIDE,
               "load_average": list(os.getloadavg()), "results": results}
     _print_train_table(report)
     _save(report, output)
@@ -146,24 +162,25 @@ def perf_train(output: Path | None, quick: bool = False, agents: list[str] | Non
 
 def _agent_rows(name: str, observation: str, samplers: dict[bool, BatchSampler],
                 precisions: tuple[str, ...], accelerations: tuple[str, ...],
-                peaks: dict[str, float], sizes: tuple[int, int, int]) -> list[dict]:
+                sizes: tuple[int, int, int]) -> list[dict]:
     shape = observation_shape(observation)
     batch_size = sizes[0]
     plain = get_agent(name)(make_config(name), shape)
     keys = FRAME_KEYS + (PARTNER_KEYS if plain.needs_partners else ())
     fixed = _fixed_batch(shape, keys, batch_size)
     flops_per_sample = train_step_flops(plain, fixed) // batch_size
-    rows = []
+    agents = {}
     for acceleration in accelerations:
-        agent = get_agent(name)(make_config(name), shape)
-        accelerate(agent, acceleration)
-        for chosen in precisions:
+        agents[acceleration] = get_agent(name)(make_config(name), shape)
+        accelerate(agents[acceleration], acceleration)
+    rows = []
+    for chosen in precisions:
+        timings = _time_steps(agents, samplers[plain.needs_partners], fixed, chosen, sizes)
+        for acceleration, timing in timings.items():
             row = {"agent": name, "observation": observation, "precision": chosen,
-                   "acceleration": acceleration, "batch_size": batch_size}
-            row.update(_time_step(agent, samplers[agent.needs_partners], fixed, chosen,
-                                  sizes))
+                   "acceleration": acceleration, "batch_size": batch_size, **timing}
             row["ratio"] = row["harness_samples_per_second"] / row["bare_samples_per_second"]
-            row.update(_roofline(row, flops_per_sample, peaks))
+            row.update(_roofline(row, flops_per_sample))
             rows.append(row)
     for row in rows:
         base = next(r for r in rows if r["precision"] == row["precision"]

@@ -29,7 +29,9 @@ def test_perf_train_compares_the_harness_with_a_bare_loop_against_the_gemm_peak(
     assert json.loads(output.read_text()) == json.loads(json.dumps(report))
     assert report["precisions"] == ["float32", "bfloat16"]  # both by default (issue 16)
     assert set(report["gemm_peak_gflops"]) == {"float32", "bfloat16"}
-    assert all(peak > 0 for peak in report["gemm_peak_gflops"].values())
+    for precision, peak in report["gemm_peak_gflops"].items():
+        assert peak == max(report["gemm_peak_runs"][precision]) > 0
+        assert len(report["gemm_peak_runs"][precision]) == 2  # before and after the steps
     rows = {(row["agent"], row["observation"], row["precision"], row["acceleration"]): row
             for row in report["results"]}
     assert set(rows) == {(a, o, p, s) for a in ("cpv-full", "skill-fs")
