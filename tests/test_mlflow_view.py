@@ -87,7 +87,9 @@ def test_child_runs_carry_dataset_source_and_commit(smoke_store):
     tracker, _, _, children = _suite_runs(smoke_store[0])
     for child in children:
         tags = child.data.tags
-        assert tags["mlflow.source.git.commit"] == git_commit()
+        # The commit of the checkout that ran it (others may commit while this module runs).
+        assert tags["mlflow.source.git.commit"] == tags["git_commit"]
+        assert len(git_commit()) == 40 and len(tags["git_commit"]) == 40
         assert tags["mlflow.source.name"] == "bench run"
         inputs = tracker.client.get_run(child.info.run_id).inputs.dataset_inputs
         assert len(inputs) == 1
@@ -136,8 +138,9 @@ def test_printed_link_opens_the_runs_table_in_a_browser(smoke_store):
          "sota", "--port", str(port)],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=folder)
     try:
+        # A loaded machine starts the server slowly (seen: over 90 s at load 11 on 2 cores).
         wait_for(f"http://127.0.0.1:{port}/api/2.0/mlflow/experiments/search",
-                 {"max_results": 1}, process)
+                 {"max_results": 1}, process, seconds=300)
         link = process.stdout.readline().split()[2]
         assert link.endswith("/runs?viewStateShareKey=skill-bench-results")
         time.sleep(1)
@@ -150,3 +153,13 @@ def test_printed_link_opens_the_runs_table_in_a_browser(smoke_store):
     assert "shared view state" not in page  # the stored view was found and read
     assert "mean/cpv-naive/4-skills/success_rate" in page  # a key column, shown at once
     assert SCREENSHOT.stat().st_size > 10_000
+
+
+def test_rerun_says_its_finished_units_were_skipped(smoke_store, capsys):
+    summary = run_suite(load_suite("sota"), load_preset("smoke"), smoke_store[0],
+                        agents=["cpv-naive"], seeds=[0, 1],
+                        work_dir=smoke_store[1] / ".bench", progress=False)
+    err = capsys.readouterr().err
+    assert "2 of 2 units already finished, skipped (--force runs them again)" in err
+    assert "unit 1/" not in err  # nothing left to run
+    assert (summary["episodes"] > 0).all()  # the summary's intervals need the counts
