@@ -11,6 +11,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+import benchmark.training
 from benchmark.acceleration import ACCELERATIONS, accelerate, to_channels_last
 from benchmark.agents import (
     available_agents,
@@ -22,7 +23,7 @@ from benchmark.agents import (
 from benchmark.data.batches import BatchSampler, observation_shape
 from benchmark.data.dataset import CraftDataset
 from benchmark.errors import BenchError
-from benchmark.training import step_in_precision, step_rng
+from benchmark.training import TrainSettings, step_in_precision, step_rng, train
 
 BATCH = 16
 LOSS_RTOL = {"float32": 1e-5, "bfloat16": 2e-2}
@@ -115,6 +116,29 @@ def test_accelerate_is_idempotent_and_refuses_unknown_or_conflicting_values():
     with pytest.raises(BenchError, match="unknown acceleration 'fast'; allowed: "
                                          + ", ".join(ACCELERATIONS)):
         accelerate(_agent("cpv-naive", "symbolic"), "fast")
+
+
+@pytest.mark.usefixtures("torch_one_thread")
+def test_without_bfloat16_hardware_accelerated_training_falls_back_to_float32(
+        dataset, tmp_path, monkeypatch):
+    """precision "auto" on a CPU without AMX or AVX-512 BF16 trains the channels-last step in
+    float32: the logged losses are the plain float32 run's (float32 tolerance)."""
+    monkeypatch.setattr(benchmark.training, "cpu_flags", lambda: frozenset({"avx2", "fma"}))
+    sampler = BatchSampler(dataset, "train", "image")
+
+    def logged(precision: str, acceleration: str) -> list[float]:
+        losses: list[float] = []
+        settings = TrainSettings(steps=3, batch_size=BATCH, checkpoint_every=3, log_every=1,
+                                 precision=precision, acceleration=acceleration)
+        train(_agent("cpv-full", "image"), sampler, settings,
+              tmp_path / f"{precision}-{acceleration}.pt", progress=False,
+              log=lambda metrics, _: losses.append(metrics["losses/total"]))
+        return losses
+
+    expected = logged("float32", "plain")
+    assert logged("auto", "channels-last") == pytest.approx(expected, rel=LOSS_RTOL["float32"])
+    assert logged("bfloat16", "channels-last") != pytest.approx(expected,
+                                                                 rel=LOSS_RTOL["float32"])
 
 
 def test_an_unmeasured_device_stays_plain():
