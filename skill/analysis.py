@@ -17,6 +17,7 @@ The agent is read through its ``embed``, ``latent_parts()``, ``device`` and
 from __future__ import annotations
 
 import copy
+import functools
 from dataclasses import dataclass
 
 import matplotlib
@@ -243,6 +244,22 @@ def _picture(frame: torch.Tensor, observation: str) -> np.ndarray:
     return render.readable_picture(image, scale=4)
 
 
+@functools.lru_cache(maxsize=4)
+def ceiling_metrics(settings: AnalysisSettings, observation: str, shape: tuple[int, int, int],
+                    empty_weight: float) -> dict[str, float]:
+    """part_metrics of the hand-built encoder (hand_built_parts) on the analysis's frames, as
+    analysis/ceiling_*. It depends on the settings and the frames alone, not on the agent, so
+    a process analysing several units computes it once."""
+    first, last, labels = _single_skill_frames(settings)
+    renderer, symbolic = TorchRenderer(observation), TorchRenderer("symbolic")
+    targets = torch.cat([renderer(first), renderer(last)], 1)
+    hand_built = hand_built_parts(symbolic(first), symbolic(last))
+    metrics, _ = part_metrics(hand_built[:, :HAND_BUILT_SKILL_SIZE],
+                              hand_built[:, HAND_BUILT_SKILL_SIZE:], torch.as_tensor(labels),
+                              targets, settings, shape, empty_weight, "analysis/ceiling_")
+    return metrics
+
+
 def disentanglement(agent: Agent, observation: str,
                     settings: AnalysisSettings | None = None) -> tuple[dict[str, float],
                                                                       plt.Figure]:
@@ -260,12 +277,7 @@ def disentanglement(agent: Agent, observation: str,
     metrics, reconstructions = part_metrics(latent[:, :skill_size], latent[:, skill_size:],
                                             labels_t, targets, settings, shape, empty)
     if settings.ceiling:
-        symbolic = TorchRenderer("symbolic")
-        hand_built = hand_built_parts(symbolic(first), symbolic(last))
-        ceiling, _ = part_metrics(hand_built[:, :HAND_BUILT_SKILL_SIZE],
-                                  hand_built[:, HAND_BUILT_SKILL_SIZE:], labels_t, targets,
-                                  settings, shape, empty, "analysis/ceiling_")
-        metrics.update(ceiling)
+        metrics.update(ceiling_metrics(settings, observation, tuple(shape), empty))
     metrics["analysis/chance_accuracy"] = 1.0 / NUM_SKILLS
     held_out = slice(0, settings.held_out)
     figure = _figure(targets[held_out], reconstructions, labels[held_out], observation,
