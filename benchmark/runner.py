@@ -58,7 +58,7 @@ from benchmark.run_records import (
     log_suite_results,
     source_tags,
 )
-from benchmark.storage import remove_abandoned
+from benchmark.storage import remove_abandoned, scratch_directory
 from benchmark.suites import DEFAULT_ENVIRONMENT, Preset, Suite
 from benchmark.tracking import UNIT_KEY_TAG, Tracker, flatten
 from benchmark.training import TrainSettings, resolve_precision, train
@@ -459,7 +459,7 @@ def _log_reference_results(tracker: Tracker, run_id: str, suite: Suite) -> None:
     """Figures a suite carries from the literature (cited, not reproduced) go with its run."""
     if not suite.reference_results:
         return
-    with tempfile.TemporaryDirectory() as scratch:
+    with scratch_directory() as scratch:  # one a SIGKILL leaves is removed by the next run
         path = Path(scratch) / "reference_results.json"
         path.write_text(json.dumps(list(suite.reference_results), indent=2))
         tracker.log_artifact(run_id, path)
@@ -542,7 +542,7 @@ def log_analysis(tracker: Tracker, run_id: str, agent, observation: str,
 
 def _log_artifacts(tracker: Tracker, run_id: str, agent, unit: Unit, params: dict,
                    episodes: pd.DataFrame) -> None:
-    with tempfile.TemporaryDirectory() as scratch:
+    with scratch_directory() as scratch:  # one a SIGKILL leaves is removed by the next run
         folder = Path(scratch)
         (folder / "config.json").write_text(json.dumps(params, indent=2, sort_keys=True,
                                                        default=str))
