@@ -62,7 +62,8 @@ def _fresh_folder(scratch: Path, name: str, dataset_root: Path) -> Path:
 
 
 def _run_together(commands: list[list[str]], policy: str, timeout: float) -> list[float]:
-    """Start the commands at once; the wall time of each (they run in their own folders)."""
+    """Start the commands at once; the wall time of each (they run in their own folders).
+    However this ends (a timeout, Ctrl-C, SIGTERM), no run is left behind."""
     env = {**os.environ, "OMP_WAIT_POLICY": policy, "MLFLOW_DISABLE_TELEMETRY": "true"}
     # The benchmark sizes threads itself (bench run's choice): a caller's OMP_NUM_THREADS would
     # hide the very oversubscription it measures.
@@ -70,20 +71,24 @@ def _run_together(commands: list[list[str]], policy: str, timeout: float) -> lis
     started = time.perf_counter()
     processes = [subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL,
                                   stderr=subprocess.PIPE, text=True) for command in commands]
-    walls = []
-    for process in processes:
-        try:
-            _, err = process.communicate(timeout=max(1.0, timeout - (time.perf_counter()
-                                                                     - started)))
-        except subprocess.TimeoutExpired:
-            for other in processes:
-                other.kill()
-            raise BenchError(f"bench perf contention: a run took over {timeout:.0f} s") from None
-        if process.returncode != 0:
-            last = (err or "").strip().splitlines()[-1:] or ["no output"]
-            raise BenchError(f"bench perf contention: a run failed ({last[0]})")
-        walls.append(time.perf_counter() - started)
-    return walls
+    try:
+        return [_wait(process, started, timeout) for process in processes]
+    finally:
+        for process in processes:
+            if process.poll() is None:
+                process.kill()
+                process.wait()
+
+
+def _wait(process: subprocess.Popen, started: float, timeout: float) -> float:
+    try:
+        _, err = process.communicate(timeout=max(1.0, timeout - (time.perf_counter() - started)))
+    except subprocess.TimeoutExpired:
+        raise BenchError(f"bench perf contention: a run took over {timeout:.0f} s") from None
+    if process.returncode != 0:
+        last = (err or "").strip().splitlines()[-1:] or ["no output"]
+        raise BenchError(f"bench perf contention: a run failed ({last[0]})")
+    return time.perf_counter() - started
 
 
 def _parallelism_of(folder: Path) -> tuple[int, int]:
@@ -105,6 +110,8 @@ def measure(scenario: str, policy: str, scratch: Path, dataset_root: Path, suite
     alone = _fresh_folder(scratch, f"{scenario}-{policy}-alone", dataset_root)
     [alone_seconds] = _run_together([_bench_command(alone, suite, preset, extra)], policy,
                                     timeout)
+    # Each phase as it ends: a measurement cut short still leaves what it had.
+    print(f"{scenario:5s} {policy:7s} alone {alone_seconds:6.1f} s", flush=True)
     workers, threads = _parallelism_of(alone)
     pair = [_fresh_folder(scratch, f"{scenario}-{policy}-pair-{i}", dataset_root)
             for i in range(2)]

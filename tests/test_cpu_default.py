@@ -358,3 +358,27 @@ def test_contention_command_line_refuses_empty_lists(capsys):
     assert cli.main(["perf", "contention", "--scenarios", ""]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: ") and "--scenarios" in err and "\n" not in err
+
+
+def test_contention_leaves_no_run_behind_when_cut_short():
+    """A measurement that times out kills the runs it started (a real sleeping process)."""
+    import subprocess
+    import sys
+
+    from benchmark.perf_contention import _run_together
+
+    command = [sys.executable, "-c", "import os, time; print(os.getpid(), flush=True); "
+               "time.sleep(120)"]
+    started = []
+    real_popen = subprocess.Popen
+
+    def recording_popen(*args, **kwargs):
+        process = real_popen(*args, **kwargs)
+        started.append(process)
+        return process
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(subprocess, "Popen", recording_popen)
+        with pytest.raises(BenchError, match="a run took over 1 s"):
+            _run_together([command, command], "PASSIVE", timeout=1.0)
+    assert len(started) == 2 and all(process.poll() is not None for process in started)
