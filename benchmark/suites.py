@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
@@ -10,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from benchmark.errors import BenchError
+from benchmark.limits import known_keys
 from benchmark.protocols import get_protocol
 from benchmark.storage import confined_name
 
@@ -200,11 +202,43 @@ def load_preset(name: str, presets: dict[str, Any] | None = None) -> Preset:
     for key in ("device", "description"):
         if not isinstance(data.get(key, ""), str):
             raise BenchError(f"preset {name}: {key} must be a string, got {data[key]!r}")
+    from benchmark.training import TrainSettings  # here: suites stay light to import
+
+    _check_settings(f"preset {name}: [train]", data.get("train", {}), TrainSettings)
     return Preset(name=name, observation=data["observation"], device=data.get("device", "cpu"),
                   imitation_samples=int(data.get("imitation_samples", 1024)),
                   dataset=dict(data.get("dataset", {})), train=dict(data.get("train", {})),
                   eval=dict(data.get("eval", {})), description=data.get("description", ""),
                   analysis=dict(data.get("analysis", {})))
+
+
+def _check_settings(what: str, values: dict[str, Any], settings: type) -> None:
+    """Every key of ``values`` is a field of the dataclass ``settings``, and every value has
+    the type of that field's default (an integer where a count belongs, a finite number where a
+    rate does): a one-line error here, not a TypeError from deep inside a run."""
+    defaults = {}
+    for item in dataclasses.fields(settings):
+        if item.default is not dataclasses.MISSING:
+            defaults[item.name] = item.default
+        elif item.default_factory is not dataclasses.MISSING:
+            defaults[item.name] = item.default_factory()
+        else:
+            defaults[item.name] = None
+    known_keys(what, values, set(defaults))
+    for key, value in values.items():
+        default, bad = defaults[key], None
+        if isinstance(default, bool):
+            bad = None if isinstance(value, bool) else "true or false"
+        elif isinstance(default, int):
+            bad = None if isinstance(value, int) and not isinstance(value, bool) else (
+                "an integer")
+        elif isinstance(default, float):
+            fine = isinstance(value, int | float) and not isinstance(value, bool)
+            bad = None if fine and math.isfinite(value) else "a finite number"
+        elif isinstance(default, str):
+            bad = None if isinstance(value, str) else "a string"
+        if bad:
+            raise BenchError(f"{what}: {key} must be {bad}, got {value!r:.60}")
 
 
 def preset_for(suite: Suite, preset_name: str | None = None,

@@ -431,6 +431,7 @@ def suite_preset(table: str, *extra: str) -> Callable[[Place], list[str]]:
 
 TINY = 'observation = "symbolic"\n'
 DATASET = "[presets.tiny.dataset]\n"
+TRAIN = "[presets.tiny.train]\n"
 CHECKSUM = "0" * 64
 
 MORE_CASES: dict[str, tuple[Callable[[Place], list[str]], tuple[str, ...]]] = {
@@ -536,6 +537,19 @@ MORE_CASES: dict[str, tuple[Callable[[Place], list[str]], tuple[str, ...]]] = {
                                              ("dataset",)),
     "suite-own-preset-device-not-a-string": (suite_preset(TINY + "device = 3\n"), ("device",)),
     "suite-own-preset-unknown": (suite_preset(TINY, "--preset", "huge"), ("'huge'",)),
+    # preset [train] values: known keys, each of its field's type
+    "train-unknown-setting": (suite_preset(TINY + TRAIN + "colour = 1\n"),
+                              ("[train]", "'colour'")),
+    "train-steps-a-string": (suite_preset(TINY + TRAIN + 'steps = "2000"\n'),
+                             ("steps must be an integer", "'2000'")),
+    "train-steps-a-fraction": (suite_preset(TINY + TRAIN + "steps = 20.5\n"),
+                               ("steps must be an integer", "20.5")),
+    "train-batch-size-a-table": (suite_preset(TINY + TRAIN + "batch_size = { a = 1 }\n"),
+                                 ("batch_size must be an integer",)),
+    "train-lr-schedule-a-number": (suite_preset(TINY + TRAIN + "lr_schedule = 3\n"),
+                                   ("lr_schedule must be a string",)),
+    "train-checkpoint-every-a-boolean": (suite_preset(TINY + TRAIN + "checkpoint_every = true\n"),
+                                         ("checkpoint_every must be an integer",)),
     # preset [dataset] values: types, ranges and the limits of benchmark/limits.py
     "dataset-unknown-setting": (suite_preset(TINY + DATASET + "colour = 1\n"),
                                 ("[dataset]", "'colour'")),
