@@ -521,6 +521,24 @@ def _run_unit(tracker: Tracker, experiment_id: str, parent_id: str, unit: Unit, 
         _log_artifacts(tracker, run_id, agent, unit, params, pd.concat(episodes))
         log_analysis(tracker, run_id, agent, preset.observation,
                      {**preset.analysis, "seed": unit.seed}, env)
+    _keep_checkpoint_once(checkpoint, run_id)
+
+
+CHECKPOINT_POINTER = ".pt.txt"
+"""suffix of the note that replaces a finished unit's work-folder checkpoint"""
+
+
+def _keep_checkpoint_once(checkpoint: Path, run_id: str) -> None:
+    """Once a unit's run is FINISHED its checkpoint lives in the artifact store only (the run's
+    checkpoint.pt): the work-folder copy, kept until then for resuming, becomes a one-line
+    pointer. A finished unit is never resumed (a rerun skips it, --force trains afresh), so
+    nothing reads that copy again; an unfinished one keeps its copy and resumes from it."""
+    if not checkpoint.is_file():
+        return
+    pointer = checkpoint.with_suffix(CHECKPOINT_POINTER)
+    pointer.write_text(f"the checkpoint of this finished unit is artifact checkpoint.pt of "
+                       f"MLflow run {run_id}\n")
+    checkpoint.unlink()
 
 
 def log_analysis(tracker: Tracker, run_id: str, agent, observation: str,

@@ -225,7 +225,7 @@ def building(folder: Path) -> Iterator[Path]:
     """A scratch folder beside ``folder`` for the block to fill; moved into place as the block
     ends, removed if it raises. Abandoned builds of ``folder`` are removed first."""
     folder = Path(folder)
-    folder.parent.mkdir(parents=True, exist_ok=True)
+    make_folder(folder.parent)
     remove_abandoned(folder.parent, folder.name)
     scratch = Path(tempfile.mkdtemp(prefix=scratch_prefix(folder), dir=folder.parent))
     try:
@@ -235,6 +235,19 @@ def building(folder: Path) -> Iterator[Path]:
         shutil.rmtree(scratch, ignore_errors=True)
         raise
     _sync_folder(folder.parent)
+
+
+def make_folder(folder: Path) -> Path:
+    """``folder`` and its parents made as needed; one line naming it when that cannot be (a
+    file in the way, no permission)."""
+    try:
+        Path(folder).mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise BenchError(f"cannot make folder {folder}: a file of that name is in the way"
+                         ) from None
+    except OSError as error:
+        raise BenchError(f"cannot make folder {folder}: {error.strerror}") from None
+    return Path(folder)
 
 
 def replace_folder(new: Path, folder: Path) -> None:

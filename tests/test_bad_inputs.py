@@ -412,6 +412,11 @@ def checkpoint_bytes(cut: Callable[[bytes], bytes] | None) -> Callable[[Place], 
     return build
 
 
+def _with_option(args: list[str], option: str, value: str) -> list[str]:
+    index = args.index(option)
+    return [*args[:index + 1], value, *args[index + 2:]]
+
+
 def checkpoint_step(step: object) -> Callable[[Place], list[str]]:
     """The unit's own checkpoint, with a stored step it could not have written."""
     def build(place: Place) -> list[str]:
@@ -585,6 +590,12 @@ MORE_CASES: dict[str, tuple[Callable[[Place], list[str]], tuple[str, ...]]] = {
     "command-workers-negative": (command("--workers", "-1"), ("-1",)),
     "command-no-suite": (lambda place: ["run", "--preset", "smoke"], ("--suite",)),
     "command-unknown-command": (lambda place: ["fly"], ("'fly'",)),
+    "command-work-dir-a-file": (
+        lambda place: _with_option(place.run(), "--work-dir", str(place.write("afile", "x"))),
+        ("cannot make folder", "afile")),
+    "command-work-dir-under-a-file": (
+        lambda place: _with_option(place.run(), "--work-dir",
+                                   str(place.write("bfile", "x") / "work")), ("bfile",)),
 }
 CASES.update(MORE_CASES)
 
