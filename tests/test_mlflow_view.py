@@ -163,3 +163,59 @@ def test_rerun_says_its_finished_units_were_skipped(smoke_store, capsys):
     assert "2 of 2 units already finished, skipped (--force runs them again)" in err
     assert "unit 1/" not in err  # nothing left to run
     assert (summary["episodes"] > 0).all()  # the summary's intervals need the counts
+
+
+def test_finished_units_keep_their_checkpoint_once(smoke_store):
+    """The work folder's copy of a finished unit's checkpoint gives way to a pointer to the
+    run's checkpoint.pt artifact: one copy of the weights, not two."""
+    import torch
+
+    from benchmark.agents import get_agent, load_checkpoint, make_config
+    from benchmark.runner import CHECKPOINT_POINTER
+
+    tracker, _, _, children = _suite_runs(smoke_store[0])
+    folder = smoke_store[1] / ".bench" / "checkpoints"
+    assert list(folder.glob("*.pt")) == []
+    pointers = sorted(folder.glob(f"*{CHECKPOINT_POINTER}"))
+    named = {path.read_text().split()[-1] for path in pointers}
+    assert named == {child.info.run_id for child in children}
+    with tempfile.TemporaryDirectory() as scratch:
+        path = tracker.client.download_artifacts(children[0].info.run_id, "checkpoint.pt",
+                                                 scratch)
+        state = torch.load(path, weights_only=True)
+        agent = get_agent(state["agent"])(make_config(state["agent"], state["config"]),
+                                          tuple(state["observation_shape"]), "cpu")
+        load_checkpoint(agent, path)  # the one copy loads
+
+
+def test_an_interrupted_unit_keeps_its_checkpoint_and_resumes_from_it(
+        smoke_store, monkeypatch):
+    """Only a FINISHED unit gives its work-folder checkpoint up: one interrupted mid-training
+    keeps it, and the next `bench run` resumes from its step."""
+    import benchmark.runner as runner
+
+    real_train = runner.train
+    starts = []
+
+    def half_then_ctrl_c(agent, sampler, settings, checkpoint, **kwargs):
+        real_train(agent, sampler, settings, checkpoint, stop_after=settings.steps // 2,
+                   **kwargs)
+        raise KeyboardInterrupt
+
+    def recording(agent, sampler, settings, checkpoint, **kwargs):
+        starts.append(runner._checkpoint_step(checkpoint))
+        return real_train(agent, sampler, settings, checkpoint, **kwargs)
+
+    uri, folder = smoke_store
+    work = folder / ".bench"
+    monkeypatch.setattr(runner, "train", half_then_ctrl_c)
+    with pytest.raises(KeyboardInterrupt):
+        run_suite(load_suite("sota"), load_preset("smoke"), uri, agents=["cpv-naive"],
+                  seeds=[2], work_dir=work, progress=False)
+    kept = [path for path in (work / "checkpoints").glob("*.pt")]
+    assert len(kept) == 1 and runner._checkpoint_step(kept[0]) > 0
+    monkeypatch.setattr(runner, "train", recording)
+    run_suite(load_suite("sota"), load_preset("smoke"), uri, agents=["cpv-naive"], seeds=[2],
+              work_dir=work, progress=False)
+    assert starts and starts[0] == load_preset("smoke").train["steps"] // 2
+    assert not kept[0].exists() and kept[0].with_suffix(runner.CHECKPOINT_POINTER).is_file()
