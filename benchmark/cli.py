@@ -211,7 +211,10 @@ def _command_suites(_: argparse.Namespace) -> None:
               f"preset {suite.preset}")
     for name in builtin_presets():
         print(f"preset {name}: {load_preset(name).description}")
-    print("protocols: " + ", ".join(PROTOCOLS))
+    print("protocols (craftworld): " + ", ".join(PROTOCOLS))
+    from benchmark.navigation.protocols import PROTOCOLS as NAVIGATION_PROTOCOLS
+
+    print("protocols (navigation): " + ", ".join(NAVIGATION_PROTOCOLS))
 
 
 def _command_data(args: argparse.Namespace) -> None:

@@ -101,3 +101,10 @@ def test_map_set_of_the_default_folder_keeps_the_preset(tmp_path, monkeypatch):
     assert cli._with_map_set(suite, preset, Path(".bench/maps")) is preset
     chosen = cli._with_map_set(suite, preset, Path("other"))
     assert chosen.eval["map_set"] == "other" and chosen.train == preset.train
+
+
+def test_suites_lists_the_protocols_of_both_environments(capsys):
+    assert cli.main(["suites"]) == 0
+    out = capsys.readouterr().out
+    assert "protocols (craftworld): 1-skills, 2-skills, 4-skills" in out
+    assert "protocols (navigation): procedural, real-maps" in out
