@@ -226,6 +226,7 @@ def building(folder: Path) -> Iterator[Path]:
     ends, removed if it raises. Abandoned builds of ``folder`` are removed first."""
     folder = Path(folder)
     make_folder(folder.parent)
+    _check_replaceable(folder)  # before the build, not after it
     remove_abandoned(folder.parent, folder.name)
     scratch = Path(tempfile.mkdtemp(prefix=scratch_prefix(folder), dir=folder.parent))
     try:
@@ -250,14 +251,22 @@ def make_folder(folder: Path) -> Path:
     return Path(folder)
 
 
+def _check_replaceable(folder: Path) -> None:
+    """Nothing is at ``folder``, or an old dataset folder (with its manifest) that a new build
+    may replace; anything else (a file, a link, someone's folder) is refused, never deleted."""
+    if not folder.exists() and not folder.is_symlink():
+        return
+    if folder.is_symlink() or not (folder / MANIFEST).is_file():
+        raise BenchError(f"{folder} exists and is not a dataset folder; refusing to replace it")
+
+
 def replace_folder(new: Path, folder: Path) -> None:
     """Move a finished build into place; an old dataset there is moved aside first and removed
     only once the new one is in. Anything else in the way is refused, never deleted."""
     if not folder.exists() and not folder.is_symlink():
         os.rename(new, folder)
         return
-    if folder.is_symlink() or not (folder / MANIFEST).is_file():
-        raise BenchError(f"{folder} exists and is not a dataset folder; refusing to replace it")
+    _check_replaceable(folder)
     old = Path(tempfile.mkdtemp(prefix=scratch_prefix(folder), dir=folder.parent))
     os.rename(folder, old / folder.name)
     os.rename(new, folder)

@@ -412,6 +412,27 @@ def checkpoint_bytes(cut: Callable[[bytes], bytes] | None) -> Callable[[Place], 
     return build
 
 
+def fresh_work(change: Callable[[Path, Place], None]) -> Callable[[Place], list[str]]:
+    """A run in a new work folder (no dataset yet) that ``change`` prepared."""
+    def build(place: Place) -> list[str]:
+        work = place.root / "fresh-work"
+        work.mkdir()
+        change(work, place)
+        return _with_option(place.run(), "--work-dir", str(work))
+
+    return build
+
+
+def _dangling_dataset_link(work: Path, place: Place) -> None:
+    """Where the smoke dataset would be built: a link to nowhere."""
+    (work / "data").mkdir()
+    (work / "data" / place.dataset.name).symlink_to(work / "gone")
+
+
+def _dangling_data_link(work: Path, place: Place) -> None:
+    (work / "data").symlink_to(work / "gone")
+
+
 def _with_option(args: list[str], option: str, value: str) -> list[str]:
     index = args.index(option)
     return [*args[:index + 1], value, *args[index + 2:]]
@@ -590,6 +611,8 @@ MORE_CASES: dict[str, tuple[Callable[[Place], list[str]], tuple[str, ...]]] = {
     "command-workers-negative": (command("--workers", "-1"), ("-1",)),
     "command-no-suite": (lambda place: ["run", "--preset", "smoke"], ("--suite",)),
     "command-unknown-command": (lambda place: ["fly"], ("'fly'",)),
+    "dataset-folder-a-dangling-link": (fresh_work(_dangling_dataset_link), ("not a dataset",)),
+    "dataset-data-folder-a-dangling-link": (fresh_work(_dangling_data_link), ("data",)),
     "command-work-dir-a-file": (
         lambda place: _with_option(place.run(), "--work-dir", str(place.write("afile", "x"))),
         ("cannot make folder", "afile")),
