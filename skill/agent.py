@@ -126,7 +126,8 @@ class SkillConfig:
     part against its skill partner's and of its knowledge part against its knowledge
     partner's, the batch's other samples as negatives (skill.losses.info_nce). A margin-1
     triplet between partners is met within ~100 steps and stops pulling; InfoNCE does not
-    saturate. 0 turns it off."""
+    saturate. 0 turns it off. It needs the partners' frames in the batch: navigation's batches
+    carry none (its partners are reconstruction targets only), so there it is not computed."""
     similarity_temperature: float = field(default=0.1, metadata={LATER_FIELD: True})
     """Temperature of the partner similarity loss's cosine similarities."""
 
@@ -164,6 +165,21 @@ class SkillConfig:
     @property
     def skill_size(self) -> int:
         return round(self.latent_dim * self.skill_ratio)
+
+
+@dataclass
+class SkillDesignConfig(SkillConfig):
+    """SkillConfig with the disentanglement options chosen by the option ablation of issue 15
+    (docs/skill-disentanglement.md; one seed, 300 steps of 96, skill-fs): gating every latent
+    loss by its pair moved the knowledge part's probe from 0.59 to 0.42 (chance 0.2) and adding
+    the partner similarity loss to 0.30, at the same imitation accuracy. Plain fields (not
+    LATER_FIELD): these values are in every unit key, so runs stored under the old defaults
+    are not taken for runs of these."""
+
+    gate_scope: str = "all"
+    """Every latent loss gated by its pair's type (see SkillConfig.gate_scope)."""
+    similarity_weight: float = 0.3
+    """The partner similarity loss on (see SkillConfig.similarity_weight)."""
 
 
 # Networks.
@@ -341,7 +357,7 @@ def partner_terms(demo: torch.Tensor, skill_partner: torch.Tensor,
 class SkillAgent(Agent):
     """SKILL: sampled latent, no dynamic loss weighting (Table I's 'SKILL')."""
 
-    Config = SkillConfig
+    Config = SkillDesignConfig
     needs_partners: ClassVar[bool] = True
 
     def __init__(self, config: SkillConfig, observation_shape: tuple[int, int, int],
@@ -382,7 +398,8 @@ class SkillAgent(Agent):
             config.composition_form == "reference") else (current, end)
         pairs = [(batch["ref_start"], batch["ref_end"]), (start, current), (start, end),
                  rest_from]
-        train_partners = config.similarity_weight > 0
+        train_partners = config.similarity_weight > 0 and all(
+            key in batch for key in PARTNER_PAIR_KEYS)
         if train_partners:
             pairs += self._partner_pairs(batch, SIMILARITY_ROWS)
         means, log_variances = model.encode(torch.cat([pair[0] for pair in pairs]),
@@ -435,7 +452,6 @@ class SkillAgent(Agent):
 
     def _check_batch(self, batch: dict[str, torch.Tensor]) -> None:
         needed = BATCH_KEYS + (ACTING_KEYS if self.config.training_modes == "acting" else ())
-        needed += PARTNER_PAIR_KEYS if self.config.similarity_weight > 0 else ()
         missing = [key for key in needed if key not in batch]
         if missing:
             raise BenchError(f"batch lacks {', '.join(missing)}; a SKILL batch needs partner "
@@ -457,7 +473,7 @@ class SkillAgent(Agent):
         """partner_terms of the demonstration's latent: from this step's encoding when the
         similarity loss trains, else encoded apart without gradient for the metrics alone
         (nothing when the batch has no partner pairs, as navigation's)."""
-        if self.config.similarity_weight > 0:
+        if len(means) > 4:  # the similarity loss trains: the partners were encoded above
             demo = means[4] if self.config.training_modes == "acting" else mean_full
             return partner_terms(demo[: len(means[-1])], means[-2], means[-1], self.config)
         if any(key not in batch for key in PARTNER_PAIR_KEYS):
@@ -551,13 +567,13 @@ class SkillAgent(Agent):
 
 
 @dataclass
-class SkillNoOtConfig(SkillConfig):
+class SkillNoOtConfig(SkillDesignConfig):
     use_current_state: bool = False
     """No current-state branch: the policy sees only the to-do vector."""
 
 
 @dataclass
-class SkillFsConfig(SkillConfig):
+class SkillFsConfig(SkillDesignConfig):
     sample_latent: bool = False
     """Fixed sampling: the mean latent, in training and evaluation."""
 

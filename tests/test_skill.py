@@ -106,8 +106,9 @@ def test_trained_cross_entropy_is_gated_like_masked_l1(mode, skill_open, knowled
 
 
 @pytest.mark.parametrize("mode", [MODE_ORIGINAL, MODE_SKILL, MODE_KNOWLEDGE])
-def test_policy_loss_always_reaches_both_parts(mode):
-    skill, knowledge = latent_gradients("skill-fs", mode, "losses/action")
+def test_policy_loss_reaches_both_parts_when_only_the_reconstruction_is_gated(mode):
+    skill, knowledge = latent_gradients("skill-fs", mode, "losses/action",
+                                        overrides={"gate_scope": "reconstruction"})
     assert skill > 0 and knowledge > 0
 
 
@@ -161,7 +162,7 @@ def test_gate_scope_all_gates_nothing_where_the_reference_shares_both(loss):
 @pytest.mark.parametrize("loss", POLICY_LOSSES)
 def test_gate_scope_reconstruction_leaves_the_policy_losses_ungated(loss):
     skill, knowledge = latent_gradients("skill-fs", MODE_KNOWLEDGE, loss, overrides={
-        "training_modes": "acting"})
+        "gate_scope": "reconstruction", "training_modes": "acting"})
     assert skill > 0 and knowledge > 0
 
 
@@ -252,18 +253,25 @@ def test_acting_modes_need_the_acting_episode_in_the_batch():
         agent.losses(batch)
 
 
-def test_new_options_at_their_defaults_keep_stored_unit_keys():
-    """gate_scope, training_modes and the similarity loss are later fields: at the defaults
-    that keep the old behaviour they stay out of a unit's key; set otherwise, they are in it."""
-    from dataclasses import asdict
+def test_new_options_are_later_fields_and_the_chosen_defaults_are_in_unit_keys():
+    """gate_scope, training_modes and the similarity loss are later fields of SkillConfig, at
+    defaults that keep the old behaviour. The variants' chosen defaults (gate_scope 'all',
+    similarity 0.3) are plain fields: always in the unit key, so a run stored under the old
+    behaviour is never taken for one of them; options left at the old behaviour stay out."""
+    from dataclasses import asdict, fields
 
-    from benchmark.agents import key_config
+    from benchmark.agents import LATER_FIELD, key_config
 
-    new = {"gate_scope", "training_modes", "similarity_weight", "similarity_temperature"}
-    for name in ("skill-fs", "skill-fs-kl"):
-        assert not new & set(key_config(name, asdict(make_config(name))))
-    changed = asdict(make_config("skill-fs", {"gate_scope": "all", "similarity_weight": 0.3}))
-    assert {"gate_scope", "similarity_weight"} <= set(key_config("skill-fs", changed))
+    later = {field.name: field.default for field in fields(SkillConfig)
+             if field.metadata.get(LATER_FIELD)}
+    assert later == {"gate_scope": "reconstruction", "training_modes": "target",
+                     "similarity_weight": 0.0, "similarity_temperature": 0.1}
+    for name in SKILL_AGENTS:
+        key = key_config(name, asdict(make_config(name)))
+        assert key["gate_scope"] == "all" and key["similarity_weight"] == 0.3, name
+        assert "training_modes" not in key and "similarity_temperature" not in key, name
+        acting = key_config(name, asdict(make_config(name, {"training_modes": "acting"})))
+        assert acting["training_modes"] == "acting"
 
 
 def test_gate_mixes_modes_per_sample_inside_one_batch():
