@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import shutil
 import signal
 import sqlite3
@@ -450,8 +451,12 @@ def test_a_signal_at_any_phase_ends_the_run_killed_in_one_line(phase, tmp_path, 
                                    signum)
     assert outcome == "signalled", (phase, code, err[-2000:])
     assert code == 128 + signum, (code, err[-2000:])
-    assert err.strip().splitlines() == [
-        "interrupted" if signum == signal.SIGINT else "terminated (SIGTERM)"], err[-2000:]
+    # The ending is one line, the last; before it only the run's own "unit k/n: ..." lines.
+    lines = err.strip().splitlines()
+    assert "Traceback" not in err, err[-2000:]
+    assert lines[-1] == ("interrupted" if signum == signal.SIGINT else "terminated (SIGTERM)"), (
+        err[-2000:])
+    assert all(re.match(r"unit \d+/\d+: ", line) for line in lines[:-1]), err[-2000:]
     statuses = {run.info.status for run in all_runs(uri)} if where != "data" else set()
     assert "RUNNING" not in statuses and "FAILED" not in statuses, statuses
     if where != "data":
