@@ -5,8 +5,9 @@
 
 "before": the agent at its old defaults on a batch without the new keys (what a step cost
 before the options: no partner pairs, no acting episode; the batch renders only the old keys).
-"defaults": the same agent on a full batch (the partner distances are computed each step).
-"all options": gate_scope all, training_modes acting, similarity_weight 0.3, full batch.
+"old defaults": the same agent on a full batch (the partner distances are computed each step).
+"new defaults": the variant's defaults now (gate_scope all, similarity_weight 0.3), full batch.
+"all options": those plus training_modes acting, full batch.
 Each round times one batch draw plus one train step of every setting in turn; reports the
 median wall and CPU seconds and their ratios to "before".
 """
@@ -28,6 +29,7 @@ from benchmark.data.dataset import CraftDataset, DatasetConfig, make_dataset
 
 OLD_KEYS = FRAME_KEYS + PARTNER_KEYS
 ALL_OPTIONS = {"gate_scope": "all", "training_modes": "acting", "similarity_weight": 0.3}
+OLD_DEFAULTS = {"gate_scope": "reconstruction", "similarity_weight": 0.0}
 
 
 def old_batch(sampler: BatchSampler, rng: np.random.Generator, size: int) -> dict:
@@ -51,8 +53,8 @@ def main() -> None:
                              workers=1, progress=False)
     sampler = BatchSampler(CraftDataset.load(folder), "train", "symbolic", partners=True)
     shape = observation_shape("symbolic")
-    settings = {"before": ({}, old_batch), "defaults": ({}, None),
-                "all options": (ALL_OPTIONS, None)}
+    settings = {"before": (OLD_DEFAULTS, old_batch), "old defaults": (OLD_DEFAULTS, None),
+                "new defaults": ({}, None), "all options": (ALL_OPTIONS, None)}
     agents = {name: get_agent(args.agent)(make_config(args.agent, overrides), shape, seed=0)
               for name, (overrides, _) in settings.items()}
     times: dict[str, list[tuple[float, float]]] = {name: [] for name in settings}
