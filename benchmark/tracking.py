@@ -430,13 +430,27 @@ def _param_text(value: Any) -> str:
     return text[:6000]
 
 
+# What MLflow accepts in a param or metric key on every platform (its validation also allows
+# ':' but not on Windows); a valid setting keyed by a protocol name ("1,1") must still log.
+_NOT_IN_KEYS = re.compile(r"[^/\w.\- ]")
+
+
+def key_part(name: str) -> str:
+    """One segment of an MLflow key: characters MLflow refuses become '_' ('1,1' -> '1_1', as
+    protocol slugs in metric keys)."""
+    return _NOT_IN_KEYS.sub("_", str(name))
+
+
 def flatten(prefix: str, values: Mapping[str, Any]) -> dict[str, Any]:
-    """{'a': {'b': 1}} -> {'prefix.a.b': 1}: nested configs as MLflow params."""
+    """{'a': {'b': 1}} -> {'prefix.a.b': 1}: nested configs as MLflow params, each segment
+    made a valid key (key_part). Two settings that would share a key are refused."""
     flat: dict[str, Any] = {}
     for key, value in values.items():
-        name = f"{prefix}.{key}" if prefix else key
-        if isinstance(value, Mapping):
-            flat.update(flatten(name, value))
-        else:
-            flat[name] = value
+        name = f"{prefix}.{key_part(key)}" if prefix else key_part(key)
+        items = flatten(name, value) if isinstance(value, Mapping) else {name: value}
+        for flat_key, flat_value in items.items():
+            if flat_key in flat:
+                raise BenchError(f"settings {prefix!r} hold two keys that MLflow would both "
+                                 f"store as {flat_key!r}; rename one")
+            flat[flat_key] = flat_value
     return flat
