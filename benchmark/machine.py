@@ -82,9 +82,15 @@ def check_count(flag: str, value: int, cores: int) -> None:
 
 def choose_parallelism(units: int, workers: int | None, threads: int | None,
                        cores: int | None = None) -> Parallelism:
-    """Workers and threads for ``units`` units on ``cores`` cores; None means pick it. Every
-    core busy, one process per unit as far as units go (units are independent, a process per
-    core scales better than threads in one small-batch process), the rest as threads."""
+    """Workers and threads for ``units`` units on ``cores`` cores; None means pick it: one
+    process per unit as far as units and cores go (units are independent, and a process per
+    core scales better than threads in one small-batch process), each on one thread.
+
+    The thread count never follows the number of units left. A unit's metrics depend on its
+    thread count (oneDNN splits its reductions by thread), so a unit resumed after a crash,
+    rerun with --force or run alone with --agents must get the thread count it had among the
+    others, or it would not repeat its numbers. Pass --threads to use more cores for fewer
+    units."""
     cores = usable_cores() if cores is None else cores
     for flag, value in (("--workers", workers), ("--threads", threads)):
         if value is not None:
@@ -93,5 +99,5 @@ def choose_parallelism(units: int, workers: int | None, threads: int | None,
     if workers is None:
         workers = max(1, min(units, cores // (threads or 1)))
     if threads is None:
-        threads = max(1, cores // workers)
+        threads = 1
     return Parallelism(workers, threads, cores, chosen)

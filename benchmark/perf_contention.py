@@ -30,8 +30,8 @@ from benchmark.errors import BenchError
 
 POLICIES = ("PASSIVE", "ACTIVE")
 SCENARIOS = {
-    # One unit: `bench run` picks 1 worker x all the cores as threads, where OpenMP waits.
-    "unit": ("--agents", "cpv-full", "--seeds", "0"),
+    # One unit on two threads, where OpenMP threads wait for each other.
+    "unit": ("--agents", "cpv-full", "--seeds", "0", "--threads", "2"),
     # The whole smoke suite: one worker per core, one thread each.
     "suite": (),
 }

@@ -115,12 +115,12 @@ def test_a_step_in_auto_precision_is_the_resolved_one():
 # 2. Workers and threads ------------------------------------------------------------------------
 @pytest.mark.parametrize("units, workers, threads, cores, expected", [
     (12, None, None, 2, (2, 1)),   # the sota suite on 2 cores: 2 workers x 1 thread
-    (1, None, None, 2, (1, 2)),    # one unit: every core as a thread
-    (3, None, None, 8, (3, 2)),    # fewer units than cores: the rest as threads
+    (1, None, None, 2, (1, 1)),    # one unit: still one thread (the count it has among others)
+    (3, None, None, 8, (3, 1)),    # fewer units than cores: one thread each, the rest idle
     (12, None, 2, 8, (4, 2)),      # threads given: workers fill the cores
-    (12, 1, None, 4, (1, 4)),      # workers given: threads fill the cores
+    (12, 1, None, 4, (1, 1)),      # workers given: one thread
     (12, 2, 2, 2, (2, 2)),         # both given: as given
-    (0, None, None, 2, (1, 2)),    # nothing left to run
+    (0, None, None, 2, (1, 1)),    # nothing left to run
 ])
 def test_workers_and_threads_fill_the_cores(units, workers, threads, cores, expected):
     chosen = choose_parallelism(units, workers, threads, cores)
@@ -217,8 +217,8 @@ def test_a_run_logs_the_requested_and_the_resolved_precision(additive_run, capsy
     assert child.data.params["agent.plan_pooling"] == "sum"
     cores = usable_cores()
     assert parent.data.params["precision"] == resolved
-    # One unit: one worker, every core a thread (or OMP_NUM_THREADS when it is set).
-    threads = env_threads(cores) or cores
+    # One unit: one worker on one thread (or OMP_NUM_THREADS when it is set).
+    threads = env_threads(cores) or 1
     assert (parent.data.params["workers"], parent.data.params["threads"]) == ("1", str(threads))
 
 
@@ -229,7 +229,7 @@ def test_the_run_prints_the_parallelism_it_chose(tmp_path, tracking_uri, work_di
             "--no-progress", "--workers", "1"]
     assert cli.main(args) == 0
     cores = usable_cores()
-    threads = env_threads(cores) or cores
+    threads = env_threads(cores) or 1
     assert (f"bench run: 1 worker x {threads} thread{'s' * (threads > 1)} (chosen for {cores} "
             "CPU" in capsys.readouterr().out)
 

@@ -151,14 +151,24 @@ def sota_run(tmp_path_factory, migrated_store, smoke_dataset, torch_one_thread) 
     mlflow.set_tracking_uri(None)
 
 
+def summary_seeds(out: str) -> dict[str, int]:
+    """Seeds per agent column of the printed summary (its 'seeds x episodes' row)."""
+    lines = out.splitlines()
+    header = next(line for line in lines if line.startswith("protocol "))
+    row = next(line for line in lines if line.startswith("seeds x episodes"))
+    agents = header.split()[1:]
+    seeds = re.findall(r"(\d+) x \d+", row)
+    assert len(agents) == len(seeds), out
+    return dict(zip(agents, map(int, seeds), strict=True))
+
+
 # 1. `bench run` end to end ----------------------------------------------------------------------
 @pytest.mark.slow
 def test_sota_smoke_run_is_tracked(sota_run):
     assert sota_run.code == 0
     suite, preset = load_suite("sota"), load_preset("smoke")
     assert "sota / smoke" in sota_run.stdout
-    for agent in suite.agents:
-        assert re.search(rf"{re.escape(agent)}\s*│\s*{len(suite.seeds)}\s*│", sota_run.stdout)
+    assert summary_seeds(sota_run.stdout) == dict.fromkeys(suite.agents, len(suite.seeds))
     eval_settings = EvalSettings.from_mapping(preset.eval)
     runs = search(sota_run.uri)
     parents, children = split_runs(runs)
@@ -280,8 +290,8 @@ def test_rerun_skips_finished_units(reruns):
     for name in ("identical", "subset"):
         out = reruns.outputs[name]
         assert "sota / smoke" in out  # the summary is still printed, read back from the store
-        assert re.search(r"cpv-naive\s*│\s*3\s*│", out), out
-        assert re.search(r"cpv-full\s*│\s*3\s*│", out), out
+        seeds = summary_seeds(out)
+        assert (seeds["cpv-naive"], seeds["cpv-full"]) == (3, 3), out
 
 
 @pytest.mark.slow
@@ -322,8 +332,8 @@ def test_forced_rerun_records_training(reruns):
 def test_summary_after_force_counts_each_seed_once(reruns):
     """The summary is a mean over seeds: the forced rerun replaces seed 0, it is no 4th seed."""
     out = reruns.outputs["force"]
-    assert re.search(r"cpv-full\s*│\s*3\s*│", out), out
-    assert re.search(r"cpv-naive\s*│\s*3\s*│", out), out
+    seeds = summary_seeds(out)
+    assert (seeds["cpv-naive"], seeds["cpv-full"]) == (3, 3), out
 
 
 # 3. Exact resume ----------------------------------------------------------------------------------

@@ -110,7 +110,7 @@ def test_pruned_trial_is_pruned_in_optuna_and_mlflow(tracking_uri, work_dir, tmp
                      "--tracking-uri", tracking_uri, "--work-dir", str(work_dir),
                      "--no-progress"])
     assert code == 0
-    assert "study pruned: 1 trials in the storage" in capsys.readouterr().out
+    assert "study pruned (preset smoke): 1 trials in the storage" in capsys.readouterr().out
     trial = optuna.load_study(study_name="pruned", storage=storage).trials[0]
     assert trial.state == optuna.trial.TrialState.PRUNED
     (run,) = trial_runs(tracking_uri, "pruned")
