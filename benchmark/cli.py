@@ -13,8 +13,13 @@ from pathlib import Path
 # Before torch is first imported (its OpenMP reads these once, when it loads): threads that
 # finish a parallel region sleep instead of spinning for their next one. Spinning threads of
 # two `bench` processes on the same cores take each other's time (measured: `bench perf
-# contention`); a user's own setting wins.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+# contention`); a user's own setting wins. Not for `bench perf`, which measures the machine
+# alone: sleeping threads wake late, and a 2-thread CPV-full step took 0.083 s with PASSIVE
+# against 0.060 s with OpenMP's default on the quiet machine (medians of 15 steps; two processes
+# side by side: 0.13 s against 0.20 s). With one thread per worker, bench run's default, the
+# policy changes nothing.
+if sys.argv[1:2] != ["perf"]:
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from benchmark.cli_values import csv_items, int_csv, named_csv, non_empty
 from benchmark.errors import BenchError, Terminated
