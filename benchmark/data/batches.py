@@ -7,6 +7,8 @@ expert action; the label is the expert action at t.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import numpy as np
 import torch
 
@@ -175,14 +177,9 @@ class BatchSampler:
         """ACTING_KEYS and "acting_action": the episode each sample's current-branch mode picks,
         at the time the sample's draw gives in that episode's own length (mode 0: the
         demonstration's own t, frame and label)."""
-        row_ids = np.nonzero(rows)[0]
-        for mode, suffix in enumerate(MODE_SUFFIXES):
-            chosen = modes == mode
-            if not chosen.any():
-                continue
-            where, samples = row_ids[chosen], picked[chosen]
-            frames, offsets = self.frames[demo_role + suffix]
-            actions, action_offsets = self.actions[demo_role + suffix]
+        for chosen, where, samples, role in _by_mode(rows, picked, modes, demo_role):
+            frames, offsets = self.frames[role]
+            actions, action_offsets = self.actions[role]
             t = self._label_times(offsets[samples + 1] - offsets[samples] - 1, draws[chosen])
             out["acting_start"][where] = frames[offsets[samples]]
             out["acting_current"][where] = frames[offsets[samples] + t]
@@ -194,13 +191,8 @@ class BatchSampler:
         """One branch's reconstruction targets. The current branch (prefix "target") wants
         (first frame, frame t): a partner's frame at the same share of its own length stands in
         for t (partners differ in length). The reference branch wants (first, last)."""
-        row_ids = np.nonzero(rows)[0]
-        for mode, suffix in enumerate(MODE_SUFFIXES):
-            chosen = modes == mode
-            if not chosen.any():
-                continue
-            where, samples = row_ids[chosen], picked[chosen]
-            frames, offsets = self.frames[role + suffix]
+        for chosen, where, samples, mode_role in _by_mode(rows, picked, modes, role):
+            frames, offsets = self.frames[mode_role]
             first, last = offsets[samples], offsets[samples + 1] - 1
             out[f"{prefix}_start"][where] = frames[first]
             if prefix == "ref_target":
@@ -224,3 +216,14 @@ class BatchSampler:
 
 __all__ = ["ACTING_KEYS", "FRAME_KEYS", "MODES", "PARTNER_KEYS", "PARTNER_PAIR_KEYS",
            "BatchSampler", "TorchRenderer", "observation_shape", "replay_final"]
+
+
+def _by_mode(rows: np.ndarray, picked: np.ndarray, modes: np.ndarray, role: str
+             ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray, str]]:
+    """Per mode present in ``modes``: (its mask over the rows, the batch rows, the samples
+    picked for them, the episode role it reads: ``role`` or one of its partners)."""
+    row_ids = np.nonzero(rows)[0]
+    for mode, suffix in enumerate(MODE_SUFFIXES):
+        chosen = modes == mode
+        if chosen.any():
+            yield chosen, row_ids[chosen], picked[chosen], role + suffix
