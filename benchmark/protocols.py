@@ -8,8 +8,8 @@ vectors of two a-skill references and merges their events.
 
 from __future__ import annotations
 
-import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -20,10 +20,20 @@ from benchmark.agents import Agent
 from benchmark.craftworld.core import CraftWorldBatch, random_worlds
 from benchmark.craftworld.rules import required_counts
 from benchmark.craftworld.skills import EventInclusionCheck, OrderedSkillCheck
-from benchmark.data.batches import BatchSampler, TorchRenderer
+from benchmark.data.batches import TorchRenderer
 from benchmark.data.dataset import CraftDataset
 from benchmark.data.replay import replay_final
 from benchmark.errors import BenchError
+from benchmark.evaluation import (
+    EpisodeSettings,
+    EvalProtocol,
+    choose,
+    imitation_accuracy,
+    lookup_protocol,
+    slug,
+    wilson_interval,
+)
+from benchmark.evaluation import summarise as summarise_episodes
 
 # The reference's step caps, keyed by the total number of skills of an episode.
 STEP_CAPS = {1: 90, 2: 90, 4: 160, 8: 280, 16: 550}
@@ -31,75 +41,54 @@ CRITERIA = ("inclusion", "ordered")
 
 
 @dataclass(frozen=True)
-class Protocol:
-    name: str
+class Protocol(EvalProtocol):
     parts: int
     """1 for 'n skills'; 2 for 'a,a' (two references composed)"""
     skills_per_part: int
-    episodes: int
-    """the reference's episode count"""
 
     @property
     def total_skills(self) -> int:
         return self.parts * self.skills_per_part
-
-    @property
-    def slug(self) -> str:
-        """The name as MLflow accepts it in metric keys (no commas): '1,1' -> '1_1'."""
-        return slug(self.name)
-
-
-def slug(name: str) -> str:
-    """A protocol name (of any environment) as MLflow accepts it in metric keys: '1,1' -> '1_1'."""
-    return name.replace(",", "_")
 
 
 PROTOCOLS: dict[str, Protocol] = {
     p.name: p
     for p in (
         # Not in the paper's tables; the prototype's learning check reports 1 and 2 skills.
-        Protocol("1-skills", 1, 1, 20),
-        Protocol("2-skills", 1, 2, 40),
-        Protocol("4-skills", 1, 4, 80),
-        Protocol("8-skills", 1, 8, 160),
-        Protocol("16-skills", 1, 16, 320),
-        Protocol("1,1", 2, 1, 20),
-        Protocol("2,2", 2, 2, 40),
-        Protocol("4,4", 2, 4, 80),
+        Protocol("1-skills", 20, parts=1, skills_per_part=1),
+        Protocol("2-skills", 40, parts=1, skills_per_part=2),
+        Protocol("4-skills", 80, parts=1, skills_per_part=4),
+        Protocol("8-skills", 160, parts=1, skills_per_part=8),
+        Protocol("16-skills", 320, parts=1, skills_per_part=16),
+        Protocol("1,1", 20, parts=2, skills_per_part=1),
+        Protocol("2,2", 40, parts=2, skills_per_part=2),
+        Protocol("4,4", 80, parts=2, skills_per_part=4),
     )
 }
 
 
 def get_protocol(name: str) -> Protocol:
     """A protocol by name ('4-skills', '1,1') or by metric slug ('1_1')."""
-    name = {p.slug: p.name for p in PROTOCOLS.values()}.get(name, name)
-    if name not in PROTOCOLS:
-        raise BenchError(f"unknown protocol {name!r}; allowed: {', '.join(PROTOCOLS)}")
-    return PROTOCOLS[name]
+    return lookup_protocol(PROTOCOLS, name, "protocol")
 
 
 @dataclass(frozen=True)
-class EvalSettings:
-    """How episodes are run; recorded with every result."""
+class EvalSettings(EpisodeSettings):
+    """How CraftWorld episodes are run: the shared settings, the success criterion and the
+    step caps by total skills."""
 
-    episodes_scale: float = 1.0
-    """multiplies the reference's episode counts (at least 1 episode each)"""
-    greedy: bool = False
-    """argmax actions instead of sampling from the softmax (the reference samples)"""
     criterion: str = "inclusion"
     """which success criterion ends an episode: 'inclusion' (reference events) or 'ordered'"""
     step_caps: tuple[tuple[int, int], ...] = tuple(STEP_CAPS.items())
     """(total skills, step cap) pairs"""
-    episode_counts: tuple[tuple[str, int], ...] = ()
-    """(protocol, episodes) pairs that replace the scaled reference counts"""
-    seed: int = 0
+
+    protocols = PROTOCOLS
 
     def __post_init__(self) -> None:
         if self.criterion not in CRITERIA:
             raise BenchError(f"unknown criterion {self.criterion!r}; allowed: "
                              f"{', '.join(CRITERIA)}")
-        if self.episodes_scale <= 0:
-            raise BenchError(f"episodes_scale must be positive, got {self.episodes_scale}")
+        super().__post_init__()
 
     def cap(self, total_skills: int) -> int:
         caps = dict(self.step_caps)
@@ -108,46 +97,16 @@ class EvalSettings:
                              f"{sorted(caps)}")
         return caps[total_skills]
 
-    def episodes(self, protocol: Protocol) -> int:
-        fixed = dict(self.episode_counts)
-        if protocol.name in fixed:
-            return int(fixed[protocol.name])
-        return max(1, round(protocol.episodes * self.episodes_scale))
-
     @classmethod
-    def from_mapping(cls, values: dict) -> EvalSettings:
-        """From a preset's [eval] table, where caps and counts are TOML tables."""
-        values = dict(values)
+    def _from_tables(cls, values: dict[str, Any]) -> dict[str, Any]:
         if isinstance(values.get("step_caps"), dict):
             values["step_caps"] = tuple((int(k), int(v)) for k, v in values["step_caps"].items())
-        if isinstance(values.get("episode_counts"), dict):
-            for name in values["episode_counts"]:
-                get_protocol(name)
-            values["episode_counts"] = tuple(values["episode_counts"].items())
-        try:
-            return cls(**values)
-        except TypeError as error:
-            raise BenchError(f"bad eval settings: {error}") from None
-
-    def to_dict(self) -> dict:
-        values = asdict(self)
-        values["step_caps"] = {str(k): v for k, v in self.step_caps}
-        values["episode_counts"] = dict(self.episode_counts)
         return values
 
-
-def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[float, float]:
-    """95 % Wilson score interval of a binomial proportion."""
-    if trials == 0:
-        return (math.nan, math.nan)
-    p = successes / trials
-    denominator = 1 + z * z / trials
-    centre = (p + z * z / (2 * trials)) / denominator
-    half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denominator
-    # At 0 or n successes the bound is exactly 0 or 1; rounding would put it off by 1e-16.
-    low = 0.0 if successes == 0 else max(0.0, centre - half)
-    high = 1.0 if successes == trials else min(1.0, centre + half)
-    return (low, high)
+    def to_dict(self) -> dict[str, Any]:
+        values = super().to_dict()
+        values["step_caps"] = {str(k): v for k, v in self.step_caps}
+        return values
 
 
 def _episode_references(dataset: CraftDataset, protocol: Protocol, count: int,
@@ -227,48 +186,14 @@ def run_protocol(agent: Agent, dataset: CraftDataset, protocol: Protocol,
     })
 
 
-def choose(logits: torch.Tensor, greedy: bool, generator: torch.Generator) -> np.ndarray:
-    """One action per row of ``logits``: the argmax, or sampled from the softmax."""
-    if greedy:
-        return logits.argmax(dim=1).cpu().numpy()
-    probabilities = torch.softmax(logits.float().cpu(), dim=1)
-    return torch.multinomial(probabilities, 1, generator=generator)[:, 0].numpy()
-
-
 def summarise(episodes: pd.DataFrame) -> dict[str, float]:
-    """Success rate with its 95 % interval, mean length over successes, for one protocol."""
-    trials = len(episodes)
-    successes = int(episodes["success"].sum())
-    low, high = wilson_interval(successes, trials)
-    won = episodes[episodes["success"]]
-    return {
-        "success_rate": successes / trials if trials else math.nan,
-        "success_low": low,
-        "success_high": high,
-        "success_ordered_rate": float(episodes["success_ordered"].mean()),
-        "success_inclusion_rate": float(episodes["success_inclusion"].mean()),
-        "episode_length": float(won["length"].mean()) if len(won) else math.nan,
-        "episodes": trials,
-    }
+    """Success rate with its 95 % interval, mean length over successes, and the rate by each
+    criterion, for one protocol."""
+    return summarise_episodes(episodes, lambda all_episodes, _: {
+        "success_ordered_rate": float(all_episodes["success_ordered"].mean()),
+        "success_inclusion_rate": float(all_episodes["success_inclusion"].mean()),
+    })
 
 
-@torch.no_grad()
-def imitation_accuracy(agent: Agent, sampler: BatchSampler, samples: int = 2048,
-                       seed: int = 0, batch_size: int = 512) -> float:
-    """Share of held-out expert actions that the policy's argmax reproduces."""
-    rng = np.random.default_rng([seed, 7])
-    agent.seed_acting(seed)
-    if samples < 1 or len(sampler) == 0:
-        raise BenchError(f"imitation accuracy needs held-out samples (asked {samples}, "
-                         f"split holds {len(sampler)})")
-    correct = 0
-    for start in range(0, samples, batch_size):
-        batch = sampler.batch(rng, min(batch_size, samples - start))
-        task = agent.encode_task(batch["ref_start"], batch["ref_end"])
-        logits = agent.action_logits(task, batch["start"], batch["current"])
-        correct += int((logits.argmax(dim=1) == batch["action"]).sum())
-    return correct / samples
-
-
-__all__ = ["PROTOCOLS", "EvalSettings", "Protocol", "get_protocol", "imitation_accuracy",
-           "run_protocol", "summarise", "wilson_interval"]
+__all__ = ["PROTOCOLS", "EvalSettings", "Protocol", "choose", "get_protocol",
+           "imitation_accuracy", "run_protocol", "slug", "summarise", "wilson_interval"]

@@ -18,6 +18,7 @@ from benchmark.craftworld.rules import GRID_SIZE, NUM_CELLS, NUM_TYPES
 from benchmark.data.dataset import CraftDataset
 from benchmark.data.generate import ROLES
 from benchmark.data.replay import replay_final, replay_frames
+from benchmark.sampling import MODES, SplitSampler, draw_modes, label_times
 
 FRAME_KEYS = ("ref_start", "ref_end", "start", "current", "end")
 # Reconstruction targets of the gated VAEs (SKILL): a frame pair for each branch, taken from the
@@ -26,7 +27,6 @@ FRAME_KEYS = ("ref_start", "ref_end", "start", "current", "end")
 # "ref_current" is the reference's frame at the same share of its length as t (for L_C).
 PARTNER_KEYS = ("ref_target_start", "ref_target_end", "target_start", "target_current",
                 "ref_current")
-MODES = ("original", "skill", "knowledge")
 # The demonstration's skill and knowledge partners' (first, last) frames: what SKILL's partner
 # similarity loss and partner distances read.
 PARTNER_PAIR_KEYS = ("skill_start", "skill_end", "knowledge_start", "knowledge_end")
@@ -96,14 +96,14 @@ class TorchRenderer:
         return torch.cat([top, status], dim=1).permute(0, 3, 1, 2).contiguous()
 
 
-class BatchSampler:
-    """Draws training batches of one split; everything random comes from ``seed``."""
+class BatchSampler(SplitSampler):
+    """CraftWorld's training batches: packed states of the split's episodes, rendered on the
+    device as ``observation``."""
 
     def __init__(self, dataset: CraftDataset, split: str, observation: str,
                  device: torch.device | str = "cpu", partners: bool = False) -> None:
-        self.indices = dataset.split_indices(split)
+        super().__init__(dataset, split, partners)
         self.render = TorchRenderer(observation, device)
-        self.partners = partners
         self.skip_last = int(dataset.config.expert_style == "reference")
         # Both sides can be the demonstration (the role swap), so both keep every frame; the
         # partners' frames are only replayed for agents that reconstruct them.
@@ -114,11 +114,8 @@ class BatchSampler:
         self.frame_keys = FRAME_KEYS + (
             PARTNER_KEYS + PARTNER_PAIR_KEYS + ACTING_KEYS if partners else ())
 
-    def __len__(self) -> int:
-        return len(self.indices)
-
     def packed_batch(self, rng: np.random.Generator, size: int) -> dict[str, np.ndarray]:
-        samples = self.indices[rng.integers(0, len(self.indices), size=size)]
+        samples = self.draw_samples(rng, size)
         swap = rng.random(size) < 0.5
         out = {key: np.empty((size, PACKED_SIZE), np.uint8) for key in self.frame_keys}
         out["action"] = np.empty(size, np.int64)
@@ -126,7 +123,7 @@ class BatchSampler:
             out["acting_action"] = np.empty(size, np.int64)
         out["sample"], out["swapped"] = samples, swap  # which episodes (for tests)
         draws = rng.random(size)
-        modes = rng.integers(0, len(MODES), size=(2, size)) if self.partners else None
+        modes = draw_modes(rng, size) if self.partners else None
         for demo_role, ref_role, rows in (("current", "reference", ~swap),
                                           ("reference", "current", swap)):
             picked = samples[rows]
@@ -157,12 +154,10 @@ class BatchSampler:
         return out
 
     def _label_times(self, lengths: np.ndarray, draws: np.ndarray) -> np.ndarray:
-        """The time t of each draw in [0, 1) in episodes of ``lengths`` actions. The reference
-        expert draws t from 0..len-3 of its frames (exit frame included): every action but the
-        last one, its expert's random closing move. The clean expert makes no such move, so
-        there every action is a label."""
-        choices = np.maximum(lengths - self.skip_last, 1)
-        return np.minimum((draws * choices).astype(np.int64), choices - 1)
+        """The reference expert draws t from 0..len-3 of its frames (exit frame included):
+        every action but the last one, its expert's random closing move. The clean expert makes
+        no such move, so there every action is a label."""
+        return label_times(lengths, draws, self.skip_last)
 
     def _partner_pairs(self, out: dict[str, np.ndarray], rows: np.ndarray, picked: np.ndarray,
                        demo_role: str) -> None:

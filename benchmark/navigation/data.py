@@ -30,6 +30,7 @@ from benchmark.navigation.core import MOVES, expert_paths, sample_tasks
 from benchmark.navigation.env import ENV_VERSION
 from benchmark.navigation.grid import GridSettings
 from benchmark.navigation.procedural import procedural_grid
+from benchmark.sampling import SplitSampler, draw_modes, label_times
 from benchmark.storage import (
     building,
     check_files,
@@ -359,23 +360,18 @@ class FrameRenderer:
         return frames
 
 
-class NavBatchSampler:
-    """Training batches with the keys the agents read (as ``benchmark.data.batches``): frames
-    ref_start, ref_end, start, current, end, the expert action, and for SKILL the partners'
-    reconstruction targets with a pair type per branch (0 original, 1 skill, 2 knowledge)."""
+class NavBatchSampler(SplitSampler):
+    """Navigation's training batches (the keys of ``benchmark.sampling``): frames drawn from
+    the demonstrations' cells; the reference is the demonstration itself."""
 
     def __init__(self, dataset: NavDataset, split: str, observation: str = "image",
                  device: torch.device | str = "cpu", partners: bool = False) -> None:
         if observation != "image":
             raise BenchError(f"navigation has one observation, 'image'; got {observation!r}")
-        self.indices = dataset.split_indices(split)
-        self.partners = partners
+        super().__init__(dataset, split, partners)
         self.render = FrameRenderer(dataset.maps, device)
         self.roles = dataset.roles
         self.cells = {role: demos.cells() for role, demos in dataset.roles.items()}
-
-    def __len__(self) -> int:
-        return len(self.indices)
 
     def _frames(self, role: str, samples: np.ndarray, step: np.ndarray) -> torch.Tensor:
         demos = self.roles[role]
@@ -387,10 +383,10 @@ class NavBatchSampler:
         return np.rint(share * self.roles[role].lengths()[samples]).astype(np.int64)
 
     def batch(self, rng: np.random.Generator, size: int) -> dict[str, torch.Tensor]:
-        samples = self.indices[rng.integers(0, len(self.indices), size=size)]
+        samples = self.draw_samples(rng, size)
         demos = self.roles["demonstration"]
         lengths = demos.lengths()[samples]
-        t = np.minimum((rng.random(size) * lengths).astype(np.int64), lengths - 1)
+        t = label_times(lengths, rng.random(size))  # every action is a label
         first, last = np.zeros(size, np.int64), lengths
         batch = {"start": self._frames("demonstration", samples, first),
                  "current": self._frames("demonstration", samples, t),
@@ -408,7 +404,7 @@ class NavBatchSampler:
         """Each branch's reconstruction target, from the sample (mode 0), its skill partner
         (1) or its knowledge partner (2): (first, last) for the reference branch, (first, frame
         at the same share of its length as t) for the current one."""
-        modes = rng.integers(0, len(ROLES), size=(2, len(samples)))
+        modes = draw_modes(rng, len(samples))
         batch["ref_current"] = batch["current"]  # the reference is the demonstration itself
         for key in ("ref_target_start", "ref_target_end", "target_start", "target_current"):
             batch[key] = torch.empty_like(batch["start"])

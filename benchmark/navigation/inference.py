@@ -22,6 +22,7 @@ from scipy import ndimage
 
 from benchmark.agents import Agent, get_agent, load_checkpoint, make_config
 from benchmark.errors import BenchError
+from benchmark.evaluation import choose
 from benchmark.navigation.core import (
     ACTION_NAMES,
     NUM_ACTIONS,
@@ -32,7 +33,6 @@ from benchmark.navigation.core import (
 from benchmark.navigation.data import FrameRenderer
 from benchmark.navigation.grid import FOUR_NEIGHBOURS, GridSettings, NavGrid, crop, quantise
 from benchmark.navigation.maps import load_map
-from benchmark.protocols import choose
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,7 @@ count); navigation uses the first 4 and never asks for the others.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -22,85 +22,53 @@ from tqdm import tqdm
 
 from benchmark.agents import Agent
 from benchmark.errors import BenchError
+from benchmark.evaluation import EpisodeSettings, EvalProtocol, choose, lookup_protocol
+from benchmark.evaluation import summarise as summarise_episodes
 from benchmark.navigation.core import NUM_ACTIONS, NavigationBatch, sample_tasks, step_cap
 from benchmark.navigation.data import HELD_OUT_PURPOSE, FrameRenderer, NavDataset
 from benchmark.navigation.grid import GridSettings, quantise, windows
 from benchmark.navigation.maps import load_map
 from benchmark.navigation.procedural import procedural_grid
-from benchmark.protocols import choose, wilson_interval
 
 DEFAULT_MAP_SET = Path(".bench/maps")
 
 
 @dataclass(frozen=True)
-class NavProtocol:
-    name: str
+class NavProtocol(EvalProtocol):
     worlds: str
     """'procedural' (held-out seeds) or 'real' (windows of the map set)"""
-    episodes: int
-
-    @property
-    def slug(self) -> str:
-        return self.name
 
 
 PROTOCOLS: dict[str, NavProtocol] = {
-    p.name: p for p in (NavProtocol("procedural", "procedural", 500),
-                        NavProtocol("real-maps", "real", 350))
+    p.name: p for p in (NavProtocol("procedural", 500, worlds="procedural"),
+                        NavProtocol("real-maps", 350, worlds="real"))
 }
 
 
 def get_protocol(name: str) -> NavProtocol:
-    if name not in PROTOCOLS:
-        raise BenchError(f"unknown navigation protocol {name!r}; allowed: {', '.join(PROTOCOLS)}")
-    return PROTOCOLS[name]
+    return lookup_protocol(PROTOCOLS, name, "navigation protocol")
 
 
 @dataclass(frozen=True)
-class NavEvalSettings:
-    """How navigation episodes are run; recorded with every result."""
+class NavEvalSettings(EpisodeSettings):
+    """How navigation episodes are run: the shared settings, the step cap (a multiple of the
+    shortest path, with a floor) and the map set of 'real-maps'."""
 
-    episodes_scale: float = 1.0
-    """multiplies each protocol's episode count (at least 1 episode)"""
-    episode_counts: tuple[tuple[str, int], ...] = ()
-    greedy: bool = False
-    """argmax actions instead of sampling from the softmax"""
     step_cap_factor: float = 3.0
     step_cap_floor: int = 20
     map_set: str = str(DEFAULT_MAP_SET)
     """folder of map_server YAML files for 'real-maps'"""
     min_free: int = 20
     """a real map's window needs this many connected free cells"""
-    seed: int = 0
+
+    label = "navigation eval settings"
+    protocols = PROTOCOLS
+    protocol_kind = "navigation protocol"
 
     def __post_init__(self) -> None:
-        if self.episodes_scale <= 0:
-            raise BenchError(f"episodes_scale must be positive, got {self.episodes_scale}")
+        super().__post_init__()
         if self.step_cap_factor <= 0 or self.step_cap_floor < 1:
             raise BenchError("step_cap_factor must be positive and step_cap_floor at least 1")
-
-    def episodes(self, protocol: NavProtocol) -> int:
-        fixed = dict(self.episode_counts)
-        if protocol.name in fixed:
-            return int(fixed[protocol.name])
-        return max(1, round(protocol.episodes * self.episodes_scale))
-
-    @classmethod
-    def from_mapping(cls, values: dict) -> NavEvalSettings:
-        values = dict(values)
-        if isinstance(values.get("episode_counts"), dict):
-            for name in values["episode_counts"]:
-                get_protocol(name)
-            values["episode_counts"] = tuple(values["episode_counts"].items())
-        try:
-            return cls(**values)
-        except TypeError as error:
-            raise BenchError(f"bad navigation eval settings: {error}") from None
-
-    def to_dict(self) -> dict:
-        values = asdict(self)
-        values["episode_counts"] = dict(self.episode_counts)
-        return values
 
 
 def map_set_files(folder: str | Path) -> list[Path]:
@@ -187,20 +155,11 @@ def run_protocol(agent: Agent, dataset: NavDataset, protocol: NavProtocol,
 def summarise(episodes: pd.DataFrame) -> dict[str, float]:
     """Success rate with its 95 % Wilson interval; mean episode length, shortest length and
     their ratio over the successful episodes."""
-    trials = len(episodes)
-    successes = int(episodes["success"].sum())
-    low, high = wilson_interval(successes, trials)
-    won = episodes[episodes["success"]]
-    return {
-        "success_rate": successes / trials if trials else math.nan,
-        "success_low": low,
-        "success_high": high,
-        "episode_length": float(won["length"].mean()) if len(won) else math.nan,
+    return summarise_episodes(episodes, lambda _, won: {
         "shortest_length": float(won["shortest_length"].mean()) if len(won) else math.nan,
         "length_ratio": float((won["length"] / won["shortest_length"]).mean())
         if len(won) else math.nan,
-        "episodes": trials,
-    }
+    })
 
 
 __all__ = ["DEFAULT_MAP_SET", "PROTOCOLS", "NavEvalSettings", "NavProtocol",
