@@ -1,32 +1,39 @@
-"""The navigation environment as the runner sees it (``environment = "navigation"`` in a suite):
-its datasets, batches, protocols and presets behind the same interface as CraftWorld's, so the
-MLflow layout (tags, eval/<protocol>/ metrics, the per-episode table) is the same."""
+"""The navigation environment as the harness sees it (``environment = "navigation"`` in a suite,
+registered in benchmark/environments.py): its datasets, batches, protocols and analysis behind
+the ``environments.Environment`` interface, like CraftWorld's, so the MLflow layout (tags,
+eval/<protocol>/ metrics, the per-episode table) is the same."""
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import pandas as pd
 import torch
 
+from benchmark.agents import Agent
 from benchmark.errors import BenchError
-from benchmark.navigation import protocols
+from benchmark.navigation import protocols as nav_protocols
 from benchmark.navigation.data import NavBatchSampler, NavDataset, NavDatasetConfig, make_dataset
 from benchmark.navigation.env import ENV_VERSION
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 OBSERVATION = "image"
 
 
 class Navigation:
     name, version = "navigation", ENV_VERSION
+    protocols: Mapping[str, nav_protocols.NavProtocol] = nav_protocols.PROTOCOLS
 
     def __init__(self) -> None:
         self.config: NavDatasetConfig | None = None
         """the loaded dataset's config (the analysis draws its maps alike)"""
 
-    def data_config(self, values: dict[str, Any]) -> NavDatasetConfig:
-        return NavDatasetConfig.from_dict(values, "the preset's [dataset]")
+    def data_config(self, values: Mapping[str, Any]) -> NavDatasetConfig:
+        return NavDatasetConfig.from_dict(dict(values), "the preset's [dataset]")
 
     def load_dataset(self, config: NavDatasetConfig, root: Path, progress: bool
                      ) -> tuple[NavDataset, Path, bool]:
@@ -42,33 +49,38 @@ class Navigation:
         _check_observation(observation)
         return (3, dataset.config.grid_size, dataset.config.grid_size)
 
-    def get_protocol(self, name: str) -> protocols.NavProtocol:
-        return protocols.get_protocol(name)
+    def get_protocol(self, name: str) -> nav_protocols.NavProtocol:
+        return nav_protocols.get_protocol(name)
 
-    def eval_settings(self, values: dict[str, Any]) -> protocols.NavEvalSettings:
-        return protocols.NavEvalSettings.from_mapping(values)
+    def eval_settings(self, values: Mapping[str, Any]) -> nav_protocols.NavEvalSettings:
+        return nav_protocols.NavEvalSettings.from_mapping(values)
 
     def check(self, names: tuple[str, ...], observation: str,
-              settings: protocols.NavEvalSettings, config: NavDatasetConfig) -> None:
+              settings: nav_protocols.NavEvalSettings, config: NavDatasetConfig) -> None:
         """Up front, before any run starts: the observation, and a usable map set when a
         protocol evaluates on real maps."""
         _check_observation(observation)
-        if any(protocols.get_protocol(name).worlds == "real" for name in names):
-            protocols.real_windows(settings.map_set, config.grid_size, config.cell_size,
+        if any(nav_protocols.get_protocol(name).worlds == "real" for name in names):
+            nav_protocols.real_windows(settings.map_set, config.grid_size, config.cell_size,
                                    settings.min_free)
 
-    def run_protocol(self, agent, dataset: NavDataset, protocol: protocols.NavProtocol,
-                     settings: protocols.NavEvalSettings, observation: str,
+    def run_protocol(self, agent: Agent, dataset: NavDataset, protocol: nav_protocols.NavProtocol,
+                     settings: nav_protocols.NavEvalSettings, observation: str,
                      progress: bool) -> pd.DataFrame:
-        return protocols.run_protocol(agent, dataset, protocol, settings, observation, progress)
+        return nav_protocols.run_protocol(agent, dataset, protocol, settings, observation, progress)
 
     def summarise(self, episodes: pd.DataFrame) -> dict[str, float]:
-        return protocols.summarise(episodes)
+        return nav_protocols.summarise(episodes)
 
-    def analyse(self, agent, observation: str, settings: dict[str, Any]):
-        """SKILL agents (those with a latent to split) get navigation's disentanglement
-        analysis; SKILL's own would draw CraftWorld demonstrations."""
-        if not agent.can_embed or agent.latent_parts() is None or self.config is None:
+    def supports_analysis(self, agent: Agent) -> bool:
+        """SKILL agents (those with a latent split in two parts) get navigation's own
+        disentanglement analysis (SKILL's own would draw CraftWorld demonstrations)."""
+        return agent.can_embed and agent.latent_parts() is not None
+
+    def analyse(self, agent: Agent, observation: str, settings: Mapping[str, Any]
+                ) -> tuple[dict[str, float], dict[str, Figure]] | None:
+        """Maps drawn like the loaded dataset's (None before one is loaded)."""
+        if not self.supports_analysis(agent) or self.config is None:
             return None
         from benchmark.navigation.analysis import disentanglement
         from skill.analysis import AnalysisSettings
@@ -79,6 +91,9 @@ class Navigation:
             raise BenchError(f"bad analysis settings: {error}") from None
         metrics, figure = disentanglement(agent, self.config, chosen)
         return metrics, {"disentanglement.png": figure}
+
+    def key_fields(self) -> dict[str, str]:
+        return {"environment": self.name, "env": self.version}
 
 
 def _check_observation(observation: str) -> None:

@@ -1,0 +1,188 @@
+"""The environment registry: every environment the harness runs, registered under a name.
+
+A suite names its environment (``environment = "navigation"``); the runner, the unit, the suite
+loader and the reports look that name up here and drive the adapter they get through the
+``Environment`` protocol below, never through an if-chain of names. An adapter is a class whose
+instances hold one environment's data, batches, protocols, evaluation, analysis and unit-key
+identity (benchmark/craftworld/harness.py, benchmark/navigation/harness.py).
+
+Adding an environment is one new module with its adapter and one line in ``BUILT_IN`` (or a
+``register_environment`` call, for an environment defined outside this package). Built-in
+adapters are named as "module:attribute" and imported when first asked for, so that loading a
+suite does not import every environment.
+"""
+
+from __future__ import annotations
+
+import importlib
+import re
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Protocol, TypeVar
+
+from benchmark.errors import BenchError
+
+if TYPE_CHECKING:
+    import numpy as np
+    import pandas as pd
+    import torch
+    from matplotlib.figure import Figure
+
+    from benchmark.agents import Agent
+    from benchmark.evaluation import EpisodeSettings, EvalProtocol
+    from benchmark.sampling import SplitSampler
+
+DEFAULT_ENVIRONMENT = "craftworld"
+"""the environment of a suite that names none"""
+
+BUILT_IN: dict[str, str] = {
+    "craftworld": "benchmark.craftworld.harness:CraftWorld",
+    "navigation": "benchmark.navigation.harness:Navigation",
+}
+"""name -> "module:adapter class" of the environments this package ships"""
+
+
+class DataConfig(Protocol):
+    """What the harness reads of any environment's dataset config."""
+
+    @property
+    def validation_fraction(self) -> float: ...
+    def digest(self) -> str: ...
+    def to_dict(self) -> dict[str, Any]: ...
+
+
+class Dataset(Protocol):
+    """What the harness reads of any environment's loaded dataset."""
+
+    @property
+    def config(self) -> DataConfig: ...
+    @property
+    def folder(self) -> Path: ...
+    def split_indices(self, split: str) -> np.ndarray: ...
+
+
+Analysis = tuple[dict[str, float], dict[str, "Figure"]]
+"""an analysis's metrics and its figures by artifact file name"""
+
+ConfigT = TypeVar("ConfigT", bound=DataConfig)
+DatasetT = TypeVar("DatasetT", bound=Dataset)
+ProtocolT = TypeVar("ProtocolT", bound="EvalProtocol")
+SettingsT = TypeVar("SettingsT", bound="EpisodeSettings")
+
+
+class Environment(Protocol[ConfigT, DatasetT, ProtocolT, SettingsT]):
+    """What the harness needs from an environment. The tracking layout around it (tags,
+    eval/<protocol>/ metrics, the per-episode table, checkpoints) is the same for every one."""
+
+    name: str
+    version: str
+
+    @property
+    def protocols(self) -> Mapping[str, ProtocolT]:
+        """Its evaluation protocols by name (what ``bench suites`` lists)."""
+        ...
+
+    def get_protocol(self, name: str) -> ProtocolT:
+        """A protocol by name or metric slug; BenchError naming the allowed ones."""
+        ...
+
+    def data_config(self, values: Mapping[str, Any]) -> ConfigT:
+        """The dataset config of a preset's [dataset] table (unknown keys: BenchError)."""
+        ...
+
+    def load_dataset(self, config: ConfigT, root: Path, progress: bool
+                     ) -> tuple[DatasetT, Path, bool]:
+        """The dataset of ``config``, built under ``root`` unless cached: (dataset, its folder,
+        whether the cached one was reused)."""
+        ...
+
+    def sampler(self, dataset: DatasetT, split: str, observation: str, device: torch.device,
+                partners: bool = False) -> SplitSampler:
+        """Training batches of a split ('train' or 'validation')."""
+        ...
+
+    def observation_shape(self, observation: str, dataset: DatasetT) -> tuple[int, int, int]:
+        """Channels-first shape of what the agents see."""
+        ...
+
+    def eval_settings(self, values: Mapping[str, Any]) -> SettingsT:
+        """The eval settings of a preset's [eval] table."""
+        ...
+
+    def check(self, protocols: tuple[str, ...], observation: str, settings: SettingsT,
+              dataset_config: ConfigT) -> None:
+        """Whatever else must hold before any run starts (BenchError when it does not)."""
+        ...
+
+    def run_protocol(self, agent: Agent, dataset: DatasetT, protocol: ProtocolT,
+                     settings: SettingsT, observation: str, progress: bool) -> pd.DataFrame:
+        """Every episode of one protocol, one row each (``success`` and ``length`` at least)."""
+        ...
+
+    def summarise(self, episodes: pd.DataFrame) -> dict[str, float]:
+        """One protocol's episodes as the metrics logged under eval/<protocol>/."""
+        ...
+
+    def supports_analysis(self, agent: Agent) -> bool:
+        """Whether ``analyse`` has an analysis for this agent here."""
+        ...
+
+    def analyse(self, agent: Agent, observation: str, settings: Mapping[str, Any]
+                ) -> Analysis | None:
+        """The agent's disentanglement analysis in this environment, or None when it has none."""
+        ...
+
+    def key_fields(self) -> dict[str, str]:
+        """What a unit key holds of the environment (its name and version)."""
+        ...
+
+
+Factory = Callable[[], "Environment[Any, Any, Any, Any]"]
+
+_REGISTERED: dict[str, Factory | str] = dict(BUILT_IN)
+_NAME = re.compile(r"[a-z][a-z0-9-]*")
+
+
+def register_environment(name: str, adapter: Factory | str) -> None:
+    """Register ``adapter`` (an adapter class, a factory of adapters, or "module:attribute"
+    naming one) under ``name``; a name already taken is an error."""
+    if not _NAME.fullmatch(name):
+        raise BenchError(f"environment name {name!r}: use lower-case letters, digits and '-'")
+    if name in _REGISTERED:
+        raise BenchError(f"environment {name!r} is already registered")
+    _REGISTERED[name] = adapter
+
+
+def unregister_environment(name: str) -> None:
+    """Remove an environment registered with ``register_environment`` (built-ins stay)."""
+    if name in BUILT_IN:
+        raise BenchError(f"environment {name!r} is built in")
+    _REGISTERED.pop(name, None)
+
+
+def environment_names() -> tuple[str, ...]:
+    """The registered environments, the default first."""
+    return (DEFAULT_ENVIRONMENT, *sorted(set(_REGISTERED) - {DEFAULT_ENVIRONMENT}))
+
+
+def check_environment(name: str) -> str:
+    """``name`` if it is registered; BenchError naming the registered ones otherwise."""
+    if name not in _REGISTERED:
+        raise BenchError(f"unknown environment {name!r}; allowed: "
+                         f"{', '.join(environment_names())}")
+    return name
+
+
+def get_environment(name: str) -> Environment[Any, Any, Any, Any]:
+    """A fresh adapter of the environment registered under ``name`` (an adapter may keep the
+    dataset it loaded, so every caller gets its own)."""
+    adapter = _REGISTERED[check_environment(name)]
+    if isinstance(adapter, str):
+        module, _, attribute = adapter.partition(":")
+        adapter = getattr(importlib.import_module(module), attribute)
+    return adapter()
+
+
+__all__ = ["BUILT_IN", "DEFAULT_ENVIRONMENT", "Analysis", "DataConfig", "Dataset", "Environment",
+           "check_environment", "environment_names", "get_environment", "register_environment",
+           "unregister_environment"]
