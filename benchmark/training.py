@@ -7,23 +7,31 @@ uninterrupted run would have used: the final weights and metrics are identical.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
+from benchmark import limits
 from benchmark.acceleration import accelerate, check_acceleration
-from benchmark.agents import Agent, load_checkpoint, save_checkpoint
+from benchmark.agents import LATER_FIELD, Agent, load_checkpoint, save_checkpoint
 from benchmark.data.batches import BatchSampler
 from benchmark.errors import BenchError
 
 MetricSink = Callable[[dict[str, float], int], None]
+NOT_IN_KEY = "changes_no_result"
+"""TrainSettings field metadata: what the field sets is drawn or saved, never computed into a
+metric (rollout pictures), so it is never part of a unit key."""
+EVAL_CHECKPOINTS = ("last", "best")
+MAX_EPISODES = 100_000
 
 
 @dataclass(frozen=True)
@@ -51,9 +59,22 @@ class TrainSettings:
     'channels-last' (conv weights and frames in NHWC order, which oneDNN's convolutions use:
     1.1-1.5x the samples/s of 'plain' on this CPU, bench perf train) or 'plain'. Not in unit
     keys, like the thread count: results differ from 'plain' only by float rounding."""
+    validate_every: int = field(default=0, metadata={LATER_FIELD: True})
+    """steps between evaluations on the validation split during training (val/ metrics, best.pt
+    kept beside the last checkpoint); 0: none (``benchmark.validation``)"""
+    validation_episodes: int = field(default=32, metadata={LATER_FIELD: True})
+    """episodes per validation protocol at each of those evaluations"""
+    eval_checkpoint: str = field(default="last", metadata={LATER_FIELD: True})
+    """which checkpoint the final test evaluation uses: 'last' (the paper's) or 'best' (the
+    best validation success; needs validate_every)"""
+    rollout_episodes: int = field(default=2, metadata={NOT_IN_KEY: True})
+    """evaluation episodes drawn as animated GIFs per unit (artifacts rollouts/); 0: none"""
+    rollout_protocol: str = field(default="", metadata={NOT_IN_KEY: True})
+    """the protocol those episodes follow ('': the suite's protocol of the fewest skills)"""
 
     def __post_init__(self) -> None:
         check_acceleration(self.acceleration)
+        self._check_evaluation()
         if self.precision not in PRECISIONS:
             raise BenchError(f"unknown precision {self.precision!r}; allowed: "
                              f"{', '.join(PRECISIONS)}")
@@ -64,8 +85,30 @@ class TrainSettings:
             raise BenchError(f"unknown lr_schedule {self.lr_schedule!r}; allowed: "
                              f"{', '.join(LR_SCHEDULES)}")
 
+    def _check_evaluation(self) -> None:
+        limits.integer("validate_every", self.validate_every, 0, 10**9)
+        limits.integer("validation_episodes", self.validation_episodes, 1, MAX_EPISODES)
+        limits.integer("rollout_episodes", self.rollout_episodes, 0, 16)
+        if self.eval_checkpoint not in EVAL_CHECKPOINTS:
+            raise BenchError(f"unknown eval_checkpoint {self.eval_checkpoint!r}; allowed: "
+                             f"{', '.join(EVAL_CHECKPOINTS)}")
+        if self.eval_checkpoint == "best" and not self.validate_every:
+            raise BenchError("eval_checkpoint 'best' needs validation during training "
+                             "(validate_every > 0)")
+
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+def key_train(values: dict[str, Any]) -> dict[str, Any]:
+    """A preset's [train] table as a unit key holds it: without the settings that change no
+    result (rollout pictures), and without the validation settings while validation is off
+    (they were added after runs were stored; off, they change nothing)."""
+    kinds = {item.name: item.metadata for item in dataclasses.fields(TrainSettings)}
+    validating = values.get("validate_every", 0) != 0
+    return {key: value for key, value in values.items()
+            if not kinds.get(key, {}).get(NOT_IN_KEY)
+            and (validating or not kinds.get(key, {}).get(LATER_FIELD))}
 
 
 LR_SCHEDULES = ("constant", "cosine")
@@ -143,17 +186,65 @@ def step_rng(seed: int, step: int) -> np.random.Generator:
     return np.random.default_rng([seed, step])
 
 
+VALIDATION_SCORE = "val/success"
+"""the metric of a validation that picks the best checkpoint"""
+
+
+@dataclass(frozen=True)
+class Validation:
+    """Evaluation on the validation split while training: ``score(agent)`` returns the val/
+    metrics (``VALIDATION_SCORE`` among them) every ``every`` steps and at the last; the weights
+    of the best score so far are kept at ``best_path`` (the earliest of equal scores)."""
+
+    every: int
+    score: Callable[[Agent], dict[str, float]]
+    best_path: Path
+
+
+def _best_so_far(extra: dict[str, Any], validation: Validation | None) -> tuple[float, int]:
+    """(score, step) of the best validation that a resumed checkpoint recorded."""
+    if (validation is None or not validation.best_path.is_file()
+            or extra.get("best_validation") is None):
+        return (-math.inf, 0)
+    return (float(extra["best_validation"]), int(extra.get("best_step") or 0))
+
+
+def _validate(agent: Agent, validation: Validation, done: int, samples: int,
+              best: tuple[float, int], log: MetricSink | None) -> tuple[float, int]:
+    """One validation at step ``done``, after ``samples`` training samples: logged (with
+    val/samples, an x axis for MLflow's charts), kept as best.pt when it beats ``best``.
+    The model is put back in training mode; nothing the next train step draws is touched
+    (every step reseeds torch and draws its batch from its own generator)."""
+    agent.model.eval()
+    try:
+        metrics = validation.score(agent)
+    finally:
+        agent.model.train()
+    if log is not None:
+        log({**metrics, "val/samples": float(samples)}, done)
+    score = float(metrics[VALIDATION_SCORE])
+    if score > best[0]:
+        save_checkpoint(agent, validation.best_path,
+                        extra={"step": done, "validation_success": score})
+        return (score, done)
+    return best
+
+
 def train(agent: Agent, sampler: BatchSampler, settings: TrainSettings,
           checkpoint: Path, log: MetricSink | None = None, progress: bool = True,
-          stop_after: int | None = None) -> dict[str, float]:
-    """Train to ``settings.steps``, resuming from ``checkpoint`` when it exists.
+          stop_after: int | None = None, validation: Validation | None = None
+          ) -> dict[str, float]:
+    """Train to ``settings.steps``, resuming from ``checkpoint`` when it exists; with
+    ``validation``, evaluate on the validation split as it says.
 
     ``stop_after`` ends the call early after that many steps (for tests of interruption).
     Returns the last logged metrics plus throughput."""
     precision = resolve_precision(settings.precision, agent.device)
-    start_step = 0
+    start_step, extra = 0, {}
     if checkpoint.exists():
-        start_step = int(load_checkpoint(agent, checkpoint).get("step", 0))
+        extra = load_checkpoint(agent, checkpoint)
+        start_step = int(extra.get("step", 0))
+    best = _best_so_far(extra, validation)
     accelerate(agent, settings.acceleration)
     agent.model.train()
     last: dict[str, float] = {}
@@ -179,7 +270,16 @@ def train(agent: Agent, sampler: BatchSampler, settings: TrainSettings,
                     log(last, done)
                 window_samples, window_start = 0, time.perf_counter()
                 bar.set_postfix(loss=f"{metrics.get('losses/total', float('nan')):.3f}")
+            if validation is not None and (done % validation.every == 0
+                                           or done == settings.steps):
+                began = time.perf_counter()
+                best = _validate(agent, validation, done, done * settings.batch_size,
+                                 best, log)
+                window_start += time.perf_counter() - began  # throughput counts training only
             if done % settings.checkpoint_every == 0 or done == settings.steps:
-                save_checkpoint(agent, checkpoint, extra={"step": done})
+                record = {"step": done}
+                if best[0] > -math.inf:  # the best so far, for a resumed run to go on from
+                    record.update(best_validation=best[0], best_step=best[1])
+                save_checkpoint(agent, checkpoint, extra=record)
     agent.model.eval()
     return last
