@@ -21,6 +21,7 @@ from pathlib import Path
 if sys.argv[1:2] != ["perf"]:
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
+from benchmark import executors
 from benchmark.cli_values import csv_items, int_csv, named_csv, non_empty
 from benchmark.errors import BenchError, Terminated
 
@@ -67,6 +68,7 @@ def _build_parser() -> argparse.ArgumentParser:
                           "real-maps protocol (default .bench/maps, as `bench maps import`)")
     run.add_argument("--no-progress", action="store_true",
                      help="no progress bars (they are shown only on a terminal anyway)")
+    executors.add_arguments(run)  # --executor local|ray|slurm and the engines' options
 
     commands.add_parser("agents", help="list registered agents and their config fields")
     commands.add_parser("suites", help="list built-in suites, presets and protocols")
@@ -90,6 +92,8 @@ def _build_parser() -> argparse.ArgumentParser:
     info = data_commands.add_parser("info", help="summarise a dataset folder")
     info.add_argument("path", type=Path, help="a dataset folder (under .bench/data)")
     info.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+    _add_eval_parser(commands)
 
     analyze = commands.add_parser("analyze", help="analyses of tracked runs")
     analyses = analyze.add_subparsers(dest="analysis", required=True, parser_class=_Parser)
@@ -134,6 +138,40 @@ def _build_parser() -> argparse.ArgumentParser:
                             help="comma-separated OpenMP wait policies (default both)")
     _register_extensions(commands)
     return parser
+
+
+def _add_eval_parser(commands: argparse._SubParsersAction) -> None:
+    evaluate = commands.add_parser(
+        "eval", help="evaluate a tracked unit's weights again, without retraining",
+        description="Evaluate a unit run's weights on chosen protocols and episode counts; "
+                    "logged as a child run of that run, with the unit's metric keys.",
+        epilog="examples:\n  bench eval 3f2a... --episodes 100\n"
+               "  bench eval 3f2a... --protocols 4-skills 1,1 --episodes 4-skills=200 1,1=50\n"
+               "  bench eval 3f2a... --checkpoint best\n"
+               "  bench eval .bench/checkpoints/KEY.pt   # an unfinished unit's checkpoint",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    evaluate.add_argument("run", type=non_empty,
+                          help="MLflow run id of a unit, or a work-folder checkpoint KEY.pt")
+    evaluate.add_argument("--checkpoint", default="last", type=non_empty,
+                          help="last (artifact checkpoint.pt, default), best (best.pt, of a "
+                               "unit validated during training) or a checkpoint file")
+    evaluate.add_argument("--protocols", nargs="+", metavar="PROTOCOL",
+                          help="protocols to evaluate, space-separated (default: the run's)")
+    evaluate.add_argument("--episodes", nargs="+", metavar="N|PROTOCOL=N",
+                          help="episodes: N for every protocol, PROTOCOL=N for one (default: "
+                               "the run's own counts)")
+    evaluate.add_argument("--tracking-uri", type=non_empty,
+                          help="MLflow store (default sqlite:///mlflow.db)")
+    evaluate.add_argument("--work-dir", type=lambda text: Path(non_empty(text)),
+                          default=Path(".bench"),
+                          help="datasets (default .bench; the run's dataset is rebuilt there "
+                               "if missing)")
+    evaluate.add_argument("--device", default="cpu", type=non_empty,
+                          help="cpu or cuda (default cpu)")
+    evaluate.add_argument("--threads", type=int,
+                          help="torch CPU threads (default: as torch sets them; the unit's own "
+                               "thread count repeats its numbers exactly)")
+    evaluate.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
 def _register_extensions(commands: argparse._SubParsersAction) -> None:
@@ -186,13 +224,16 @@ def _command_run(args: argparse.Namespace) -> None:
     suite = load_suite(args.suite)
     preset = _with_map_set(suite, preset_for(suite, args.preset, args.observation),
                            args.map_set)
+    # The engine is checked (installed, reachable) before anything is written or submitted.
+    executor = executors.make_executor(executors.options_from(args))
     summary = run_suite(suite, preset, tracking_uri=args.tracking_uri, agents=args.agents,
                         seeds=args.seeds, work_dir=args.work_dir, force=args.force,
                         device=args.device,
                         # bars redraw with carriage returns: only a terminal shows them right
                         progress=not args.no_progress and sys.stderr.isatty(),
                         workers=AUTO if args.workers is None else args.workers,
-                        threads=AUTO if args.threads is None else args.threads)
+                        threads=AUTO if args.threads is None else args.threads,
+                        executor=executor)
     print_summary(summary, f"{suite.name} / {preset.name}", suite.agents, suite.protocols,
                   next_commands(args.suite, preset.name, args.tracking_uri))
 
@@ -207,7 +248,7 @@ def _command_agents(_: argparse.Namespace) -> None:
 
 
 def _command_suites(_: argparse.Namespace) -> None:
-    from benchmark.protocols import PROTOCOLS
+    from benchmark.environments import environment_names, get_environment
     from benchmark.suites import builtin_presets, builtin_suites, load_preset, load_suite
 
     for name in builtin_suites():
@@ -216,10 +257,9 @@ def _command_suites(_: argparse.Namespace) -> None:
               f"preset {suite.preset}")
     for name in builtin_presets():
         print(f"preset {name}: {load_preset(name).description}")
-    print("protocols (craftworld): " + ", ".join(PROTOCOLS))
-    from benchmark.navigation.protocols import PROTOCOLS as NAVIGATION_PROTOCOLS
-
-    print("protocols (navigation): " + ", ".join(NAVIGATION_PROTOCOLS))
+    for environment in environment_names():
+        protocols = get_environment(environment).protocols
+        print(f"protocols ({environment}): " + ", ".join(protocols))
 
 
 def _command_data(args: argparse.Namespace) -> None:
@@ -281,8 +321,27 @@ def _command_analyze(args: argparse.Namespace) -> None:
         print(f"{key}: {value:.4g}")
 
 
-COMMANDS = {"analyze": _command_analyze, "run": _command_run, "agents": _command_agents,
-            "suites": _command_suites, "data": _command_data, "perf": _command_perf}
+def _command_eval(args: argparse.Namespace) -> None:
+    from benchmark.evaluate import EpisodeRequest, evaluate_run, summary_lines
+    from benchmark.machine import check_count, usable_cores
+    from benchmark.runner import resolve_device, torch_threads
+
+    request = EpisodeRequest.parse(args.episodes)
+    device = str(resolve_device(args.device))
+    if args.threads is not None:
+        check_count("--threads", args.threads, usable_cores())
+    import torch
+
+    with torch_threads(args.threads or torch.get_num_threads()):
+        result = evaluate_run(args.run, args.tracking_uri, args.checkpoint, args.protocols,
+                              request, args.work_dir, device,
+                              progress=not args.no_progress and sys.stderr.isatty())
+    print("\n".join(summary_lines(result)))
+
+
+COMMANDS = {"analyze": _command_analyze, "eval": _command_eval, "run": _command_run,
+            "agents": _command_agents, "suites": _command_suites, "data": _command_data,
+            "perf": _command_perf}
 
 
 def _exit_on_sigterm(signum: int, _frame: object) -> None:

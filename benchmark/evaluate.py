@@ -1,0 +1,310 @@
+"""`bench eval`: evaluate a tracked unit's weights again, on chosen protocols and episode
+counts, without retraining.
+
+The unit's run says everything else: its agent and seed (tags), its dataset (``data.*``
+params), its evaluation settings (``eval.*``) and observation; its weights are the run's
+``checkpoint.pt`` artifact (the last), ``best.pt`` (the best validated, when it validated
+during training) or a checkpoint file of the same agent. The evaluation is logged as a CHILD run
+of the evaluated run (tag ``mlflow.parentRunId``, same experiment, ``skill_bench.kind = eval``)
+with the unit's own metric keys (``eval/<protocol>/success_rate`` ...) and episodes.csv, and
+params naming the weights and the episodes. It carries no unit key: reports and reruns count
+the unit once. The same protocol, episode count and seed give the unit's own numbers.
+
+Bad input (no such store or run, a run that is not a unit, no checkpoint, an unknown protocol,
+a bad count) is one line and exit code 2, before anything is written.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+import torch
+
+from benchmark import limits
+from benchmark.agents import get_agent, load_checkpoint, make_config
+from benchmark.errors import BenchError
+from benchmark.runner import environment, git_commit
+from benchmark.storage import scratch_directory
+from benchmark.suites import DEFAULT_ENVIRONMENT
+from benchmark.tracking import UNIT_KEY_TAG, Tracker, flatten, resolve_tracking_uri
+from benchmark.training import MAX_EPISODES
+from benchmark.validation import BEST_ARTIFACT
+
+EVAL_KIND = "eval"
+EVALUATED_RUN_TAG = "skill_bench.evaluated_run"
+CHECKPOINTS = {"last": "checkpoint.pt", "best": BEST_ARTIFACT}
+"""--checkpoint words -> the unit run's artifact"""
+NOT_SETTINGS = frozenset({"checkpoint", "source_run", "episodes"})
+"""eval.* params that name what was evaluated, not how episodes run"""
+
+
+@dataclass(frozen=True)
+class EpisodeRequest:
+    """--episodes: one count for every protocol, and counts for named ones (which win)."""
+
+    every: int | None = None
+    by_protocol: tuple[tuple[str, int], ...] = ()
+
+    @classmethod
+    def parse(cls, items: list[str] | None) -> EpisodeRequest:
+        """From ['N'] and/or ['NAME=N', ...] (a name may hold commas: '1,1=20')."""
+        every, named = None, []
+        for item in items or ():
+            name, _, count = item.rpartition("=")
+            value = _count(count, f"--episodes {item!r}")
+            if name:
+                named.append((name, value))
+            else:
+                every = value
+        return cls(every, tuple(named))
+
+
+def _count(text: str, what: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise BenchError(f"{what}: episodes must be an integer in 1..{MAX_EPISODES}") from None
+    return limits.integer(what, value, 1, MAX_EPISODES)
+
+
+@dataclass(frozen=True)
+class EvalResult:
+    run_id: str
+    """the child run holding this evaluation"""
+    source_run: str
+    results: dict[str, dict[str, float]]
+    """protocol name -> its summary (success_rate, success_low, success_high, episodes, ...)"""
+    episodes: pd.DataFrame
+
+
+def open_existing_store(tracking_uri: str | None) -> Tracker:
+    """The tracking store, which must exist already (bench eval reads runs; it makes none)."""
+    uri = resolve_tracking_uri(tracking_uri)
+    if uri.startswith("sqlite:///") and not Path(uri[len("sqlite:///"):]).expanduser().is_file():
+        raise BenchError(f"no tracking store at {uri} (bench run makes one; --tracking-uri "
+                         "names another)")
+    return Tracker(uri)
+
+
+def unit_run(tracker: Tracker, source: str) -> tuple[Any, Path | None]:
+    """The unit run ``source`` names, and the checkpoint file it was named by: a run id, or a
+    work-folder checkpoint ``<unit key>.pt`` (the run: the newest of that unit)."""
+    from mlflow.exceptions import MlflowException
+
+    path = Path(source)
+    if path.suffix == ".pt" or path.is_file():
+        if not path.is_file():
+            raise BenchError(f"checkpoint file {path} does not exist")
+        return _run_of_key(tracker, path.stem, path), path
+    try:
+        run = tracker.client.get_run(source)
+    except MlflowException:
+        raise BenchError(f"no run {source!r} in {tracker.uri}") from None
+    if UNIT_KEY_TAG not in run.data.tags or "agent" not in run.data.tags:
+        raise BenchError(f"run {source} is not a unit run of a suite (bench eval evaluates the "
+                         "agent runs that `bench run` made)")
+    return run, None
+
+
+def _run_of_key(tracker: Tracker, key: str, path: Path) -> Any:
+    experiments = [e.experiment_id for e in tracker.client.search_experiments()]
+    runs = tracker.client.search_runs(experiments, f"tags.`{UNIT_KEY_TAG}` = '{key}'",
+                                      order_by=["attributes.start_time DESC"], max_results=1)
+    if not runs:
+        raise BenchError(f"checkpoint file {path}: no unit run in {tracker.uri} has key "
+                         f"{key!r} (its name); give the run: bench eval RUN_ID --checkpoint "
+                         f"{path}")
+    return runs[0]
+
+
+def _param_value(text: str) -> Any:
+    """A param as tracking.log_params wrote it: JSON for everything but strings."""
+    try:
+        return json.loads(text)
+    except ValueError:
+        return text
+
+
+def unflatten(params: dict[str, str], prefix: str) -> dict[str, Any]:
+    """The settings a run logged under ``prefix.`` (tracking.flatten), as nested tables."""
+    values: dict[str, Any] = {}
+    for key, text in params.items():
+        if not key.startswith(f"{prefix}."):
+            continue
+        *parents, leaf = key[len(prefix) + 1:].split(".")
+        table = values
+        for part in parents:
+            table = table.setdefault(part, {})
+        table[leaf] = _param_value(text)
+    return values
+
+
+def eval_settings(env: Any, params: dict[str, str], protocols: list[Any],
+                  request: EpisodeRequest) -> Any:
+    """The run's evaluation settings with the requested episode counts."""
+    values = {k: v for k, v in unflatten(params, "eval").items() if k not in NOT_SETTINGS}
+    counts = {env.get_protocol(name).name: count
+              for name, count in (values.get("episode_counts") or {}).items()}
+    if request.every is not None:
+        counts.update({protocol.name: request.every for protocol in protocols})
+    named = {env.get_protocol(name).name: count for name, count in request.by_protocol}
+    chosen = {protocol.name for protocol in protocols}
+    stray = sorted(set(named) - chosen)
+    if stray:
+        raise BenchError(f"--episodes names protocol {stray[0]!r}, which is not evaluated here "
+                         f"(--protocols: {', '.join(sorted(chosen))})")
+    counts.update(named)
+    return env.eval_settings({**values, "episode_counts": counts})
+
+
+def chosen_protocols(env: Any, names: list[str] | None, params: dict[str, str]) -> list[Any]:
+    """The --protocols (default: the run's own), each checked against the run's environment."""
+    names = names or list(_param_value(params.get("protocols", "[]")))
+    if not names:
+        raise BenchError("no protocols to evaluate (the run names none; give --protocols)")
+    return list(dict.fromkeys(env.get_protocol(name) for name in names))
+
+
+def load_agent(run: Any, checkpoint: Path, device: str) -> Any:
+    """The run's agent holding the checkpoint's weights, accelerated as the unit's was (its
+    evaluation ran so: the same float rounding, the same sampled actions)."""
+    from benchmark.acceleration import accelerate
+
+    name = run.data.tags["agent"]
+    try:
+        state = torch.load(checkpoint, map_location="cpu", weights_only=True)
+        config, shape = state["config"], tuple(state["observation_shape"])
+    except Exception as error:
+        raise BenchError(f"checkpoint {checkpoint.name} of run {run.info.run_id} is unreadable "
+                         f"({str(error).splitlines()[0][:120] if str(error) else error!r})"
+                         ) from None
+    agent = get_agent(name)(make_config(name, config), shape, device,
+                            int(run.data.tags.get("seed", 0)))
+    load_checkpoint(agent, checkpoint)
+    accelerate(agent, run.data.params.get("train.acceleration", "plain"))
+    agent.model.eval()
+    return agent
+
+
+@contextmanager
+def weights(tracker: Tracker, run: Any, checkpoint: str, named_by: Path | None
+            ) -> Iterator[tuple[Path, str]]:
+    """(file, what it is) of the weights to evaluate: an artifact of the run or a file."""
+    if named_by is not None and checkpoint == "last":
+        yield named_by, str(named_by)
+        return
+    if checkpoint not in CHECKPOINTS:
+        path = Path(checkpoint)
+        if not path.is_file():
+            raise BenchError(f"--checkpoint {checkpoint!r}: no such file; allowed: last, best "
+                             "or a checkpoint file")
+        yield path, str(path)
+        return
+    from mlflow.exceptions import MlflowException
+
+    artifact = CHECKPOINTS[checkpoint]
+    if artifact not in {item.path for item in tracker.client.list_artifacts(run.info.run_id)}:
+        extra = (" (best.pt exists only for units validated during training: "
+                 "[train] validate_every)" if checkpoint == "best" else "")
+        raise BenchError(f"run {run.info.run_id} has no {artifact} artifact{extra}")
+    with tempfile.TemporaryDirectory() as scratch, _quiet_downloads():
+        try:
+            path = tracker.client.download_artifacts(run.info.run_id, artifact, scratch)
+        except (MlflowException, OSError) as error:
+            raise BenchError(f"run {run.info.run_id}: cannot download {artifact} "
+                             f"({str(error).splitlines()[0][:120]})") from None
+        yield Path(path), f"{checkpoint} (artifact {artifact})"
+
+
+@contextmanager
+def _quiet_downloads() -> Iterator[None]:
+    """No MLflow progress bar for the one checkpoint downloaded (the terminal shows results)."""
+    name = "MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR"
+    before = os.environ.get(name)
+    os.environ[name] = "false"
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop(name, None)
+        else:
+            os.environ[name] = before
+
+
+def evaluate_run(source: str, tracking_uri: str | None = None, checkpoint: str = "last",
+                 protocols: list[str] | None = None, episodes: EpisodeRequest | None = None,
+                 work_dir: Path = Path(".bench"), device: str = "cpu",
+                 progress: bool = False) -> EvalResult:
+    """Evaluate a unit run's weights (see the module) and log a child run; returns it."""
+    tracker = open_existing_store(tracking_uri)
+    run, named_by = unit_run(tracker, source)
+    params, tags = run.data.params, run.data.tags
+    env = environment(tags.get("environment", DEFAULT_ENVIRONMENT))
+    chosen = chosen_protocols(env, protocols, params)
+    settings = eval_settings(env, params, chosen, episodes or EpisodeRequest())
+    observation = params.get("observation", "image")
+    with weights(tracker, run, checkpoint, named_by) as (path, described):
+        agent = load_agent(run, path, device)
+    dataset, _, _ = env.load_dataset(env.data_config(unflatten(params, "data")),
+                                     Path(work_dir) / "data", progress)
+    tables, results = [], {}
+    for protocol in chosen:
+        table = env.run_protocol(agent, dataset, protocol, settings, observation, progress)
+        tables.append(table)
+        results[protocol.name] = env.summarise(table)
+    episodes_table = pd.concat(tables, ignore_index=True)
+    child = _log_child(tracker, run, env, chosen, settings, described, results, episodes_table)
+    return EvalResult(child, run.info.run_id, results, episodes_table)
+
+
+def _log_child(tracker: Tracker, run: Any, env: Any, protocols: list[Any], settings: Any,
+               described: str, results: dict[str, dict[str, float]],
+               episodes: pd.DataFrame) -> str:
+    tags = run.data.tags
+    child_tags = {key: tags[key] for key in ("agent", "seed", "suite", "preset", "environment",
+                                             "env_version", "device") if key in tags}
+    child_tags.update({"skill_bench.kind": EVAL_KIND, EVALUATED_RUN_TAG: run.info.run_id,
+                       "git_commit": git_commit()})
+    name = f"eval-{tags['agent']}-seed{tags.get('seed', '0')}"
+    with tracker.run(run.info.experiment_id, name, child_tags, parent_id=run.info.run_id
+                     ) as child:
+        tracker.log_params(child, {
+            **flatten("eval", settings.to_dict()), "eval.source_run": run.info.run_id,
+            "eval.checkpoint": described,
+            **{f"eval.episodes.{protocol.slug}": settings.episodes(protocol)
+               for protocol in protocols},
+            "protocols": [protocol.name for protocol in protocols],
+            "observation": run.data.params.get("observation", "image")})
+        step = int(_param_value(run.data.params.get("train.steps", "0")))
+        tracker.log_metrics(child, {f"eval/{env.get_protocol(name).slug}/{key}": value
+                                    for name, summary in results.items()
+                                    for key, value in summary.items()}, step)
+        with scratch_directory() as scratch:
+            path = Path(scratch) / "episodes.csv"
+            episodes.assign(agent=tags["agent"], seed=int(tags.get("seed", 0))).to_csv(
+                path, index=False)
+            tracker.log_artifact(child, path)
+    return child
+
+
+def summary_lines(result: EvalResult) -> list[str]:
+    """The evaluation as the terminal shows it: one line per protocol, then the run."""
+    lines = [f"{'protocol':<12} {'success':>8}  {'95 % interval':<15} episodes"]
+    for name, summary in result.results.items():
+        interval = f"[{summary['success_low']:.2f}, {summary['success_high']:.2f}]"
+        lines.append(f"{name:<12} {summary['success_rate']:>8.3f}  {interval:<15} "
+                     f"{int(summary['episodes'])}")
+    lines.append(f"logged as run {result.run_id}, a child of run {result.source_run}")
+    return lines
+
+
+__all__ = ["EVAL_KIND", "EpisodeRequest", "EvalResult", "evaluate_run", "summary_lines",
+           "unflatten"]

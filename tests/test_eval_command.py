@@ -1,0 +1,202 @@
+"""`bench eval`: a tracked unit evaluated again from its checkpoint, logged as a child run.
+
+Real parts: `bench run` of a smoke unit (CraftWorld and navigation) into an SQLite MLflow store
+in a tmp folder, the run's own checkpoint artifact, the protocols; no mocks.
+"""
+
+from __future__ import annotations
+
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import mlflow
+import pandas as pd
+import pytest
+from mlflow.tracking import MlflowClient
+
+from benchmark import cli
+from benchmark.errors import BenchError
+from benchmark.evaluate import EVAL_KIND, EVALUATED_RUN_TAG, EpisodeRequest
+from benchmark.tracking import UNIT_KEY_TAG
+
+pytestmark = pytest.mark.usefixtures("torch_one_thread", "isolated_mlflow")
+
+EPISODE_COLUMNS = ["protocol", "episode", "success", "length"]
+
+
+@dataclass
+class Unit:
+    uri: str
+    work: Path
+    run_id: str
+    experiment_id: str
+
+    @property
+    def client(self) -> MlflowClient:
+        return MlflowClient(self.uri)
+
+    def runs(self) -> list:
+        return self.client.search_runs([self.experiment_id])
+
+    def episodes(self, run_id: str, folder: Path) -> pd.DataFrame:
+        path = self.client.download_artifacts(run_id, "episodes.csv", str(folder))
+        return pd.read_csv(path, dtype={"protocol": str})
+
+
+def run_unit(folder: Path, migrated_store: Path, suite: str, source_data: Path | None,
+             *extra: str) -> Unit:
+    folder.mkdir(parents=True, exist_ok=True)
+    store = folder / "mlflow.db"
+    shutil.copyfile(migrated_store, store)
+    uri, work = f"sqlite:///{store}", folder / "work"
+    if source_data is not None:
+        shutil.copytree(source_data, work / "data" / source_data.name)
+    code = cli.main(["run", "--suite", suite, "--preset", "smoke", "--tracking-uri", uri,
+                     "--work-dir", str(work), "--no-progress", "--agents", "cpv-full",
+                     "--seeds", "0", "--threads", "1", "--workers", "1", *extra])
+    assert code == 0
+    mlflow.set_tracking_uri(None)
+    client = MlflowClient(uri)
+    experiment = next(e for e in client.search_experiments()
+                      if e.name.startswith("skill-bench/") and not e.name.endswith("reports"))
+    run = next(r for r in client.search_runs([experiment.experiment_id])
+               if UNIT_KEY_TAG in r.data.tags)
+    return Unit(uri, work, run.info.run_id, experiment.experiment_id)
+
+
+@pytest.fixture(scope="module")
+def craft_unit(tmp_path_factory, migrated_store, smoke_dataset, torch_one_thread) -> Unit:
+    return run_unit(tmp_path_factory.mktemp("craft-unit"), migrated_store, "sota",
+                    smoke_dataset)
+
+
+NAV_SUITE = """
+name = "nav-eval-test"
+environment = "navigation"
+agents = ["cpv-full"]
+protocols = ["procedural"]
+seeds = [0]
+preset = "smoke"
+[presets.smoke]
+observation = "image"
+device = "cpu"
+imitation_samples = 64
+[presets.smoke.dataset]
+num_samples = 128
+num_maps = 8
+[presets.smoke.train]
+steps = 10
+batch_size = 32
+checkpoint_every = 10
+log_every = 5
+[presets.smoke.eval]
+episode_counts = { "procedural" = 12 }
+"""
+
+
+@pytest.fixture(scope="module")
+def nav_unit(tmp_path_factory, migrated_store, torch_one_thread) -> Unit:
+    folder = tmp_path_factory.mktemp("nav-unit")
+    suite = folder / "nav-eval-test.toml"
+    suite.write_text(NAV_SUITE)
+    return run_unit(folder, migrated_store, str(suite), None)
+
+
+def bench_eval(capsys, unit: Unit, *extra: str) -> tuple[int, str, str]:
+    code = cli.main(["eval", unit.run_id, "--tracking-uri", unit.uri, "--work-dir",
+                     str(unit.work), "--threads", "1", "--no-progress", *extra])
+    out, err = capsys.readouterr()
+    mlflow.set_tracking_uri(None)
+    return code, out, err
+
+
+def child_runs(unit: Unit) -> list:
+    return [r for r in unit.runs() if r.data.tags.get("skill_bench.kind") == EVAL_KIND]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("which", ["craft", "nav"])
+def test_eval_repeats_the_units_own_evaluation(which, request, capsys, tmp_path):
+    """The same protocols, episode counts and seed as the unit's evaluation give its very
+    episodes (successes and lengths) and metrics; the child run names its parent."""
+    unit = request.getfixturevalue(f"{which}_unit")
+    before = len(child_runs(unit))
+    code, out, err = bench_eval(capsys, unit)
+    assert code == 0, err
+    children = child_runs(unit)
+    assert len(children) == before + 1
+    child = max(children, key=lambda run: run.info.start_time)
+    assert f"logged as run {child.info.run_id}, a child of run {unit.run_id}" in out
+    tags, params = child.data.tags, child.data.params
+    assert tags["mlflow.parentRunId"] == unit.run_id
+    assert tags[EVALUATED_RUN_TAG] == unit.run_id
+    assert child.info.experiment_id == unit.experiment_id
+    assert UNIT_KEY_TAG not in tags  # reports and reruns count the unit once
+    assert params["eval.checkpoint"] == "last (artifact checkpoint.pt)"
+    assert params["eval.source_run"] == unit.run_id
+    parent = unit.client.get_run(unit.run_id)
+    own = {k: v for k, v in parent.data.metrics.items()
+           if k.startswith("eval/") and k != "eval/imitation_accuracy"}
+    assert own and {k: child.data.metrics[k] for k in own} == own
+    for key in (k for k in own if k.endswith("/episodes")):
+        slug = key.split("/")[1]
+        assert int(params[f"eval.episodes.{slug}"]) == own[key]
+    theirs = unit.episodes(unit.run_id, tmp_path / "unit")[EPISODE_COLUMNS]
+    mine = unit.episodes(child.info.run_id, tmp_path / "eval")[EPISODE_COLUMNS]
+    pd.testing.assert_frame_equal(mine, theirs)
+
+
+@pytest.mark.slow
+def test_eval_on_chosen_protocols_and_counts(craft_unit, capsys):
+    code, out, err = bench_eval(capsys, craft_unit, "--protocols", "2-skills", "1,1",
+                                "--episodes", "3", "1,1=5")
+    assert code == 0, err
+    child = max(child_runs(craft_unit), key=lambda run: run.info.start_time)
+    metrics, params = child.data.metrics, child.data.params
+    assert metrics["eval/2-skills/episodes"] == 3 and metrics["eval/1_1/episodes"] == 5
+    assert params["eval.episodes.2-skills"] == "3" and params["eval.episodes.1_1"] == "5"
+    assert not any(key.startswith("eval/4-skills/") for key in metrics)
+    lines = out.splitlines()
+    assert lines[1].startswith("2-skills") and lines[2].startswith("1,1")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("extra", "fragment"), [
+    (("--protocols", "5-skills"), "unknown protocol '5-skills'"),
+    (("--episodes", "0"), "--episodes '0' must be an integer in 1..100000, got 0"),
+    (("--episodes", "many"), "--episodes 'many': episodes must be an integer"),
+    (("--episodes", "procedural=3"), "unknown protocol 'procedural'"),
+    (("--protocols", "1,1", "--episodes", "4-skills=3"),
+     "--episodes names protocol '4-skills', which is not evaluated here"),
+    (("--checkpoint", "best"), "has no best.pt artifact"),
+    (("--checkpoint", "nowhere.pt"), "--checkpoint 'nowhere.pt': no such file"),
+])
+def test_bad_input_is_one_line_and_creates_nothing(craft_unit, capsys, extra, fragment):
+    before = {run.info.run_id for run in craft_unit.runs()}
+    code, out, err = bench_eval(capsys, craft_unit, *extra)
+    assert code == 2, (out, err)
+    assert err.startswith("error: ") and err.count("\n") == 1 and fragment in err, err
+    assert {run.info.run_id for run in craft_unit.runs()} == before
+
+
+def test_unknown_run_and_missing_store_are_one_line(tracking_uri, tmp_path, capsys):
+    code = cli.main(["eval", "0123456789abcdef", "--tracking-uri", tracking_uri])
+    err = capsys.readouterr().err
+    assert code == 2 and "no run '0123456789abcdef'" in err and err.count("\n") == 1
+    missing = tmp_path / "none" / "mlflow.db"
+    missing.parent.mkdir()
+    code = cli.main(["eval", "abc", "--tracking-uri", f"sqlite:///{missing}"])
+    err = capsys.readouterr().err
+    assert code == 2 and "no tracking store at" in err and not missing.exists()
+    code = cli.main(["eval", str(tmp_path / "KEY.pt"), "--tracking-uri", tracking_uri])
+    err = capsys.readouterr().err
+    assert code == 2 and "does not exist" in err
+
+
+def test_episode_requests_parse():
+    request = EpisodeRequest.parse(["10", "1,1=5", "4-skills=7"])
+    assert request.every == 10 and request.by_protocol == (("1,1", 5), ("4-skills", 7))
+    assert EpisodeRequest.parse(None) == EpisodeRequest()
+    with pytest.raises(BenchError, match=r"must be an integer in 1\.\.100000, got -2"):
+        EpisodeRequest.parse(["1,1=-2"])
