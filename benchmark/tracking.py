@@ -15,6 +15,7 @@ import re
 import time
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +24,8 @@ from benchmark.errors import BenchError
 from benchmark.storage import confined_name, create_once, inside, sqlite_tables
 
 DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
+EXPERIMENT_PREFIX = "skill-bench/"
+EVAL_PREFIX = "eval/"
 KNOWN_SCHEMES = ("sqlite", "postgresql", "mysql", "mssql", "http", "https", "databricks")
 UNIT_KEY_TAG = "skill_bench.unit_key"
 _PARAMS_PER_CALL, _METRICS_PER_CALL = 100, 1000
@@ -30,6 +33,25 @@ _PARAMS_PER_CALL, _METRICS_PER_CALL = 100, 1000
 # PostgreSQL connection dropped) is tried again this many times, with growing pauses.
 _RETRIES, _FIRST_PAUSE = 6, 0.5
 _CONNECT_SECONDS = 10
+
+
+def experiment_name(suite: str) -> str:
+    """The MLflow experiment of suite ``suite`` (one per suite, every preset in it)."""
+    return f"{EXPERIMENT_PREFIX}{suite}"
+
+
+def eval_metric_key(protocol_slug: str, name: str) -> str:
+    """A unit's evaluation metric of one protocol: eval/<protocol slug>/<name>."""
+    return f"{EVAL_PREFIX}{protocol_slug}/{name}"
+
+
+def parse_eval_metric_key(key: str) -> tuple[str, str] | None:
+    """(protocol slug, name) of an eval/<slug>/<name> key; None for any other key (imitation
+    accuracy, training and time metrics)."""
+    if not key.startswith(EVAL_PREFIX) or key.count("/") != 2:
+        return None
+    _, slug, name = key.split("/")
+    return slug, name
 
 
 def resolve_tracking_uri(uri: str | None) -> str:
@@ -361,6 +383,14 @@ class Tracker:
             self.client.log_batch(run_id, metrics=items[start : start + _METRICS_PER_CALL])
         return len(items)
 
+    def run_status(self, run_id: str) -> str:
+        """RUNNING, FINISHED, FAILED or KILLED."""
+        return self.client.get_run(run_id).info.status
+
+    def end_run(self, run_id: str, status: str) -> None:
+        """Give a run its final status (a run already ended gets the new one)."""
+        self.client.set_terminated(run_id, status)
+
     def set_tag(self, run_id: str, key: str, value: str) -> None:
         self.client.set_tag(run_id, key, value)
 
@@ -385,11 +415,33 @@ class Tracker:
 
         self.client.log_batch(run_id, tags=[RunTag(k, str(v)) for k, v in tags.items()])
 
+    def log_figure(self, run_id: str, figure: Any, name: str) -> None:
+        self.client.log_figure(run_id, figure, name)
+
     def log_artifact(self, run_id: str, path: Path, folder: str | None = None) -> None:
         if folder is not None:
             for part in folder.split("/"):
                 confined_name(part, "artifact folder")
         self.client.log_artifact(run_id, str(path), artifact_path=folder)
+
+
+@dataclass
+class UnitSink:
+    """The tracking side of a unit (``benchmark.unit.run_unit``): the store its run is logged
+    into and the heartbeat that keeps that run visibly alive while it is open."""
+
+    tracker: Tracker
+    heartbeat: Heartbeat | None = None
+
+    @classmethod
+    @contextmanager
+    def opened(cls, uri: str, watch: tuple[int, str | None] | None = None
+               ) -> Iterator[UnitSink]:
+        """A sink on store ``uri`` with a heartbeat of this process's own (``watch``: a
+        process whose death ends this one, see ``Heartbeat``)."""
+        tracker = Tracker(uri)
+        with Heartbeat(tracker.set_tag, watch=watch) as heartbeat:
+            yield cls(tracker, heartbeat)
 
 
 class _Retrying:

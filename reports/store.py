@@ -74,7 +74,7 @@ def current_key_sets(suite: str, preset: str, runs: list) -> list[set[str]] | No
     seed of the suite or of ``runs``; None when the suite cannot be loaded by that name. The
     keys are computed as ``bench run`` computes them; no dataset is built (only its digest)."""
     from benchmark.agents import get_agent
-    from benchmark.runner import environment, plan_units
+    from benchmark.planning import environment, plan_units
     from benchmark.suites import OBSERVATIONS, builtin_suites, load_suite, preset_for
 
     if suite not in builtin_suites():

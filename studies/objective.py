@@ -11,6 +11,7 @@ KILLED with the tag ``optuna.trial_state = PRUNED``.
 from __future__ import annotations
 
 import dataclasses
+import math
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -20,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmark.errors import BenchError
+from benchmark.suites import DEFAULT_ENVIRONMENT
 from benchmark.tracking import flatten
 from studies.space import SearchSpace
 
@@ -29,6 +31,10 @@ OBJECTIVE_NAME = "mean validation success"
 """the objective's name in Optuna (study.set_metric_names): the dashboard's axis label"""
 STUDY_NAME_TAG, TRIAL_NUMBER_TAG, TRIAL_STATE_TAG = (
     "optuna.study_name", "optuna.trial_number", "optuna.trial_state")
+FAIL_REASON_ATTR = "fail_reason"
+"""the user attribute (and MLflow tag optuna.fail_reason) of a trial failed for its value"""
+RUN_STATUS_OF_STATE = {"COMPLETE": "FINISHED", "PRUNED": "KILLED", "FAIL": "FAILED"}
+"""the MLflow status a trial's run ends in, by the trial's final Optuna state"""
 
 
 @dataclass(frozen=True)
@@ -48,6 +54,12 @@ class StudySettings:
     sampler_seed: int = 0
     threads: int = 1
     progress: bool = False
+
+
+class _NotANumber(Exception):
+    """The trial's objective is NaN, a value Optuna fails the trial for: raised through
+    ``trial_run`` so that its run ends FAILED, then NaN is handed to Optuna, which records the
+    trial FAIL and goes on with the next (an exception would stop the whole study)."""
 
 
 class _Pruned(SystemExit):
@@ -114,11 +126,20 @@ class Objective:
         return self._loaded
 
     def __call__(self, trial) -> float:
+        preset, validation, protocols, sampler, eval_settings, tracker = self._load()
+        value = self.settings.space.suggest(trial)
+        try:
+            return self._run(trial, value, tracker, preset, validation, protocols, sampler,
+                             eval_settings)
+        except _NotANumber as failed:
+            trial.set_user_attr(FAIL_REASON_ATTR, str(failed))
+            return float("nan")
+
+    def _run(self, trial, value: float, tracker, preset, validation, protocols, sampler,
+             eval_settings) -> float:
         import optuna
 
-        preset, validation, protocols, sampler, eval_settings, tracker = self._load()
         space = self.settings.space
-        value = space.suggest(trial)
         with trial_run(tracker, self.settings, self.parent_id, trial, self.heartbeat) as run_id:
             # optuna-dashboard shows user attributes beside each trial: its MLflow run.
             trial.set_user_attr(MLFLOW_RUN_ATTR, run_id)
@@ -145,8 +166,27 @@ class Objective:
                         tracker.log_metrics(run_id, {"value_so_far": float(np.mean(scores))})
                         raise optuna.TrialPruned()
             objective = float(np.mean(scores))
-            tracker.log_metrics(run_id, {"value": objective})
+            tracker.log_metrics(run_id, {"value": objective})  # NaN is not logged
+            if math.isnan(objective):
+                reason = f"the objective is NaN (validation success rates {scores})"
+                tracker.set_tags(run_id, {"optuna.fail_reason": reason})
+                raise _NotANumber(reason)
         return objective
+
+    def record_state(self, study, trial) -> None:
+        """Optuna's callback after each trial: the trial's MLflow run carries the state Optuna
+        gave the trial and ends in the status that state means (RUN_STATUS_OF_STATE), whatever
+        the objective returned: Optuna may fail a value the objective did not refuse."""
+        run_id = trial.user_attrs.get(MLFLOW_RUN_ATTR)
+        if run_id is None:
+            return
+        from benchmark.tracking import Tracker
+
+        tracker = self._loaded[-1] if self._loaded else Tracker(self.settings.tracking_uri)
+        tracker.set_tags(run_id, {TRIAL_STATE_TAG: trial.state.name})
+        status = RUN_STATUS_OF_STATE.get(trial.state.name)
+        if status is not None and tracker.run_status(run_id) != status:
+            tracker.end_run(run_id, status)
 
 
 def _config(space: SearchSpace, value: float):
@@ -165,25 +205,28 @@ def _trained_agent(space: SearchSpace, value: float, seed: int, preset, sampler,
                    settings: StudySettings):
     """The harness's training loop on the preset's budget, from scratch (no checkpoint reuse
     across trials: each trial's value differs)."""
-    from benchmark.data.batches import observation_shape
-    from benchmark.training import TrainSettings, train
+    from benchmark.planning import Unit, environment
+    from benchmark.unit import build_agent, train_agent, train_settings
 
-    agent = _agent_class(space.agent)(_config(space, value),
-                                      observation_shape(preset.observation), "cpu", seed)
-    train_settings = TrainSettings(**{**preset.train, "seed": seed})
+    unit = Unit(space.agent, seed, dataclasses.asdict(_config(space, value)))
+    shape = environment(DEFAULT_ENVIRONMENT).observation_shape(preset.observation, None)
+    agent = build_agent(unit, shape, "cpu")
     with tempfile.TemporaryDirectory() as scratch:
-        train(agent, sampler, train_settings, Path(scratch) / "checkpoint.pt",
-              progress=settings.progress)
+        train_agent(agent, sampler, train_settings(preset, seed, "cpu"),
+                    Path(scratch) / "checkpoint.pt", progress=settings.progress)
     return agent
 
 
 def _validation_success(agent, validation, protocol, eval_settings, seed: int,
                         observation: str) -> float:
-    from benchmark.protocols import run_protocol, summarise
+    from benchmark.planning import environment
+    from benchmark.unit import evaluate
     from studies.validation import VALIDATION_EVAL_SEED
 
     settings = dataclasses.replace(eval_settings, seed=VALIDATION_EVAL_SEED + seed)
-    rate = summarise(run_protocol(agent, validation, protocol, settings, observation))
+    _, results = evaluate(environment(DEFAULT_ENVIRONMENT), agent, validation,
+                          (protocol.name,), settings, observation)
+    rate = results[protocol.name]
     if rate["episodes"] < 1:
         raise BenchError(f"protocol {protocol.name} ran no validation episode")
     return float(rate["success_rate"])

@@ -21,7 +21,13 @@ from pathlib import Path
 import numpy as np
 
 from benchmark.errors import BenchError
-from studies.objective import OBJECTIVE_NAME, STUDY_NAME_TAG, Objective, StudySettings
+from studies.objective import (
+    FAIL_REASON_ATTR,
+    OBJECTIVE_NAME,
+    STUDY_NAME_TAG,
+    Objective,
+    StudySettings,
+)
 from studies.space import SearchSpace
 from studies.storage import check_storage, open_storage, redact
 
@@ -93,8 +99,10 @@ def _worker(settings: StudySettings, parent_id: str, worker: int, workers: int,
         pruner=make_pruner(settings.pruner))
 
     def optimize(beat) -> None:
-        study.optimize(Objective(settings, parent_id, beat), n_trials=trials, timeout=timeout,
-                       show_progress_bar=settings.progress and workers == 1)
+        objective = Objective(settings, parent_id, beat)
+        study.optimize(objective, n_trials=trials, timeout=timeout,
+                       show_progress_bar=settings.progress and workers == 1,
+                       callbacks=[objective.record_state])
 
     if parent is None:
         optimize(heartbeat)
@@ -257,6 +265,26 @@ def _log_best(study, tracker, run_id: str) -> tuple[float | None, dict]:
     return float(best.value), dict(best.params)
 
 
+class AllTrialsFailed(BenchError):
+    """Every trial this `bench study` ran failed: the input was accepted, the search found
+    nothing (the study's parent run ends FAILED)."""
+
+    exit_code = 1
+
+
+def _check_some_trial_ran(trials: list, parent_id: str) -> None:
+    """AllTrialsFailed when this invocation ran trials and Optuna failed every one of them;
+    its one line says why the first failed (the objective's reason, else Optuna's state)."""
+    import optuna
+
+    if not trials or any(t.state != optuna.trial.TrialState.FAIL for t in trials):
+        return
+    reason = trials[0].user_attrs.get(FAIL_REASON_ATTR, "Optuna failed it")
+    raise AllTrialsFailed(f"all {len(trials)} trials of this run failed (trial "
+                          f"{trials[0].number}: {reason}); their MLflow runs are FAILED "
+                          f"children of run {parent_id}")
+
+
 def all_tied(study) -> int:
     """The number of completed trials when there are at least two and all have one value;
     else 0."""
@@ -333,5 +361,6 @@ def run_study(space: SearchSpace, preset: str, protocols: list[str], seeds: list
         if tied:
             tracker.set_tag(parent_id, "warning", f"all {tied} completed trials tied")
         plots = _save_plots(study, tracker, parent_id)
+        _check_some_trial_ran(study.trials[trials_before:], parent_id)
     return StudyResult(study_name, parent_id, len(study.trials), best_value, best_params, plots,
                        preset, tied)

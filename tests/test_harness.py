@@ -3,7 +3,8 @@ exact resume, every registered agent, evaluation determinism and caps, failure s
 Wilson interval.
 
 Everything is real: an SQLite MLflow store in a tmp folder, the smoke dataset, real training.
-The one patch is a fault injected into a real run (benchmark.runner.run_protocol raising).
+The one patch is a fault injected into a real run (benchmark.craftworld.harness.run_protocol
+raising).
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ import torch
 from mlflow.tracking import MlflowClient
 
 import benchmark
-from benchmark import cli, runner
+from benchmark import cli
 from benchmark.agents import (
     agent_config_fields,
     available_agents,
@@ -34,6 +35,7 @@ from benchmark.agents import (
     load_checkpoint,
     make_config,
 )
+from benchmark.craftworld import harness as craftworld_harness
 from benchmark.craftworld.env import ENV_VERSION
 from benchmark.data.batches import BatchSampler, observation_shape
 from benchmark.data.dataset import CraftDataset
@@ -482,7 +484,7 @@ def test_fault_marks_runs(fault, status, tmp_path, tracking_uri, work_dir, monke
     def broken(*args, **kwargs):
         raise fault("injected fault")
 
-    monkeypatch.setattr(runner, "run_protocol", broken)
+    monkeypatch.setattr(craftworld_harness, "run_protocol", broken)
     args = run_args(tracking_uri, work_dir, "--seeds", "0", "--agents", "cpv-full")
     if fault is KeyboardInterrupt:
         assert cli.main(args) == 130

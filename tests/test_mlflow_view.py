@@ -192,7 +192,7 @@ def test_an_interrupted_unit_keeps_its_checkpoint_and_resumes_from_it(
         smoke_store, monkeypatch):
     """Only a FINISHED unit gives its work-folder checkpoint up: one interrupted mid-training
     keeps it, and the next `bench run` resumes from its step."""
-    import benchmark.runner as runner
+    import benchmark.unit as runner
 
     real_train = runner.train
     starts = []
@@ -203,7 +203,7 @@ def test_an_interrupted_unit_keeps_its_checkpoint_and_resumes_from_it(
         raise KeyboardInterrupt
 
     def recording(agent, sampler, settings, checkpoint, **kwargs):
-        starts.append(runner._checkpoint_step(checkpoint))
+        starts.append(runner.checkpoint_step(checkpoint))
         return real_train(agent, sampler, settings, checkpoint, **kwargs)
 
     uri, folder = smoke_store
@@ -213,7 +213,7 @@ def test_an_interrupted_unit_keeps_its_checkpoint_and_resumes_from_it(
         run_suite(load_suite("sota"), load_preset("smoke"), uri, agents=["cpv-naive"],
                   seeds=[2], work_dir=work, progress=False)
     kept = [path for path in (work / "checkpoints").glob("*.pt")]
-    assert len(kept) == 1 and runner._checkpoint_step(kept[0]) > 0
+    assert len(kept) == 1 and runner.checkpoint_step(kept[0]) > 0
     monkeypatch.setattr(runner, "train", recording)
     run_suite(load_suite("sota"), load_preset("smoke"), uri, agents=["cpv-naive"], seeds=[2],
               work_dir=work, progress=False)

@@ -15,7 +15,7 @@ from benchmark.claims import HEARTBEAT_TAG, OWNER_TAG, machine
 from benchmark.data.dataset import CraftDataset
 from benchmark.errors import BenchError, WorkerFailed
 from benchmark.tracking import Tracker
-from studies.objective import StudySettings, trial_run
+from studies.objective import Objective, StudySettings, trial_run
 from studies.space import search_space
 from studies.storage import check_storage
 from studies.study import EXPERIMENT, _run_workers, run_study
@@ -212,3 +212,82 @@ def test_all_tied_trials_are_told_apart_from_a_best():
     assert all_tied(study_of([0.0, 0.0, 0.0])) == 3
     assert all_tied(study_of([0.1, 0.2])) == 0
     assert all_tied(study_of([0.3])) == 0  # one trial ties with nothing
+
+
+def _study_args(tracking_uri, work_dir, storage, name, trials):
+    return ["study", "field", "--agent", "cpv-full", "--field", "learning_rate", "--low", "1e-4",
+            "--high", "1e-2", "--log", "--preset", "smoke", "--protocols", ",".join(PROTOCOLS),
+            "--storage", storage, "--study-name", name, "--n-trials", str(trials),
+            "--pruner", "none", "--tracking-uri", tracking_uri, "--work-dir", str(work_dir),
+            "--no-progress"]
+
+
+@pytest.mark.slow
+def test_a_nan_objective_fails_its_trial_in_optuna_and_mlflow(tracking_uri, work_dir, tmp_path,
+                                                             monkeypatch, capsys):
+    """A NaN objective (a fault injected into the second trial's validation) is a FAIL in
+    Optuna and a FAILED run tagged FAIL in MLflow; the study goes on and exits 0 as long as a
+    trial completed."""
+    import studies.objective as objective
+
+    real = objective._validation_success
+    calls = []
+
+    def nan_in_trial_1(agent, *args):
+        calls.append(1)
+        return float("nan") if len(calls) > len(PROTOCOLS) else real(agent, *args)
+
+    monkeypatch.setattr(objective, "_validation_success", nan_in_trial_1)
+    storage = f"sqlite:///{tmp_path / 'optuna.db'}"
+    assert cli.main(_study_args(tracking_uri, work_dir, storage, "half-nan", 2)) == 0
+    trials = optuna.load_study(study_name="half-nan", storage=storage).trials
+    assert [t.state.name for t in trials] == ["COMPLETE", "FAIL"]
+    assert "NaN" in trials[1].user_attrs["fail_reason"]
+    runs = {int(r.data.tags["optuna.trial_number"]): r for r in trial_runs(tracking_uri,
+                                                                           "half-nan")}
+    assert runs[0].info.status == "FINISHED"
+    assert runs[0].data.tags["optuna.trial_state"] == "COMPLETE"
+    assert runs[1].info.status == "FAILED" and runs[1].data.tags["optuna.trial_state"] == "FAIL"
+    assert "NaN" in runs[1].data.tags["optuna.fail_reason"]
+    assert "value" not in runs[1].data.metrics
+    capsys.readouterr()
+
+
+@pytest.mark.slow
+def test_a_study_whose_every_trial_failed_exits_non_zero(tracking_uri, work_dir, tmp_path,
+                                                         monkeypatch, capsys):
+    import studies.objective as objective
+
+    monkeypatch.setattr(objective, "_validation_success", lambda *args: float("nan"))
+    storage = f"sqlite:///{tmp_path / 'optuna.db'}"
+    assert cli.main(_study_args(tracking_uri, work_dir, storage, "all-nan", 2)) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: all 2 trials of this run failed "
+                                               "(trial 0: the objective is NaN")
+    trials = optuna.load_study(study_name="all-nan", storage=storage).trials
+    assert [t.state.name for t in trials] == ["FAIL", "FAIL"]
+    runs = trial_runs(tracking_uri, "all-nan")
+    assert [r.info.status for r in runs] == ["FAILED", "FAILED"]
+    parent = MlflowClient(tracking_uri).get_run(runs[0].data.tags["mlflow.parentRunId"])
+    assert parent.info.status == "FAILED"
+
+
+def test_a_trial_optuna_failed_ends_its_run_failed(tracking_uri, tmp_path):
+    """Whatever the objective returned, the trial's run follows the state Optuna gave the
+    trial (the study's callback): a value Optuna failed turns a FINISHED run FAILED."""
+    tracker = Tracker(tracking_uri)
+    experiment = tracker.experiment(EXPERIMENT)
+    storage = f"sqlite:///{tmp_path / 'optuna.db'}"
+    study = optuna.create_study(study_name="s", storage=storage)
+    settings = StudySettings(search_space("cpv-full", "learning_rate", 1e-4, 1e-2, log=True),
+                             "smoke", ("1,1",), (0,), storage, "s", tracker.uri, experiment,
+                             tmp_path)
+    with tracker.run(experiment, "study", {}) as parent_id:
+        trial = study.ask()
+        with trial_run(tracker, settings, parent_id, trial) as run_id:
+            trial.set_user_attr("mlflow_run_id", run_id)
+        assert tracker.run_status(run_id) == "FINISHED"
+        study.tell(trial, state=optuna.trial.TrialState.FAIL)
+        Objective(settings, parent_id).record_state(study, study.trials[0])
+    run = MlflowClient(tracking_uri).get_run(run_id)
+    assert run.info.status == "FAILED" and run.data.tags["optuna.trial_state"] == "FAIL"
