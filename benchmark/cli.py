@@ -21,6 +21,7 @@ from pathlib import Path
 if sys.argv[1:2] != ["perf"]:
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
+from benchmark import executors
 from benchmark.cli_values import csv_items, int_csv, named_csv, non_empty
 from benchmark.errors import BenchError, Terminated
 
@@ -67,6 +68,7 @@ def _build_parser() -> argparse.ArgumentParser:
                           "real-maps protocol (default .bench/maps, as `bench maps import`)")
     run.add_argument("--no-progress", action="store_true",
                      help="no progress bars (they are shown only on a terminal anyway)")
+    executors.add_arguments(run)  # --executor local|ray|slurm and the engines' options
 
     commands.add_parser("agents", help="list registered agents and their config fields")
     commands.add_parser("suites", help="list built-in suites, presets and protocols")
@@ -222,13 +224,16 @@ def _command_run(args: argparse.Namespace) -> None:
     suite = load_suite(args.suite)
     preset = _with_map_set(suite, preset_for(suite, args.preset, args.observation),
                            args.map_set)
+    # The engine is checked (installed, reachable) before anything is written or submitted.
+    executor = executors.make_executor(executors.options_from(args))
     summary = run_suite(suite, preset, tracking_uri=args.tracking_uri, agents=args.agents,
-                        seeds=args.seeds, work_dir=args.work_dir, force=args.force,
+                        seeds=args.seeds, work_dir=executors.work_dir(args), force=args.force,
                         device=args.device,
                         # bars redraw with carriage returns: only a terminal shows them right
                         progress=not args.no_progress and sys.stderr.isatty(),
                         workers=AUTO if args.workers is None else args.workers,
-                        threads=AUTO if args.threads is None else args.threads)
+                        threads=AUTO if args.threads is None else args.threads,
+                        executor=executor)
     print_summary(summary, f"{suite.name} / {preset.name}", suite.agents, suite.protocols,
                   next_commands(args.suite, preset.name, args.tracking_uri))
 

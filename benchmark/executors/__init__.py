@@ -1,0 +1,110 @@
+"""Where `bench run` runs its units: `local` worker processes (the default), a Ray cluster, or a
+Slurm job array through submitit.
+
+The planner (runner.run_suite) makes the units and opens the suite's run; an executor then runs
+each unit where its engine places it. The engines are optional installs, imported only when
+asked for: `pip install 'skill-bench[ray]'` or `'skill-bench[slurm]'`. What guards what (the
+engine's retries, our claim protocol, the checkpoints) is in docs/cluster.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from benchmark.errors import BenchError
+from benchmark.executors.options import EXECUTORS, SUBMITIT_CLUSTERS, ExecutorOptions
+
+if TYPE_CHECKING:
+    from benchmark.runner import Executor
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The --executor options of `bench run` (engines are imported only when one is used)."""
+    group = parser.add_argument_group("executor (where the units run; docs/cluster.md)")
+    group.add_argument("--executor", choices=EXECUTORS, default="local",
+                       help="local: worker processes here (default); ray: one Ray task per "
+                            "unit; slurm: a Slurm job array through submitit")
+    group.add_argument("--ray-address",
+                       help="a running Ray cluster (HOST:PORT, ray://HOST:PORT or auto); "
+                            "default: start one on this machine for the run")
+    group.add_argument("--max-retries", type=int, default=ExecutorOptions.max_retries,
+                       help="times a unit is retried (Ray: its task; Slurm: requeued after a "
+                            "timeout or preemption), default 3")
+    group.add_argument("--slurm-partition", help="Slurm partition (default: Slurm's own)")
+    group.add_argument("--slurm-time", type=int, default=ExecutorOptions.slurm_time_min,
+                       help="time limit of each array task, minutes (default 60)")
+    group.add_argument("--slurm-parallelism", type=int,
+                       default=ExecutorOptions.slurm_parallelism,
+                       help="array tasks running at once (default 16)")
+    group.add_argument("--slurm-cluster", choices=SUBMITIT_CLUSTERS, default="slurm",
+                       help="slurm (default), or local: the same job array in processes on "
+                            "this machine through submitit's local executor")
+    group.add_argument("--shared-dir", type=Path,
+                       help="a folder every node sees (datasets and checkpoints of the units, "
+                            "so a unit retried on another node resumes); default --work-dir")
+
+
+def options_from(args: argparse.Namespace) -> ExecutorOptions:
+    """The options of a parsed `bench run` command line."""
+    if args.executor != "local" and getattr(args, "workers", None) is not None:
+        raise BenchError(f"--workers is for --executor local; with --executor {args.executor} "
+                         "the engine decides how many units run at once (Ray: the cluster's "
+                         "CPUs; Slurm: --slurm-parallelism)")
+    work_dir(args)  # a --shared-dir that cannot be the work folder: refused before Ray starts
+    return ExecutorOptions(args.executor, args.ray_address, args.max_retries,
+                           args.slurm_partition, args.slurm_time, args.slurm_parallelism,
+                           args.slurm_cluster, args.shared_dir)
+
+
+def work_dir(args: argparse.Namespace) -> Path:
+    """The invocation's work folder: --shared-dir, where given (a folder every node sees: the
+    planner builds the dataset and checks checkpoints where the units then read and write
+    them), else --work-dir."""
+    shared = args.shared_dir
+    if shared is None:
+        return args.work_dir
+    if shared.exists() and not shared.is_dir():
+        raise BenchError(f"--shared-dir {shared} is a file; it names a folder every node sees")
+    if args.work_dir != Path(".bench") and args.work_dir != shared:
+        raise BenchError(f"--work-dir {args.work_dir} and --shared-dir {shared}: give one (with "
+                         "an engine, --shared-dir is the work folder)")
+    return shared
+
+
+def make_executor(options: ExecutorOptions) -> Executor | None:
+    """The executor ``options`` name (a runner.Executor), its engine imported and checked
+    (installed, reachable, its settings valid) before anything is written or submitted; None
+    for `local`: the runner's own LocalExecutor (worker processes of --workers)."""
+    if options.name not in EXECUTORS:
+        raise BenchError(f"unknown executor {options.name!r}; allowed: {', '.join(EXECUTORS)}")
+    _check_counts(options)
+    if options.name == "local":
+        if options.ray_address or options.slurm_partition or options.shared_dir:
+            raise BenchError("--ray-address, --slurm-* and --shared-dir are for --executor ray "
+                             "or slurm; --executor local runs on this machine")
+        return None
+    if options.name == "ray":
+        if options.slurm_partition:
+            raise BenchError("--slurm-partition is for --executor slurm, not ray")
+        from benchmark.executors.ray_engine import RayExecutor
+
+        return RayExecutor.connect(options)
+    if options.ray_address:
+        raise BenchError("--ray-address is for --executor ray, not slurm")
+    from benchmark.executors.slurm_engine import SlurmExecutor
+
+    return SlurmExecutor.prepare(options)
+
+
+def _check_counts(options: ExecutorOptions) -> None:
+    for flag, value, lowest in (("--max-retries", options.max_retries, 0),
+                                ("--slurm-time", options.slurm_time_min, 1),
+                                ("--slurm-parallelism", options.slurm_parallelism, 1)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < lowest:
+            raise BenchError(f"{flag} must be an integer >= {lowest}, got {value!r}")
+    if options.slurm_cluster not in SUBMITIT_CLUSTERS:
+        raise BenchError(f"--slurm-cluster {options.slurm_cluster!r}; allowed: "
+                         f"{', '.join(SUBMITIT_CLUSTERS)}")
+
