@@ -13,11 +13,13 @@ Reads top to bottom: config, networks, losses, train step, acting side.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from benchmark import schema
 from benchmark.agents import LATER_FIELD, NUM_ACTIONS, Agent, register_agent
 from benchmark.errors import BenchError
 
@@ -27,65 +29,46 @@ PLAN_INPUTS = ("stacked", "difference")
 
 @dataclass
 class CPVConfig:
-    learning_rate: float = 1e-3
+    """What a CPV agent accepts, bounds included (the schema.* types): a suite's
+    [agent_config.cpv-full] table is checked against these fields (schema.agent_config_model)."""
+
+    learning_rate: schema.Rate = 1e-3
     """Adam learning rate (the reference's)."""
-    embedding_dim: int = 256
+    embedding_dim: schema.Width = 256
     """Size of plan vectors g(.) and state vectors f(.)."""
-    hidden_dim: int = 256
+    hidden_dim: schema.Width = 256
     """Width of the policy MLP's two hidden layers."""
-    pair_loss_weight: float = 1.0
+    pair_loss_weight: schema.Weight = 1.0
     """Weight of the pair loss: g(ref_0, ref_T) close to g(s_0, s_T) of the imitated trajectory."""
-    composition_loss_weight: float = 1.0
+    composition_loss_weight: schema.Weight = 1.0
     """Weight of the compositionality loss: g(s_0, s_t) + g(s_t, s_T) close to g(s_0, s_T)."""
-    margin: float = 1.0
+    margin: schema.Weight = 1.0
     """Margin of both triplet losses."""
-    plan_pooling: str = field(default="flatten", metadata={LATER_FIELD: True})
+    plan_pooling: Literal[PLAN_POOLINGS] = field(default="flatten", metadata={LATER_FIELD: True})
     """How g turns its conv features into a plan vector: "flatten" (the reference: a linear
     layer over every grid position) or "sum" (the features summed over the grid, then the
     linear layer: the same change gives the same plan vector wherever it happens, in the
     reference's world or the agent's; the learning check's best on the one-hot grid, README)."""
-    plan_inputs: str = field(default="stacked", metadata={LATER_FIELD: True})
+    plan_inputs: Literal[PLAN_INPUTS] = field(default="stacked", metadata={LATER_FIELD: True})
     """What g reads: "stacked" (the reference: both frames stacked on channels, one CNN over
     the pair) or "difference" (one CNN h per frame and g(a, b) = h(b) - h(a): plan vectors
     add up exactly, g(a, b) + g(b, c) = g(a, c), so the to-do vector is exactly the plan of
     what is left; with "sum" pooling h counts local patterns, so g measures what changed)."""
 
-    def __post_init__(self) -> None:
-        for key, allowed in (("plan_pooling", PLAN_POOLINGS), ("plan_inputs", PLAN_INPUTS)):
-            if getattr(self, key) not in allowed:
-                raise BenchError(f"CPV config field {key} must be one of "
-                                 f"{', '.join(allowed)}, got {getattr(self, key)!r}")
-        positive = {
-            "learning_rate": self.learning_rate,
-            "embedding_dim": self.embedding_dim,
-            "hidden_dim": self.hidden_dim,
-        }
-        non_negative = {
-            "pair_loss_weight": self.pair_loss_weight,
-            "composition_loss_weight": self.composition_loss_weight,
-            "margin": self.margin,
-        }
-        for key, value in positive.items():
-            if not value > 0:
-                raise BenchError(f"CPV config field {key} must be > 0, got {value!r}")
-        for key, value in non_negative.items():
-            if not value >= 0:
-                raise BenchError(f"CPV config field {key} must be >= 0, got {value!r}")
-
 
 @dataclass
 class CPVNaiveConfig(CPVConfig):
-    pair_loss_weight: float = 0.0
+    pair_loss_weight: schema.Weight = 0.0
     """Off for CPV-naive; a loss term with weight 0 is neither computed nor reported."""
-    composition_loss_weight: float = 0.0
+    composition_loss_weight: schema.Weight = 0.0
     """Off for CPV-naive."""
 
 
 @dataclass
 class CPVAdditiveConfig(CPVConfig):
-    plan_pooling: str = "sum"
+    plan_pooling: Literal[PLAN_POOLINGS] = "sum"
     """"sum": the plan encoder's conv features summed over the grid (see CPVConfig)."""
-    plan_inputs: str = "difference"
+    plan_inputs: Literal[PLAN_INPUTS] = "difference"
     """"difference": g(a, b) = h(b) - h(a), one encoder h per frame (see CPVConfig)."""
 
 

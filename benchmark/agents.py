@@ -28,6 +28,7 @@ from typing import Any, ClassVar, TypeVar
 
 import torch
 
+from benchmark import schema
 from benchmark.errors import BenchError
 from benchmark.storage import new_scratch_file, signals_deferred
 
@@ -98,6 +99,14 @@ class Agent(abc.ABC):
 
     # Capabilities: what the harness and the analyses may ask of any agent, so that they never
     # reach inside one (its model, its config or a method only some agents have).
+
+    def train_mode(self) -> None:
+        """Networks in training mode (dropout and normalisation layers train), before updates."""
+        self.model.train()
+
+    def eval_mode(self) -> None:
+        """Networks in evaluation mode, before acting, validation or analysis."""
+        self.model.eval()
 
     @property
     def can_embed(self) -> bool:
@@ -206,7 +215,17 @@ def load_checkpoint(agent: Agent, path: str | os.PathLike[str]) -> dict[str, Any
     except Exception as error:
         raise BenchError(f"cannot read checkpoint {path}: {_first_line(error)}") from error
     agent.load_state_dict(state)
-    return dict(state.get("extra", {}))
+    return checkpoint_extra(state.get("extra", {}), path)
+
+
+def checkpoint_extra(extra: Any, path: str | os.PathLike[str],
+                     steps: int | None = None) -> dict[str, Any]:
+    """A checkpoint's metadata (its training step ...), checked against
+    schema.checkpoint_model: where a run's preset is known, the step is at most its ``steps``
+    (the unit key holds the preset, so it could not have written a later one)."""
+    model = schema.checkpoint_model(steps)
+    checked = schema.validated(model, extra, f"checkpoint {path}", "extra")
+    return checked.model_dump(exclude_unset=True)
 
 
 def _first_line(error: BaseException) -> str:
@@ -299,11 +318,13 @@ def get_agent(name: str) -> type[Agent]:
 
 
 def _config_types(config_class: type) -> dict[str, Any]:
-    """Field name -> resolved type (the modules use ``from __future__ import annotations``)."""
+    """Field name -> resolved type (the modules use ``from __future__ import annotations``); a
+    field of a few allowed values (``Literal``) has the type of those values."""
     hints = typing.get_type_hints(config_class)
-    return {
-        field.name: hints.get(field.name, field.type) for field in dataclasses.fields(config_class)
-    }
+    types = {field.name: hints.get(field.name, field.type)
+             for field in dataclasses.fields(config_class)}
+    return {name: type(typing.get_args(kind)[0]) if typing.get_origin(kind) is typing.Literal
+            else kind for name, kind in types.items()}
 
 
 def _field_default(field: dataclasses.Field[Any]) -> Any:
@@ -344,63 +365,19 @@ def key_config(name: str, values: Mapping[str, Any]) -> dict[str, Any]:
             if key not in later_defaults or value != later_defaults[key]}
 
 
-_TRUE_WORDS = frozenset({"true", "yes", "on", "1"})
-_FALSE_WORDS = frozenset({"false", "no", "off", "0"})
-
-
-def _coerce(agent_name: str, field_name: str, field_type: Any, value: Any) -> Any:
-    """Convert a TOML or command-line value to the field's type; BenchError when it cannot."""
-
-    def refuse() -> BenchError:
-        type_name = getattr(field_type, "__name__", str(field_type))
-        return BenchError(
-            f"{agent_name} config field {field_name} must be {type_name}, got {value!r}"
-        )
-
-    if field_type is bool:
-        if isinstance(value, bool):
-            return value
-        if isinstance(value, str) and value.strip().lower() in _TRUE_WORDS | _FALSE_WORDS:
-            return value.strip().lower() in _TRUE_WORDS
-        raise refuse()
-    if field_type is int:
-        if isinstance(value, bool):
-            raise refuse()
-        if isinstance(value, int):
-            return value
-        if isinstance(value, float) and value.is_integer():
-            return int(value)
-        if isinstance(value, str):
-            try:
-                return int(value.strip())
-            except ValueError:
-                raise refuse() from None
-        raise refuse()
-    if field_type is float:
-        if isinstance(value, bool):
-            raise refuse()
-        if isinstance(value, int | float):
-            return float(value)
-        if isinstance(value, str):
-            try:
-                return float(value.strip())
-            except ValueError:
-                raise refuse() from None
-        raise refuse()
-    if field_type is str:
-        if isinstance(value, str):
-            return value
-        raise refuse()
-    return value
-
-
-def make_config(name: str, overrides: Mapping[str, Any] | None = None) -> Any:
-    """Agent ``name``'s Config with ``overrides`` applied (values may be strings, as from a CLI)."""
+def make_config(name: str, overrides: Mapping[str, Any] | None = None,
+                what: str | None = None, at: str = "", from_text: bool = False) -> Any:
+    """Agent ``name``'s Config with ``overrides`` applied, checked against the schema its
+    dataclass declares (schema.agent_config_model: known fields only, each of its type and
+    within its bounds). ``what`` and ``at`` name where the values came from (a suite file and
+    its table); ``from_text``: the values may be text standing for numbers and booleans
+    ("3", "false")."""
     config_class = get_agent(name).Config
-    types = _config_types(config_class)
-    overrides = dict(overrides or {})
-    unknown = sorted(set(overrides) - set(types))
-    if unknown:
-        raise BenchError(f"unknown {name} config field {unknown[0]!r}; allowed: {', '.join(types)}")
-    coerced = {key: _coerce(name, key, types[key], value) for key, value in overrides.items()}
-    return config_class(**coerced)
+    what = what or f"{name} config"
+    model = schema.agent_config_model(config_class, lax=from_text)
+    checked = schema.validated(model, dict(overrides or {}), what, at)
+    values = {key: getattr(checked, key) for key in dict(overrides or {})}
+    try:
+        return config_class(**values)
+    except BenchError as error:  # a rule between fields (the dataclass's __post_init__)
+        raise BenchError(f"{what}: {at + ': ' if at else ''}{error}") from None

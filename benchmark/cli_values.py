@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import argparse
 
+from benchmark.limits import MAX_SEED
+
 
 def csv_items(text: str) -> list[str]:
     """The stripped, non-empty items of a comma-separated list ("" gives [])."""
@@ -26,7 +28,7 @@ def named_csv(text: str) -> list[str]:
 
 
 def int_csv(text: str) -> list[int]:
-    """Comma-separated integers (seeds), at least one."""
+    """Comma-separated seeds: at least one, each in 0..limits.MAX_SEED."""
     try:
         values = [int(item) for item in csv_items(text)]
     except ValueError:
@@ -34,6 +36,10 @@ def int_csv(text: str) -> list[int]:
             f"must be comma-separated integers, got {text!r}") from None
     if not values:
         raise argparse.ArgumentTypeError(f"must name at least one seed, got {text!r}")
+    outside = [value for value in values if not 0 <= value <= MAX_SEED]
+    if outside:
+        raise argparse.ArgumentTypeError(f"seed {outside[0]} is outside 0..{MAX_SEED} "
+                                         "(limit MAX_SEED)")
     return values
 
 

@@ -17,7 +17,6 @@ import fcntl
 import hashlib
 import json
 import os
-import re
 import shutil
 import signal
 import tempfile
@@ -27,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from benchmark import limits, schema
 from benchmark.claims import machine, process_token
 from benchmark.errors import BenchError
 
@@ -36,17 +36,13 @@ _SCRATCH_MARK = ".tmp~"
 
 
 # --- names that become paths ---------------------------------------------------------------------
-_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,99}")
 
 
 def confined_name(value: object, what: str) -> str:
     """``value`` as a name that becomes one path component (a suite's, a preset's): letters,
-    digits and ``._-``, not starting with a dot, so that it never leaves its folder."""
-    if not isinstance(value, str) or not _NAME.fullmatch(value) or ".." in value:
-        raise BenchError(f"{what} {str(value)[:80]!r} is not a plain name; allowed: up to 100 "
-                         "letters, digits, '.', '_' and '-', starting with a letter or digit "
-                         "(no '/' and no '..')")
-    return value
+    digits and ``._-``, not starting with a dot, so that it never leaves its folder
+    (schema.PlainName says what is allowed)."""
+    return schema.plain_name(value, what)
 
 
 def inside(folder: Path, path: Path, what: str) -> Path:
@@ -298,10 +294,10 @@ def read_manifest_object(folder: Path, what: str = "dataset") -> dict[str, Any]:
         reason = getattr(error, "msg", None) or getattr(error, "reason", "")
         raise BenchError(f"{path}: manifest is not valid JSON ({reason})") from None
     except RecursionError:
-        raise BenchError(f"{path}: manifest is nested too deeply") from None
-    if not isinstance(manifest, dict):
-        raise BenchError(f"{path}: manifest must be a JSON object, got a "
-                         f"{type(manifest).__name__}")
+        raise BenchError(f"{path}: manifest nests deeper than {limits.MAX_NESTING_DEPTH} levels "
+                         "(limit MAX_NESTING_DEPTH)") from None
+    schema.check_nesting(manifest, f"{path}: manifest")
+    schema.validated(schema.Manifest, manifest, f"{path}: manifest")
     return manifest
 
 
@@ -310,9 +306,7 @@ def check_files(folder: Path, files: Any, names: tuple[str, ...], verify: bool =
     never a path that leaves it) and, with ``verify``, each file's checksum matches. The error
     says which file differs, never what its checksum is."""
     folder = Path(folder)
-    path = folder / MANIFEST
-    if not isinstance(files, dict):
-        raise BenchError(f"{path}: files must be a table of file name -> sha256")
+    path = folder / MANIFEST  # schema.Manifest made ``files`` a table of names -> sha256
     unexpected = sorted(set(files) - set(names))
     if unexpected:
         raise BenchError(f"{path}: unexpected file entry {unexpected[0][:80]!r}; allowed: "

@@ -3,25 +3,23 @@
 from __future__ import annotations
 
 import dataclasses
-import math
 import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
+from benchmark import limits, schema
+from benchmark.environments import get_environment
 from benchmark.errors import BenchError
-from benchmark.limits import known_keys
-from benchmark.protocols import get_protocol
-from benchmark.storage import confined_name
+from benchmark.schema import ENVIRONMENTS, OBSERVATIONS
 
-SUITE_KEYS = {"name", "description", "agents", "protocols", "seeds", "preset", "agent_config",
-              "observation", "environment", "presets", "reference_results"}
-PRESET_KEYS = {"description", "observation", "device", "imitation_samples", "dataset", "train",
-               "eval", "analysis"}
-OBSERVATIONS = ("image", "symbolic")
-DEFAULT_ENVIRONMENT = "craftworld"
-ENVIRONMENTS = (DEFAULT_ENVIRONMENT, "navigation")
+if TYPE_CHECKING:
+    from collections.abc import Callable
+
+    from benchmark.evaluation import EvalProtocol
+
+DEFAULT_ENVIRONMENT = ENVIRONMENTS[0]
 
 
 @dataclass(frozen=True)
@@ -44,13 +42,10 @@ class Suite:
     """figures cited from the literature ([[reference_results]]), logged, never reproduced"""
 
 
-def protocol_lookup(environment: str):
-    """The protocol getter of an environment (navigation's is imported only when asked for)."""
-    if environment == "navigation":
-        from benchmark.navigation.protocols import get_protocol as navigation_protocol
-
-        return navigation_protocol
-    return get_protocol
+def protocol_lookup(environment: str) -> Callable[[str], EvalProtocol]:
+    """The protocol getter of a registered environment (benchmark.environments imports an
+    environment only when it is asked for)."""
+    return get_environment(environment).get_protocol
 
 
 @dataclass(frozen=True)
@@ -82,7 +77,10 @@ def builtin_suites() -> list[str]:
 
 def _read_toml(path: Path) -> dict[str, Any]:
     try:
-        return tomllib.loads(path.read_text())
+        return schema.check_nesting(tomllib.loads(path.read_text()), f"suite file {path}")
+    except RecursionError:  # tomllib parses nested arrays and inline tables recursively
+        raise BenchError(f"suite file {path} nests tables or lists deeper than "
+                         f"{limits.MAX_NESTING_DEPTH} levels (limit MAX_NESTING_DEPTH)") from None
     except tomllib.TOMLDecodeError as error:
         raise BenchError(f"malformed suite file {path}: {error}") from None
     except OSError as error:
@@ -93,7 +91,9 @@ def _read_toml(path: Path) -> dict[str, Any]:
 
 
 def load_suite(name_or_path: str) -> Suite:
-    """A built-in suite by name, or a suite file by path."""
+    """A built-in suite by name, or a suite file by path, checked against schema.SuiteTable
+    (its own presets against the environment's preset table, its agent_config tables against
+    each agent's config schema)."""
     path = Path(name_or_path)
     if not (path.suffix == ".toml" or path.exists()):
         if name_or_path not in builtin_suites():
@@ -102,150 +102,106 @@ def load_suite(name_or_path: str) -> Suite:
         path = _suite_folder() / f"{name_or_path}.toml"
     if not path.is_file():
         raise BenchError(f"suite file {path} does not exist")
+    what = f"suite file {path}"
     data = _read_toml(path)
-    unknown = set(data) - SUITE_KEYS
-    if unknown:
-        raise BenchError(f"suite file {path}: unknown key {sorted(unknown)[0]!r}; allowed: "
-                         f"{', '.join(sorted(SUITE_KEYS))}")
-    try:
-        suite = Suite(
-            name=confined_name(data.get("name", path.stem), f"suite file {path}: name"),
-            agents=tuple(_strings(data["agents"], "agents", path)),
-            protocols=tuple(_strings(data["protocols"], "protocols", path)),
-            seeds=tuple(_integers(data.get("seeds", [0]), path)),
-            preset=str(data.get("preset", "cpu")),
-            description=str(data.get("description", "")),
-            agent_config=_tables(data.get("agent_config", {}), "agent_config", path,
-                                 "[agent_config.AGENT] tables of config fields"),
-            observation=data.get("observation"),
-            environment=str(data.get("environment", DEFAULT_ENVIRONMENT)),
-            presets=_tables(data.get("presets", {}), "presets", path,
-                            "[presets.NAME] tables of preset settings"),
-            reference_results=tuple(_list_of_tables(data.get("reference_results", []),
-                                                    "reference_results", path)),
-        )
-    except KeyError as error:
-        raise BenchError(f"suite file {path}: missing key {error.args[0]!r}") from None
-    if suite.environment not in ENVIRONMENTS:
-        raise BenchError(f"suite file {path}: environment {suite.environment!r}; allowed: "
-                         f"{', '.join(ENVIRONMENTS)}")
-    for protocol in suite.protocols:
-        protocol_lookup(suite.environment)(protocol)
-    if suite.observation is not None and suite.observation not in OBSERVATIONS:
-        raise BenchError(f"suite file {path}: observation {suite.observation!r}; allowed: "
-                         f"{', '.join(OBSERVATIONS)}")
-    return suite
+    table = schema.validated(schema.SuiteTable, data, what)
+    for protocol in table.protocols:
+        protocol_lookup(table.environment)(protocol)
+    from benchmark.agents import make_config  # here: the agent registry imports every agent
 
-
-def _strings(value: Any, key: str, path: Path) -> list[str]:
-    if not isinstance(value, list) or not value or not all(isinstance(v, str) for v in value):
-        raise BenchError(f"suite file {path}: {key} must be a non-empty list of strings, "
-                         f"got {value!r}")
-    return value
-
-
-def _tables(value: Any, key: str, path: Path, allowed: str) -> dict[str, dict[str, Any]]:
-    """A table whose every value is itself a table (agent_config, presets)."""
-    if not isinstance(value, dict):
-        raise BenchError(f"suite file {path}: {key} must be a table of tables ({allowed}), "
-                         f"got {value!r}")
-    for name, entry in value.items():
-        if not isinstance(entry, dict):
-            raise BenchError(f"suite file {path}: {key}.{name} must be a table ({allowed}), "
-                             f"got {entry!r}")
-    return dict(value)
-
-
-def _list_of_tables(value: Any, key: str, path: Path) -> list[dict[str, Any]]:
-    if not isinstance(value, list) or not all(isinstance(entry, dict) for entry in value):
-        raise BenchError(f"suite file {path}: {key} must be an array of tables "
-                         f"([[{key}]] entries), got {value!r}")
-    return value
-
-
-def _integers(value: Any, path: Path) -> list[int]:
-    if (not isinstance(value, list) or not value
-            or not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0
-                       for v in value)):
-        raise BenchError(f"suite file {path}: seeds must be a non-empty list of non-negative "
-                         f"integers, got {value!r}")
-    return value
+    for agent, values in data.get("agent_config", {}).items():
+        make_config(agent, values, what, f"agent_config.{agent}")
+    presets = data.get("presets", {})
+    for name in presets:
+        load_preset(name, presets, table.environment, what, f"presets.{name}")
+    # The tables as written (validated, never rewritten): unit keys and params hash them.
+    return Suite(name=table.name or path.stem, agents=tuple(table.agents),
+                 protocols=tuple(table.protocols), seeds=tuple(table.seeds),
+                 preset=table.preset, description=table.description,
+                 agent_config=dict(data.get("agent_config", {})),
+                 observation=table.observation, environment=table.environment,
+                 presets=dict(presets),
+                 reference_results=tuple(data.get("reference_results", [])))
 
 
 def builtin_presets() -> list[str]:
     return sorted(_read_toml(_suite_folder() / "presets.toml"))
 
 
-def load_preset(name: str, presets: dict[str, Any] | None = None) -> Preset:
-    """A preset of presets.toml, or of ``presets`` (a suite's own) when given."""
+def load_preset(name: str, presets: dict[str, Any] | None = None,
+                environment: str = DEFAULT_ENVIRONMENT, what: str | None = None,
+                at: str = "") -> Preset:
+    """A preset of presets.toml, or of ``presets`` (a suite's own) when given, checked against
+    the ``environment``'s preset table (``preset_table``); ``what`` and ``at`` name the file
+    and the table the preset sits in, for errors."""
     presets = presets or _read_toml(_suite_folder() / "presets.toml")
-    confined_name(name, "preset name")  # it names runs and folders
+    name = schema.plain_name(name, "preset name")  # it names runs and folders
     if name not in presets:
         raise BenchError(f"unknown preset {name!r}; allowed: {', '.join(sorted(presets))}")
     data = presets[name]
-    if not isinstance(data, dict):
-        raise BenchError(f"preset {name} must be a table of settings, got {data!r}")
-    unknown = set(data) - PRESET_KEYS
-    if unknown:
-        raise BenchError(f"preset {name}: unknown key {sorted(unknown)[0]!r}")
-    if data.get("observation") not in OBSERVATIONS:
-        raise BenchError(f"preset {name}: observation {data.get('observation')!r}; allowed: "
-                         f"{', '.join(OBSERVATIONS)}")
-    samples = data.get("imitation_samples", 1024)
-    if not isinstance(samples, int) or isinstance(samples, bool) or samples < 1:
-        raise BenchError(f"preset {name}: imitation_samples must be a positive integer, got "
-                         f"{samples!r}")
-    for key in ("dataset", "train", "eval", "analysis"):
-        if not isinstance(data.get(key, {}), dict):
-            raise BenchError(f"preset {name}: {key} must be a table ([...{key}] settings), "
-                             f"got {data[key]!r}")
-    for key in ("device", "description"):
-        if not isinstance(data.get(key, ""), str):
-            raise BenchError(f"preset {name}: {key} must be a string, got {data[key]!r}")
-    from benchmark.training import TrainSettings  # here: suites stay light to import
-
-    _check_settings(f"preset {name}: [train]", data.get("train", {}), TrainSettings)
-    return Preset(name=name, observation=data["observation"], device=data.get("device", "cpu"),
-                  imitation_samples=int(data.get("imitation_samples", 1024)),
+    table = schema.validated(preset_table(environment), data, what or f"preset {name}", at)
+    for protocol in table.eval.episode_counts:
+        protocol_lookup(environment)(protocol)
+    return Preset(name=name, observation=table.observation, device=table.device,
+                  imitation_samples=table.imitation_samples,
                   dataset=dict(data.get("dataset", {})), train=dict(data.get("train", {})),
-                  eval=dict(data.get("eval", {})), description=data.get("description", ""),
+                  eval=dict(data.get("eval", {})), description=table.description,
                   analysis=dict(data.get("analysis", {})))
 
 
-def _check_settings(what: str, values: dict[str, Any], settings: type) -> None:
-    """Every key of ``values`` is a field of the dataclass ``settings``, and every value has
-    the type of that field's default (an integer where a count belongs, a finite number where a
-    rate does): a one-line error here, not a TypeError from deep inside a run."""
-    defaults = {}
-    for item in dataclasses.fields(settings):
-        if item.default is not dataclasses.MISSING:
-            defaults[item.name] = item.default
-        elif item.default_factory is not dataclasses.MISSING:
-            defaults[item.name] = item.default_factory()
-        else:
-            defaults[item.name] = None
-    known_keys(what, values, set(defaults))
-    for key, value in values.items():
-        default, bad = defaults[key], None
-        if isinstance(default, bool):
-            bad = None if isinstance(value, bool) else "true or false"
-        elif isinstance(default, int):
-            bad = None if isinstance(value, int) and not isinstance(value, bool) else (
-                "an integer")
-        elif isinstance(default, float):
-            fine = isinstance(value, int | float) and not isinstance(value, bool)
-            bad = None if fine and math.isfinite(value) else "a finite number"
-        elif isinstance(default, str):
-            bad = None if isinstance(value, str) else "a string"
-        if bad:
-            raise BenchError(f"{what}: {key} must be {bad}, got {value!r:.60}")
+def preset_table(environment: str) -> type:
+    """The schema of an ``environment``'s presets: schema.preset_model over the tables of the
+    dataclasses its runs are built from (schema.TRAIN, CRAFT_DATASET ... say what each field
+    may hold)."""
+    from benchmark.training import TrainSettings  # here: suites stay light to import
+    from skill.analysis import AnalysisSettings
+
+    if environment == "navigation":
+        from benchmark.navigation.data import NavDatasetConfig
+        from benchmark.navigation.protocols import NavEvalSettings
+
+        dataset = schema.table_model(NavDatasetConfig, schema.NAV_DATASET)
+        evaluation = schema.table_model(NavEvalSettings, schema.NAV_EVAL)
+    else:
+        from benchmark.data.dataset import table as dataset_table
+        from benchmark.protocols import EvalSettings
+
+        dataset = dataset_table()
+        evaluation = schema.table_model(EvalSettings, schema.CRAFT_EVAL)
+    return schema.preset_model((("dataset", dataset),
+                                ("train", schema.table_model(TrainSettings, schema.TRAIN)),
+                                ("eval", evaluation),
+                                ("analysis", schema.table_model(AnalysisSettings,
+                                                                schema.ANALYSIS))))
+
+
+def check_episodes(suite: Suite, preset: Preset) -> None:
+    """The episodes a unit of ``suite`` evaluates under ``preset``, per protocol and in all,
+    within limits.MAX_EPISODES and MAX_EPISODES_TOTAL (each protocol's episodes step in one
+    batch): the reference's counts times episodes_scale, or the preset's episode_counts."""
+    scale = preset.eval.get("episodes_scale", 1.0)
+    fixed = preset.eval.get("episode_counts", {})
+    total = 0
+    for name in suite.protocols:
+        protocol = protocol_lookup(suite.environment)(name)
+        episodes = fixed.get(protocol.name, max(1, round(protocol.episodes * scale)))
+        if episodes > limits.MAX_EPISODES:
+            raise BenchError(f"preset {preset.name}: protocol {name} would run {episodes} "
+                             f"episodes; allowed: at most {limits.MAX_EPISODES} (limit "
+                             "MAX_EPISODES)")
+        total += episodes
+    if total > limits.MAX_EPISODES_TOTAL:
+        raise BenchError(f"preset {preset.name}: the suite's protocols would run {total} "
+                         f"episodes; allowed: at most {limits.MAX_EPISODES_TOTAL} (limit "
+                         "MAX_EPISODES_TOTAL)")
 
 
 def preset_for(suite: Suite, preset_name: str | None = None,
                observation: str | None = None) -> Preset:
     """The preset a run uses: named (or the suite's), observation overridden by the suite file
     and then by the command line."""
-    preset = load_preset(preset_name or suite.preset, suite.presets or None)
+    preset = load_preset(preset_name or suite.preset, suite.presets or None, suite.environment)
+    check_episodes(suite, preset)
     chosen = observation or suite.observation
     if chosen is None:
         return preset

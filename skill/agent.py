@@ -15,13 +15,14 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Literal
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from baselines.cpv import Encoder, kaiming_init, triplet_loss
+from benchmark import schema
 from benchmark.agents import LATER_FIELD, NUM_ACTIONS, Agent, register_agent
 from benchmark.errors import BenchError
 from skill.losses import Decoder, info_nce, masked_l1, relative_distance, weighted_bce
@@ -36,13 +37,13 @@ MODE_ORIGINAL, MODE_SKILL, MODE_KNOWLEDGE = 0, 1, 2
 
 @dataclass
 class SkillConfig:
-    learning_rate: float = 1e-3
+    learning_rate: schema.Rate = 1e-3
     """Adam learning rate."""
-    latent_dim: int = 256
+    latent_dim: schema.Width = 256
     """Size of the task latent u = [u_s, u_k]."""
-    skill_ratio: float = 0.5
+    skill_ratio: schema.number(gt=0, lt=1) = 0.5
     """Share of the latent that is the skill part u_s (the paper keeps the parts equal)."""
-    hidden_dim: int = 256
+    hidden_dim: schema.Width = 256
     """Width of the 5-layer policy and of the current-state branch."""
     sample_latent: bool = True
     """Reparameterised samples of u (False: fixed sampling, the mean; training and evaluation)."""
@@ -50,32 +51,32 @@ class SkillConfig:
     """The current-state branch f(O_t) (False: the policy sees only the to-do vector)."""
     dynamic_loss: bool = False
     """Dynamic loss weighting L_G by pair type (equation 8 of the paper)."""
-    dynamic_loss_reading: str = "equation"
+    dynamic_loss_reading: Literal[DL_READINGS] = "equation"
     """'equation': skill pairs eps*alpha*L_a + beta*L_rec, knowledge pairs alpha*L_a +
     eps*beta*L_rec (equation 8); 'prose': the opposite, as the paper's text argues."""
-    epsilon: float = 0.1
+    epsilon: schema.Weight = 0.1
     """The small factor of the dynamic loss."""
-    action_weight: float = 1.0
+    action_weight: schema.Weight = 1.0
     """alpha: weight of the policy loss."""
-    reconstruction_weight: float = 1.0
+    reconstruction_weight: schema.Weight = 1.0
     """beta: weight of the reconstruction loss."""
-    kl_weight: float = 1e-4
+    kl_weight: schema.Weight = 1e-4
     """Weight of the KL term to N(0, I) (the paper names a VAE but no weight)."""
-    pair_loss_weight: float = 1.0
+    pair_loss_weight: schema.Weight = 1.0
     """L_P: g(O_0:T) close to g(O^ref_0:T) (triplet margin, as CPV)."""
-    composition_loss_weight: float = 1.0
+    composition_loss_weight: schema.Weight = 1.0
     """Weight of L_C (triplet margin, as CPV)."""
-    composition_form: str = "reference"
+    composition_form: Literal[COMPOSITION_FORMS] = "reference"
     """L_C's form: 'reference' as the paper writes it, g(O_0:t) + g(O^ref_t:T) close to
     g(O^ref_0:T) (the reference frame at the same share of its length stands in for t);
     'demonstration' as CPV, g(O_0:t) + g(O_t:T) close to g(O_0:T)."""
-    margin: float = 1.0
+    margin: schema.Weight = 1.0
     """Margin of both triplet losses."""
-    empty_pixel_weight: float = 0.1
+    empty_pixel_weight: schema.Weight = 0.1
     """Weight of empty (zero) target pixels in the reconstruction losses (masked L1 and the
     weighted cross-entropy alike). The paper masks them out entirely (0), which a decoder can
     satisfy by painting everything; a small weight keeps empty space honest."""
-    reconstruction_loss: str = "bce"
+    reconstruction_loss: Literal[RECONSTRUCTION_LOSSES] = "bce"
     """What the gated VAEs' decoders are trained on: 'bce', the binary cross-entropy of their
     logits with masked L1's pixel weights (weighted_bce), or 'l1', the paper's masked L1 of
     their sigmoid (masked_l1). Both are logged whichever is trained: losses/reconstruction
@@ -95,10 +96,10 @@ class SkillConfig:
     curves: while the cross-entropy's sigmoids are still soft, their masked L1 is above the
     all-empty pair's (0.27 a branch after 250 steps of batch 32 on the smoke data, vs 0.18;
     trained on 'l1', 0.18), and it falls below only as the decoders turn confident."""
-    decoder_channels: int = 16
+    decoder_channels: schema.Width = 16
     """Channels of the 4-layer decoders. The paper gives no width; the four decoders' convs
     are most of a SKILL step on a CPU, and 16 channels cost about 0.6x of 32 per step."""
-    gate_scope: str = field(default="reconstruction", metadata={LATER_FIELD: True})
+    gate_scope: Literal[GATE_SCOPES] = field(default="reconstruction", metadata={LATER_FIELD: True})
     """Which losses the gate of equation 7 applies to. 'reconstruction': only the gated VAEs'
     reconstruction (each branch by its own pair type). 'all': every loss that passes through
     the latent, each gated by the type of the pair it reads (the paper: "for each training
@@ -110,7 +111,7 @@ class SkillConfig:
     'all' gates only the reconstruction, like 'reconstruction' (policy_pair_modes); the similarity
     loss reads only the shared part by construction. The forward pass, the policy's input
     included, still uses the whole latent."""
-    training_modes: str = field(default="target", metadata={LATER_FIELD: True})
+    training_modes: Literal[TRAINING_MODES] = field(default="target", metadata={LATER_FIELD: True})
     """What a sample's current-branch mode changes. 'target': only the reconstruction target
     (the sample's own frames, its skill partner's or its knowledge partner's); the policy always
     acts in the demonstration. 'acting', as the paper's Figure 3 and section IV-A: the mode
@@ -120,7 +121,7 @@ class SkillConfig:
     the current branch then reconstructs the demonstration's (first frame, frame t), so its
     pair (acting episode, demonstration) has the mode's type, and the dynamic loss weights by
     the mode the policy really saw."""
-    similarity_weight: float = field(default=0.0, metadata={LATER_FIELD: True})
+    similarity_weight: schema.Weight = field(default=0.0, metadata={LATER_FIELD: True})
     """Weight of the partner similarity loss (our choice beyond the paper, which only says the
     latent is "updated by similarity loss between pairs"): InfoNCE of the demonstration's skill
     part against its skill partner's and of its knowledge part against its knowledge
@@ -128,7 +129,8 @@ class SkillConfig:
     triplet between partners is met within ~100 steps and stops pulling; InfoNCE does not
     saturate. 0 turns it off. It needs the partners' frames in the batch: navigation's batches
     carry none (its partners are reconstruction targets only), so there it is not computed."""
-    similarity_temperature: float = field(default=0.1, metadata={LATER_FIELD: True})
+    similarity_temperature: schema.number(gt=0, le=100) = field(default=0.1,
+                                                                metadata={LATER_FIELD: True})
     """Temperature of the partner similarity loss's cosine similarities."""
 
     def __post_init__(self) -> None:
@@ -137,30 +139,6 @@ class SkillConfig:
             raise BenchError(f"skill_ratio {self.skill_ratio!r} with latent_dim "
                              f"{self.latent_dim} leaves a part empty; allowed: 0 < ratio < 1 "
                              "with both parts at least one dimension")
-        if self.composition_form not in COMPOSITION_FORMS:
-            raise BenchError(f"unknown composition_form {self.composition_form!r}; allowed: "
-                             f"{', '.join(COMPOSITION_FORMS)}")
-        if self.reconstruction_loss not in RECONSTRUCTION_LOSSES:
-            raise BenchError(f"unknown reconstruction_loss {self.reconstruction_loss!r}; "
-                             f"allowed: {', '.join(RECONSTRUCTION_LOSSES)}")
-        for name, allowed in (("gate_scope", GATE_SCOPES), ("training_modes", TRAINING_MODES)):
-            if getattr(self, name) not in allowed:
-                raise BenchError(f"unknown {name} {getattr(self, name)!r}; allowed: "
-                                 f"{', '.join(allowed)}")
-        if self.dynamic_loss_reading not in DL_READINGS:
-            raise BenchError(f"unknown dynamic_loss_reading {self.dynamic_loss_reading!r}; "
-                             f"allowed: {', '.join(DL_READINGS)}")
-        for name in ("learning_rate", "latent_dim", "hidden_dim", "decoder_channels",
-                     "similarity_temperature"):
-            if not getattr(self, name) > 0:
-                raise BenchError(f"SKILL config field {name} must be > 0, got "
-                                 f"{getattr(self, name)!r}")
-        for name in ("epsilon", "action_weight", "reconstruction_weight", "kl_weight",
-                     "pair_loss_weight", "composition_loss_weight", "margin",
-                     "empty_pixel_weight", "similarity_weight"):
-            if not getattr(self, name) >= 0:
-                raise BenchError(f"SKILL config field {name} must be >= 0, got "
-                                 f"{getattr(self, name)!r}")
 
     @property
     def skill_size(self) -> int:
@@ -176,9 +154,9 @@ class SkillDesignConfig(SkillConfig):
     LATER_FIELD): these values are in every unit key, so runs stored under the old defaults
     are not taken for runs of these."""
 
-    gate_scope: str = "all"
+    gate_scope: Literal[GATE_SCOPES] = "all"
     """Every latent loss gated by its pair's type (see SkillConfig.gate_scope)."""
-    similarity_weight: float = 0.3
+    similarity_weight: schema.Weight = 0.3
     """The partner similarity loss on (see SkillConfig.similarity_weight)."""
 
 
@@ -546,11 +524,8 @@ class SkillAgent(Agent):
             dict[str, float], dict[str, Any]]:
         from skill.analysis import AnalysisSettings, disentanglement
 
-        try:
-            chosen = AnalysisSettings(**settings)
-        except TypeError as error:
-            raise BenchError(f"bad analysis settings: {error}") from None
-        metrics, figure = disentanglement(self, observation, chosen)
+        metrics, figure = disentanglement(self, observation,
+                                          AnalysisSettings.from_mapping(settings))
         return metrics, {"disentanglement.png": figure}
 
     @torch.no_grad()
@@ -586,13 +561,13 @@ class SkillFsDlConfig(SkillFsConfig):
 
 @dataclass
 class SkillFsKlConfig(SkillFsConfig):
-    skill_ratio: float = 0.25
+    skill_ratio: schema.number(gt=0, lt=1) = 0.25
     """A larger knowledge partition: 25 % skill, 75 % knowledge."""
 
 
 @dataclass
 class SkillFsSlConfig(SkillFsConfig):
-    skill_ratio: float = 0.75
+    skill_ratio: schema.number(gt=0, lt=1) = 0.75
     """A larger skill partition: 75 % skill, 25 % knowledge."""
 
 

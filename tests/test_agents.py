@@ -176,17 +176,48 @@ def test_duplicate_registration_is_refused():
     assert get_agent("cpv-full").__name__ != "Duplicate"
 
 
-def test_make_config_rejects_unknown_fields_and_coerces_strings():
+def test_make_config_rejects_unknown_fields_and_wrong_types():
     with pytest.raises(BenchError, match=r"'learning_rat'.*allowed: learning_rate"):
         make_config("cpv-full", {"learning_rat": 0.1})
-    config = make_config("cpv-full", {"pair_loss_weight": "0.5", "embedding_dim": "64"})
+    assert make_config("cpv-full", {"margin": 2}).margin == 2.0  # an integer is a number
+    assert isinstance(make_config("cpv-full", {"margin": 2}).margin, float)
+    for field, value in (("embedding_dim", "64"), ("embedding_dim", 64.5),
+                         ("embedding_dim", True), ("learning_rate", "0.1"),
+                         ("learning_rate", float("nan")), ("learning_rate", float("inf"))):
+        with pytest.raises(BenchError, match=f"{field} = "):
+            make_config("cpv-full", {field: value})
+
+
+@pytest.mark.parametrize("field, value, allowed", [
+    ("hidden_dim", 10**9, r"1\.\.8192 \(limit MAX_NETWORK_WIDTH\)"),
+    ("embedding_dim", 0, r"1\.\.8192"),
+    ("learning_rate", -1, r"\(0, 10\] \(limit MAX_LEARNING_RATE\)"),
+    ("margin", -0.5, r"\[0, 1000000\] \(limit MAX_LOSS_WEIGHT\)"),
+    ("plan_pooling", "max", "one of 'flatten', 'sum'"),
+])
+def test_config_fields_out_of_range_are_refused_naming_the_limit(field, value, allowed):
+    with pytest.raises(BenchError, match=f"{field} = .*allowed: .*{allowed}"):
+        make_config("cpv-full", {field: value})
+
+
+def test_make_config_from_text_reads_numbers_and_checks_their_range():
+    config = make_config("cpv-full", {"pair_loss_weight": "0.5", "embedding_dim": "64"},
+                         from_text=True)
     assert config.pair_loss_weight == 0.5 and isinstance(config.pair_loss_weight, float)
     assert config.embedding_dim == 64 and isinstance(config.embedding_dim, int)
-    assert make_config("cpv-full", {"margin": 2}).margin == 2.0
-    with pytest.raises(BenchError, match="embedding_dim must be int"):
-        make_config("cpv-full", {"embedding_dim": "wide"})
-    with pytest.raises(BenchError, match="learning_rate must be > 0"):
-        make_config("cpv-full", {"learning_rate": "-1"})
+    with pytest.raises(BenchError, match="embedding_dim = 'wide'"):
+        make_config("cpv-full", {"embedding_dim": "wide"}, from_text=True)
+    with pytest.raises(BenchError, match="learning_rate = '-1'"):
+        make_config("cpv-full", {"learning_rate": "-1"}, from_text=True)
+
+
+def test_skill_configs_keep_their_bounds_and_their_rule_between_fields():
+    with pytest.raises(BenchError, match=r"skill_ratio = 1\.5.*\(0, 1\)"):
+        make_config("skill", {"skill_ratio": 1.5})
+    with pytest.raises(BenchError, match="leaves a part empty"):
+        make_config("skill", {"latent_dim": 2, "skill_ratio": 0.1})
+    with pytest.raises(BenchError, match="decoder_channels = 100000"):
+        make_config("skill-fs", {"decoder_channels": 100_000})
 
 
 def test_cpv_naive_trains_on_cross_entropy_only():
@@ -238,7 +269,7 @@ def test_summed_plan_vectors_add_up_wherever_the_change_happens(pooling):
 
 
 def test_plan_pooling_must_be_known():
-    with pytest.raises(BenchError, match="plan_pooling must be one of flatten, sum, got 'max'"):
+    with pytest.raises(BenchError, match="plan_pooling = 'max'; allowed: one of 'flatten', 'sum'"):
         make_config("cpv-full", {"plan_pooling": "max"})
 
 
@@ -259,8 +290,8 @@ def test_difference_plan_vectors_add_up_exactly_along_a_trajectory(inputs):
 
 
 def test_plan_inputs_must_be_known():
-    with pytest.raises(BenchError, match="plan_inputs must be one of stacked, difference, "
-                                         "got 'sum'"):
+    with pytest.raises(BenchError, match="plan_inputs = 'sum'; allowed: one of 'stacked', "
+                                         "'difference'"):
         make_config("cpv-full", {"plan_inputs": "sum"})
 
 
@@ -353,7 +384,8 @@ def test_entry_point_plugins_are_discovered(plugin_on_path: Path):
         names = available_agents()
     assert "plugin-test-agent" in names
     assert set(AGENT_NAMES) <= set(names)
-    config = make_config("plugin-test-agent", {"use_bias": "false", "scale": "3"})
+    config = make_config("plugin-test-agent", {"use_bias": "false", "scale": "3"},
+                         from_text=True)
     assert config.use_bias is False and config.scale == 3.0
     assert agent_config_fields("plugin-test-agent") == [
         ("use_bias", "bool", True),

@@ -532,9 +532,10 @@ MORE_CASES: dict[str, tuple[Callable[[Place], list[str]], tuple[str, ...]]] = {
     "checkpoint-truncated": (checkpoint_bytes(lambda data: data[: len(data) // 2]),
                              ("checkpoint",)),
     "checkpoint-is-a-folder": (checkpoint_bytes(None), ("checkpoint",)),
-    "checkpoint-step-negative": (checkpoint_step(-3), ("step -3", "0..20")),
-    "checkpoint-step-not-a-number": (checkpoint_step("ten"), ("step 'ten'",)),
-    "checkpoint-step-beyond-the-preset": (checkpoint_step(10**6), ("step 1000000", "0..20")),
+    "checkpoint-step-negative": (checkpoint_step(-3), ("extra.step = -3", "MAX_TRAIN_STEPS")),
+    "checkpoint-step-not-a-number": (checkpoint_step("ten"), ("extra.step = 'ten'",)),
+    "checkpoint-step-beyond-the-preset": (checkpoint_step(10**6), (
+        "extra.step = 1000000", "0..20, the preset's steps")),
     # suite files
     "suite-malformed-toml": (suite_file("name = \n"), ("suite.toml",)),
     "suite-unknown-key": (suite_file(SUITE + "colour = 1\n"), ("'colour'",)),
@@ -565,20 +566,20 @@ MORE_CASES: dict[str, tuple[Callable[[Place], list[str]], tuple[str, ...]]] = {
     "suite-own-preset-unknown": (suite_preset(TINY, "--preset", "huge"), ("'huge'",)),
     # preset [train] values: known keys, each of its field's type
     "train-unknown-setting": (suite_preset(TINY + TRAIN + "colour = 1\n"),
-                              ("[train]", "'colour'")),
+                              ("presets.tiny.train: unknown key 'colour'",)),
     "train-steps-a-string": (suite_preset(TINY + TRAIN + 'steps = "2000"\n'),
-                             ("steps must be an integer", "'2000'")),
+                             ("train.steps = '2000'", "an integer", "MAX_TRAIN_STEPS")),
     "train-steps-a-fraction": (suite_preset(TINY + TRAIN + "steps = 20.5\n"),
-                               ("steps must be an integer", "20.5")),
+                               ("train.steps = 20.5", "an integer")),
     "train-batch-size-a-table": (suite_preset(TINY + TRAIN + "batch_size = { a = 1 }\n"),
-                                 ("batch_size must be an integer",)),
+                                 ("train.batch_size = {'a': 1}", "MAX_BATCH_SIZE")),
     "train-lr-schedule-a-number": (suite_preset(TINY + TRAIN + "lr_schedule = 3\n"),
-                                   ("lr_schedule must be a string",)),
+                                   ("train.lr_schedule = 3", "'cosine'")),
     "train-checkpoint-every-a-boolean": (suite_preset(TINY + TRAIN + "checkpoint_every = true\n"),
-                                         ("checkpoint_every must be an integer",)),
+                                         ("train.checkpoint_every = True", "an integer")),
     # preset [dataset] values: types, ranges and the limits of benchmark/limits.py
     "dataset-unknown-setting": (suite_preset(TINY + DATASET + "colour = 1\n"),
-                                ("[dataset]", "'colour'")),
+                                ("presets.tiny.dataset: unknown key 'colour'",)),
     "dataset-samples-a-string": (suite_preset(TINY + DATASET + 'num_samples = "2000"\n'),
                                  ("num_samples", "'2000'")),
     "dataset-samples-a-fraction": (suite_preset(TINY + DATASET + "num_samples = 20.5\n"),
@@ -599,9 +600,9 @@ MORE_CASES: dict[str, tuple[Callable[[Place], list[str]], tuple[str, ...]]] = {
     "dataset-test-lengths-not-a-list": (suite_preset(TINY + DATASET + 'test_lengths = "x"\n'),
                                         ("test_lengths",)),
     "dataset-test-length-a-string": (suite_preset(TINY + DATASET + 'test_lengths = ["1"]\n'),
-                                     ("test list length",)),
+                                     ("test_lengths[0] = '1'",)),
     "dataset-expert-style-a-list": (suite_preset(TINY + DATASET + "expert_style = [1]\n"),
-                                    ("expert style",)),
+                                    ("expert_style = [1]", "'clean'")),
     # command line
     "command-unknown-option": (command("--colour", "red"), ("--colour",)),
     "command-seeds-not-numbers": (command("--seeds", "a,b"), ("'a,b'",)),
@@ -621,6 +622,171 @@ MORE_CASES: dict[str, tuple[Callable[[Place], list[str]], tuple[str, ...]]] = {
                                    str(place.write("bfile", "x") / "work")), ("bfile",)),
 }
 CASES.update(MORE_CASES)
+
+# --- one schema for every file (benchmark/schema.py) and limits in one place (limits.py) ------
+EVAL = "[presets.tiny.eval]\n"
+ANALYSIS = "[presets.tiny.analysis]\n"
+AGENT = "[agent_config.cpv-full]\n"
+NAV_SUITE = ('name = "navy"\nenvironment = "navigation"\nagents = ["cpv-full"]\n'
+             'protocols = ["procedural"]\nseeds = [0]\npreset = "tiny"\n[presets.tiny]\n'
+             'observation = "image"\n')
+
+
+def nested_toml(depth: int) -> str:
+    return SUITE + "deep = " + "[" * depth + "]" * depth + "\n"
+
+
+def nested_list(depth: int) -> list:
+    value: list = []
+    for _ in range(depth - 1):
+        value = [value]
+    return value
+
+
+def map_yaml(text: str) -> Callable[[Place], list[str]]:
+    return map_import(text, PGM)
+
+
+SCHEMA_CASES: dict[str, tuple[Callable[[Place], list[str]], tuple[str, ...]]] = {
+    # [eval]: unknown keys, types, ranges, limits
+    "eval-unknown-setting": (suite_preset(TINY + EVAL + "colour = 1\n"),
+                             ("presets.tiny.eval: unknown key 'colour'", "episodes_scale")),
+    "eval-episodes-scale-a-string": (suite_preset(TINY + EVAL + 'episodes_scale = "1"\n'),
+                                     ("eval.episodes_scale = '1'", "a finite number")),
+    "eval-episodes-scale-infinite": (suite_preset(TINY + EVAL + "episodes_scale = inf\n"),
+                                     ("eval.episodes_scale = inf",)),
+    "eval-episodes-scale-beyond-the-limit": (
+        suite_preset(TINY + EVAL + "episodes_scale = 1e9\n"), ("MAX_EPISODES_SCALE",)),
+    "eval-greedy-a-number": (suite_preset(TINY + EVAL + "greedy = 1\n"),
+                             ("eval.greedy = 1", "true or false")),
+    "eval-criterion-unknown": (suite_preset(TINY + EVAL + 'criterion = "loose"\n'),
+                               ("eval.criterion = 'loose'", "'ordered'")),
+    "eval-step-cap-key-not-a-number": (suite_preset(TINY + EVAL + "step_caps = { x = 9 }\n"),
+                                       ("eval.step_caps.x = 'x'", "a number of skills")),
+    "eval-step-cap-a-fraction": (suite_preset(TINY + EVAL + 'step_caps = { "1" = 9.5 }\n'),
+                                 ("eval.step_caps.1 = 9.5", "MAX_EPISODE_STEPS")),
+    "eval-episode-count-a-string": (
+        suite_preset(TINY + EVAL + 'episode_counts = { "1,1" = "20" }\n'),
+        ("eval.episode_counts.1,1 = '20'", "MAX_EPISODES")),
+    "eval-episode-count-beyond-the-limit": (
+        suite_preset(TINY + EVAL + 'episode_counts = { "1,1" = 1_000_000_000_000 }\n'),
+        ("1000000000000", "1..100000", "MAX_EPISODES")),
+    "eval-episode-count-of-an-unknown-protocol": (
+        suite_preset(TINY + EVAL + 'episode_counts = { "9,9" = 5 }\n'), ("'9,9'",)),
+    "eval-episodes-beyond-the-total-limit": (
+        suite_file(SUITE.replace('["1,1"]', '["1,1", "2,2", "4,4", "1-skills", "2-skills", '
+                                 '"4-skills"]') + 'preset = "tiny"\n[presets.tiny]\n' + TINY
+                   + EVAL + 'episode_counts = { "1,1" = 100000, "2,2" = 100000, "4,4" = '
+                   '100000, "1-skills" = 100000, "2-skills" = 100000, "4-skills" = 100000 }\n',
+                   "--preset", "tiny"), ("600000", "MAX_EPISODES_TOTAL")),
+    # [analysis]
+    "analysis-unknown-setting": (suite_preset(TINY + ANALYSIS + "colour = 1\n"),
+                                 ("presets.tiny.analysis: unknown key 'colour'",)),
+    "analysis-probe-steps-a-string": (suite_preset(TINY + ANALYSIS + 'probe_steps = "20"\n'),
+                                      ("analysis.probe_steps = '20'", "MAX_TRAIN_STEPS")),
+    "analysis-ceiling-a-number": (suite_preset(TINY + ANALYSIS + "ceiling = 0\n"),
+                                  ("analysis.ceiling = 0", "true or false")),
+    "analysis-decoder-channels-beyond-the-limit": (
+        suite_preset(TINY + ANALYSIS + "decoder_channels = 1_000_000\n"),
+        ("analysis.decoder_channels = 1000000", "MAX_NETWORK_WIDTH")),
+    # [train], [dataset] and the preset's own keys: the limits
+    "train-steps-beyond-the-limit": (
+        suite_preset(TINY + TRAIN + "steps = 1_000_000_000_000_000_000_000\n"),
+        ("train.steps = 1000000000000000000000", "MAX_TRAIN_STEPS")),
+    "train-batch-size-beyond-the-limit": (suite_preset(TINY + TRAIN + "batch_size = 10_000_000\n"),
+                                          ("train.batch_size = 10000000", "MAX_BATCH_SIZE")),
+    "train-precision-a-list": (suite_preset(TINY + TRAIN + 'precision = ["auto"]\n'),
+                               ("train.precision = ['auto']", "'bfloat16'")),
+    "dataset-min-above-max-skills": (suite_preset(TINY + DATASET + "min_skills = 3\n"
+                                                  "max_skills = 2\n"),
+                                     ("min_skills 3 > max_skills 2",)),
+    "preset-description-a-number": (suite_preset(TINY + "description = 3\n"),
+                                    ("presets.tiny.description = 3", "a string")),
+    "preset-imitation-samples-beyond-the-limit": (
+        suite_preset(TINY + "imitation_samples = 100_000_000_000\n"),
+        ("imitation_samples = 100000000000", "MAX_DATASET_SAMPLES")),
+    "preset-observation-a-number": (suite_preset("observation = 1\n"),
+                                    ("presets.tiny.observation = 1", "'symbolic'")),
+    # navigation presets: their own dataset and eval tables
+    "nav-dataset-unknown-setting": (suite_file(NAV_SUITE + DATASET + "min_skills = 1\n",
+                                               "--preset", "tiny"),
+                                    ("presets.tiny.dataset: unknown key 'min_skills'",
+                                     "num_maps")),
+    "nav-dataset-grid-beyond-the-limit": (
+        suite_file(NAV_SUITE + DATASET + "grid_size = 100_000\n", "--preset", "tiny"),
+        ("dataset.grid_size = 100000", "MAX_GRID_CELLS")),
+    "nav-dataset-cell-size-nan": (suite_file(NAV_SUITE + DATASET + "cell_size = nan\n",
+                                             "--preset", "tiny"), ("dataset.cell_size = nan",)),
+    "nav-eval-criterion-is-craftworlds": (
+        suite_file(NAV_SUITE + EVAL + 'criterion = "ordered"\n', "--preset", "tiny"),
+        ("presets.tiny.eval: unknown key 'criterion'", "step_cap_factor")),
+    "nav-eval-min-free-a-fraction": (suite_file(NAV_SUITE + EVAL + "min_free = 2.5\n",
+                                                "--preset", "tiny"),
+                                     ("eval.min_free = 2.5",)),
+    # suite files: agent configs out of range, nesting, seeds, names
+    "agent-config-width-beyond-the-limit": (
+        suite_file(SUITE + AGENT + "hidden_dim = 1_000_000_000\n"),
+        ("agent_config.cpv-full.hidden_dim = 1000000000", "MAX_NETWORK_WIDTH")),
+    "agent-config-learning-rate-infinite": (
+        suite_file(SUITE + AGENT + "learning_rate = inf\n"),
+        ("agent_config.cpv-full.learning_rate = inf", "MAX_LEARNING_RATE")),
+    "agent-config-learning-rate-negative": (
+        suite_file(SUITE + AGENT + "learning_rate = -0.1\n"), ("learning_rate = -0.1",)),
+    "agent-config-weight-a-boolean": (suite_file(SUITE + AGENT + "margin = true\n"),
+                                      ("agent_config.cpv-full.margin = True",)),
+    "agent-config-choice-unknown": (suite_file(SUITE + AGENT + 'plan_pooling = "max"\n'),
+                                    ("plan_pooling = 'max'", "'sum'")),
+    "agent-config-of-an-unknown-agent": (suite_file(SUITE + "[agent_config.cpv-huge]\nx = 1\n"),
+                                         ("'cpv-huge'",)),
+    "agent-config-skill-ratio-out-of-range": (
+        suite_file(SUITE.replace('"cpv-full"', '"skill"') + "[agent_config.skill]\n"
+                   "skill_ratio = 1.5\n"), ("agent_config.skill.skill_ratio = 1.5", "(0, 1)")),
+    "suite-nested-too-deeply": (suite_file(nested_toml(40)), ("MAX_NESTING_DEPTH",)),
+    "suite-nested-beyond-the-parser": (suite_file(nested_toml(100_000)),
+                                       ("MAX_NESTING_DEPTH",)),
+    "suite-seed-beyond-64-bits": (suite_file(SUITE.replace("[0]", f"[{2**63}]")),
+                                  ("seeds[0] = 9223372036854775808", "MAX_SEED")),
+    "suite-seed-a-fraction": (suite_file(SUITE.replace("[0]", "[1.5]")), ("seeds[0] = 1.5",)),
+    "suite-description-a-table": (suite_file(SUITE + "[description]\nx = 1\n"),
+                                  ("description = {'x': 1}",)),
+    "suite-reference-result-unknown-key": (
+        suite_file(SUITE + '[[reference_results]]\nlabel = "x"\ncitation = "y"\nscore = 1\n'),
+        ("reference_results[0]: unknown key 'score'",)),
+    "suite-reference-result-figure-nan": (
+        suite_file(SUITE + '[[reference_results]]\nlabel = "x"\ncitation = "y"\n'
+                   "success_rate = nan\n"), ("reference_results[0].success_rate = nan",)),
+    "command-seed-beyond-64-bits": (command("--seeds", str(2**64)), ("MAX_SEED",)),
+    # map YAMLs
+    "map-origin-nan": (map_yaml(MAP_YAML.replace("[0.0, 0.0, 0.0]", "[.nan, 0.0, 0.0]")),
+                       ("origin[0] = nan",)),
+    "map-origin-infinite": (map_yaml(MAP_YAML.replace("[0.0, 0.0, 0.0]", "[0.0, .inf, 0.0]")),
+                            ("origin[1] = inf",)),
+    "map-origin-two-values": (map_yaml(MAP_YAML.replace("[0.0, 0.0, 0.0]", "[0.0, 0.0]")),
+                              ("origin has too few items",)),
+    "map-unknown-key": (map_yaml(MAP_YAML + "colour: red\n"), ("unknown key 'colour'",)),
+    "map-nested-too-deeply": (map_yaml(MAP_YAML + "extra: " + "[" * 40 + "]" * 40 + "\n"),
+                              ("MAX_NESTING_DEPTH",)),
+    "map-nested-beyond-the-parser": (
+        map_yaml(MAP_YAML + "extra: " + "[" * 20_000 + "]" * 20_000 + "\n"),
+        ("MAX_NESTING_DEPTH",)),
+    "map-resolution-a-string": (map_yaml(MAP_YAML.replace("0.05", "'0.05'")),
+                                ("resolution = '0.05'",)),
+    "map-image-beyond-the-pixel-limit": (
+        map_import(MAP_YAML, b"P5\n100000 100000\n255\n" + bytes(16)), ("MAX_MAP_PIXELS",)),
+    # dataset manifests
+    "info-manifest-checksum-not-hex": (
+        info_of(_manifest_edit(lambda m: m["files"].update({"train.npz": "zz"}))),
+        ("files.train.npz = 'zz'", "sha256")),
+    "info-manifest-unknown-key": (info_of(_manifest_edit(lambda m: m.update(colour=1))),
+                                  ("unknown key 'colour'",)),
+    "info-manifest-config-steps-a-string": (
+        info_of(_manifest_edit(lambda m: m["config"].update(num_samples="256"))),
+        ("config.num_samples = '256'",)),
+    "info-manifest-deeper-than-the-limit": (
+        info_of(_manifest_edit(lambda m: m["counts"].update(x=nested_list(40)))),
+        ("MAX_NESTING_DEPTH",)),
+}
+CASES.update(SCHEMA_CASES)
 
 
 @pytest.fixture
@@ -652,10 +818,10 @@ def test_bad_input_is_one_line_and_changes_nothing(case, place, capsys):
 
 
 def test_the_corpus_is_broad():
-    assert len(CASES) >= 100
+    assert len(CASES) >= 100 + len(SCHEMA_CASES)
     kinds = {name.split("-")[0] for name in CASES}
-    assert {"suite", "dataset", "info", "checkpoint", "tracking", "study", "map",
-            "command"} <= kinds
+    assert {"suite", "dataset", "info", "checkpoint", "tracking", "study", "map", "command",
+            "train", "eval", "analysis", "preset", "nav", "agent"} <= kinds
 
 
 # --- safe by default ---------------------------------------------------------------------------

@@ -79,11 +79,11 @@ CASES: dict[str, Case] = {
     "threads-not-a-number": ({"threads": "many"}, ("--threads", "'many'")),
     # precision
     "precision-float16": ({"suite_file": TINY + 'precision = "float16"\n'},
-                          ("unknown precision 'float16'", "auto, float32, bfloat16")),
+                          ("train.precision = 'float16'", "'auto', 'float32', 'bfloat16'")),
     "precision-empty": ({"suite_file": TINY + 'precision = ""\n'},
-                        ("unknown precision ''", "auto")),
+                        ("train.precision = ''", "'auto'")),
     "precision-upper-case": ({"suite_file": TINY + 'precision = "AUTO"\n'},
-                             ("unknown precision 'AUTO'",)),
+                             ("train.precision = 'AUTO'",)),
 }
 if not torch.cuda.is_available():
     CASES["device-cuda-without-gpu"] = ({"device": "cuda"}, ("'cuda'", "no CUDA GPU",

@@ -190,9 +190,9 @@ def test_bad_input_in_a_real_process(tmp_path):
 
 # Bad input of `bench data` and an unknown command -----------------------------------------------
 @pytest.mark.parametrize("extra, named", [
-    (("--samples", "0"), ("got 0",)),
+    (("--samples", "0"), ("num_samples = 0", "MAX_DATASET_SAMPLES")),
     (("--max-skills", "17"), ("17",)),
-    (("--min-skills", "3", "--max-skills", "2"), ("3..2",)),
+    (("--min-skills", "3", "--max-skills", "2"), ("min_skills 3 > max_skills 2",)),
     (("--style", "weird"), ("'weird'",)),
     (("--workers", "0"), ("--workers", "got 0")),
     (("--samples", "many"), ("'many'",)),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import re
 
 import pytest
 
@@ -21,10 +22,12 @@ def test_lists_are_stripped_and_empty_items_dropped():
     (named_csv, " , ", "must name at least one, got ' , '"),
     (int_csv, "", "must name at least one seed, got ''"),
     (int_csv, "0,one", "must be comma-separated integers, got '0,one'"),
+    (int_csv, "1,-2", "seed -2 is outside 0..9223372036854775807 (limit MAX_SEED)"),
+    (int_csv, str(2**64), f"seed {2**64} is outside 0..9223372036854775807 (limit MAX_SEED)"),
     (non_empty, "  ", "must not be empty, got '  '"),
 ])
 def test_bad_values_name_themselves(parser, text, message):
-    with pytest.raises(argparse.ArgumentTypeError, match=f"^{message}$"):
+    with pytest.raises(argparse.ArgumentTypeError, match=f"^{re.escape(message)}$"):
         parser(text)
 
 

@@ -234,8 +234,14 @@ MANIFEST_EDITS = {
     "format_version": (lambda m: m.update(format_version=99), "format_version 99"),
     "checksum": (lambda m: m["files"].update({"train.npz": "0" * 64}), "checksum of train.npz"),
     "unknown_field": (lambda m: m["config"].update(colour="red"),
-                      "config: unknown setting 'colour'"),
-    "no_config": (lambda m: m.pop("config"), "config does not match DatasetConfig"),
+                      "config: unknown key 'colour'; allowed: num_samples"),
+    "no_config": (lambda m: m.pop("config"), "missing key 'config'"),
+    "config_steps_a_string": (lambda m: m["config"].update(num_samples="300"),
+                              r"config.num_samples = '300'; allowed: an integer in 1\.\.10000000"),
+    "files_a_list": (lambda m: m.update(files=["train.npz"]), "files = \\['train.npz'\\]"),
+    "checksum_not_hex": (lambda m: m["files"].update({"train.npz": "x"}),
+                         r"files.train.npz = 'x'; allowed: a sha256"),
+    "unknown_key": (lambda m: m.update(colour=1), "unknown key 'colour'"),
 }
 
 
@@ -266,9 +272,10 @@ def test_manifest_without_checksums_is_refused(scratch_root: Path, edit) -> None
     folder = dataset_folder(CONFIG, scratch_root)
     edit_manifest(folder, edit)
     flip_byte(folder / "train.npz")
-    with pytest.raises(BenchError, match=r"train\.npz"):
+    named = r"train\.npz|missing key 'files'"  # the entry, or the whole table, is missing
+    with pytest.raises(BenchError, match=named):
         read_manifest(folder)
-    with pytest.raises(BenchError, match=r"train\.npz"):
+    with pytest.raises(BenchError, match=named):
         CraftDataset.load(folder)
     _, reused = make_dataset(CONFIG, scratch_root, workers=1, progress=False)
     assert not reused
@@ -304,19 +311,22 @@ def test_missing_manifest(scratch_root: Path, tmp_path: Path) -> None:
 @pytest.mark.parametrize(("values", "problem"), [
     ({"num_samples": 0}, "num_samples"),
     ({"num_samples": -5}, "num_samples"),
-    ({"min_skills": 0}, r"min_skills must be an integer in 1\.\.16, got 0"),
-    ({"max_skills": 17}, r"max_skills must be an integer in 1\.\.16, got 17"),
-    ({"min_skills": 3, "max_skills": 2}, "skill list lengths"),
-    ({"expert_style": "fancy"}, "unknown expert style 'fancy'"),
+    ({"min_skills": 0}, r"min_skills = 0; allowed: an integer in 1\.\.16"),
+    ({"max_skills": 17}, r"max_skills = 17; allowed: an integer in 1\.\.16"),
+    ({"min_skills": 3, "max_skills": 2}, "min_skills 3 > max_skills 2"),
+    ({"expert_style": "fancy"}, "expert_style = 'fancy'; allowed: one of 'reference', 'clean'"),
     ({"validation_fraction": 1.0}, "validation_fraction"),
     ({"validation_fraction": -0.1}, "validation_fraction"),
     ({"test_references_per_skill": 0}, "test_references_per_skill"),
-    ({"test_lengths": (0,)}, "test list length"),
-    ({"test_lengths": (17,)}, "test list length"),
-    ({"test_lengths": ()}, "test_lengths must be a non-empty list"),
-    ({"num_samples": 10**12}, r"num_samples must be an integer in 1\.\.10000000"),
-    ({"num_samples": "2000"}, "num_samples must be an integer"),
-    ({"seed": 2**64}, "seed must be an integer"),
+    ({"test_lengths": (0,)}, r"test_lengths\[0\] = 0"),
+    ({"test_lengths": (17,)}, r"test_lengths\[0\] = 17"),
+    ({"test_lengths": ()}, r"test_lengths = \[\]; allowed: a non-empty list"),
+    ({"num_samples": 10**12}, r"num_samples = 1000000000000; allowed: an integer in "
+                              r"1\.\.10000000 \(limit MAX_DATASET_SAMPLES\)"),
+    ({"num_samples": "2000"}, "num_samples = '2000'; allowed: an integer"),
+    ({"seed": 2**64}, r"seed = 18446744073709551616; allowed: .* \(limit MAX_SEED\)"),
+    ({"num_samples": True}, "num_samples = True"),
+    ({"num_samples": 20.5}, "num_samples = 20.5"),
     ({"validation_fraction": float("nan")}, "validation_fraction"),
 ])
 def test_bad_config_is_a_bench_error(values: dict, problem: str) -> None:

@@ -99,15 +99,40 @@ def test_scale_and_raw_modes(tmp_path: Path) -> None:
 @pytest.mark.parametrize(("text", "message"), [
     ("resolution: 0.05\n", "missing key 'image'"),
     ("image: m.pgm\n", "missing key 'resolution'"),
-    ("image: m.pgm\nresolution: -1\n", "resolution must be positive"),
-    ("image: m.pgm\nresolution: 0.1\nmode: fancy\n", "mode 'fancy'"),
+    ("image: m.pgm\nresolution: -1\n", r"resolution = -1; allowed: a finite number in \(0, "),
+    ("image: m.pgm\nresolution: 0.1\nmode: fancy\n",
+     "mode = 'fancy'; allowed: one of 'trinary', 'scale', 'raw'"),
     ("- just\n- a list\n", "YAML mapping"),
+    ("image: m.pgm\nresolution: 0.1\norigin: [.nan, 0, 0]\n", r"origin\[0\] = nan"),
+    ("image: m.pgm\nresolution: 0.1\norigin: [0, 0]\n", "origin has too few items"),
+    ("image: m.pgm\nresolution: 0.1\ncolour: red\n", "unknown key 'colour'; allowed: image"),
+    ("image: m.pgm\nresolution: .inf\n", "resolution = inf"),
+    ("image: m.pgm\nresolution: '0.1'\n", "resolution = '0.1'"),
+    ("image: m.pgm\nresolution: 0.1\nnegate: 2\n", "negate = 2"),
+    ("image: m.pgm\nresolution: 0.1\nfree_thresh: 0.9\n", "free_thresh"),
+    ("image: m.pgm\nresolution: 0.1\norigin: " + "[" * 40 + "]" * 40 + "\n",
+     "deeper than 32 levels"),
+    ("image: m.pgm\nresolution: 0.1\norigin: " + "[" * 5000 + "]" * 5000 + "\n",
+     "deeper than 32 levels"),
 ])
 def test_bad_yaml_is_a_one_line_error(tmp_path: Path, text: str, message: str) -> None:
     path = _write_map(tmp_path, np.zeros((4, 4)), text)
     with pytest.raises(BenchError, match=message) as caught:
         load_map(path)
     assert "\n" not in str(caught.value)
+
+
+def test_an_image_beyond_the_pixel_limit_is_refused_from_its_header(tmp_path: Path) -> None:
+    """A PGM header declaring 100,000 x 100,000 pixels (10 GB as PIL would decode it) is refused
+    before a pixel is read; the limit is named."""
+    (tmp_path / "big.pgm").write_bytes(b"P5\n100000 100000\n255\n" + bytes(64))
+    (tmp_path / "big.yaml").write_text("image: big.pgm\nresolution: 0.05\n")
+    with pytest.raises(BenchError, match=r"limit MAX_MAP_PIXELS"):
+        load_map(tmp_path / "big.yaml")
+    (tmp_path / "wide.pgm").write_bytes(b"P5\n5000 4000\n255\n" + bytes(64))
+    (tmp_path / "wide.yaml").write_text("image: wide.pgm\nresolution: 0.05\n")
+    with pytest.raises(BenchError, match=r"5000 x 4000 pixels; allowed: at most 16777216"):
+        load_map(tmp_path / "wide.yaml")
 
 
 def test_missing_or_foreign_image(tmp_path: Path) -> None:

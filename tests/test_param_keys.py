@@ -22,7 +22,7 @@ def _suite_params() -> list[tuple[str, dict]]:
         suite = load_suite(suite_name)
         presets = sorted(suite.presets) or builtin_presets()
         for preset_name in presets:
-            preset = load_preset(preset_name, suite.presets or None)
+            preset = load_preset(preset_name, suite.presets or None, suite.environment)
             params = {**flatten("preset", preset.to_dict()), "protocols": list(suite.protocols)}
             for agent in suite.agents:
                 config = make_config(agent, suite.agent_config.get(agent, {}))

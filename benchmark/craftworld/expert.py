@@ -42,8 +42,8 @@ from benchmark.craftworld.rules import (
     SKILL_TOOL,
 )
 from benchmark.errors import BenchError
+from benchmark.schema import EXPERT_STYLES  # the one list of allowed styles
 
-EXPERT_STYLES = ("reference", "clean")
 MAX_DEMO_STEPS = 1000
 
 _AFTER = CELL_AFTER_ENTRY.tolist()

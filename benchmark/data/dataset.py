@@ -15,15 +15,15 @@ import multiprocessing
 import signal
 import zipfile
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
 
-from benchmark import limits
+from benchmark import schema
 from benchmark.craftworld.env import ENV_VERSION
-from benchmark.craftworld.expert import EXPERT_STYLES
 from benchmark.data import generate
 from benchmark.data.generate import ROLES, DemoBlock
 from benchmark.errors import BenchError
@@ -40,7 +40,6 @@ from benchmark.storage import (
 FORMAT_VERSION = 1
 # Bumped whenever generation changes what a config produces, so that old caches are not reused.
 GENERATOR_VERSION = 2
-MAX_LIST_LENGTH = 16
 TEST_LENGTHS = (1, 2, 4, 8, 16)
 _ARRAYS = ("initial", "skills", "actions", "offsets", "events")
 DATA_FILES = ("train.npz", "test_references.npz")
@@ -67,26 +66,8 @@ class DatasetConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        limits.integer("num_samples", self.num_samples, 1, limits.MAX_DATASET_SAMPLES)
-        limits.integer("min_skills", self.min_skills, 1, MAX_LIST_LENGTH)
-        limits.integer("max_skills", self.max_skills, 1, MAX_LIST_LENGTH)
-        if not self.min_skills <= self.max_skills:
-            raise BenchError(
-                f"skill list lengths {self.min_skills}..{self.max_skills} out of range; "
-                f"allowed: 1 <= min_skills <= max_skills <= {MAX_LIST_LENGTH}"
-            )
-        if self.expert_style not in EXPERT_STYLES:
-            raise BenchError(f"unknown expert style {self.expert_style!r:.60}; "
-                             f"allowed: {', '.join(EXPERT_STYLES)}")
-        limits.integer("seed", self.seed, 0, limits.MAX_SEED)
-        limits.fraction("validation_fraction", self.validation_fraction)
-        limits.integer("test_references_per_skill", self.test_references_per_skill, 1,
-                       limits.MAX_TEST_REFERENCES)
-        if not isinstance(self.test_lengths, tuple) or not self.test_lengths:
-            raise BenchError(f"test_lengths must be a non-empty list of list lengths, got "
-                             f"{self.test_lengths!r:.60}")
-        for n in self.test_lengths:
-            limits.integer("test list length", n, 1, MAX_LIST_LENGTH)
+        # Built in code (bench data make, studies) as well as from files: the schema checks both.
+        schema.validated(table(), self.to_dict(), "dataset config")
 
     def to_dict(self) -> dict:
         values = asdict(self)
@@ -94,18 +75,22 @@ class DatasetConfig:
         return values
 
     @classmethod
-    def from_dict(cls, values: dict, what: str = "dataset") -> DatasetConfig:
-        """A config from a table of settings (a preset's [dataset], a manifest's config):
-        unknown settings and values of the wrong type or range are one-line errors."""
-        values = limits.known_keys(what, values, {f.name for f in fields(cls)})
-        if isinstance(values.get("test_lengths"), list):
-            values["test_lengths"] = tuple(values["test_lengths"])
-        return cls(**values)
+    def from_dict(cls, values: Any, what: str = "dataset", at: str = "") -> DatasetConfig:
+        """A config from a table of settings (a preset's [dataset], a manifest's config),
+        checked against its schema (``table``): one line naming ``what`` when it is not."""
+        schema.validated(table(), values, what, at)
+        return cls(**{key: tuple(value) if key == "test_lengths" else value
+                      for key, value in values.items()})
 
     def digest(self) -> str:
         canonical = json.dumps({"format": FORMAT_VERSION, "generator": GENERATOR_VERSION,
                                 "env": ENV_VERSION, **self.to_dict()}, sort_keys=True)
         return hashlib.sha256(canonical.encode()).hexdigest()[:16]
+
+
+def table() -> type:
+    """The schema of a [dataset] table and a manifest's config (schema.CRAFT_DATASET)."""
+    return schema.table_model(DatasetConfig, schema.CRAFT_DATASET, (schema.min_skills_first,))
 
 
 # --- building ------------------------------------------------------------------------------
@@ -256,10 +241,7 @@ def read_manifest(folder: Path, verify: bool = True) -> dict:
     if manifest.get("format_version") != FORMAT_VERSION:
         raise BenchError(f"{path}: format_version {manifest.get('format_version')!r}; "
                          f"this version reads {FORMAT_VERSION}")
-    try:
-        config = DatasetConfig.from_dict(manifest["config"], f"{path}: config")
-    except (KeyError, TypeError, AttributeError) as error:
-        raise BenchError(f"{path}: config does not match DatasetConfig ({error})") from None
+    config = DatasetConfig.from_dict(manifest["config"], str(path), "config")
     if manifest.get("config_hash") != config.digest():
         raise BenchError(f"{path}: config_hash does not match its config")
     check_files(folder, manifest.get("files", {}), DATA_FILES, verify)

@@ -18,17 +18,14 @@ from typing import Any
 
 import numpy as np
 
+from benchmark import limits, schema
 from benchmark.errors import BenchError
 
 FREE, OCCUPIED, UNKNOWN = 0, 1, 2
 CLASS_NAMES = ("free", "occupied", "unknown")
-MODES = ("trinary", "scale", "raw")
+MODES = schema.MAP_MODES
 IMAGE_FORMATS = {"PNG": "PNG", "PPM": "PGM"}  # Pillow's format name -> what users call it
-# map_server's two-argument form (`map_server image.pgm resolution`) uses these defaults; a YAML
-# that leaves them out gets the same.
-DEFAULTS: dict[str, Any] = {"origin": [0.0, 0.0, 0.0], "negate": 0, "occupied_thresh": 0.65,
-                            "free_thresh": 0.196, "mode": "trinary"}
-YAML_KEYS = {"image", "resolution", *DEFAULTS}
+# map_server's two-argument form (`map_server image.pgm resolution`) defaults are schema.MapYaml's.
 
 
 @dataclass(frozen=True)
@@ -75,7 +72,8 @@ class OccupancyMap:
 
 
 def read_yaml(path: Path) -> dict[str, Any]:
-    """The map YAML with map_server's defaults filled in, every value checked."""
+    """The map YAML with map_server's defaults filled in, every value checked against
+    schema.MapYaml."""
     import yaml
 
     path = Path(path)
@@ -85,47 +83,16 @@ def read_yaml(path: Path) -> dict[str, Any]:
         data = yaml.safe_load(path.read_text())
     except (yaml.YAMLError, UnicodeDecodeError) as error:
         raise BenchError(f"map file {path} is not valid YAML ({_first_line(error)})") from None
-    if not isinstance(data, dict):
-        raise BenchError(f"map file {path}: expected a YAML mapping with image and resolution")
-    for key in ("image", "resolution"):
-        if key not in data:
-            raise BenchError(f"map file {path}: missing key {key!r} (a map_server YAML needs "
-                             "image and resolution)")
-    values = {**DEFAULTS, **{k: v for k, v in data.items() if k in YAML_KEYS}}
-    return _checked(values, path)
-
-
-def _checked(values: dict[str, Any], path: Path) -> dict[str, Any]:
-    def number(key: str) -> float:
-        value = values[key]
-        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(
-                value):
-            raise BenchError(f"map file {path}: {key} must be a number, got {value!r}")
-        return float(value)
-
-    if not isinstance(values["image"], str) or not values["image"]:
-        raise BenchError(f"map file {path}: image must be a file name, got {values['image']!r}")
-    resolution = number("resolution")
-    if resolution <= 0:
-        raise BenchError(f"map file {path}: resolution must be positive, got {resolution}")
-    origin = values["origin"]
-    if (not isinstance(origin, list) or len(origin) != 3
-            or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in origin)):
-        raise BenchError(f"map file {path}: origin must be [x, y, yaw], got {origin!r}")
-    free, occupied = number("free_thresh"), number("occupied_thresh")
-    if not 0 <= free <= occupied <= 1:
-        raise BenchError(f"map file {path}: thresholds must satisfy 0 <= free_thresh "
-                         f"({free}) <= occupied_thresh ({occupied}) <= 1")
-    if values["negate"] not in (0, 1, True, False):
-        raise BenchError(f"map file {path}: negate must be 0 or 1, got {values['negate']!r}")
-    if values["mode"] not in MODES:
-        raise BenchError(f"map file {path}: mode {values['mode']!r}; allowed: "
-                         f"{', '.join(MODES)}")
-    image = Path(values["image"])
+    except RecursionError:  # PyYAML composes nested collections recursively
+        raise BenchError(f"map file {path} nests deeper than {limits.MAX_NESTING_DEPTH} "
+                         "levels (limit MAX_NESTING_DEPTH)") from None
+    schema.check_nesting(data, f"map file {path}")
+    values = schema.validated(schema.MapYaml, data, f"map file {path}")
+    image = Path(values.image)
     return {"image": image if image.is_absolute() else path.parent / image,
-            "resolution": resolution, "origin": tuple(float(v) for v in origin),
-            "negate": bool(values["negate"]), "free_thresh": free, "occupied_thresh": occupied,
-            "mode": values["mode"]}
+            "resolution": values.resolution, "origin": values.origin,
+            "negate": bool(values.negate), "free_thresh": values.free_thresh,
+            "occupied_thresh": values.occupied_thresh, "mode": values.mode}
 
 
 def read_image(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
@@ -136,15 +103,22 @@ def read_image(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     if not path.is_file():
         raise BenchError(f"map image {path} does not exist")
     try:
-        with Image.open(path) as image:
+        with Image.open(path) as image:  # reads the header only: the size comes before pixels
             if image.format not in IMAGE_FORMATS:
                 raise BenchError(f"map image {path} is {image.format or 'unknown'}; allowed: "
                                  "PGM, PNG")
+            width, height = image.size
+            if width * height > limits.MAX_MAP_PIXELS:
+                raise BenchError(f"map image {path} is {width} x {height} pixels; allowed: at "
+                                 f"most {limits.MAX_MAP_PIXELS} pixels (limit MAX_MAP_PIXELS)")
             image.load()
             return _grey_and_alpha(image)
     except BenchError:
         raise
     # PIL's ValueError: a PGM header whose size or maximum is no number.
+    except Image.DecompressionBombError:  # PIL's own bound, far above ours, from its header
+        raise BenchError(f"map image {path} is larger than {limits.MAX_MAP_PIXELS} pixels "
+                         "(limit MAX_MAP_PIXELS)") from None
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as error:
         raise BenchError(f"map image {path} is not a readable PGM or PNG "
                          f"({_first_line(error)})") from None

@@ -1,0 +1,546 @@
+"""What every file and table the harness reads may hold, in one place: suites, presets (every
+table), agent configs, map YAMLs, dataset manifests and checkpoint metadata.
+
+Each kind is a pydantic model (or, for agent configs, one derived from the agent's own
+dataclass): unknown keys are refused, types are strict (no "2000" or 20.5 for an integer, no
+true for a number), numbers finite, and every count bounded by the limits of
+``benchmark.limits``. ``validated`` turns the first violation into one BenchError line naming
+the file, the key path, the bad value and what is allowed (the limit too, where one applies).
+
+The models only check: callers keep the tables they read (unit keys and logged params are
+computed from those, so they do not change for any valid input) and build their dataclasses
+from them. The allowed choices (learning-rate schedules, precisions, criteria ...) are defined
+here and imported by the modules that act on them.
+
+This module sits low in the house (it imports only ``limits`` and ``errors``) so that dataset,
+agent and map code can use it without an import cycle.
+"""
+
+import dataclasses
+import math
+import types
+import typing
+from collections.abc import Mapping
+from functools import cache
+from typing import Annotated, Any, Literal, Union
+
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    TypeAdapter,
+    ValidationError,
+    create_model,
+    model_validator,
+)
+
+from benchmark import limits
+from benchmark.errors import BenchError
+
+STRICT = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False, frozen=True)
+"""Unknown keys refused, no type coercion, finite numbers only."""
+LAX = ConfigDict(extra="forbid", strict=False, allow_inf_nan=False, frozen=True)
+"""For values that arrive as text by design (MLflow params, command-line values): "2000" may
+stand for 2000, but the range, the finiteness and the known keys are checked all the same."""
+
+# The allowed choices, here once; the modules that act on them import them from here.
+OBSERVATIONS = ("image", "symbolic")
+ENVIRONMENTS = ("craftworld", "navigation")
+LR_SCHEDULES = ("constant", "cosine")
+PRECISIONS = ("auto", "float32", "bfloat16")
+ACCELERATIONS = ("plain", "channels-last")
+CRITERIA = ("inclusion", "ordered")
+EXPERT_STYLES = ("reference", "clean")
+MAP_MODES = ("trinary", "scale", "raw")
+MAX_SKILL_LIST = 16
+"""the longest skill list of a CraftWorld demonstration or test reference (the paper's 16)"""
+
+
+@dataclasses.dataclass(frozen=True)
+class Limit:
+    """Annotation marker: the bound of this value is ``benchmark.limits.<name>``."""
+
+    name: str
+
+
+@dataclasses.dataclass(frozen=True)
+class Allowed:
+    """Annotation marker: what a value of this type may be, in words (for a pattern)."""
+
+    text: str
+
+
+def integer(low: int, high: int, limit: str | None = None) -> Any:
+    """An integer type in ``low..high`` (``limit``: the name of the limit that is ``high``)."""
+    return Annotated[int, Field(ge=low, le=high), *([Limit(limit)] if limit else [])]
+
+
+def number(*, gt: float | None = None, ge: float | None = None, lt: float | None = None,
+           le: float | None = None, limit: str | None = None) -> Any:
+    """A finite number type within the bounds given."""
+    return Annotated[float, Field(gt=gt, ge=ge, lt=lt, le=le), *([Limit(limit)] if limit else [])]
+
+
+Seed = integer(0, limits.MAX_SEED, "MAX_SEED")
+Samples = integer(1, limits.MAX_DATASET_SAMPLES, "MAX_DATASET_SAMPLES")
+Steps = integer(1, limits.MAX_TRAIN_STEPS, "MAX_TRAIN_STEPS")
+BatchSize = integer(1, limits.MAX_BATCH_SIZE, "MAX_BATCH_SIZE")
+Width = integer(1, limits.MAX_NETWORK_WIDTH, "MAX_NETWORK_WIDTH")
+Episodes = integer(1, limits.MAX_EPISODES, "MAX_EPISODES")
+EpisodeSteps = integer(1, limits.MAX_EPISODE_STEPS, "MAX_EPISODE_STEPS")
+Fraction = number(ge=0, lt=1)
+Positive = number(gt=0)
+NonNegative = number(ge=0)
+SkillListLength = integer(1, MAX_SKILL_LIST)
+Text = Annotated[str, Field(max_length=10_000)]
+Name = Annotated[str, Field(min_length=1, max_length=200)]
+
+
+def _no_climbing(value: str) -> str:
+    if ".." in value:
+        raise ValueError(f"{value!r:.80} is not a plain name (no '..')")
+    return value
+
+
+PlainName = Annotated[str, Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]{0,99}$"),
+                      AfterValidator(_no_climbing),
+                      Allowed("a plain name: up to 100 letters, digits, '.', '_' and '-', "
+                              "starting with a letter or digit (no '/' and no '..')")]
+"""a name that becomes one path component (a suite's, a preset's: they name runs and folders):
+up to 100 letters, digits, '.', '_' and '-', starting with a letter or digit, never '..'"""
+Device = Annotated[str, Field(pattern=r"^(cpu|cuda|cuda:[0-9]{1,3})$"),
+                   Allowed("cpu, cuda or cuda:N")]
+Rate = number(gt=0, le=limits.MAX_LEARNING_RATE, limit="MAX_LEARNING_RATE")
+"""a learning rate: above 0, at most MAX_LEARNING_RATE"""
+Weight = number(ge=0, le=limits.MAX_LOSS_WEIGHT, limit="MAX_LOSS_WEIGHT")
+"""a loss weight or margin: 0 (off) up to MAX_LOSS_WEIGHT"""
+
+
+class Table(BaseModel):
+    model_config = STRICT
+
+
+# --- presets ------------------------------------------------------------------------------
+# A preset's tables are read into dataclasses that other modules own (TrainSettings,
+# DatasetConfig, ...): those keep the field list and the defaults, and these tables say what
+# each field may hold. A field named in no table keeps its dataclass type, strictly checked.
+TRAIN = {  # [train]: benchmark.training.TrainSettings
+    "steps": Steps, "batch_size": BatchSize, "checkpoint_every": Steps, "log_every": Steps,
+    "seed": Seed, "lr_schedule": Literal[LR_SCHEDULES], "precision": Literal[PRECISIONS],
+    "acceleration": Literal[ACCELERATIONS],
+    "validate_every": integer(0, limits.MAX_TRAIN_STEPS, "MAX_TRAIN_STEPS"),
+    "validation_episodes": Episodes, "eval_checkpoint": Literal["last", "best"],
+    "rollout_episodes": integer(0, 16), "rollout_protocol": Annotated[str, Field(max_length=100)],
+}
+CRAFT_DATASET = {  # [dataset] and a manifest's config: benchmark.data.dataset.DatasetConfig
+    "num_samples": Samples, "min_skills": SkillListLength, "max_skills": SkillListLength,
+    "expert_style": Literal[EXPERT_STYLES], "validation_fraction": Fraction,
+    "test_references_per_skill": integer(1, limits.MAX_TEST_REFERENCES, "MAX_TEST_REFERENCES"),
+    "test_lengths": Annotated[list[SkillListLength], Field(min_length=1,
+                                                           max_length=MAX_SKILL_LIST)],
+    "seed": Seed,
+}
+NAV_DATASET = {  # navigation's [dataset]: benchmark.navigation.data.NavDatasetConfig
+    "num_samples": Samples,
+    "num_maps": integer(2, limits.MAX_MAPS, "MAX_MAPS"),  # skill partners need another map
+    "grid_size": integer(4, limits.MAX_GRID_CELLS, "MAX_GRID_CELLS"),
+    "cell_size": number(gt=0, le=limits.MAX_CELL_METRES, limit="MAX_CELL_METRES"),
+    "min_distance": integer(1, 2 * limits.MAX_GRID_CELLS), "validation_fraction": Fraction,
+    "seed": integer(0, limits.MAX_SEED - 1, "MAX_SEED"),  # the split hashes seed + 1
+}
+ProtocolName = Annotated[str, Field(min_length=1, max_length=100)]
+EpisodeCounts = Annotated[dict[ProtocolName, Episodes], Field(max_length=100)]
+EpisodesScale = number(gt=0, le=limits.MAX_EPISODES_SCALE, limit="MAX_EPISODES_SCALE")
+CRAFT_EVAL = {  # [eval]: benchmark.protocols.EvalSettings (its pairs written as TOML tables)
+    "episodes_scale": EpisodesScale, "greedy": bool, "criterion": Literal[CRITERIA],
+    "step_caps": dict[Annotated[str, Field(pattern=r"^[1-9][0-9]{0,2}$"),
+                                Allowed("a number of skills, 1 to 999")], EpisodeSteps],
+    "episode_counts": EpisodeCounts, "seed": Seed,
+}
+NAV_EVAL = {  # navigation's [eval]: benchmark.navigation.protocols.NavEvalSettings
+    "episodes_scale": EpisodesScale, "episode_counts": EpisodeCounts, "greedy": bool,
+    "step_cap_factor": number(gt=0, le=1000), "step_cap_floor": EpisodeSteps,
+    "map_set": Annotated[str, Field(min_length=1, max_length=4096)],
+    "min_free": integer(1, limits.MAX_GRID_CELLS ** 2), "seed": Seed,
+}
+ANALYSIS = {  # [analysis]: skill.analysis.AnalysisSettings
+    "demonstrations": Samples, "held_out": Samples, "probe_steps": Steps,
+    "decoder_steps": Steps, "decoder_check_every": Steps, "decoder_patience": integer(1, 1000),
+    "validation": Samples, "ceiling": bool, "batch_size": BatchSize, "decoder_channels": Width,
+    "expert_style": Literal[EXPERT_STYLES], "seed": Seed,
+}
+
+
+def min_skills_first(table: Any) -> None:
+    """A CraftWorld dataset's rule between two keys."""
+    if table.min_skills > table.max_skills:
+        raise ValueError(f"min_skills {table.min_skills} > max_skills {table.max_skills}; "
+                         f"allowed: 1 <= min_skills <= max_skills <= {MAX_SKILL_LIST}")
+
+
+_TABLE_MODELS: dict[tuple, type[BaseModel]] = {}
+
+
+def table_model(config_class: type, bounds: Mapping[str, Any] | None = None,
+                rules: tuple = (), lax: bool = False) -> type[BaseModel]:
+    """The schema of a dataclass's table: its fields and defaults, each field of the type
+    ``bounds`` gives it or else of the type (bounds included, as ``Annotated`` types such as
+    ``schema.Width``) the dataclass declares; ``rules`` check relations between fields (each
+    raises ValueError). Unknown keys are refused; ``lax`` lets text stand for numbers."""
+    key = (config_class, id(bounds), rules, lax)  # the bounds are this module's constants
+    if key not in _TABLE_MODELS:
+        _TABLE_MODELS[key] = _build_table_model(config_class, bounds or {}, rules, lax)
+    return _TABLE_MODELS[key]
+
+
+def _build_table_model(config_class: type, bounds: Mapping[str, Any], rules: tuple,
+                       lax: bool) -> type[BaseModel]:
+    hints = typing.get_type_hints(config_class, include_extras=True)
+    chosen = dict(bounds)
+    fields = {}
+    for item in dataclasses.fields(config_class):
+        default = item.default if item.default is not dataclasses.MISSING else (
+            item.default_factory() if item.default_factory is not dataclasses.MISSING else ...)
+        fields[item.name] = (chosen.get(item.name, hints[item.name]), default)
+    validators = {f"rule_{index}": model_validator(mode="after")(_rule(rule))
+                  for index, rule in enumerate(rules)}
+    return create_model(f"{config_class.__name__}Table", __config__=LAX if lax else STRICT,
+                        __validators__=validators, **fields)
+
+
+def _rule(rule: Any) -> Any:
+    def check(self: BaseModel) -> BaseModel:
+        rule(self)
+        return self
+
+    return check
+
+
+def agent_config_model(config_class: type, lax: bool = False) -> type[BaseModel]:
+    """The schema of an agent's Config dataclass. Its field types carry its bounds
+    (``hidden_dim: schema.Width``): the dataclass is the one place that says what an agent
+    accepts, plugins' agents included."""
+    return table_model(config_class, lax=lax)
+
+
+def preset_model(tables: tuple[tuple[str, type[BaseModel]], ...]) -> type[BaseModel]:
+    """A preset (presets.toml, or a suite's [presets.NAME]) whose dataset, train, eval and
+    analysis tables are ``tables`` (the environment's)."""
+    return _preset_model(tables)
+
+
+@cache
+def _preset_model(tables: tuple[tuple[str, type[BaseModel]], ...]) -> type[BaseModel]:
+    nested = {name: (model, Field(default_factory=model)) for name, model in tables}
+    return create_model("PresetTable", __config__=STRICT, description=(Text, ""),
+                        observation=(Literal[OBSERVATIONS], ...), device=(Device, "cpu"),
+                        imitation_samples=(Samples, 1024), **nested)
+
+
+# --- suites -------------------------------------------------------------------------------
+Figure = NonNegative | dict[Name, NonNegative]
+
+
+class ReferenceResult(Table):
+    """A [[reference_results]] entry: a figure cited from the literature, never reproduced."""
+
+    label: Text
+    citation: Text
+    row: Text | None = None
+    reproduced: bool = False
+    success_rate: Figure | None = None
+    episode_length: Figure | None = None
+
+
+NameList = Annotated[list[Name], Field(min_length=1, max_length=1000)]
+
+
+class SuiteTable(Table):
+    """A suite file. [agent_config.AGENT] tables are checked by the agent's own config schema
+    (agent_config_model) and [presets.NAME] tables by the environment's preset table."""
+
+    name: PlainName | None = None
+    """defaults to the file's stem"""
+    description: Text = ""
+    agents: NameList
+    protocols: NameList
+    seeds: Annotated[list[Seed], Field(min_length=1, max_length=1000)] = [0]
+    preset: PlainName = "cpu"
+    agent_config: Annotated[dict[Name, dict[str, Any]],
+                            Allowed("a table of [agent_config.AGENT] tables")] = {}
+    observation: Literal[OBSERVATIONS] | None = None
+    environment: Literal[ENVIRONMENTS] = "craftworld"
+    presets: Annotated[dict[PlainName, dict[str, Any]],
+                       Allowed("a table of [presets.NAME] tables")] = {}
+    reference_results: Annotated[list[ReferenceResult], Field(max_length=1000),
+                                 Allowed("an array of tables ([[reference_results]])")] = []
+
+
+# --- files of the harness's own making, read back ------------------------------------------
+class CheckpointExtra(Table):
+    """The metadata a checkpoint keeps beside its weights (agents.save_checkpoint's extra)."""
+
+    step: integer(0, limits.MAX_TRAIN_STEPS, "MAX_TRAIN_STEPS") = 0
+    # Validation during training (benchmark.validation): the last checkpoint carries the best
+    # score so far and its step, a best.pt its own score.
+    best_validation: number(ge=0, le=1) | None = None
+    best_step: integer(0, limits.MAX_TRAIN_STEPS, "MAX_TRAIN_STEPS") | None = None
+    validation_success: number(ge=0, le=1) | None = None
+
+
+@cache
+def checkpoint_model(steps: int | None = None) -> type[BaseModel]:
+    """CheckpointExtra, its step at most ``steps`` (a run's preset's) when given."""
+    if steps is None:
+        return CheckpointExtra
+    step = Annotated[int, Field(ge=0, le=steps), Allowed(f"an integer in 0..{steps}, the "
+                                                         "preset's steps")]
+    return create_model("PresetCheckpointExtra", __base__=CheckpointExtra, step=(step, 0))
+
+
+Sha256 = Annotated[str, Field(pattern=r"^[0-9a-f]{64}$"), Allowed("a sha256 (64 hex digits)")]
+
+
+class Manifest(Table):
+    """A dataset folder's manifest.json (CraftWorld's and navigation's). ``files`` may name only
+    the dataset's own data files (storage.check_files checks which, and their checksums)."""
+
+    format_version: int
+    """checked by the dataset's own reader, which knows the formats it reads"""
+    environment: Literal["navigation"] | None = None
+    env_version: Annotated[str, Field(max_length=100)]
+    config: dict[str, Any]
+    """checked by the environment's dataset table (CraftDatasetTable, NavDatasetTable)"""
+    config_hash: Annotated[str, Field(pattern=r"^[0-9a-f]{16}$")]
+    files: Annotated[dict[Annotated[str, Field(max_length=100)], Sha256], Field(max_length=16)]
+    seed: Seed
+    counts: dict[str, Any]
+    """checked against the data files by the dataset's reader"""
+
+
+class MapYaml(Table):
+    """A ROS map_server map YAML (map_server's defaults where a key is left out)."""
+
+    image: Annotated[str, Field(min_length=1, max_length=4096)]
+    resolution: number(gt=0, le=1000)
+    origin: tuple[number(ge=-1e9, le=1e9), number(ge=-1e9, le=1e9),
+                  number(ge=-1e9, le=1e9)] = (0.0, 0.0, 0.0)
+    negate: Literal[0, 1] | bool = 0
+    occupied_thresh: number(ge=0, le=1) = 0.65
+    free_thresh: number(ge=0, le=1) = 0.196
+    mode: Literal[MAP_MODES] = "trinary"
+
+    @model_validator(mode="before")
+    @classmethod
+    def _origin_as_tuple(cls, values: Any) -> Any:
+        """YAML gives a list where the model keeps a tuple (strict mode takes tuples only)."""
+        if isinstance(values, dict) and isinstance(values.get("origin"), list):
+            return {**values, "origin": tuple(values["origin"])}
+        return values
+
+    @model_validator(mode="after")
+    def _thresholds_in_order(self) -> "MapYaml":
+        if not self.free_thresh <= self.occupied_thresh:
+            raise ValueError(f"thresholds must satisfy 0 <= free_thresh ({self.free_thresh}) "
+                             f"<= occupied_thresh ({self.occupied_thresh}) <= 1")
+        return self
+
+
+# --- reading ------------------------------------------------------------------------------
+def validated(model: type[BaseModel], values: Any, what: str, at: str = "") -> BaseModel:
+    """``values`` checked against ``model``; the first violation is one BenchError line that
+    names ``what`` (the file), the key path (below ``at``, where the values sit in the file),
+    the bad value and what is allowed."""
+    try:
+        return model.model_validate(values)
+    except ValidationError as error:
+        raise refusal(error, model, what, at) from None
+
+
+def refusal(error: ValidationError, model: type[BaseModel], what: str,
+            at: str = "") -> BenchError:
+    """The first error of ``error`` as one line."""
+    first = error.errors(include_url=False)[0]
+    loc = tuple(first["loc"])
+    path, annotation, metadata, parent = _walk(model, loc)
+    path = ".".join(part for part in (at, path) if part).replace(".[", "[")
+    value = _shown(first.get("input"))
+    kind = first["type"]
+    if kind == "extra_forbidden":
+        allowed = ", ".join(parent.model_fields) if parent else "none"
+        table, _, key = path.rpartition(".")
+        return BenchError(f"{what}: {table + ': ' if table else ''}unknown key {key!r:.80}; "
+                          f"allowed: {allowed}")
+    if kind == "missing" and loc and isinstance(loc[-1], int):  # a list of too few items
+        path, annotation, metadata, _ = _walk(model, loc[:-1])
+        path = ".".join(part for part in (at, path) if part)
+        return BenchError(f"{what}: {path} has too few items; allowed: "
+                          f"{_describe(annotation, metadata)}")
+    if kind == "missing":
+        return BenchError(f"{what}: missing key {path!r}; it must be "
+                          f"{_describe(annotation, metadata)}")
+    if kind == "value_error":  # a rule of the schema's own (a validator's message)
+        message = str(first.get("ctx", {}).get("error", first["msg"]))
+        return BenchError(f"{what}: {path + ': ' if path else ''}{message}")
+    if kind in ("model_type", "model_attributes_type", "dict_type") and not loc:
+        return BenchError(f"{what}{': ' + path if path else ''} must be a table of keys and "
+                          f"values (a TOML table, a YAML mapping, a JSON object), got {value}")
+    return BenchError(f"{what}: {path} = {value}; allowed: {_describe(annotation, metadata)}")
+
+
+def _shown(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _walk(model: type[BaseModel], loc: tuple) -> tuple[str, Any, list, type[BaseModel] | None]:
+    """(the key path as written in a file, the annotation and constraints found there, the
+    model holding the last key) of an error location."""
+    parts: list[str] = []
+    current: Any = model
+    metadata: list = []
+    parent: type[BaseModel] | None = None
+    for index, part in enumerate(loc):
+        current, extra = _unwrap(current)
+        metadata = extra
+        if _is_model(current):
+            parent = current
+            field = current.model_fields.get(part) if isinstance(part, str) else None
+            parts.append(str(part))
+            if field is None:
+                return ".".join(parts), None, [], parent
+            current, metadata = field.annotation, list(field.metadata)
+            continue
+        origin = typing.get_origin(current)
+        if origin in (Union, types.UnionType):
+            break  # the union as a whole is described; its member tags are not keys
+        args = typing.get_args(current)
+        if origin is dict:
+            parts.append(str(part))
+            if loc[index + 1:index + 2] == ("[key]",):  # the key itself is wrong
+                current = args[0]
+                break
+            current = args[1]
+        elif origin in (list, tuple) and isinstance(part, int):
+            parts[-1:] = [f"{parts[-1] if parts else ''}[{part}]"]
+            current = args[0] if origin is list or len(args) <= part else args[part]
+        else:
+            parts.extend(str(rest) for rest in loc[index:])
+            break
+    current, extra = _unwrap(current)
+    return ".".join(parts), current, metadata + extra, parent
+
+
+def _unwrap(annotation: Any) -> tuple[Any, list]:
+    """An Annotated type's base and its constraints (FieldInfo metadata included)."""
+    metadata: list = []
+    while typing.get_origin(annotation) is Annotated:
+        base, *extras = typing.get_args(annotation)
+        for extra in extras:
+            metadata.extend(getattr(extra, "metadata", [extra]))
+        annotation = base
+    return annotation, metadata
+
+
+def _is_model(annotation: Any) -> bool:
+    return isinstance(annotation, type) and issubclass(annotation, BaseModel)
+
+
+def _describe(annotation: Any, metadata: list) -> str:
+    """What a value of ``annotation`` may be, in words (with its bounds and their limit)."""
+    annotation, extra = _unwrap(annotation)
+    metadata = [*metadata, *extra]
+    said = next((item.text for item in metadata if isinstance(item, Allowed)), None)
+    if said:
+        return said
+    origin, args = typing.get_origin(annotation), typing.get_args(annotation)
+    if origin in (Union, types.UnionType):
+        return " or ".join(_describe(arg, metadata if len(args) == 1 else [])
+                           for arg in args if arg is not type(None))
+    if origin is Literal:
+        return "one of " + ", ".join(repr(arg) for arg in args)
+    if annotation is bool:
+        return "true or false"
+    if annotation in (int, float):
+        return _numeric(annotation, metadata)
+    if annotation is str:
+        return f"a{_length(metadata) or ''} string"
+    if origin is list:
+        return f"a{_length(metadata)} list, each {_describe(args[0], [])}"
+    if origin is tuple:
+        return f"a list of {len(args)}, each {_describe(args[0], [])}"
+    if origin is dict:
+        return "a table" + ("" if args[1] is Any else f", each value {_describe(args[1], [])}")
+    if _is_model(annotation):
+        return f"a table of settings ({', '.join(annotation.model_fields)})"
+    return getattr(annotation, "__name__", str(annotation))
+
+
+def _numeric(kind: type, metadata: list) -> str:
+    bounds = {name: getattr(item, name) for item in metadata
+              for name in ("ge", "gt", "le", "lt") if getattr(item, name, None) is not None}
+    limit = next((item.name for item in metadata if isinstance(item, Limit)), None)
+    noun = "an integer" if kind is int else "a finite number"
+    low = bounds.get("ge", bounds.get("gt"))
+    high = bounds.get("le", bounds.get("lt"))
+    if kind is int and "ge" in bounds and "le" in bounds:
+        text = f"{noun} in {low}..{high}"
+    elif low is not None and high is not None:
+        text = (f"{noun} in {'[' if 'ge' in bounds else '('}{_plain(low)}, "
+                f"{_plain(high)}{']' if 'le' in bounds else ')'}")
+    elif low is not None:
+        text = f"{noun} {'>=' if 'ge' in bounds else '>'} {_plain(low)}"
+    else:
+        text = noun
+    return f"{text} (limit {limit})" if limit else text
+
+
+def _plain(bound: float) -> str:
+    return str(int(bound)) if float(bound).is_integer() and math.isfinite(bound) else str(bound)
+
+
+def _length(metadata: list) -> str:
+    lowest = next((item.min_length for item in metadata
+                   if getattr(item, "min_length", None)), None)
+    return " non-empty" if lowest else ""
+
+
+@cache
+def _adapter(kind: Any) -> TypeAdapter:
+    return TypeAdapter(kind, config=STRICT if not _is_model(kind) else None)
+
+
+def plain_name(value: Any, what: str) -> str:
+    """``value`` if it is a PlainName (a suite's, a preset's, an artifact folder's: a name that
+    becomes one path component and so never leaves its folder)."""
+    try:
+        return _adapter(PlainName).validate_python(value)
+    except ValidationError:
+        raise BenchError(f"{what} {str(value)[:80]!r} is not a plain name; allowed: "
+                         f"{_describe(PlainName, []).removeprefix('a plain name: ')}") from None
+
+
+# --- nesting ------------------------------------------------------------------------------
+def nesting_depth(value: Any) -> int:
+    """How deeply tables and lists nest in ``value`` (a scalar: 0), without recursion."""
+    deepest, stack = 0, [(value, 1)]
+    while stack:
+        item, depth = stack.pop()
+        children = (item.values() if isinstance(item, Mapping)
+                    else item if isinstance(item, list | tuple) else None)
+        if children is None:
+            continue
+        deepest = max(deepest, depth)
+        if depth > limits.MAX_NESTING_DEPTH:
+            return depth
+        stack.extend((child, depth + 1) for child in children)
+    return deepest
+
+
+def check_nesting(value: Any, what: str) -> Any:
+    """``value`` unless its tables and lists nest deeper than MAX_NESTING_DEPTH."""
+    if nesting_depth(value) > limits.MAX_NESTING_DEPTH:
+        raise BenchError(f"{what} nests tables or lists deeper than "
+                         f"{limits.MAX_NESTING_DEPTH} levels (limit MAX_NESTING_DEPTH)")
+    return value
