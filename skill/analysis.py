@@ -18,7 +18,9 @@ from __future__ import annotations
 
 import copy
 import functools
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import matplotlib
 
@@ -36,6 +38,7 @@ from benchmark.craftworld.rules import NUM_SKILLS, SKILL_NAMES, required_counts
 from benchmark.data.batches import TorchRenderer
 from benchmark.data.generate import demo_block, run_expert
 from benchmark.data.replay import replay_final
+from benchmark.errors import BenchError
 from skill.losses import Decoder, masked_l1, weighted_bce
 
 CELL_ROWS = render.SYMBOLIC_SHAPE[0] - 1  # symbolic rows 0-9 are cells; row 10 is the status
@@ -66,6 +69,14 @@ class AnalysisSettings:
     default decoder width (SkillConfig.decoder_channels) and costs about half of 32"""
     expert_style: str = "reference"
     seed: int = 0
+
+    @classmethod
+    def from_mapping(cls, values: Mapping[str, Any]) -> AnalysisSettings:
+        """From a preset's [analysis] table (unknown settings: a one-line error)."""
+        try:
+            return cls(**values)
+        except TypeError as error:
+            raise BenchError(f"bad analysis settings: {error}") from None
 
 
 def _single_skill_frames(settings: AnalysisSettings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
