@@ -3,8 +3,9 @@
 A suite names its environment (``environment = "navigation"``); the runner, the unit, the suite
 loader and the reports look that name up here and drive the adapter they get through the
 ``Environment`` protocol below, never through an if-chain of names. An adapter is a class whose
-instances hold one environment's data, batches, protocols, evaluation, analysis and unit-key
-identity (benchmark/craftworld/harness.py, benchmark/navigation/harness.py).
+instances hold nothing between calls; they bring one environment's data, batches, protocols,
+evaluation, analysis and unit-key identity (benchmark/craftworld/harness.py,
+benchmark/navigation/harness.py).
 
 Adding an environment is one new module with its adapter and one line in ``BUILT_IN`` (or a
 ``register_environment`` call, for an environment defined outside this package). Built-in
@@ -59,6 +60,15 @@ class Dataset(Protocol):
     @property
     def folder(self) -> Path: ...
     def split_indices(self, split: str) -> np.ndarray: ...
+
+
+class PicturedEpisode(Protocol):
+    """One evaluation episode as pictures (benchmark.rollouts.Episode is one)."""
+
+    frames: np.ndarray
+    """(T, H, W, 3) RGB, every frame it showed"""
+    success: bool
+    length: int
 
 
 Analysis = tuple[dict[str, float], dict[str, "Figure"]]
@@ -123,13 +133,21 @@ class Environment(Protocol[ConfigT, DatasetT, ProtocolT, SettingsT]):
         """One protocol's episodes as the metrics logged under eval/<protocol>/."""
         ...
 
+    def rollout_episodes(self, agent: Agent, dataset: DatasetT, protocol: ProtocolT,
+                         settings: SettingsT, observation: str, count: int
+                         ) -> list[PicturedEpisode]:
+        """``count`` evaluation episodes with every frame they showed as readable RGB pictures
+        (a unit's rollout GIFs); none where the environment draws none."""
+        ...
+
     def supports_analysis(self, agent: Agent) -> bool:
         """Whether ``analyse`` has an analysis for this agent here."""
         ...
 
-    def analyse(self, agent: Agent, observation: str, settings: Mapping[str, Any]
-                ) -> Analysis | None:
-        """The agent's disentanglement analysis in this environment, or None when it has none."""
+    def analyse(self, agent: Agent, observation: str, settings: Mapping[str, Any],
+                dataset_config: ConfigT) -> Analysis | None:
+        """The agent's disentanglement analysis in this environment (its worlds drawn like
+        those of the dataset the agent learnt from), or None when it has none."""
         ...
 
     def key_fields(self) -> dict[str, str]:
@@ -174,8 +192,8 @@ def check_environment(name: str) -> str:
 
 
 def get_environment(name: str) -> Environment[Any, Any, Any, Any]:
-    """A fresh adapter of the environment registered under ``name`` (an adapter may keep the
-    dataset it loaded, so every caller gets its own)."""
+    """The adapter of the environment registered under ``name`` (a new instance each time:
+    adapters hold no state, so that is cheap and never shared by accident)."""
     adapter = _REGISTERED[check_environment(name)]
     if isinstance(adapter, str):
         module, _, attribute = adapter.partition(":")
@@ -184,5 +202,5 @@ def get_environment(name: str) -> Environment[Any, Any, Any, Any]:
 
 
 __all__ = ["BUILT_IN", "DEFAULT_ENVIRONMENT", "Analysis", "DataConfig", "Dataset", "Environment",
-           "check_environment", "environment_names", "get_environment", "register_environment",
-           "unregister_environment"]
+           "PicturedEpisode", "check_environment", "environment_names", "get_environment",
+           "register_environment", "unregister_environment"]

@@ -246,7 +246,7 @@ def _eval_rows(dataset: CraftDataset, observation: str, acceleration: str, quick
                ) -> list[dict]:
     agent = get_agent("cpv-full")(make_config("cpv-full"), observation_shape(observation))
     accelerate(agent, acceleration)
-    agent.model.eval()
+    agent.eval_mode()
     meter = PolicyMeter(agent, observation)
     settings = EvalSettings(episodes_scale=0.1 if quick else 1.0)
     rows = []

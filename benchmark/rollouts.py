@@ -232,15 +232,14 @@ def _caption(text: str, width: int) -> np.ndarray:
     return np.asarray(strip).copy()
 
 
-EPISODE_MAKERS = {"craftworld": craftworld_episodes, "navigation": navigation_episodes}
-
-
 def draw_rollouts(environment: str, agent: Agent, dataset, protocol, settings,
                   observation: str, count: int, folder: Path) -> list[Path]:
     """``count`` episodes of ``protocol`` as GIFs ``<protocol slug>-<k>.gif`` in ``folder``."""
     Path(folder).mkdir(parents=True, exist_ok=True)
-    episodes = EPISODE_MAKERS[environment](agent, dataset, protocol, settings, observation,
-                                           count)
+    from benchmark.environments import get_environment  # its adapter names its pictures
+
+    episodes = get_environment(environment).rollout_episodes(agent, dataset, protocol, settings,
+                                                             observation, count)
     written = []
     for k, episode in enumerate(episodes):
         title = f"{protocol.name} #{k}"

@@ -17,7 +17,7 @@ import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal, Protocol
+from typing import TYPE_CHECKING, Any, Literal, Protocol
 
 import pandas as pd
 import torch
@@ -52,6 +52,11 @@ from benchmark.unit import (
     run_unit,
     torch_threads,
 )
+
+if TYPE_CHECKING:
+    from mlflow.entities import Run
+
+    from benchmark.environments import DataConfig
 
 __all__ = ["AUTO", "CHECKPOINT_POINTER", "Unit", "environment", "plan_units", "run_suite",
            "torch_threads"]
@@ -342,7 +347,8 @@ def _summary_from_store(tracker: Tracker, experiment_id: str, keys: set[str],
 def analyse_run(run_id: str, tracking_uri: str | None = None,
                 settings: dict[str, Any] | None = None) -> dict[str, float]:
     """`bench analyze disentanglement`: rebuild a tracked run's agent from its checkpoint
-    artifact, run its environment's analysis of it and log it into that run."""
+    artifact, run its environment's analysis of it (on worlds drawn like those of the run's
+    dataset) and log it into that run."""
     from mlflow.exceptions import MlflowException
 
     tracker = Tracker(tracking_uri)
@@ -372,6 +378,21 @@ def analyse_run(run_id: str, tracking_uri: str | None = None,
                          "SKILL run (skill, skill-no-ot, skill-fs, ...)")
     observation = run.data.params.get("observation", "image")
     settings = {**(settings or {}), "seed": int(run.data.tags.get("seed", 0))}
-    metrics = log_analysis(tracker, run_id, agent, observation, settings, env)
+    metrics = log_analysis(tracker, run_id, agent, observation, settings, env,
+                           run_dataset_config(env, run))
     return metrics or {}
+
+
+def run_dataset_config(env: Environment, run: Run) -> DataConfig:
+    """The dataset config a tracked run learnt from, as its dataset input recorded it."""
+    inputs = run.inputs.dataset_inputs if run.inputs else []
+    if not inputs:
+        raise BenchError(f"run {run.info.run_id} records no dataset input: its dataset config "
+                         "is unknown")
+    try:
+        values = json.loads(inputs[0].dataset.profile)
+    except (TypeError, ValueError):
+        raise BenchError(f"run {run.info.run_id}: its dataset input's profile is not the "
+                         "dataset config") from None
+    return env.data_config(values)
 

@@ -15,6 +15,7 @@ from PIL import Image
 
 from benchmark import cli
 from benchmark.agents import get_agent, make_config, save_checkpoint
+from benchmark.errors import BenchError
 from benchmark.navigation.core import distance_fields
 from benchmark.navigation.data import NavBatchSampler, NavDataset, NavDatasetConfig, make_dataset
 from benchmark.navigation.grid import GridSettings, quantise
@@ -79,6 +80,7 @@ def test_nav_suite_smoke_end_to_end(tmp_path, tracking_uri, monkeypatch, capsys,
         if run.data.tags["agent"].startswith("skill"):  # the disentanglement analysis
             assert "disentanglement.png" in artifacts
             assert run.data.metrics["analysis/reconstruction_ratio_skill_to_knowledge"] > 0
+    _analyse_again(units, tracking_uri)
     episodes = client.download_artifacts(units[0].info.run_id, "episodes.csv", str(tmp_path))
     table = pd.read_csv(episodes)
     assert {"protocol", "success", "length", "map", "shortest_length"} <= set(table.columns)
@@ -92,6 +94,23 @@ def test_nav_suite_smoke_end_to_end(tmp_path, tracking_uri, monkeypatch, capsys,
                             "0", "--tracking-uri", tracking_uri, "--no-progress")
     assert "procedural" in again and "real-maps" in again  # the summary table
     assert code == 0 and len(client.search_runs([experiment.experiment_id])) == len(runs)
+
+
+def _analyse_again(units: list, tracking_uri: str) -> None:
+    """`bench analyze` asks the registry for a navigation run's analysis: on maps drawn like its
+    dataset's (read back from the run), it repeats the metrics the run logged; a CPV run has
+    none."""
+    from benchmark.runner import analyse_run
+    from benchmark.suites import load_suite, preset_for
+
+    settings = dict(preset_for(load_suite("nav"), "smoke").analysis)
+    skill = next(run for run in units if run.data.tags["agent"] == "skill-fs")
+    again = analyse_run(skill.info.run_id, tracking_uri, settings)
+    assert again and again == pytest.approx(
+        {key: skill.data.metrics[key] for key in again}, rel=1e-5)
+    cpv = next(run for run in units if run.data.tags["agent"] == "cpv-full")
+    with pytest.raises(BenchError, match="needs a SKILL run"):
+        analyse_run(cpv.info.run_id, tracking_uri, settings)
 
 
 def test_nav_suite_without_maps_is_one_line_error(tmp_path, tracking_uri, monkeypatch,

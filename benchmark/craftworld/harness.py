@@ -27,6 +27,7 @@ from benchmark.protocols import (
     run_protocol,
     summarise,
 )
+from benchmark.rollouts import Episode, craftworld_episodes
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -70,13 +71,18 @@ class CraftWorld:
     def summarise(self, episodes: pd.DataFrame) -> dict[str, float]:
         return summarise(episodes)
 
+    def rollout_episodes(self, agent: Agent, dataset: CraftDataset, protocol: Protocol,
+                         settings: EvalSettings, observation: str, count: int
+                         ) -> list[Episode]:
+        return craftworld_episodes(agent, dataset, protocol, settings, observation, count)
+
     def supports_analysis(self, agent: Agent) -> bool:
         """SKILL's own analysis draws CraftWorld demonstrations: the agents that have one."""
         return type(agent).analyse is not Agent.analyse
 
-    def analyse(self, agent: Agent, observation: str, settings: Mapping[str, Any]
-                ) -> tuple[dict[str, float], dict[str, Figure]] | None:
-        return agent.analyse(observation, settings)
+    def analyse(self, agent: Agent, observation: str, settings: Mapping[str, Any],
+                dataset_config: DatasetConfig) -> tuple[dict[str, float], dict[str, Figure]] | None:
+        return agent.analyse(observation, settings)  # its own worlds, whatever the dataset
 
     def key_fields(self) -> dict[str, str]:
         # CraftWorld's keys hold its version only, as they did before environments had names,

@@ -17,6 +17,7 @@ from benchmark.errors import BenchError
 from benchmark.navigation import protocols as nav_protocols
 from benchmark.navigation.data import NavBatchSampler, NavDataset, NavDatasetConfig, make_dataset
 from benchmark.navigation.env import ENV_VERSION
+from benchmark.rollouts import Episode, navigation_episodes
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -28,17 +29,12 @@ class Navigation:
     name, version = "navigation", ENV_VERSION
     protocols: Mapping[str, nav_protocols.NavProtocol] = nav_protocols.PROTOCOLS
 
-    def __init__(self) -> None:
-        self.config: NavDatasetConfig | None = None
-        """the loaded dataset's config (the analysis draws its maps alike)"""
-
     def data_config(self, values: Mapping[str, Any]) -> NavDatasetConfig:
         return NavDatasetConfig.from_dict(dict(values), "the preset's [dataset]")
 
     def load_dataset(self, config: NavDatasetConfig, root: Path, progress: bool
                      ) -> tuple[NavDataset, Path, bool]:
         folder, reused = make_dataset(config, root, progress=progress)
-        self.config = config
         return NavDataset.load(folder), folder, reused
 
     def sampler(self, dataset: NavDataset, split: str, observation: str, device: torch.device,
@@ -72,24 +68,28 @@ class Navigation:
     def summarise(self, episodes: pd.DataFrame) -> dict[str, float]:
         return nav_protocols.summarise(episodes)
 
+    def rollout_episodes(self, agent: Agent, dataset: NavDataset,
+                         protocol: nav_protocols.NavProtocol,
+                         settings: nav_protocols.NavEvalSettings, observation: str, count: int
+                         ) -> list[Episode]:
+        return navigation_episodes(agent, dataset, protocol, settings, observation, count)
+
     def supports_analysis(self, agent: Agent) -> bool:
         """SKILL agents (those with a latent split in two parts) get navigation's own
         disentanglement analysis (SKILL's own would draw CraftWorld demonstrations)."""
         return agent.can_embed and agent.latent_parts() is not None
 
-    def analyse(self, agent: Agent, observation: str, settings: Mapping[str, Any]
+    def analyse(self, agent: Agent, observation: str, settings: Mapping[str, Any],
+                dataset_config: NavDatasetConfig
                 ) -> tuple[dict[str, float], dict[str, Figure]] | None:
-        """Maps drawn like the loaded dataset's (None before one is loaded)."""
-        if not self.supports_analysis(agent) or self.config is None:
+        """On maps drawn like those of ``dataset_config`` (their size, cells and seed)."""
+        if not self.supports_analysis(agent):
             return None
         from benchmark.navigation.analysis import disentanglement
         from skill.analysis import AnalysisSettings
 
-        try:
-            chosen = AnalysisSettings(**settings)
-        except TypeError as error:
-            raise BenchError(f"bad analysis settings: {error}") from None
-        metrics, figure = disentanglement(agent, self.config, chosen)
+        chosen = AnalysisSettings.from_mapping(settings)
+        metrics, figure = disentanglement(agent, dataset_config, chosen)
         return metrics, {"disentanglement.png": figure}
 
     def key_fields(self) -> dict[str, str]:
