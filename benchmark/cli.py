@@ -310,7 +310,7 @@ def _command_perf(args: argparse.Namespace) -> None:
 
 
 def _command_analyze(args: argparse.Namespace) -> None:
-    from benchmark.runner import analyse_run
+    from benchmark.analyze import analyse_run
 
     if args.demonstrations < 10 or not 0 < args.held_out < args.demonstrations:
         raise BenchError(f"--held-out {args.held_out} must be positive and below "

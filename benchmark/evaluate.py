@@ -97,17 +97,13 @@ def open_existing_store(tracking_uri: str | None) -> Tracker:
 def unit_run(tracker: Tracker, source: str) -> tuple[Any, Path | None]:
     """The unit run ``source`` names, and the checkpoint file it was named by: a run id, or a
     work-folder checkpoint ``<unit key>.pt`` (the run: the newest of that unit)."""
-    from mlflow.exceptions import MlflowException
 
     path = Path(source)
     if path.suffix == ".pt" or path.is_file():
         if not path.is_file():
             raise BenchError(f"checkpoint file {path} does not exist")
         return _run_of_key(tracker, path.stem, path), path
-    try:
-        run = tracker.client.get_run(source)
-    except MlflowException:
-        raise BenchError(f"no run {source!r} in {tracker.uri}") from None
+    run = tracker.get_run(source)
     if UNIT_KEY_TAG not in run.data.tags or "agent" not in run.data.tags:
         raise BenchError(f"run {source} is not a unit run of a suite (bench eval evaluates the "
                          "agent runs that `bench run` made)")
@@ -115,9 +111,7 @@ def unit_run(tracker: Tracker, source: str) -> tuple[Any, Path | None]:
 
 
 def _run_of_key(tracker: Tracker, key: str, path: Path) -> Any:
-    experiments = [e.experiment_id for e in tracker.client.search_experiments()]
-    runs = tracker.client.search_runs(experiments, f"tags.`{UNIT_KEY_TAG}` = '{key}'",
-                                      order_by=["attributes.start_time DESC"], max_results=1)
+    runs = tracker.runs_tagged(tracker.experiment_ids(), {UNIT_KEY_TAG: key}, max_results=1)
     if not runs:
         raise BenchError(f"checkpoint file {path}: no unit run in {tracker.uri} has key "
                          f"{key!r} (its name); give the run: bench eval RUN_ID --checkpoint "
@@ -211,13 +205,13 @@ def weights(tracker: Tracker, run: Any, checkpoint: str, named_by: Path | None
     from mlflow.exceptions import MlflowException
 
     artifact = CHECKPOINTS[checkpoint]
-    if artifact not in {item.path for item in tracker.client.list_artifacts(run.info.run_id)}:
+    if artifact not in tracker.artifact_names(run.info.run_id):
         extra = (" (best.pt exists only for units validated during training: "
                  "[train] validate_every)" if checkpoint == "best" else "")
         raise BenchError(f"run {run.info.run_id} has no {artifact} artifact{extra}")
     with tempfile.TemporaryDirectory() as scratch, _quiet_downloads():
         try:
-            path = tracker.client.download_artifacts(run.info.run_id, artifact, scratch)
+            path = tracker.download_artifact(run.info.run_id, artifact, scratch)
         except (MlflowException, OSError) as error:
             raise BenchError(f"run {run.info.run_id}: cannot download {artifact} "
                              f"({str(error).splitlines()[0][:120]})") from None

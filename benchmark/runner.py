@@ -13,17 +13,15 @@ import os
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal, Protocol
+from typing import Literal, Protocol
 
 import pandas as pd
 import torch
 
 import benchmark
-from benchmark.agents import get_agent, load_checkpoint, make_config
 from benchmark.claims import Heartbeat, logged, process_token, run_to_the_end, worker_failures
 from benchmark.errors import BenchError, WorkerFailed
 from benchmark.machine import (
@@ -33,33 +31,26 @@ from benchmark.machine import (
     env_threads,
     usable_cores,
 )
-from benchmark.planning import Environment, Unit, environment, plan_units
-from benchmark.run_records import (
+from benchmark.planning import Unit, environment, plan_units
+from benchmark.storage import remove_abandoned, scratch_directory
+from benchmark.suites import Preset, Suite
+from benchmark.tracking import Tracker, UnitSink
+from benchmark.tracking.layout import KIND_TAG, SUITE_KIND, experiment_name
+from benchmark.tracking.records import (
     describe_experiment,
     log_dataset_input,
     log_suite_results,
     source_tags,
 )
-from benchmark.storage import remove_abandoned, scratch_directory
-from benchmark.suites import DEFAULT_ENVIRONMENT, Preset, Suite
-from benchmark.tracking import UNIT_KEY_TAG, Tracker, UnitSink
 from benchmark.training import TrainSettings, resolve_precision
 from benchmark.unit import (
-    CHECKPOINT_POINTER,
     UnitJob,
     check_checkpoint,
-    log_analysis,
     run_unit,
     torch_threads,
 )
 
-if TYPE_CHECKING:
-    from mlflow.entities import Run
-
-    from benchmark.environments import DataConfig
-
-__all__ = ["AUTO", "CHECKPOINT_POINTER", "Unit", "environment", "plan_units", "run_suite",
-           "torch_threads"]
+__all__ = ["AUTO", "Unit", "environment", "plan_units", "run_suite", "torch_threads"]
 
 DEFAULT_WORK_DIR = Path(".bench")
 AUTO = "auto"
@@ -118,7 +109,7 @@ def run_suite(suite: Suite, preset: Preset, tracking_uri: str | None = None,
                          "(validation_fraction > 0) for imitation accuracy")
     env.check(suite.protocols, preset.observation, eval_settings, data_config)
     tracker = Tracker(tracking_uri, create=False)  # a fresh store is made once input is good
-    experiment = f"skill-bench/{suite.name}"
+    experiment = experiment_name(suite.name)
     dataset, folder, reused = env.load_dataset(data_config, Path(work_dir) / "data", progress)
     # Bad input (a dataset or checkpoint) is refused before this invocation writes to the store.
     found = tracker.find_experiment(experiment)
@@ -146,12 +137,12 @@ def run_suite(suite: Suite, preset: Preset, tracking_uri: str | None = None,
         print(f"bench run: {len(units) - len(todo)} of {len(units)} units already finished, "
               "skipped (--force runs them again)", file=sys.stderr, flush=True)
     if not todo:
-        return _summary_from_store(tracker, experiment_id, keys, env)
+        return tracker.unit_summary(experiment_id, keys, lambda p: env.get_protocol(p).name)
     parallelism = _parallelism(len(todo), workers, threads, cores)
     with (torch_threads(parallelism.threads),
           Heartbeat(tracker.set_tag) as heartbeat,
           tracker.run(experiment_id, f"{suite.name}-{preset.name}",
-                      {**tags, "skill_bench.kind": "suite"}, heartbeat=heartbeat) as parent_id):
+                      {**tags, KIND_TAG: SUITE_KIND}, heartbeat=heartbeat) as parent_id):
         tracker.log_params(parent_id, {"agents": list(dict.fromkeys(u.agent for u in units)),
                                        "seeds": sorted({u.seed for u in units}),
                                        "protocols": list(suite.protocols),
@@ -166,7 +157,8 @@ def run_suite(suite: Suite, preset: Preset, tracking_uri: str | None = None,
                        experiment_id, parent_id, tuple(todo), tags, force, progress,
                        parallelism.threads)
         (executor or LocalExecutor(parallelism.workers)).run(job, UnitSink(tracker, heartbeat))
-        summary = _summary_from_store(tracker, experiment_id, keys, env)
+        summary = tracker.unit_summary(experiment_id, keys,
+                                       lambda p: env.get_protocol(p).name)
         log_suite_results(tracker, parent_id, summary, lambda p: env.get_protocol(p).slug)
     return summary
 
@@ -316,83 +308,3 @@ def _log_reference_results(tracker: Tracker, run_id: str, suite: Suite) -> None:
         path = Path(scratch) / "reference_results.json"
         path.write_text(json.dumps(list(suite.reference_results), indent=2))
         tracker.log_artifact(run_id, path)
-
-
-def _summary_from_store(tracker: Tracker, experiment_id: str, keys: set[str],
-                        env: Environment | None = None) -> pd.DataFrame:
-    """One row per (unit, protocol) of this invocation's units, from the latest FINISHED run
-    of each, read back from MLflow (a --force rerun replaces its unit, it does not add a seed;
-    runs of other presets or configs in the same experiment stay out)."""
-    env = env or environment(DEFAULT_ENVIRONMENT)
-    runs = tracker.finished_runs(experiment_id)
-    rows, seen = [], set()
-    for run in runs:
-        key = run.data.tags.get(UNIT_KEY_TAG)
-        if key is None or key in seen or key not in keys:
-            continue
-        seen.add(key)
-        metrics = run.data.metrics
-        protocols = {k.split("/")[1] for k in metrics if k.startswith("eval/") and
-                     k.count("/") == 2}
-        for protocol in protocols:
-            rows.append({"agent": run.data.tags.get("agent"), "seed": run.data.tags.get("seed"),
-                         "protocol": env.get_protocol(protocol).name,
-                         "success_rate": metrics.get(f"eval/{protocol}/success_rate"),
-                         "episode_length": metrics.get(f"eval/{protocol}/episode_length"),
-                         "imitation_accuracy": metrics.get("eval/imitation_accuracy"),
-                         "episodes": metrics.get(f"eval/{protocol}/episodes")})
-    return pd.DataFrame(rows)
-
-
-def analyse_run(run_id: str, tracking_uri: str | None = None,
-                settings: dict[str, Any] | None = None) -> dict[str, float]:
-    """`bench analyze disentanglement`: rebuild a tracked run's agent from its checkpoint
-    artifact, run its environment's analysis of it (on worlds drawn like those of the run's
-    dataset) and log it into that run."""
-    from mlflow.exceptions import MlflowException
-
-    tracker = Tracker(tracking_uri)
-    try:
-        run = tracker.client.get_run(run_id)
-    except MlflowException:
-        raise BenchError(f"no run {run_id!r} in {tracker.uri}") from None
-    name = run.data.tags.get("agent")
-    if name is None:
-        raise BenchError(f"run {run_id} is not an agent run of a suite (no agent tag)")
-    env = environment(run.data.tags.get("environment", DEFAULT_ENVIRONMENT))
-    agent_class = get_agent(name)
-    with tempfile.TemporaryDirectory() as scratch:
-        try:
-            path = tracker.client.download_artifacts(run_id, "checkpoint.pt", scratch)
-        except (MlflowException, OSError):
-            raise BenchError(f"run {run_id} has no checkpoint.pt artifact") from None
-        try:
-            state = torch.load(path, map_location="cpu", weights_only=True)
-            config, shape = state["config"], tuple(state["observation_shape"])
-        except Exception as error:
-            raise BenchError(f"run {run_id}: unreadable checkpoint ({error!r:.120})") from None
-        agent = agent_class(make_config(name, config), shape, "cpu")
-        load_checkpoint(agent, path)
-    if not env.supports_analysis(agent):
-        raise BenchError(f"run {run_id} is a {name} run; the disentanglement analysis needs a "
-                         "SKILL run (skill, skill-no-ot, skill-fs, ...)")
-    observation = run.data.params.get("observation", "image")
-    settings = {**(settings or {}), "seed": int(run.data.tags.get("seed", 0))}
-    metrics = log_analysis(tracker, run_id, agent, observation, settings, env,
-                           run_dataset_config(env, run))
-    return metrics or {}
-
-
-def run_dataset_config(env: Environment, run: Run) -> DataConfig:
-    """The dataset config a tracked run learnt from, as its dataset input recorded it."""
-    inputs = run.inputs.dataset_inputs if run.inputs else []
-    if not inputs:
-        raise BenchError(f"run {run.info.run_id} records no dataset input: its dataset config "
-                         "is unknown")
-    try:
-        values = json.loads(inputs[0].dataset.profile)
-    except (TypeError, ValueError):
-        raise BenchError(f"run {run.info.run_id}: its dataset input's profile is not the "
-                         "dataset config") from None
-    return env.data_config(values)
-

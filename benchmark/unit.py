@@ -23,14 +23,24 @@ import pandas as pd
 import torch
 
 from benchmark.agents import get_agent, load_checkpoint, make_config, save_checkpoint
-from benchmark.environments import DataConfig
 from benchmark.errors import BenchError
 from benchmark.planning import Environment, Unit, environment
 from benchmark.protocols import imitation_accuracy
-from benchmark.run_records import log_dataset_input
 from benchmark.storage import scratch_directory
 from benchmark.suites import Preset, Suite
-from benchmark.tracking import UNIT_KEY_TAG, UnitSink, eval_metric_key, flatten
+from benchmark.tracking import UnitSink
+from benchmark.tracking.layout import (
+    CHECKPOINT_ARTIFACT,
+    CONFIG_ARTIFACT,
+    EPISODES_ARTIFACT,
+    EVAL_SECONDS,
+    IMITATION_ACCURACY,
+    TRAIN_SECONDS,
+    UNIT_KEY_TAG,
+    eval_metric_key,
+    flatten,
+)
+from benchmark.tracking.records import log_dataset_input
 from benchmark.training import TrainSettings, resolve_precision, train
 
 CHECKPOINT_POINTER = ".pt.txt"
@@ -209,13 +219,12 @@ def _run(job: UnitJob, sink: UnitSink, inputs: Prepared) -> UnitResult:
                                       unit.seed)
         metrics = {eval_metric_key(env.get_protocol(name).slug, k): v
                    for name, r in results.items() for k, v in r.items()}
-        metrics.update({"eval/imitation_accuracy": accuracy,
-                        "time/train_seconds": train_seconds,
-                        "time/eval_seconds": time.perf_counter() - started})
+        metrics.update({IMITATION_ACCURACY: accuracy, TRAIN_SECONDS: train_seconds,
+                        EVAL_SECONDS: time.perf_counter() - started})
         tracker.log_metrics(run_id, metrics, settings.steps)
         _log_artifacts(tracker, run_id, agent, unit, params, episodes)
         log_analysis(tracker, run_id, agent, preset.observation,
-                     {**preset.analysis, "seed": unit.seed}, env, dataset.config)
+                     {**preset.analysis, "seed": unit.seed}, env)
     _keep_checkpoint_once(checkpoint, run_id)
     return UnitResult(job.key, run_id, metrics)
 
@@ -266,10 +275,9 @@ def _keep_checkpoint_once(checkpoint: Path, run_id: str) -> None:
 
 
 def log_analysis(tracker, run_id: str, agent, observation: str, settings: dict[str, Any],
-                 env: Environment, dataset_config: DataConfig) -> dict[str, float] | None:
-    """Run the agent's analysis in its environment (if it has one there), on worlds drawn like
-    those of ``dataset_config``, logged into the run."""
-    result = env.analyse(agent, observation, settings, dataset_config)
+                 env: Environment) -> dict[str, float] | None:
+    """Run the agent's own analysis in its environment (if it has one), logged into the run."""
+    result = env.analyse(agent, observation, settings)
     if result is None:
         return None
     metrics, figures = result
@@ -286,10 +294,10 @@ def _log_artifacts(tracker, run_id: str, agent, unit: Unit, params: dict,
                    episodes: pd.DataFrame) -> None:
     with scratch_directory() as scratch:  # one a SIGKILL leaves is removed by the next run
         folder = Path(scratch)
-        (folder / "config.json").write_text(json.dumps(params, indent=2, sort_keys=True,
-                                                       default=str))
-        episodes.assign(agent=unit.agent, seed=unit.seed).to_csv(folder / "episodes.csv",
+        (folder / CONFIG_ARTIFACT).write_text(json.dumps(params, indent=2, sort_keys=True,
+                                                         default=str))
+        episodes.assign(agent=unit.agent, seed=unit.seed).to_csv(folder / EPISODES_ARTIFACT,
                                                                  index=False)
-        save_checkpoint(agent, folder / "checkpoint.pt")
-        for name in ("config.json", "episodes.csv", "checkpoint.pt"):
+        save_checkpoint(agent, folder / CHECKPOINT_ARTIFACT)
+        for name in (CONFIG_ARTIFACT, EPISODES_ARTIFACT, CHECKPOINT_ARTIFACT):
             tracker.log_artifact(run_id, folder / name)

@@ -15,8 +15,9 @@ import matplotlib.pyplot as plt
 
 from benchmark.errors import BenchError
 from benchmark.protocols import slug
-from benchmark.run_records import REPORT_RUN_TAG
 from benchmark.tracking import Tracker
+from benchmark.tracking.layout import report_experiment_name
+from benchmark.tracking.records import REPORT_RUN_TAG
 from reports import figures
 from reports.aggregates import DEFAULT_REPS
 from reports.store import (
@@ -107,7 +108,7 @@ def write_report(report: Report, folder: Path) -> list[Path]:
 
 
 def _log_report_run(tracker: Tracker, report: Report, folder: Path, parents: list) -> str:
-    experiment = tracker.experiment(f"skill-bench/{report.spec.suite}/reports")
+    experiment = tracker.experiment(report_experiment_name(report.spec.suite))
     tags = {"skill_bench.kind": REPORT_KIND, "suite": report.spec.suite,
             "preset": report.preset,
             "skill_bench.suite_runs": ",".join(p.info.run_id for p in parents)}

@@ -22,9 +22,17 @@ import pandas as pd
 from tqdm import tqdm
 
 from benchmark.errors import BenchError
-from benchmark.tracking import UNIT_KEY_TAG, Tracker
+from benchmark.tracking import Tracker
+from benchmark.tracking.layout import (
+    EPISODES_ARTIFACT,
+    EVAL_SECONDS,
+    IMITATION_ACCURACY,
+    PARENT_TAG,
+    TRAIN_SECONDS,
+    UNIT_KEY_TAG,
+    experiment_name,
+)
 
-EPISODES_ARTIFACT = "episodes.csv"
 RECONSTRUCTION_ARTIFACT = "disentanglement.png"
 NEEDED_COLUMNS = ("protocol", "success", "length")
 CURVE_METRIC = "losses/total"
@@ -61,10 +69,10 @@ def open_store(tracking_uri: str | None) -> Tracker:
 
 
 def _agent_runs(tracker: Tracker, suite: str) -> list:
-    experiment = tracker.client.get_experiment_by_name(f"skill-bench/{suite}")
-    if experiment is None:
+    experiment_id = tracker.find_experiment(experiment_name(suite))
+    if experiment_id is None:
         return []
-    return [run for run in tracker.finished_runs(experiment.experiment_id)
+    return [run for run in tracker.finished_runs(experiment_id)
             if "agent" in run.data.tags and "seed" in run.data.tags]
 
 
@@ -109,10 +117,10 @@ def _newest_key_set(runs: list) -> set[str]:
     """The unit keys of the newest suite run's (parent run's) units: the fallback when the
     suite's current keys cannot be computed."""
     for run in runs:  # newest first
-        parent = run.data.tags.get("mlflow.parentRunId")
+        parent = run.data.tags.get(PARENT_TAG)
         if parent:
             return {r.data.tags[UNIT_KEY_TAG] for r in runs
-                    if r.data.tags.get("mlflow.parentRunId") == parent
+                    if r.data.tags.get(PARENT_TAG) == parent
                     and UNIT_KEY_TAG in r.data.tags}
     return set()
 
@@ -154,7 +162,7 @@ def _quiet_downloads() -> Iterator[None]:
 def _read_episodes(tracker: Tracker, run, scratch: Path) -> pd.DataFrame:
     run_id = run.info.run_id
     try:
-        path = tracker.client.download_artifacts(run_id, EPISODES_ARTIFACT, str(scratch / run_id))
+        path = tracker.download_artifact(run_id, EPISODES_ARTIFACT, scratch / run_id)
     except Exception:
         raise BenchError(f"run {run_id} ({run.data.tags['agent']}, seed "
                          f"{run.data.tags['seed']}) has no {EPISODES_ARTIFACT} artifact") from None
@@ -175,9 +183,9 @@ ANALYSIS_COLUMNS = {
 """runs-table column -> the disentanglement analysis's metric (SKILL runs only)."""
 
 METRIC_COLUMNS = {
-    "imitation_accuracy": "eval/imitation_accuracy",
-    "train_seconds": "time/train_seconds",
-    "eval_seconds": "time/eval_seconds",
+    "imitation_accuracy": IMITATION_ACCURACY,
+    "train_seconds": TRAIN_SECONDS,
+    "eval_seconds": EVAL_SECONDS,
     "samples_per_second": "throughput/samples_per_second",
     **ANALYSIS_COLUMNS,
 }
@@ -199,7 +207,7 @@ def load_results(tracker: Tracker, suite: str, preset: str | None = None,
     runs = _agent_runs(tracker, suite)
     if not runs:
         raise BenchError(f"suite {suite!r} has no finished runs in {tracker.uri} "
-                         f"(experiment skill-bench/{suite}); run `bench run --suite {suite}` "
+                         f"(experiment {experiment_name(suite)}); run `bench run --suite {suite}` "
                          "first")
     chosen = preset or runs[0].data.tags.get("preset", "")
     at_preset = [run for run in runs if run.data.tags.get("preset") == chosen]
@@ -218,8 +226,8 @@ def load_results(tracker: Tracker, suite: str, preset: str | None = None,
     with tempfile.TemporaryDirectory() as scratch, _quiet_downloads():
         tables = [_read_episodes(tracker, run, Path(scratch))
                   for run in tqdm(picked, desc="episode tables", disable=not progress)]
-    parent_ids = dict.fromkeys(run.data.tags.get("mlflow.parentRunId") for run in picked)
-    parents = [tracker.client.get_run(run_id) for run_id in parent_ids if run_id]
+    parent_ids = dict.fromkeys(run.data.tags.get(PARENT_TAG) for run in picked)
+    parents = [tracker.get_run(run_id) for run_id in parent_ids if run_id]
     return SuiteResults(suite, chosen, picked, pd.concat(tables, ignore_index=True),
                         pd.DataFrame([_run_row(run) for run in picked]), parents)
 
@@ -229,7 +237,7 @@ def training_curves(tracker: Tracker, results: SuiteResults,
     """agent, seed, step, value of ``metric`` over training for every reported run."""
     rows = []
     for run in results.runs:
-        for point in tracker.client.get_metric_history(run.info.run_id, metric):
+        for point in tracker.metric_history(run.info.run_id, metric):
             rows.append({"agent": run.data.tags["agent"], "seed": int(run.data.tags["seed"]),
                          "step": point.step, "value": point.value})
     return pd.DataFrame(rows, columns=["agent", "seed", "step", "value"])
@@ -240,9 +248,8 @@ def reconstruction_grid(tracker: Tracker, results: SuiteResults,
     """The reconstruction figure of the first reported run that logged one, downloaded into
     ``folder`` (SKILL runs log it from their disentanglement analysis), and that run."""
     for run in results.runs:
-        names = {item.path for item in tracker.client.list_artifacts(run.info.run_id)}
-        if RECONSTRUCTION_ARTIFACT in names:
+        if RECONSTRUCTION_ARTIFACT in tracker.artifact_names(run.info.run_id):
             with _quiet_downloads():
-                return Path(tracker.client.download_artifacts(
+                return Path(tracker.download_artifact(
                     run.info.run_id, RECONSTRUCTION_ARTIFACT, str(folder))), run
     return None

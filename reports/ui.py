@@ -61,14 +61,15 @@ def _experiment_address(store: str, suite: str | None, port: int) -> str:
     address = f"http://{HOST}:{port}"
     if suite is None:
         return address
+    from benchmark.tracking import experiment_name
     from reports.store import open_store
 
-    experiment = open_store(store).client.get_experiment_by_name(f"skill-bench/{suite}")
+    experiment = open_store(store).experiment_by_name(experiment_name(suite))
     if experiment is None:
         raise BenchError(f"suite {suite!r} has no experiment in {store}")
     # The runs table itself (MLflow 3.18's route), not the experiment's overview page, in the
     # results view `bench run` stored in the experiment (when it did).
-    from benchmark.run_records import SHARED_VIEW_PREFIX, VIEW_KEY
+    from benchmark.tracking.records import SHARED_VIEW_PREFIX, VIEW_KEY
 
     view = f"?viewStateShareKey={VIEW_KEY}" if SHARED_VIEW_PREFIX + VIEW_KEY in experiment.tags \
         else ""

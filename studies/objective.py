@@ -22,7 +22,7 @@ import numpy as np
 
 from benchmark.errors import BenchError
 from benchmark.suites import DEFAULT_ENVIRONMENT
-from benchmark.tracking import flatten
+from benchmark.tracking.layout import KIND_TAG, flatten
 from studies.space import SearchSpace
 
 MLFLOW_RUN_ATTR = "mlflow_run_id"
@@ -76,7 +76,7 @@ def trial_run(tracker, settings: StudySettings, parent_id: str, trial,
     import optuna
 
     tags = {STUDY_NAME_TAG: settings.study_name, TRIAL_NUMBER_TAG: str(trial.number),
-            "skill_bench.kind": "trial", "agent": settings.space.agent,
+            KIND_TAG: "trial", "agent": settings.space.agent,
             "preset": settings.preset}
     try:
         with tracker.run(settings.experiment_id, f"trial-{trial.number}", tags, parent_id,

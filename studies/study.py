@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmark.errors import BenchError
+from benchmark.tracking.layout import KIND_TAG, STUDY_EXPERIMENT
 from studies.objective import (
     FAIL_REASON_ATTR,
     OBJECTIVE_NAME,
@@ -31,8 +32,9 @@ from studies.objective import (
 from studies.space import SearchSpace
 from studies.storage import check_storage, open_storage, redact
 
-EXPERIMENT = "skill-bench/studies"
+EXPERIMENT = STUDY_EXPERIMENT
 STORAGE_TAG = "optuna.storage"
+STUDY_KIND = "study"
 PRUNERS = ("wilcoxon", "median", "none", "threshold:LOW")
 
 
@@ -165,17 +167,15 @@ def _parent_run(tracker, settings: StudySettings, space: SearchSpace,
     """The study's parent run, open while the study runs: a new one (``Tracker.run``), or the
     existing one reopened when the study is resumed. Either carries this process as its owner
     and heartbeat, and ends FINISHED, FAILED on an error or KILLED on Ctrl-C or SIGTERM."""
-    found = tracker.client.search_runs(
-        [settings.experiment_id],
-        filter_string=f"tags.`{STUDY_NAME_TAG}` = '{settings.study_name}' and "
-                      f"tags.`{STORAGE_TAG}` = '{redact(settings.storage)}' and "
-                      "tags.`skill_bench.kind` = 'study'", max_results=1)
+    found = tracker.runs_tagged(settings.experiment_id, {
+        STUDY_NAME_TAG: settings.study_name, STORAGE_TAG: redact(settings.storage),
+        KIND_TAG: STUDY_KIND}, max_results=1)
     if found:
         with _reopened(tracker, found[0].info.run_id, heartbeat) as run_id:
             yield run_id
         return
     tags = {STUDY_NAME_TAG: settings.study_name, STORAGE_TAG: redact(settings.storage),
-            "skill_bench.kind": "study", "agent": space.agent, "preset": settings.preset}
+            KIND_TAG: STUDY_KIND, "agent": space.agent, "preset": settings.preset}
     with tracker.run(settings.experiment_id, f"study-{settings.study_name}", tags,
                      heartbeat=heartbeat) as run_id:
         tracker.log_params(run_id, {"space": asdict(space),
@@ -190,10 +190,7 @@ def _parent_run(tracker, settings: StudySettings, space: SearchSpace,
 def _reopened(tracker, run_id: str, heartbeat=None) -> Iterator[str]:
     """An ended run RUNNING again under this process (owner and heartbeat tags, as
     ``Tracker.run`` gives a new run), ended as ``Tracker.run`` ends its runs."""
-    from benchmark.claims import owner_tags
-
-    tracker.set_tags(run_id, owner_tags())
-    tracker.client.update_run(run_id, status="RUNNING")
+    tracker.reopen(run_id)
     with tracker.ending(run_id, heartbeat):
         yield run_id
 
@@ -241,7 +238,7 @@ def _save_plots(study, tracker, run_id: str) -> list[str]:
                 continue
         figure = np.ravel(axes)[0].figure
         figure.tight_layout()
-        tracker.client.log_figure(run_id, figure, f"plots/{name}")
+        tracker.log_figure(run_id, figure, f"plots/{name}")
         plt.close(figure)
         names.append(name)
     return names

@@ -15,16 +15,16 @@ from pathlib import Path
 
 import pytest
 
-from benchmark.run_records import (
+from benchmark.runner import git_commit, run_suite
+from benchmark.suites import load_preset, load_suite
+from benchmark.tracking import Tracker
+from benchmark.tracking.records import (
     EXPERIMENT_KIND_TAG,
     MODEL_TRAINING,
     NOTE_TAG,
     REPORT_RUN_TAG,
     SUMMARY_ARTIFACT,
 )
-from benchmark.runner import git_commit, run_suite
-from benchmark.suites import load_preset, load_suite
-from benchmark.tracking import Tracker
 from tests.test_ui import free_port, wait_for
 
 # Every test reads one smoke-suite run (and one opens a browser): `make check` runs them.
@@ -171,7 +171,7 @@ def test_finished_units_keep_their_checkpoint_once(smoke_store):
     import torch
 
     from benchmark.agents import get_agent, load_checkpoint, make_config
-    from benchmark.runner import CHECKPOINT_POINTER
+    from benchmark.unit import CHECKPOINT_POINTER
 
     tracker, _, _, children = _suite_runs(smoke_store[0])
     folder = smoke_store[1] / ".bench" / "checkpoints"

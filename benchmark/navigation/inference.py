@@ -98,16 +98,13 @@ def load_run(run_id: str, tracking_uri: str | None = None) -> Policy:
     from benchmark.tracking import Tracker
 
     tracker = Tracker(tracking_uri)
-    try:
-        run = tracker.client.get_run(run_id)
-    except MlflowException:
-        raise BenchError(f"no run {run_id!r} in {tracker.uri}") from None
+    run = tracker.get_run(run_id)
     if run.data.tags.get("environment") != "navigation":
         raise BenchError(f"run {run_id} is not a navigation run")
     cell_size = float(run.data.params.get("data.cell_size", 0.5))
     with tempfile.TemporaryDirectory() as scratch:
         try:
-            path = tracker.client.download_artifacts(run_id, "checkpoint.pt", scratch)
+            path = tracker.download_artifact(run_id, "checkpoint.pt", scratch)
         except (MlflowException, OSError):
             raise BenchError(f"run {run_id} has no checkpoint.pt artifact") from None
         return load_policy(path, cell_size)

@@ -17,7 +17,12 @@ from pathlib import Path
 
 import pandas as pd
 
-from benchmark.tracking import Tracker
+from benchmark.tracking.layout import (
+    SUMMARY_ARTIFACT,
+    mean_imitation_key,
+    mean_success_key,
+)
+from benchmark.tracking.runs import RunWriter
 
 EXPERIMENT_KIND_TAG = "mlflow.experimentKind"
 MODEL_TRAINING = "custom_model_development"
@@ -29,10 +34,6 @@ REPORT_RUN_TAG = "skill_bench.report_run"
 # not part of a shared view in MLflow 3.18, so the suite run carries the means itself.
 VIEW_KEY = "skill-bench-results"
 SHARED_VIEW_PREFIX = "mlflow.sharedViewState."
-SUMMARY_ARTIFACT = "summary.csv"
-AGGREGATE_PREFIX = "mean"
-"""suite-run metrics: mean/<agent>/<protocol slug>/success_rate and mean/<agent>/
-imitation_accuracy, means over seeds (the child runs' eval/... metrics, averaged)"""
 
 
 def source_tags(commit: str, command: str = "bench run") -> dict[str, str]:
@@ -46,15 +47,15 @@ def results_view(agents: list[str], protocol_slugs: list[str]) -> dict:
     and imitation accuracy per agent (the table shows parent rows collapsed, so the parent's
     own metrics are the ones a reader sees at once; a unit's eval/... metrics are on its
     page and in the Columns menu)."""
-    columns = [f"metrics.`{AGGREGATE_PREFIX}/{agent}/{slug}/success_rate`"
+    columns = [f"metrics.`{mean_success_key(agent, slug)}`"
                for agent in agents for slug in protocol_slugs]
-    columns += [f"metrics.`{AGGREGATE_PREFIX}/{agent}/imitation_accuracy`" for agent in agents]
+    columns += [f"metrics.`{mean_imitation_key(agent)}`" for agent in agents]
     columns += ["attributes.`Duration`", "attributes.`Source`", "attributes.`Dataset`"]
     return {"selectedColumns": columns, "orderByKey": "attributes.start_time",
             "orderByAsc": False}
 
 
-def describe_experiment(tracker: Tracker, experiment_id: str, suite: str, description: str,
+def describe_experiment(tracker: RunWriter, experiment_id: str, suite: str, description: str,
                         environment: str, preset: str, agents: list[str],
                         protocol_slugs: list[str]) -> None:
     """Kind, description, tags and results view of a suite's experiment (``preset``: the
@@ -67,11 +68,10 @@ def describe_experiment(tracker: Tracker, experiment_id: str, suite: str, descri
     tags = {EXPERIMENT_KIND_TAG: MODEL_TRAINING, NOTE_TAG: note, "suite": suite,
             "environment": environment, "preset": preset,
             SHARED_VIEW_PREFIX + VIEW_KEY: json.dumps(results_view(agents, protocol_slugs))}
-    for key, value in tags.items():
-        tracker.client.set_experiment_tag(experiment_id, key, value)
+    tracker.set_experiment_tags(experiment_id, tags)
 
 
-def log_dataset_input(tracker: Tracker, run_id: str, folder: Path, digest: str,
+def log_dataset_input(tracker: RunWriter, run_id: str, folder: Path, digest: str,
                       config: dict) -> None:
     """The unit's training data as an MLflow dataset input (name, digest, where it lies)."""
     from mlflow.entities import Dataset, DatasetInput, InputTag
@@ -81,8 +81,8 @@ def log_dataset_input(tracker: Tracker, run_id: str, folder: Path, digest: str,
     entity = Dataset(name=Path(folder).name, digest=digest[:36], source_type="local",
                      source=json.dumps({"uri": Path(folder).resolve().as_uri()}),
                      profile=json.dumps(config, sort_keys=True, default=str)[:10_000])
-    tracker.client.log_inputs(run_id, datasets=[DatasetInput(
-        entity, tags=[InputTag("mlflow.data.context", "train")])])
+    tracker.log_inputs(run_id, [DatasetInput(entity, tags=[InputTag("mlflow.data.context",
+                                                                    "train")])])
 
 
 def aggregate_metrics(summary: pd.DataFrame, slug_of) -> dict[str, float]:
@@ -91,15 +91,15 @@ def aggregate_metrics(summary: pd.DataFrame, slug_of) -> dict[str, float]:
     if summary.empty:
         return metrics
     for (agent, protocol), rows in summary.groupby(["agent", "protocol"], sort=False):
-        metrics[f"{AGGREGATE_PREFIX}/{agent}/{slug_of(protocol)}/success_rate"] = float(
+        metrics[mean_success_key(agent, slug_of(protocol))] = float(
             rows["success_rate"].mean())
     for agent, rows in summary.groupby("agent", sort=False):
-        metrics[f"{AGGREGATE_PREFIX}/{agent}/imitation_accuracy"] = float(
+        metrics[mean_imitation_key(agent)] = float(
             rows.drop_duplicates("seed")["imitation_accuracy"].mean())
     return metrics
 
 
-def log_suite_results(tracker: Tracker, parent_id: str, summary: pd.DataFrame,
+def log_suite_results(tracker: RunWriter, parent_id: str, summary: pd.DataFrame,
                       slug_of) -> None:
     """The suite run's aggregate metrics and its summary table (one row per unit, protocol)."""
     tracker.log_metrics(parent_id, aggregate_metrics(summary, slug_of))

@@ -1,0 +1,52 @@
+"""`bench analyze disentanglement`: a tracked run's agent rebuilt from its checkpoint artifact,
+its environment's analysis of it run and logged into that run."""
+
+from __future__ import annotations
+
+import tempfile
+from typing import Any
+
+import torch
+
+from benchmark.agents import get_agent, load_checkpoint, make_config
+from benchmark.errors import BenchError
+from benchmark.planning import environment
+from benchmark.suites import DEFAULT_ENVIRONMENT
+from benchmark.tracking import Tracker
+from benchmark.tracking.layout import CHECKPOINT_ARTIFACT
+from benchmark.unit import log_analysis
+
+
+def analyse_run(run_id: str, tracking_uri: str | None = None,
+                settings: dict[str, Any] | None = None) -> dict[str, float]:
+    """`bench analyze disentanglement`: rebuild a tracked run's agent from its checkpoint
+    artifact, run its environment's analysis of it and log it into that run."""
+    from mlflow.exceptions import MlflowException
+
+    tracker = Tracker(tracking_uri)
+    run = tracker.get_run(run_id)
+    name = run.data.tags.get("agent")
+    if name is None:
+        raise BenchError(f"run {run_id} is not an agent run of a suite (no agent tag)")
+    env = environment(run.data.tags.get("environment", DEFAULT_ENVIRONMENT))
+    agent_class = get_agent(name)
+    with tempfile.TemporaryDirectory() as scratch:
+        try:
+            path = tracker.download_artifact(run_id, CHECKPOINT_ARTIFACT, scratch)
+        except (MlflowException, OSError):
+            raise BenchError(f"run {run_id} has no {CHECKPOINT_ARTIFACT} artifact") from None
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=True)
+            config, shape = state["config"], tuple(state["observation_shape"])
+        except Exception as error:
+            raise BenchError(f"run {run_id}: unreadable checkpoint ({error!r:.120})") from None
+        agent = agent_class(make_config(name, config), shape, "cpu")
+        load_checkpoint(agent, path)
+    if not env.supports_analysis(agent):
+        raise BenchError(f"run {run_id} is a {name} run; the disentanglement analysis needs a "
+                         "SKILL run (skill, skill-no-ot, skill-fs, ...)")
+    observation = run.data.params.get("observation", "image")
+    settings = {**(settings or {}), "seed": int(run.data.tags.get("seed", 0))}
+    metrics = log_analysis(tracker, run_id, agent, observation, settings, env)
+    return metrics or {}
+
