@@ -13,7 +13,6 @@ import os
 import platform
 import resource
 import sys
-import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -31,6 +30,7 @@ from benchmark.data.stats import (
     format_table,
     pool_expert_statistics,
 )
+from benchmark.storage import scratch_directory
 
 ENV_ID = "SkillBench/CraftWorld-v0"
 BATCH_SIZES = (1, 4, 16, 64, 256, 1024, 4096)
@@ -177,7 +177,7 @@ def _peak_rss_mib(who: int) -> float:
 def _dataset_build(num_samples: int) -> tuple[dict, dict]:
     config = DatasetConfig(num_samples=num_samples)
     rss_before = _peak_rss_mib(resource.RUSAGE_SELF)
-    with tempfile.TemporaryDirectory(prefix="skill-bench-perf-") as scratch:
+    with scratch_directory() as scratch:
         started = time.perf_counter()
         folder = build_dataset(config, Path(scratch) / "dataset", workers=DATASET_WORKERS,
                                progress=False)

@@ -21,12 +21,12 @@ import shutil
 import statistics
 import subprocess
 import sys
-import tempfile
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from benchmark.errors import BenchError
+from benchmark.storage import scratch_directory
 
 POLICIES = ("PASSIVE", "ACTIVE")
 SCENARIOS = {
@@ -143,7 +143,7 @@ def perf_contention(output: Path | None, scenarios: list[str], policies: list[st
                              f"{', '.join(allowed)}")
     cores = usable_cores()
     results = []
-    with tempfile.TemporaryDirectory(prefix="bench-contention-") as scratch_name:
+    with scratch_directory() as scratch_name:
         scratch = Path(scratch_name)
         _build_dataset(scratch / "data", preset)
         for scenario in scenarios:

@@ -10,7 +10,6 @@ import functools
 import json
 import os
 import statistics
-import tempfile
 import time
 from pathlib import Path
 
@@ -30,6 +29,7 @@ from benchmark.data.batches import (
 )
 from benchmark.data.dataset import CraftDataset, DatasetConfig, make_dataset
 from benchmark.protocols import PROTOCOLS, EvalSettings, run_protocol
+from benchmark.storage import scratch_directory
 from benchmark.training import step_in_precision, step_rng
 
 PAPER_PROTOCOLS = [PROTOCOLS[name] for name in ("4-skills", "8-skills", "16-skills", "1,1", "2,2",
@@ -137,7 +137,7 @@ def perf_train(output: Path | None, quick: bool = False, agents: list[str] | Non
     # The peak is a ceiling: measured before and after the steps, the higher one counts.
     peak_runs = {name: [gemm_peak_gflops(getattr(torch, name))] for name in precisions}
     results = []
-    with tempfile.TemporaryDirectory() as scratch:
+    with scratch_directory() as scratch:
         dataset = _small_dataset(Path(scratch), 2000 if quick else 10_000)
         for observation in ("symbolic", "image"):
             samplers = {partners: BatchSampler(dataset, "train", observation, partners=partners)
@@ -229,7 +229,7 @@ def perf_eval(output: Path | None, quick: bool = False,
     time (its encode_task and action_logits calls; the rest is the environments, rendering and
     checks) and its GFLOP/s."""
     results = []
-    with tempfile.TemporaryDirectory() as scratch:
+    with scratch_directory() as scratch:
         dataset = _small_dataset(Path(scratch), 300)
         for observation in ("symbolic",) if quick else ("symbolic", "image"):
             for acceleration in accelerations:

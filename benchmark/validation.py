@@ -34,6 +34,7 @@ from benchmark.data.generate import DemoBlock
 from benchmark.errors import BenchError
 from benchmark.navigation.core import step_cap
 from benchmark.rollouts import navigation_rollout
+from benchmark.storage import scratch_directory
 from benchmark.training import VALIDATION_SCORE, TrainSettings, Validation
 
 VALIDATION_PURPOSE = 3
@@ -163,9 +164,8 @@ def log_best(tracker: Any, run_id: str, validation: Validation | None, step: int
                                                            or 0.0)},
                         step)
     import shutil
-    import tempfile
 
-    with tempfile.TemporaryDirectory() as scratch:
+    with scratch_directory() as scratch:
         copy = Path(scratch) / BEST_ARTIFACT
         shutil.copyfile(validation.best_path, copy)
         tracker.log_artifact(run_id, copy)
