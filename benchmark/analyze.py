@@ -3,24 +3,31 @@ its environment's analysis of it run and logged into that run."""
 
 from __future__ import annotations
 
+import json
 import tempfile
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 
 from benchmark.agents import get_agent, load_checkpoint, make_config
 from benchmark.errors import BenchError
-from benchmark.planning import environment
+from benchmark.planning import Environment, environment
 from benchmark.suites import DEFAULT_ENVIRONMENT
 from benchmark.tracking import Tracker
 from benchmark.tracking.layout import CHECKPOINT_ARTIFACT
 from benchmark.unit import log_analysis
 
+if TYPE_CHECKING:
+    from mlflow.entities import Run
+
+    from benchmark.environments import DataConfig
+
 
 def analyse_run(run_id: str, tracking_uri: str | None = None,
                 settings: dict[str, Any] | None = None) -> dict[str, float]:
     """`bench analyze disentanglement`: rebuild a tracked run's agent from its checkpoint
-    artifact, run its environment's analysis of it and log it into that run."""
+    artifact, run its environment's analysis of it (on worlds drawn like those of the run's
+    dataset) and log it into that run."""
     from mlflow.exceptions import MlflowException
 
     tracker = Tracker(tracking_uri)
@@ -47,6 +54,21 @@ def analyse_run(run_id: str, tracking_uri: str | None = None,
                          "SKILL run (skill, skill-no-ot, skill-fs, ...)")
     observation = run.data.params.get("observation", "image")
     settings = {**(settings or {}), "seed": int(run.data.tags.get("seed", 0))}
-    metrics = log_analysis(tracker, run_id, agent, observation, settings, env)
+    metrics = log_analysis(tracker, run_id, agent, observation, settings, env,
+                           run_dataset_config(env, run))
     return metrics or {}
+
+
+def run_dataset_config(env: Environment, run: Run) -> DataConfig:
+    """The dataset config a tracked run learnt from, as its dataset input recorded it."""
+    inputs = run.inputs.dataset_inputs if run.inputs else []
+    if not inputs:
+        raise BenchError(f"run {run.info.run_id} records no dataset input: its dataset config "
+                         "is unknown")
+    try:
+        values = json.loads(inputs[0].dataset.profile)
+    except (TypeError, ValueError):
+        raise BenchError(f"run {run.info.run_id}: its dataset input's profile is not the "
+                         "dataset config") from None
+    return env.data_config(values)
 

@@ -23,6 +23,7 @@ import pandas as pd
 import torch
 
 from benchmark.agents import get_agent, load_checkpoint, make_config, save_checkpoint
+from benchmark.environments import DataConfig
 from benchmark.errors import BenchError
 from benchmark.planning import Environment, Unit, environment
 from benchmark.protocols import imitation_accuracy
@@ -224,7 +225,7 @@ def _run(job: UnitJob, sink: UnitSink, inputs: Prepared) -> UnitResult:
         tracker.log_metrics(run_id, metrics, settings.steps)
         _log_artifacts(tracker, run_id, agent, unit, params, episodes)
         log_analysis(tracker, run_id, agent, preset.observation,
-                     {**preset.analysis, "seed": unit.seed}, env)
+                     {**preset.analysis, "seed": unit.seed}, env, dataset.config)
     _keep_checkpoint_once(checkpoint, run_id)
     return UnitResult(job.key, run_id, metrics)
 
@@ -275,9 +276,10 @@ def _keep_checkpoint_once(checkpoint: Path, run_id: str) -> None:
 
 
 def log_analysis(tracker, run_id: str, agent, observation: str, settings: dict[str, Any],
-                 env: Environment) -> dict[str, float] | None:
-    """Run the agent's own analysis in its environment (if it has one), logged into the run."""
-    result = env.analyse(agent, observation, settings)
+                 env: Environment, dataset_config: DataConfig) -> dict[str, float] | None:
+    """Run the agent's analysis in its environment (if it has one there), on worlds drawn like
+    those of ``dataset_config``, logged into the run."""
+    result = env.analyse(agent, observation, settings, dataset_config)
     if result is None:
         return None
     metrics, figures = result

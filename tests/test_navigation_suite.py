@@ -100,7 +100,7 @@ def _analyse_again(units: list, tracking_uri: str) -> None:
     """`bench analyze` asks the registry for a navigation run's analysis: on maps drawn like its
     dataset's (read back from the run), it repeats the metrics the run logged; a CPV run has
     none."""
-    from benchmark.runner import analyse_run
+    from benchmark.analyze import analyse_run
     from benchmark.suites import load_suite, preset_for
 
     settings = dict(preset_for(load_suite("nav"), "smoke").analysis)
