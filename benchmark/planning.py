@@ -17,7 +17,7 @@ from benchmark.agents import get_agent, key_config, make_config
 from benchmark.environments import Environment, get_environment
 from benchmark.errors import BenchError
 from benchmark.suites import Preset, Suite
-from benchmark.training import TrainSettings
+from benchmark.training import TrainSettings, key_train
 
 
 def environment(name: str) -> Environment:
@@ -50,6 +50,7 @@ def _key_preset(preset: Preset) -> dict[str, Any]:
     train = values["train"]
     values["train"] = {**train, "precision": train.get("precision",
                                                        TrainSettings.precision)}
+    values["train"] = key_train(values["train"])  # settings that change no result stay out
     return values
 
 

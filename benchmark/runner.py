@@ -49,6 +49,7 @@ from benchmark.unit import (
     run_unit,
     torch_threads,
 )
+from benchmark.unit_evaluation import check_rollout_protocol
 
 __all__ = ["AUTO", "Unit", "environment", "plan_units", "run_suite", "torch_threads"]
 
@@ -108,6 +109,7 @@ def run_suite(suite: Suite, preset: Preset, tracking_uri: str | None = None,
         raise BenchError("the preset's dataset needs a validation split "
                          "(validation_fraction > 0) for imitation accuracy")
     env.check(suite.protocols, preset.observation, eval_settings, data_config)
+    check_rollout_protocol(env, TrainSettings(**preset.train))
     tracker = Tracker(tracking_uri, create=False)  # a fresh store is made once input is good
     experiment = experiment_name(suite.name)
     dataset, folder, reused = env.load_dataset(data_config, Path(work_dir) / "data", progress)

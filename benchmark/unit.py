@@ -23,7 +23,6 @@ import pandas as pd
 import torch
 
 from benchmark.agents import get_agent, load_checkpoint, make_config, save_checkpoint
-from benchmark.environments import DataConfig
 from benchmark.errors import BenchError
 from benchmark.planning import Environment, Unit, environment
 from benchmark.protocols import imitation_accuracy
@@ -42,7 +41,8 @@ from benchmark.tracking.layout import (
     flatten,
 )
 from benchmark.tracking.records import log_dataset_input
-from benchmark.training import TrainSettings, resolve_precision, train
+from benchmark.training import TrainSettings, Validation, resolve_precision, train
+from benchmark.unit_evaluation import UnitExtras
 
 CHECKPOINT_POINTER = ".pt.txt"
 """suffix of the note that replaces a finished unit's work-folder checkpoint"""
@@ -162,10 +162,12 @@ def train_settings(preset: Preset, seed: int, device: torch.device | str) -> Tra
 
 def train_agent(agent, sampler, settings: TrainSettings, checkpoint: Path,
                 log: Callable[[dict[str, float], int], None] | None = None,
-                progress: bool = False) -> float:
-    """The harness's training loop (resuming from ``checkpoint``); returns its seconds."""
+                progress: bool = False, validation: Validation | None = None) -> float:
+    """The harness's training loop (resuming from ``checkpoint``; validating as
+    ``validation`` says); returns its seconds."""
     started = time.perf_counter()
-    train(agent, sampler, settings, checkpoint, log=log, progress=progress)
+    train(agent, sampler, settings, checkpoint, log=log, progress=progress,
+          validation=validation)
     return time.perf_counter() - started
 
 
@@ -198,6 +200,9 @@ def _run(job: UnitJob, sink: UnitSink, inputs: Prepared) -> UnitResult:
             return UnitResult(job.key, None)  # finished, or being run, by another process
         if job.force:
             checkpoint.unlink(missing_ok=True)  # --force trains again, it does not resume
+        # Validation while training, best.pt and rollout pictures (benchmark.unit_evaluation).
+        extras = UnitExtras.plan(env, dataset, job.suite.protocols, settings, unit_eval,
+                                 preset.observation, checkpoint, job.force)
         # A unit resumed after a crash keeps the training record its earlier runs logged.
         tracker.copy_training_history(job.experiment_id, job.key, run_id,
                                       checkpoint_step(checkpoint))
@@ -205,19 +210,21 @@ def _run(job: UnitJob, sink: UnitSink, inputs: Prepared) -> UnitResult:
                   **flatten("eval", unit_eval.to_dict()),
                   **flatten("data", dataset.config.to_dict()),
                   "train.precision_requested": TrainSettings(**preset.train).precision,
-                  "observation": preset.observation, "protocols": list(job.suite.protocols)}
+                  "observation": preset.observation, "protocols": list(job.suite.protocols),
+                  **extras.params()}
         tracker.log_params(run_id, params)
         log_dataset_input(tracker, run_id, getattr(dataset, "folder", job.work_dir / "data"),
                           dataset.config.digest(), dataset.config.to_dict())
         train_seconds = train_agent(agent, samplers["train"], settings, checkpoint,
                                     lambda metrics, step: tracker.log_metrics(run_id, metrics,
                                                                               step),
-                                    job.progress)
+                                    job.progress, extras.validation)
         started = time.perf_counter()
-        episodes, results = evaluate(env, agent, dataset, job.suite.protocols, unit_eval,
+        evaluated = extras.evaluation_agent(agent, unit.seed)  # the last weights, or the best
+        episodes, results = evaluate(env, evaluated, dataset, job.suite.protocols, unit_eval,
                                      preset.observation, job.progress)
-        accuracy = imitation_accuracy(agent, samplers["validation"], preset.imitation_samples,
-                                      unit.seed)
+        accuracy = imitation_accuracy(evaluated, samplers["validation"],
+                                      preset.imitation_samples, unit.seed)
         metrics = {eval_metric_key(env.get_protocol(name).slug, k): v
                    for name, r in results.items() for k, v in r.items()}
         metrics.update({IMITATION_ACCURACY: accuracy, TRAIN_SECONDS: train_seconds,
@@ -225,8 +232,10 @@ def _run(job: UnitJob, sink: UnitSink, inputs: Prepared) -> UnitResult:
         tracker.log_metrics(run_id, metrics, settings.steps)
         _log_artifacts(tracker, run_id, agent, unit, params, episodes)
         log_analysis(tracker, run_id, agent, preset.observation,
-                     {**preset.analysis, "seed": unit.seed}, env, dataset.config)
+                     {**preset.analysis, "seed": unit.seed}, env)
+        extras.log(tracker, run_id, evaluated, dataset)
     _keep_checkpoint_once(checkpoint, run_id)
+    extras.finished(run_id)
     return UnitResult(job.key, run_id, metrics)
 
 
@@ -276,10 +285,9 @@ def _keep_checkpoint_once(checkpoint: Path, run_id: str) -> None:
 
 
 def log_analysis(tracker, run_id: str, agent, observation: str, settings: dict[str, Any],
-                 env: Environment, dataset_config: DataConfig) -> dict[str, float] | None:
-    """Run the agent's analysis in its environment (if it has one there), on worlds drawn like
-    those of ``dataset_config``, logged into the run."""
-    result = env.analyse(agent, observation, settings, dataset_config)
+                 env: Environment) -> dict[str, float] | None:
+    """Run the agent's own analysis in its environment (if it has one), logged into the run."""
+    result = env.analyse(agent, observation, settings)
     if result is None:
         return None
     metrics, figures = result

@@ -94,4 +94,11 @@ class UnitExtras:
         keep_best_once(self.checkpoint, run_id)
 
 
-__all__ = ["ROLLOUT_FOLDER", "UnitExtras"]
+def check_rollout_protocol(env: Any, settings: TrainSettings) -> None:
+    """A preset's rollout_protocol names a protocol of the suite's environment (checked
+    before any run starts, not after a unit has trained)."""
+    if settings.rollout_episodes and settings.rollout_protocol:
+        env.get_protocol(settings.rollout_protocol)
+
+
+__all__ = ["ROLLOUT_FOLDER", "UnitExtras", "check_rollout_protocol"]

@@ -65,11 +65,23 @@ def provenance(results: SuiteResults) -> dict[str, str]:
         "device": ", ".join(sorted(set(runs["device"]) - {""})) or "unknown",
         # Runs stored before precision "auto" carry no tag: they trained in float32.
         "train precision": ", ".join(sorted({tag or "float32" for tag in runs["precision"]})),
+        "test evaluation weights": evaluated_weights(results.runs),
         "wall time of the suite runs": _duration(wall),
         "training time, all units": _duration(float(runs["train_seconds"].sum())),
         "report made on": f"{platform.platform()}, {os.cpu_count()} CPUs, "
                           f"{datetime.now(UTC):%Y-%m-%d %H:%M} UTC",
     }
+
+
+WEIGHTS = {"last": "the last checkpoint (the paper's)",
+           "best": "the best checkpoint on the validation split (eval_checkpoint = best)"}
+
+
+def evaluated_weights(runs: list) -> str:
+    """Which weights the reported runs' test evaluation used (param eval.checkpoint; runs
+    stored before it existed evaluated their last weights)."""
+    used = sorted({run.data.params.get("eval.checkpoint", "last") for run in runs})
+    return "; ".join(WEIGHTS.get(choice, choice) for choice in used)
 
 
 def _save_figures(report: Report, tracker: Tracker, results: SuiteResults,
