@@ -23,6 +23,7 @@ import pandas as pd
 import torch
 
 from benchmark.agents import get_agent, load_checkpoint, make_config, save_checkpoint
+from benchmark.environments import DataConfig
 from benchmark.errors import BenchError
 from benchmark.planning import Environment, Unit, environment
 from benchmark.protocols import imitation_accuracy
@@ -232,7 +233,7 @@ def _run(job: UnitJob, sink: UnitSink, inputs: Prepared) -> UnitResult:
         tracker.log_metrics(run_id, metrics, settings.steps)
         _log_artifacts(tracker, run_id, agent, unit, params, episodes)
         log_analysis(tracker, run_id, agent, preset.observation,
-                     {**preset.analysis, "seed": unit.seed}, env)
+                     {**preset.analysis, "seed": unit.seed}, env, dataset.config)
         extras.log(tracker, run_id, evaluated, dataset)
     _keep_checkpoint_once(checkpoint, run_id)
     extras.finished(run_id)
@@ -285,9 +286,10 @@ def _keep_checkpoint_once(checkpoint: Path, run_id: str) -> None:
 
 
 def log_analysis(tracker, run_id: str, agent, observation: str, settings: dict[str, Any],
-                 env: Environment) -> dict[str, float] | None:
-    """Run the agent's own analysis in its environment (if it has one), logged into the run."""
-    result = env.analyse(agent, observation, settings)
+                 env: Environment, dataset_config: DataConfig) -> dict[str, float] | None:
+    """Run the agent's analysis in its environment (if it has one there), on worlds drawn like
+    those of ``dataset_config``, logged into the run."""
+    result = env.analyse(agent, observation, settings, dataset_config)
     if result is None:
         return None
     metrics, figures = result
