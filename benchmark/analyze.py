@@ -4,7 +4,6 @@ its environment's analysis of it run and logged into that run."""
 from __future__ import annotations
 
 import json
-import tempfile
 from typing import TYPE_CHECKING, Any
 
 import torch
@@ -12,6 +11,7 @@ import torch
 from benchmark.agents import get_agent, load_checkpoint, make_config
 from benchmark.errors import BenchError
 from benchmark.planning import Environment, environment
+from benchmark.storage import scratch_directory
 from benchmark.suites import DEFAULT_ENVIRONMENT
 from benchmark.tracking import Tracker
 from benchmark.tracking.layout import CHECKPOINT_ARTIFACT
@@ -37,7 +37,7 @@ def analyse_run(run_id: str, tracking_uri: str | None = None,
         raise BenchError(f"run {run_id} is not an agent run of a suite (no agent tag)")
     env = environment(run.data.tags.get("environment", DEFAULT_ENVIRONMENT))
     agent_class = get_agent(name)
-    with tempfile.TemporaryDirectory() as scratch:
+    with scratch_directory() as scratch:
         try:
             path = tracker.download_artifact(run_id, CHECKPOINT_ARTIFACT, scratch)
         except (MlflowException, OSError):
@@ -71,4 +71,3 @@ def run_dataset_config(env: Environment, run: Run) -> DataConfig:
         raise BenchError(f"run {run.info.run_id}: its dataset input's profile is not the "
                          "dataset config") from None
     return env.data_config(values)
-

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -209,7 +208,7 @@ def weights(tracker: Tracker, run: Any, checkpoint: str, named_by: Path | None
         extra = (" (best.pt exists only for units validated during training: "
                  "[train] validate_every)" if checkpoint == "best" else "")
         raise BenchError(f"run {run.info.run_id} has no {artifact} artifact{extra}")
-    with tempfile.TemporaryDirectory() as scratch, _quiet_downloads():
+    with scratch_directory() as scratch, _quiet_downloads():
         try:
             path = tracker.download_artifact(run.info.run_id, artifact, scratch)
         except (MlflowException, OSError) as error:

@@ -43,12 +43,7 @@ from benchmark.tracking.records import (
     source_tags,
 )
 from benchmark.training import TrainSettings, resolve_precision
-from benchmark.unit import (
-    UnitJob,
-    check_checkpoint,
-    run_unit,
-    torch_threads,
-)
+from benchmark.unit import UnitJob, check_checkpoint, run_unit, torch_threads
 from benchmark.unit_evaluation import check_rollout_protocol
 
 __all__ = ["AUTO", "Unit", "environment", "plan_units", "run_suite", "torch_threads"]

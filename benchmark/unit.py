@@ -22,7 +22,13 @@ from typing import Any
 import pandas as pd
 import torch
 
-from benchmark.agents import get_agent, load_checkpoint, make_config, save_checkpoint
+from benchmark.agents import (
+    checkpoint_extra,
+    get_agent,
+    load_checkpoint,
+    make_config,
+    save_checkpoint,
+)
 from benchmark.environments import DataConfig
 from benchmark.errors import BenchError
 from benchmark.planning import Environment, Unit, environment
@@ -248,16 +254,12 @@ def check_checkpoint(unit: Unit, path: Path, preset: Preset, shape: tuple[int, i
         return
     agent = build_agent(unit, shape, "cpu")
     try:
-        step = load_checkpoint(agent, path).get("step", 0)
-        steps = TrainSettings(**preset.train).steps
-        # A stored step the preset could not have written (the key holds the preset).
-        if not isinstance(step, int) or isinstance(step, bool) or not 0 <= step <= steps:
-            raise BenchError(f"it holds step {step!r}; allowed: 0..{steps}, the preset's "
-                             "steps")
+        # Its metadata (schema.CheckpointExtra), the step within the preset's steps.
+        checkpoint_extra(load_checkpoint(agent, path), path, TrainSettings(**preset.train).steps)
     except BenchError as error:
-        raise BenchError(f"checkpoint {path} of {unit.agent} seed {unit.seed}: "
-                         f"{str(error).replace(str(path), 'it')} (--force trains afresh)"
-                         ) from None
+        reason = str(error).replace(f"checkpoint {path}: ", "").replace(str(path), "it")
+        raise BenchError(f"checkpoint {path} of {unit.agent} seed {unit.seed}: {reason} "
+                         "(--force trains afresh)") from None
 
 
 def checkpoint_step(path: Path) -> int:
@@ -267,7 +269,7 @@ def checkpoint_step(path: Path) -> int:
         return 0
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
-        return int(state.get("extra", {}).get("step", 0))
+        return checkpoint_extra(state.get("extra", {}), path).get("step", 0)
     except Exception:  # training reports an unreadable checkpoint itself
         return 0
 

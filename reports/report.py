@@ -7,7 +7,6 @@ from __future__ import annotations
 import os
 import platform
 import shutil
-import tempfile
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -15,6 +14,7 @@ import matplotlib.pyplot as plt
 
 from benchmark.errors import BenchError
 from benchmark.protocols import slug
+from benchmark.storage import scratch_directory
 from benchmark.tracking import Tracker
 from benchmark.tracking.layout import report_experiment_name
 from benchmark.tracking.records import REPORT_RUN_TAG
@@ -161,7 +161,7 @@ def make_report(suite: str, out: Path, tracking_uri: str | None = None,
     report.provenance = provenance(results)
     out = Path(out)
     # Built in a scratch folder and copied at the end: a failure leaves the folder untouched.
-    with tempfile.TemporaryDirectory() as scratch:
+    with scratch_directory() as scratch:
         folder = Path(scratch)
         report.figures = _save_figures(report, tracker, results, folder)
         write_report(report, folder)

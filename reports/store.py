@@ -12,7 +12,6 @@ the key set of the newest suite run (``bench run`` invocation) at the preset ins
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -22,6 +21,7 @@ import pandas as pd
 from tqdm import tqdm
 
 from benchmark.errors import BenchError
+from benchmark.storage import scratch_directory
 from benchmark.tracking import Tracker
 from benchmark.tracking.layout import (
     EPISODES_ARTIFACT,
@@ -223,7 +223,7 @@ def load_results(tracker: Tracker, suite: str, preset: str | None = None,
     order = {name: index for index, name in enumerate(agent_order or [])}
     picked.sort(key=lambda run: (order.get(run.data.tags["agent"], len(order)),
                                  run.data.tags["agent"], int(run.data.tags["seed"])))
-    with tempfile.TemporaryDirectory() as scratch, _quiet_downloads():
+    with scratch_directory() as scratch, _quiet_downloads():
         tables = [_read_episodes(tracker, run, Path(scratch))
                   for run in tqdm(picked, desc="episode tables", disable=not progress)]
     parent_ids = dict.fromkeys(run.data.tags.get(PARENT_TAG) for run in picked)

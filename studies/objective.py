@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -21,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmark.errors import BenchError
+from benchmark.storage import scratch_directory
 from benchmark.suites import DEFAULT_ENVIRONMENT
 from benchmark.tracking.layout import KIND_TAG, flatten
 from studies.space import SearchSpace
@@ -211,7 +211,7 @@ def _trained_agent(space: SearchSpace, value: float, seed: int, preset, sampler,
     unit = Unit(space.agent, seed, dataclasses.asdict(_config(space, value)))
     shape = environment(DEFAULT_ENVIRONMENT).observation_shape(preset.observation, None)
     agent = build_agent(unit, shape, "cpu")
-    with tempfile.TemporaryDirectory() as scratch:
+    with scratch_directory() as scratch:
         train_agent(agent, sampler, train_settings(preset, seed, "cpu"),
                     Path(scratch) / "checkpoint.pt", progress=settings.progress)
     return agent

@@ -96,3 +96,20 @@ def test_a_signal_during_a_deferred_block_arrives_after_it():
         os.kill(os.getpid(), signal.SIGINT)
         order.append("the block ran to its end")
     assert order == ["the block ran to its end"]
+
+
+def test_no_temporary_folder_outlives_a_kill_unswept():
+    """Every scratch folder of the packages is storage.scratch_directory's, whose name says
+    whose it is, so the next start removes one a SIGKILL left; tempfile.TemporaryDirectory and
+    mkdtemp would leave theirs in the system's temporary folder for ever. (A reading of the
+    sources, so that a new one cannot slip by; storage.py itself makes the scratch names.)"""
+    root = Path(__file__).resolve().parents[1]
+    offenders = []
+    for package in ("benchmark", "baselines", "skill", "studies", "reports"):
+        for path in sorted((root / package).rglob("*.py")):
+            if path.name == "storage.py":
+                continue
+            for number, line in enumerate(path.read_text().splitlines(), 1):
+                if "TemporaryDirectory(" in line or "mkdtemp(" in line:
+                    offenders.append(f"{path.relative_to(root)}:{number}")
+    assert offenders == []

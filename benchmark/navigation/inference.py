@@ -12,7 +12,6 @@ cell from which the goal can be reached, and the plan says so.
 
 from __future__ import annotations
 
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -33,6 +32,7 @@ from benchmark.navigation.core import (
 from benchmark.navigation.data import FrameRenderer
 from benchmark.navigation.grid import FOUR_NEIGHBOURS, GridSettings, NavGrid, crop, quantise
 from benchmark.navigation.maps import load_map
+from benchmark.storage import scratch_directory
 
 
 @dataclass(frozen=True)
@@ -102,7 +102,7 @@ def load_run(run_id: str, tracking_uri: str | None = None) -> Policy:
     if run.data.tags.get("environment") != "navigation":
         raise BenchError(f"run {run_id} is not a navigation run")
     cell_size = float(run.data.params.get("data.cell_size", 0.5))
-    with tempfile.TemporaryDirectory() as scratch:
+    with scratch_directory() as scratch:
         try:
             path = tracker.download_artifact(run_id, "checkpoint.pt", scratch)
         except (MlflowException, OSError):

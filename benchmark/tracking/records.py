@@ -12,11 +12,11 @@ MLflow 3.18 opens an experiment on its GenAI page unless the experiment carries 
 from __future__ import annotations
 
 import json
-import tempfile
 from pathlib import Path
 
 import pandas as pd
 
+from benchmark.storage import scratch_directory
 from benchmark.tracking.layout import (
     SUMMARY_ARTIFACT,
     mean_imitation_key,
@@ -103,7 +103,7 @@ def log_suite_results(tracker: RunWriter, parent_id: str, summary: pd.DataFrame,
                       slug_of) -> None:
     """The suite run's aggregate metrics and its summary table (one row per unit, protocol)."""
     tracker.log_metrics(parent_id, aggregate_metrics(summary, slug_of))
-    with tempfile.TemporaryDirectory() as scratch:
+    with scratch_directory() as scratch:
         path = Path(scratch) / SUMMARY_ARTIFACT
         summary.to_csv(path, index=False)
         tracker.log_artifact(parent_id, path)
