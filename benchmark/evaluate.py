@@ -17,7 +17,6 @@ a bad count) is one line and exit code 2, before anything is written.
 from __future__ import annotations
 
 import json
-import os
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -34,6 +33,7 @@ from benchmark.runner import environment, git_commit
 from benchmark.storage import scratch_directory
 from benchmark.suites import DEFAULT_ENVIRONMENT
 from benchmark.tracking import UNIT_KEY_TAG, Tracker, flatten, resolve_tracking_uri
+from benchmark.tracking.store import quiet_downloads
 from benchmark.training import MAX_EPISODES
 from benchmark.validation import BEST_ARTIFACT
 
@@ -208,7 +208,7 @@ def weights(tracker: Tracker, run: Any, checkpoint: str, named_by: Path | None
         extra = (" (best.pt exists only for units validated during training: "
                  "[train] validate_every)" if checkpoint == "best" else "")
         raise BenchError(f"run {run.info.run_id} has no {artifact} artifact{extra}")
-    with scratch_directory() as scratch, _quiet_downloads():
+    with scratch_directory() as scratch, quiet_downloads():
         try:
             path = tracker.download_artifact(run.info.run_id, artifact, scratch)
         except (MlflowException, OSError) as error:
@@ -216,20 +216,6 @@ def weights(tracker: Tracker, run: Any, checkpoint: str, named_by: Path | None
                              f"({str(error).splitlines()[0][:120]})") from None
         yield Path(path), f"{checkpoint} (artifact {artifact})"
 
-
-@contextmanager
-def _quiet_downloads() -> Iterator[None]:
-    """No MLflow progress bar for the one checkpoint downloaded (the terminal shows results)."""
-    name = "MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR"
-    before = os.environ.get(name)
-    os.environ[name] = "false"
-    try:
-        yield
-    finally:
-        if before is None:
-            os.environ.pop(name, None)
-        else:
-            os.environ[name] = before
 
 
 def evaluate_run(source: str, tracking_uri: str | None = None, checkpoint: str = "last",

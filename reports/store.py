@@ -11,9 +11,6 @@ the key set of the newest suite run (``bench run`` invocation) at the preset ins
 
 from __future__ import annotations
 
-import os
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -32,6 +29,7 @@ from benchmark.tracking.layout import (
     UNIT_KEY_TAG,
     experiment_name,
 )
+from benchmark.tracking.store import quiet_downloads
 
 RECONSTRUCTION_ARTIFACT = "disentanglement.png"
 NEEDED_COLUMNS = ("protocol", "success", "length")
@@ -144,20 +142,6 @@ def _latest_per_unit(runs: list, preset: str, key_sets: list[set[str]] | None = 
     return list(latest.values())
 
 
-@contextmanager
-def _quiet_downloads() -> Iterator[None]:
-    """MLflow draws a progress bar per artifact download; one bar over all runs is ours."""
-    name = "MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR"
-    before = os.environ.get(name)
-    os.environ[name] = "false"
-    try:
-        yield
-    finally:
-        if before is None:
-            os.environ.pop(name, None)
-        else:
-            os.environ[name] = before
-
 
 def _read_episodes(tracker: Tracker, run, scratch: Path) -> pd.DataFrame:
     run_id = run.info.run_id
@@ -223,7 +207,7 @@ def load_results(tracker: Tracker, suite: str, preset: str | None = None,
     order = {name: index for index, name in enumerate(agent_order or [])}
     picked.sort(key=lambda run: (order.get(run.data.tags["agent"], len(order)),
                                  run.data.tags["agent"], int(run.data.tags["seed"])))
-    with scratch_directory() as scratch, _quiet_downloads():
+    with scratch_directory() as scratch, quiet_downloads():
         tables = [_read_episodes(tracker, run, Path(scratch))
                   for run in tqdm(picked, desc="episode tables", disable=not progress)]
     parent_ids = dict.fromkeys(run.data.tags.get(PARENT_TAG) for run in picked)
@@ -249,7 +233,7 @@ def reconstruction_grid(tracker: Tracker, results: SuiteResults,
     ``folder`` (SKILL runs log it from their disentanglement analysis), and that run."""
     for run in results.runs:
         if RECONSTRUCTION_ARTIFACT in tracker.artifact_names(run.info.run_id):
-            with _quiet_downloads():
+            with quiet_downloads():
                 return Path(tracker.download_artifact(
                     run.info.run_id, RECONSTRUCTION_ARTIFACT, str(folder))), run
     return None
