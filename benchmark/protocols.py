@@ -124,6 +124,20 @@ def _episode_references(dataset: CraftDataset, protocol: Protocol, count: int,
 
 
 @torch.no_grad()
+def encode_references(agent: Agent, render: TorchRenderer, block: Any,
+                      references: np.ndarray) -> tuple[torch.Tensor, list[list[int]]]:
+    """Each episode's task, the sum of its parts' encoded references (plan vectors add up), and
+    the skills its references list, in order; ``references`` holds a row of ``block`` per part."""
+    finals = replay_final(block)
+    task = 0
+    for part in range(references.shape[1]):
+        rows = references[:, part]
+        task = task + agent.encode_task(render(block.initial[rows]), render(finals[rows]))
+    skill_lists = [[int(s) for row in refs for s in block.skills[row] if s >= 0]
+                   for refs in references]
+    return task, skill_lists
+
+
 def run_protocol(agent: Agent, dataset: CraftDataset, protocol: Protocol,
                  settings: EvalSettings, observation: str, progress: bool = False
                  ) -> pd.DataFrame:
@@ -139,14 +153,7 @@ def run_protocol(agent: Agent, dataset: CraftDataset, protocol: Protocol,
     count = settings.episodes(protocol)
     references = _episode_references(dataset, protocol, count, rng)
     block = dataset.test_references[protocol.skills_per_part]
-    finals = replay_final(block)
-
-    task = 0
-    for part in range(protocol.parts):
-        rows = references[:, part]
-        task = task + agent.encode_task(render(block.initial[rows]), render(finals[rows]))
-    skill_lists = [[int(s) for row in refs for s in block.skills[row] if s >= 0]
-                   for refs in references]
+    task, skill_lists = encode_references(agent, render, block, references)
     required = block.events[references].sum(axis=1)
 
     world = CraftWorldBatch(count, keep_images=False)

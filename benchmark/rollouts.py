@@ -27,7 +27,6 @@ from benchmark.craftworld.core import CraftWorldBatch, random_worlds
 from benchmark.craftworld.rules import required_counts
 from benchmark.craftworld.skills import EventInclusionCheck, OrderedSkillCheck
 from benchmark.data.batches import TorchRenderer
-from benchmark.data.replay import replay_final
 from benchmark.errors import BenchError
 from benchmark.evaluation import choose
 from benchmark.navigation.core import NUM_ACTIONS, NavigationBatch, readable_picture, sample_tasks
@@ -35,6 +34,7 @@ from benchmark.navigation.core import step_cap as navigation_step_cap
 from benchmark.navigation.data import HELD_OUT_PURPOSE, FrameRenderer
 from benchmark.navigation.procedural import procedural_grid
 from benchmark.navigation.protocols import real_windows
+from benchmark.protocols import encode_references
 
 FRAME_MS = 120
 """display time of a frame; the last is held LAST_FRAME_MS so that the outcome can be read"""
@@ -74,13 +74,7 @@ def craftworld_episodes(agent: Agent, dataset, protocol, settings, observation: 
     agent.seed_acting(int(rng.integers(2**31)))
     render = TorchRenderer(observation, agent.device)
     references = _references(len(block.initial), protocol.parts, count, rng)
-    finals = replay_final(block)
-    task = 0
-    for part in range(protocol.parts):
-        rows = references[:, part]
-        task = task + agent.encode_task(render(block.initial[rows]), render(finals[rows]))
-    skill_lists = [[int(s) for row in refs for s in block.skills[row] if s >= 0]
-                   for refs in references]
+    task, skill_lists = encode_references(agent, render, block, references)
     world = CraftWorldBatch(count, keep_images=True)
     world.load(random_worlds(rng, count, np.stack([required_counts(s) for s in skill_lists])))
     start = render(world.pack())
