@@ -106,10 +106,7 @@ class RayExecutor:
                 failures.append(_failure(error, unit, job))
                 continue
             done = len(jobs) - len(pending)
-            print(f"unit {done}/{len(jobs)} done: {unit.agent} seed {unit.seed} "
-                  f"({outcome.how}, run {outcome.run_id}, on {outcome.host}, "
-                  f"{outcome.seconds:.0f} s); elapsed {time.monotonic() - started:.0f} s",
-                  file=sys.stderr, flush=True)
+            outcome.announce(done, len(jobs), f"on {outcome.host}", started)
         return failures
 
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import fcntl
+import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -37,6 +38,12 @@ class UnitOutcome:
     """DONE_HERE or DONE_ELSEWHERE"""
     host: str
     seconds: float
+
+    def announce(self, done: int, total: int, where: str, started: float) -> None:
+        """The driver's line when a unit comes back (``where``: the node or task it ran on)."""
+        print(f"unit {done}/{total} done: {self.agent} seed {self.seed} ({self.how}, run "
+              f"{self.run_id}, {where}, {self.seconds:.0f} s); elapsed "
+              f"{time.monotonic() - started:.0f} s", file=sys.stderr, flush=True)
 
 
 def split_job(job: SuiteJob) -> list[UnitJob]:

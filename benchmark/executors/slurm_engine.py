@@ -141,10 +141,7 @@ def _follow(submitted: list, unit_jobs: list[UnitJob]) -> list[str]:
                                 f"log {task.paths.stderr})")
                 continue
             done = len(submitted) - len(pending)
-            print(f"unit {done}/{len(submitted)} done: {unit.agent} seed {unit.seed} "
-                  f"({outcome.how}, run {outcome.run_id}, task {task.job_id}, "
-                  f"{outcome.seconds:.0f} s); elapsed {time.monotonic() - started:.0f} s",
-                  file=sys.stderr, flush=True)
+            outcome.announce(done, len(submitted), f"task {task.job_id}", started)
         if pending:
             time.sleep(_POLL_SECONDS)
     return failures
