@@ -66,8 +66,7 @@ def _with_channels_last_inputs(method: Callable[..., Any]) -> Callable[..., Any]
 
 
 def _run_channels_last(agent: Agent) -> None:
-    # Module.to converts each parameter's data in place: the optimiser keeps its tensors.
-    agent.model.to(memory_format=torch.channels_last)
+    agent.use_memory_format(torch.channels_last)
     # Instance attributes shadow the class's methods, so only this agent changes.
     for name in ("train_step", *ACTING_METHODS):
         setattr(agent, name, _with_channels_last_inputs(getattr(agent, name)))

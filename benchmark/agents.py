@@ -108,6 +108,25 @@ class Agent(abc.ABC):
         """Networks in evaluation mode, before acting, validation or analysis."""
         self.model.eval()
 
+    def scale_learning_rate(self, factor: float) -> None:
+        """Every optimiser group's rate at ``factor`` times the agent's configured rate (a
+        learning-rate schedule's step). The configured rate is kept as the group's
+        ``initial_lr``, so a factor never compounds on the previous one."""
+        for group in self.optimizer.param_groups:
+            group.setdefault("initial_lr", group["lr"])
+            group["lr"] = group["initial_lr"] * factor
+
+    def use_memory_format(self, memory_format: torch.memory_format) -> None:
+        """Every weight laid out in ``memory_format``, in place: the values and the optimiser's
+        tensors stay the same, only their order in memory changes (an acceleration's)."""
+        # Module.to converts each parameter's data in place: the optimiser keeps its tensors.
+        self.model.to(memory_format=memory_format)
+
+    def fresh_copy(self, seed: int) -> Agent:
+        """An untrained agent of the same kind, config, observation shape and device, built
+        with ``seed`` (to load other weights into, e.g. the best validated ones)."""
+        return type(self)(self.config, self.observation_shape, self.device, seed)
+
     @property
     def can_embed(self) -> bool:
         """Whether ``embed`` is implemented: True for agents that override it."""
@@ -122,6 +141,12 @@ class Agent(abc.ABC):
         """(skill size, knowledge size) when ``embed``'s latent is split in those two parts, in
         that order; None when it is not split."""
         return None
+
+    def reconstruction_empty_weight(self) -> float:
+        """The weight of empty (zero) pixels against filled ones in the agent's frame
+        reconstruction losses, for analyses whose decoders rebuild frames from ``embed``'s
+        latent as the agent's own do; 1.0 (every pixel alike) for an agent without decoders."""
+        return 1.0
 
     def analyse(self, observation: str, settings: Mapping[str, Any]) -> (
             tuple[dict[str, float], dict[str, Any]] | None):

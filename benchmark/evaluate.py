@@ -183,7 +183,7 @@ def load_agent(run: Any, checkpoint: Path, device: str) -> Any:
                             int(run.data.tags.get("seed", 0)))
     load_checkpoint(agent, checkpoint)
     accelerate(agent, run.data.params.get("train.acceleration", "plain"))
-    agent.model.eval()
+    agent.eval_mode()
     return agent
 
 

@@ -169,14 +169,10 @@ def step_in_precision(agent: Agent, batch: dict[str, torch.Tensor],
         return agent.train_step(batch)
 
 
-def set_learning_rate(optimizer: torch.optim.Optimizer, schedule: str, step: int,
-                      steps: int) -> None:
-    """The rate of ``step`` from the step alone (so a resumed run repeats an uninterrupted one),
-    as a factor of each group's ``initial_lr`` (the agent's configured rate)."""
-    factor = 1.0 if schedule == "constant" else 0.5 * (1.0 + math.cos(math.pi * step / steps))
-    for group in optimizer.param_groups:
-        group.setdefault("initial_lr", group["lr"])
-        group["lr"] = group["initial_lr"] * factor
+def learning_rate_factor(schedule: str, step: int, steps: int) -> float:
+    """The rate of ``step`` as a factor of the agent's configured rate, from the step alone (so
+    a resumed run repeats an uninterrupted one)."""
+    return 1.0 if schedule == "constant" else 0.5 * (1.0 + math.cos(math.pi * step / steps))
 
 
 def step_rng(seed: int, step: int) -> np.random.Generator:
@@ -215,11 +211,11 @@ def _validate(agent: Agent, validation: Validation, done: int, samples: int,
     val/samples, an x axis for MLflow's charts), kept as best.pt when it beats ``best``.
     The model is put back in training mode; nothing the next train step draws is touched
     (every step reseeds torch and draws its batch from its own generator)."""
-    agent.model.eval()
+    agent.eval_mode()
     try:
         metrics = validation.score(agent)
     finally:
-        agent.model.train()
+        agent.train_mode()
     if log is not None:
         log({**metrics, "val/samples": float(samples)}, done)
     score = float(metrics[VALIDATION_SCORE])
@@ -246,7 +242,7 @@ def train(agent: Agent, sampler: BatchSampler, settings: TrainSettings,
         start_step = int(extra.get("step", 0))
     best = _best_so_far(extra, validation)
     accelerate(agent, settings.acceleration)
-    agent.model.train()
+    agent.train_mode()
     last: dict[str, float] = {}
     window_samples, window_start = 0, time.perf_counter()
     samples_per_second = float("nan")
@@ -256,7 +252,8 @@ def train(agent: Agent, sampler: BatchSampler, settings: TrainSettings,
               unit="step", disable=not progress, leave=False) as bar:
         for step in range(start_step, end_step):
             rng = step_rng(settings.seed, step)
-            set_learning_rate(agent.optimizer, settings.lr_schedule, step, settings.steps)
+            agent.scale_learning_rate(learning_rate_factor(settings.lr_schedule, step,
+                                                           settings.steps))
             metrics = step_in_precision(agent, sampler.batch(rng, settings.batch_size),
                                         precision)
             window_samples += settings.batch_size
@@ -281,5 +278,5 @@ def train(agent: Agent, sampler: BatchSampler, settings: TrainSettings,
                 if best[0] > -math.inf:  # the best so far, for a resumed run to go on from
                     record.update(best_validation=best[0], best_step=best[1])
                 save_checkpoint(agent, checkpoint, extra=record)
-    agent.model.eval()
+    agent.eval_mode()
     return last

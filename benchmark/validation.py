@@ -145,12 +145,12 @@ def evaluation_agent(agent: Agent, settings: TrainSettings, validation: Validati
     the last ones: its checkpoint artifact and its analysis stay the paper's)."""
     if settings.eval_checkpoint != "best" or validation is None:
         return agent
-    best = type(agent)(agent.config, agent.observation_shape, agent.device, seed)
+    best = agent.fresh_copy(seed)
     load_checkpoint(best, validation.best_path)
     from benchmark.acceleration import accelerate
 
     accelerate(best, settings.acceleration)
-    best.model.eval()
+    best.eval_mode()
     return best
 
 

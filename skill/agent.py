@@ -537,6 +537,9 @@ class SkillAgent(Agent):
     def latent_parts(self) -> tuple[int, int]:
         return self.config.skill_size, self.config.latent_dim - self.config.skill_size
 
+    def reconstruction_empty_weight(self) -> float:
+        return self.config.empty_pixel_weight
+
 
 # Variants (spec agents.md section 3): each a registered name with its own defaults.
 

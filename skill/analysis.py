@@ -10,8 +10,8 @@ stands its ceiling: the same analysis of a hand-built, perfectly split encoder o
 frames (hand_built_parts), what this analysis can show at best. Task labels: the 5 skills (the
 paper counts 6 task labels; its task set is not published).
 
-The agent is read through its ``embed``, ``latent_parts()``, ``device`` and
-``observation_shape``; skill.agent runs this module and is not imported by it.
+The agent is read through its ``embed``, ``latent_parts()``, ``reconstruction_empty_weight()``,
+``device`` and ``observation_shape``; skill.agent runs this module and is not imported by it.
 """
 
 from __future__ import annotations
@@ -284,7 +284,7 @@ def disentanglement(agent: Agent, observation: str,
     skill_size, _ = agent.latent_parts()
     labels_t = torch.as_tensor(labels)
     targets = torch.cat([frames_first, frames_last], 1)
-    shape, empty = agent.observation_shape, agent.config.empty_pixel_weight
+    shape, empty = agent.observation_shape, agent.reconstruction_empty_weight()
     metrics, reconstructions = part_metrics(latent[:, :skill_size], latent[:, skill_size:],
                                             labels_t, targets, settings, shape, empty)
     if settings.ceiling:

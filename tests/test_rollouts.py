@@ -34,7 +34,7 @@ def dataset(smoke_dataset) -> CraftDataset:
 def craft_agent():
     agent = get_agent("cpv-full")(make_config("cpv-full", {}), observation_shape("symbolic"),
                                   "cpu", 0)
-    agent.model.eval()
+    agent.eval_mode()
     return agent
 
 
@@ -101,7 +101,7 @@ def test_navigation_rollouts_are_animated_gifs(nav_dataset, tmp_path):
 
     size = nav_dataset.config.grid_size
     agent = get_agent("cpv-full")(make_config("cpv-full", {}), (3, size, size), "cpu", 0)
-    agent.model.eval()
+    agent.eval_mode()
     settings = NavEvalSettings(seed=1)
     episodes = navigation_episodes(agent, nav_dataset, nav_protocol("procedural"), settings,
                                    "image", 2)

@@ -125,7 +125,7 @@ def test_validation_episodes_come_from_the_validation_split(dataset):
     validation = make_validation(environment("craftworld"), blind, ("1,1",), settings,
                                  EvalSettings(seed=0), "symbolic", Path("unused.pt"))
     agent = new_agent()
-    agent.model.eval()
+    agent.eval_mode()
     first, again = validation.score(agent), validation.score(agent)
     assert first == again and set(first) == {"val/1_1/success_rate", VALIDATION_SCORE}
 
@@ -190,7 +190,7 @@ def test_navigation_validation_runs_the_validation_tasks(nav_dataset):
                                  NavEvalSettings(seed=0), "image", Path("unused.pt"))
     agent = get_agent("cpv-full")(make_config("cpv-full", {}),
                                   env.observation_shape("image", nav_dataset), "cpu", 0)
-    agent.model.eval()
+    agent.eval_mode()
     first = validation.score(agent)
     assert set(first) == {VALIDATION_SCORE}
     assert first == validation.score(agent)

@@ -71,7 +71,7 @@ def disentanglement(agent, config: NavDatasetConfig, settings: AnalysisSettings
     for name, part in (("full", latent), ("skill", skill_part), ("knowledge", knowledge_part)):
         loss, pictures[name] = train_decoder(part, targets, train, test, settings,
                                              agent.observation_shape,
-                                             agent.config.empty_pixel_weight, generator)
+                                             agent.reconstruction_empty_weight(), generator)
         metrics[f"analysis/reconstruction_loss_{name}"] = loss
     metrics["analysis/reconstruction_ratio_skill_to_knowledge"] = (
         metrics["analysis/reconstruction_loss_skill"]
