@@ -197,23 +197,26 @@ def _preset_names() -> str:
 
 
 def _with_map_set(suite, preset, map_set: Path | None):
-    """The preset with --map-set as its evaluation's map set (navigation suites only)."""
+    """The preset with --map-set as its evaluation's map set, for suites of an environment
+    whose protocols read one (``Environment.with_map_set``: navigation's real maps)."""
     import dataclasses
+
+    from benchmark.environments import environment_names, get_environment
 
     if map_set is None:
         return preset
-    if suite.environment != "navigation":
-        raise BenchError(f"--map-set is for navigation suites; suite {suite.name!r} is "
-                         f"{suite.environment}")
+    table = get_environment(suite.environment).with_map_set(preset.eval, map_set)
+    if table is None:
+        readers = [name for name in environment_names()
+                   if get_environment(name).with_map_set({}, map_set) is not None]
+        raise BenchError(f"--map-set is for {' or '.join(readers) or 'no'} suites; suite "
+                         f"{suite.name!r} is {suite.environment}")
     if not map_set.is_dir():
         raise BenchError(f"--map-set {map_set}: no such folder (bench maps import --map-set "
                          f"{map_set} FILE.yaml makes one)")
-    from benchmark.navigation.protocols import DEFAULT_MAP_SET
-
-    if Path(preset.eval.get("map_set", DEFAULT_MAP_SET)) == map_set:
-        return preset  # the map set the preset names already: unit keys stay the same
-    # Another map set is another evaluation: it is part of the units' keys, as it should be.
-    return dataclasses.replace(preset, eval={**preset.eval, "map_set": str(map_set)})
+    if table == preset.eval:
+        return preset  # the map set the preset reads already: unit keys stay the same
+    return dataclasses.replace(preset, eval=table)
 
 
 def _command_run(args: argparse.Namespace) -> None:

@@ -28,6 +28,7 @@ if TYPE_CHECKING:
     import pandas as pd
     import torch
     from matplotlib.figure import Figure
+    from pydantic import BaseModel
 
     from benchmark.agents import Agent
     from benchmark.evaluation import EpisodeSettings, EvalProtocol
@@ -74,6 +75,9 @@ class PicturedEpisode(Protocol):
 Analysis = tuple[dict[str, float], dict[str, "Figure"]]
 """an analysis's metrics and its figures by artifact file name"""
 
+PresetTables = dict[str, type["BaseModel"]]
+"""schema models of an environment's own preset tables, by table name ("dataset", "eval")"""
+
 ConfigT = TypeVar("ConfigT", bound=DataConfig)
 DatasetT = TypeVar("DatasetT", bound=Dataset)
 ProtocolT = TypeVar("ProtocolT", bound="EvalProtocol")
@@ -119,6 +123,18 @@ class Environment(Protocol[ConfigT, DatasetT, ProtocolT, SettingsT]):
         """The eval settings of a preset's [eval] table."""
         ...
 
+    def preset_tables(self) -> PresetTables:
+        """The schemas (benchmark.schema.table_model) of a preset's [dataset] and [eval]
+        tables in this environment, that the suite loader checks every preset against."""
+        ...
+
+    def with_map_set(self, eval_table: Mapping[str, Any], map_set: Path
+                     ) -> dict[str, Any] | None:
+        """A preset's [eval] table evaluating on the maps of the folder ``map_set`` (``bench
+        run --map-set``), equal to ``eval_table`` when it reads that folder already; None for
+        an environment whose protocols read no map set."""
+        ...
+
     def check(self, protocols: tuple[str, ...], observation: str, settings: SettingsT,
               dataset_config: ConfigT) -> None:
         """Whatever else must hold before any run starts (BenchError when it does not)."""
@@ -131,6 +147,14 @@ class Environment(Protocol[ConfigT, DatasetT, ProtocolT, SettingsT]):
 
     def summarise(self, episodes: pd.DataFrame) -> dict[str, float]:
         """One protocol's episodes as the metrics logged under eval/<protocol>/."""
+        ...
+
+    def validation_scorer(self, dataset: DatasetT, protocols: tuple[str, ...],
+                          settings: SettingsT, observation: str, episodes: int
+                          ) -> Callable[[Agent], dict[str, float]]:
+        """Validation while training (benchmark.validation): a scorer of ``episodes`` episodes
+        per protocol built from the dataset's validation split, never from test episodes,
+        returning the val/ metrics (``val/success`` among them)."""
         ...
 
     def rollout_episodes(self, agent: Agent, dataset: DatasetT, protocol: ProtocolT,
@@ -202,5 +226,5 @@ def get_environment(name: str) -> Environment[Any, Any, Any, Any]:
 
 
 __all__ = ["BUILT_IN", "DEFAULT_ENVIRONMENT", "Analysis", "DataConfig", "Dataset", "Environment",
-           "PicturedEpisode", "check_environment", "environment_names", "get_environment",
-           "register_environment", "unregister_environment"]
+           "PicturedEpisode", "PresetTables", "check_environment", "environment_names",
+           "get_environment", "register_environment", "unregister_environment"]

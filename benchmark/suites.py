@@ -10,16 +10,14 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from benchmark import limits, schema
-from benchmark.environments import get_environment
+from benchmark.environments import DEFAULT_ENVIRONMENT, get_environment
 from benchmark.errors import BenchError
-from benchmark.schema import ENVIRONMENTS, OBSERVATIONS
+from benchmark.schema import OBSERVATIONS
 
 if TYPE_CHECKING:
     from collections.abc import Callable
 
     from benchmark.evaluation import EvalProtocol
-
-DEFAULT_ENVIRONMENT = ENVIRONMENTS[0]
 
 
 @dataclass(frozen=True)
@@ -150,27 +148,17 @@ def load_preset(name: str, presets: dict[str, Any] | None = None,
 
 
 def preset_table(environment: str) -> type:
-    """The schema of an ``environment``'s presets: schema.preset_model over the tables of the
-    dataclasses its runs are built from (schema.TRAIN, CRAFT_DATASET ... say what each field
-    may hold)."""
+    """The schema of an ``environment``'s presets: schema.preset_model over its own [dataset]
+    and [eval] tables (the registered adapter's ``preset_tables``) and the [train] and
+    [analysis] tables every environment shares (schema.TRAIN ... say what each field may
+    hold)."""
     from benchmark.training import TrainSettings  # here: suites stay light to import
     from skill.analysis import AnalysisSettings
 
-    if environment == "navigation":
-        from benchmark.navigation.data import NavDatasetConfig
-        from benchmark.navigation.protocols import NavEvalSettings
-
-        dataset = schema.table_model(NavDatasetConfig, schema.NAV_DATASET)
-        evaluation = schema.table_model(NavEvalSettings, schema.NAV_EVAL)
-    else:
-        from benchmark.data.dataset import table as dataset_table
-        from benchmark.protocols import EvalSettings
-
-        dataset = dataset_table()
-        evaluation = schema.table_model(EvalSettings, schema.CRAFT_EVAL)
-    return schema.preset_model((("dataset", dataset),
+    own = get_environment(environment).preset_tables()
+    return schema.preset_model((("dataset", own["dataset"]),
                                 ("train", schema.table_model(TrainSettings, schema.TRAIN)),
-                                ("eval", evaluation),
+                                ("eval", own["eval"]),
                                 ("analysis", schema.table_model(AnalysisSettings,
                                                                 schema.ANALYSIS))))
 

@@ -57,13 +57,11 @@ def best_checkpoint(checkpoint: Path) -> Path:
 def make_validation(env: Any, dataset: Any, protocols: tuple[str, ...],
                     settings: TrainSettings, eval_settings: Any, observation: str,
                     checkpoint: Path) -> Validation | None:
-    """The unit's validation (None when ``settings.validate_every`` is 0)."""
+    """The unit's validation (None when ``settings.validate_every`` is 0), scored as its
+    environment says (``Environment.validation_scorer``: CraftWorld's and navigation's below)."""
     if not settings.validate_every:
         return None
-    if env.name == "navigation":
-        score = navigation_scorer(dataset, eval_settings, settings.validation_episodes)
-    else:
-        score = craftworld_scorer(env, dataset, protocols, eval_settings, observation,
+    score = env.validation_scorer(dataset, protocols, eval_settings, observation,
                                   settings.validation_episodes)
     return Validation(settings.validate_every, score, best_checkpoint(checkpoint))
 

@@ -5,12 +5,14 @@ keyed, trained, evaluated and tracked through the same code path as the built-in
 
 from __future__ import annotations
 
+import ast
 import dataclasses
 import hashlib
 import inspect
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import gymnasium as gym
 import pytest
@@ -187,3 +189,83 @@ def test_an_environment_is_imported_when_first_asked_for():
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                             check=True, timeout=120)
     assert result.stdout.split() == ["False", "True"]
+
+
+def test_a_preset_is_checked_against_its_environments_own_tables(line_world):
+    """suites.preset_table asks the registered adapter (preset_tables), so a third environment's
+    presets hold its own [dataset] and [eval] keys and no other environment's."""
+    from benchmark.suites import load_preset
+
+    tiny = {"observation": "image", "dataset": {"num_samples": 16},
+            "eval": {"step_cap": 5, "episode_counts": {"reach": 2}}, "train": {"steps": 2}}
+    preset = load_preset("tiny", {"tiny": tiny}, "line")
+    assert preset.dataset == {"num_samples": 16} and preset.eval["step_cap"] == 5
+    with pytest.raises(BenchError, match="unknown key 'grid_size'"):  # navigation's key
+        load_preset("tiny", {"tiny": {**tiny, "dataset": {"grid_size": 8}}}, "line")
+    with pytest.raises(BenchError, match="unknown key 'step_cap'"):  # the line's key
+        load_preset("tiny", {"tiny": tiny}, "craftworld")
+
+
+def test_validation_is_scored_by_the_environment(line_world, tmp_path):
+    """make_validation asks the adapter's validation_scorer: the line world's refusal comes
+    through, where an if-chain of names would have handed it CraftWorld's scorer."""
+    from benchmark.training import TrainSettings
+    from benchmark.validation import make_validation
+
+    settings = TrainSettings(steps=2, validate_every=1, validation_episodes=2)
+    with pytest.raises(BenchError, match="the line world has no validation"):
+        make_validation(line_world, None, ("reach",), settings, line_world.eval_settings({}),
+                        "image", tmp_path / "unit.pt")
+
+
+def test_only_an_environment_with_map_sets_takes_a_map_set(line_world, tmp_path):
+    from benchmark import cli
+
+    (tmp_path / "maps").mkdir()
+    with pytest.raises(BenchError, match="--map-set is for navigation suites; suite 'line' is "
+                                         "line"):
+        cli._with_map_set(line_suite(), SMOKE, tmp_path / "maps")
+    assert get_environment("navigation").with_map_set({"seed": 1}, tmp_path / "maps") == {
+        "seed": 1, "map_set": str(tmp_path / "maps")}
+    assert get_environment("craftworld").with_map_set({}, tmp_path / "maps") is None
+
+
+HARNESS_PACKAGES = ("benchmark", "reports", "studies")
+ENVIRONMENT_PACKAGES = ("benchmark/craftworld", "benchmark/navigation")
+
+
+def compares_an_environment_name(node: ast.AST, names: tuple[str, ...]) -> bool:
+    """``x == "navigation"``, ``"craftworld" != y``, ``x in ("navigation", ...)``: choosing
+    by an environment's name, which the registry's adapters do instead."""
+    if not isinstance(node, ast.Compare):
+        return False
+    for side in (node.left, *node.comparators):
+        values = side.elts if isinstance(side, ast.Tuple | ast.List | ast.Set) else [side]
+        if any(isinstance(value, ast.Constant) and value.value in names for value in values):
+            return True
+    return False
+
+
+def test_the_name_check_finds_what_it_looks_for():
+    names = ("craftworld", "navigation")
+    found = [compares_an_environment_name(node, names) for source in (
+        "env.name == 'navigation'", "'craftworld' != suite.environment",
+        "environment in ('navigation', 'x')", "name == 'nav'", "env = 'navigation'")
+        for node in ast.walk(ast.parse(source))]
+    assert found.count(True) == 3
+
+
+def test_no_harness_module_chooses_by_environment_name():
+    """Suites, runner, units, validation, the CLI, reports and studies ask the registry; only
+    an environment's own package may name it."""
+    root = Path(__file__).resolve().parent.parent
+    choices = []
+    for package in HARNESS_PACKAGES:
+        for path in sorted((root / package).rglob("*.py")):
+            relative = path.relative_to(root).as_posix()
+            if relative.startswith(ENVIRONMENT_PACKAGES):
+                continue
+            for node in ast.walk(ast.parse(path.read_text())):
+                if compares_an_environment_name(node, tuple(BUILT_IN)):
+                    choices.append(f"{relative}:{node.lineno} {ast.unparse(node)}")
+    assert not choices, "ask the environment's adapter instead:\n" + "\n".join(choices)

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -22,7 +22,9 @@ import numpy as np
 import pandas as pd
 import torch
 
+from benchmark import schema
 from benchmark.agents import Agent
+from benchmark.errors import BenchError
 from benchmark.evaluation import EpisodeSettings, EvalProtocol, choose, lookup_protocol
 from benchmark.evaluation import summarise as summarise_episodes
 from benchmark.sampling import SplitSampler, label_times
@@ -152,6 +154,11 @@ class LineSettings(EpisodeSettings):
     protocols = PROTOCOLS
 
 
+LINE_EVAL = {"episode_counts": schema.EpisodeCounts, "episodes_scale": schema.EpisodesScale,
+             "step_cap": schema.EpisodeSteps}
+"""the bounds of a preset's [eval] here (its counts a TOML table, as in every environment)"""
+
+
 class Line:
     """The adapter the registry hands out (benchmark.environments.Environment)."""
 
@@ -189,6 +196,13 @@ class Line:
     def eval_settings(self, values: Mapping[str, Any]) -> LineSettings:
         return LineSettings.from_mapping(values)
 
+    def preset_tables(self) -> dict[str, type]:
+        return {"dataset": schema.table_model(LineConfig),
+                "eval": schema.table_model(LineSettings, LINE_EVAL)}
+
+    def with_map_set(self, eval_table: Mapping[str, Any], map_set: Path) -> None:
+        return None
+
     def check(self, protocols: tuple[str, ...], observation: str, settings: LineSettings,
               dataset_config: LineConfig) -> None:
         pass
@@ -221,6 +235,11 @@ class Line:
 
     def summarise(self, episodes: pd.DataFrame) -> dict[str, float]:
         return summarise_episodes(episodes)
+
+    def validation_scorer(self, dataset: LineDataset, protocols: tuple[str, ...],
+                          settings: LineSettings, observation: str, episodes: int
+                          ) -> Callable[[Agent], dict[str, float]]:
+        raise BenchError("the line world has no validation during training")
 
     def rollout_episodes(self, agent: Agent, dataset: LineDataset, protocol: EvalProtocol,
                          settings: LineSettings, observation: str, count: int) -> list:

@@ -8,17 +8,19 @@ Module functions are looked up at call time, so that a test may patch
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import pandas as pd
 import torch
 
+from benchmark import schema
 from benchmark.agents import Agent
 from benchmark.craftworld.env import ENV_VERSION
 from benchmark.data.batches import BatchSampler, observation_shape
 from benchmark.data.dataset import CraftDataset, DatasetConfig, make_dataset
+from benchmark.data.dataset import table as dataset_table
 from benchmark.protocols import (
     PROTOCOLS,
     EvalSettings,
@@ -31,6 +33,8 @@ from benchmark.rollouts import Episode, craftworld_episodes
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
+
+    from benchmark.environments import PresetTables
 
 
 class CraftWorld:
@@ -59,6 +63,13 @@ class CraftWorld:
     def eval_settings(self, values: Mapping[str, Any]) -> EvalSettings:
         return EvalSettings.from_mapping(values)
 
+    def preset_tables(self) -> PresetTables:
+        return {"dataset": dataset_table(),
+                "eval": schema.table_model(EvalSettings, schema.CRAFT_EVAL)}
+
+    def with_map_set(self, eval_table: Mapping[str, Any], map_set: Path) -> None:
+        return None  # its worlds are generated: no map set to read
+
     def check(self, protocols: tuple[str, ...], observation: str, settings: EvalSettings,
               dataset_config: DatasetConfig) -> None:
         pass  # the suite and preset loaders have checked everything CraftWorld needs
@@ -70,6 +81,13 @@ class CraftWorld:
 
     def summarise(self, episodes: pd.DataFrame) -> dict[str, float]:
         return summarise(episodes)
+
+    def validation_scorer(self, dataset: CraftDataset, protocols: tuple[str, ...],
+                          settings: EvalSettings, observation: str, episodes: int
+                          ) -> Callable[[Agent], dict[str, float]]:
+        from benchmark.validation import craftworld_scorer
+
+        return craftworld_scorer(self, dataset, protocols, settings, observation, episodes)
 
     def rollout_episodes(self, agent: Agent, dataset: CraftDataset, protocol: Protocol,
                          settings: EvalSettings, observation: str, count: int

@@ -5,13 +5,14 @@ eval/<protocol>/ metrics, the per-episode table) is the same."""
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import pandas as pd
 import torch
 
+from benchmark import schema
 from benchmark.agents import Agent
 from benchmark.errors import BenchError
 from benchmark.navigation import protocols as nav_protocols
@@ -21,6 +22,8 @@ from benchmark.rollouts import Episode, navigation_episodes
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
+
+    from benchmark.environments import PresetTables
 
 OBSERVATION = "image"
 
@@ -51,6 +54,17 @@ class Navigation:
     def eval_settings(self, values: Mapping[str, Any]) -> nav_protocols.NavEvalSettings:
         return nav_protocols.NavEvalSettings.from_mapping(values)
 
+    def preset_tables(self) -> PresetTables:
+        return {"dataset": schema.table_model(NavDatasetConfig, schema.NAV_DATASET),
+                "eval": schema.table_model(nav_protocols.NavEvalSettings, schema.NAV_EVAL)}
+
+    def with_map_set(self, eval_table: Mapping[str, Any], map_set: Path) -> dict[str, Any]:
+        """The real-maps protocol's map set: another folder is another evaluation, part of the
+        units' keys (as it should be); the folder the table reads already keeps them."""
+        current = Path(eval_table.get("map_set", nav_protocols.DEFAULT_MAP_SET))
+        return dict(eval_table) if current == map_set else {**eval_table,
+                                                            "map_set": str(map_set)}
+
     def check(self, names: tuple[str, ...], observation: str,
               settings: nav_protocols.NavEvalSettings, config: NavDatasetConfig) -> None:
         """Up front, before any run starts: the observation, and a usable map set when a
@@ -67,6 +81,14 @@ class Navigation:
 
     def summarise(self, episodes: pd.DataFrame) -> dict[str, float]:
         return nav_protocols.summarise(episodes)
+
+    def validation_scorer(self, dataset: NavDataset, protocols: tuple[str, ...],
+                          settings: nav_protocols.NavEvalSettings, observation: str,
+                          episodes: int) -> Callable[[Agent], dict[str, float]]:
+        """The validation samples' own tasks on their training maps, whatever the protocols."""
+        from benchmark.validation import navigation_scorer
+
+        return navigation_scorer(dataset, settings, episodes)
 
     def rollout_episodes(self, agent: Agent, dataset: NavDataset,
                          protocol: nav_protocols.NavProtocol,
