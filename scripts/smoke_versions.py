@@ -38,7 +38,7 @@ def drop_worktree(path: Path) -> None:
 
 
 def start(code: Path, scratch: Path) -> subprocess.Popen:
-    """One smoke suite run of the checkout ``code``, its own store and work folder in ``scratch``."""
+    """One smoke suite run of the checkout ``code``, its store and work folder in ``scratch``."""
     scratch.mkdir(parents=True)
     command = [sys.executable, "-m", "benchmark.cli", *SMOKE, "--work-dir", str(scratch / "work"),
                "--tracking-uri", f"sqlite:///{scratch / 'mlflow.db'}"]
