@@ -19,6 +19,7 @@ import numpy as np
 import pandas as pd
 import torch
 
+from benchmark import schema
 from benchmark.errors import BenchError
 
 if TYPE_CHECKING:
@@ -59,10 +60,11 @@ def lookup_protocol(protocols: Mapping[str, ProtocolT], name: str, what: str) ->
 
 
 @dataclass(frozen=True)
-class EpisodeSettings:
+class EpisodeSettings(schema.Settings):
     """How an environment's episodes are run, recorded with every result: the fields every
-    environment has. A subclass adds its own fields (all with defaults), names its protocol
-    table and may convert its own TOML tables in ``_from_tables``."""
+    environment has. A subclass adds its own fields (all with defaults) and their bounds
+    (``table_bounds``: benchmark.schema's table of that environment's [eval]), names its
+    protocol table and may convert its own TOML tables in ``_from_tables``."""
 
     episodes_scale: float = 1.0
     """multiplies the reference's episode counts (at least 1 episode each)"""
@@ -72,15 +74,12 @@ class EpisodeSettings:
     """(protocol, episodes) pairs that replace the scaled reference counts"""
     seed: int = 0
 
+    table_bounds: ClassVar[Mapping[str, Any]] = schema.EPISODES
     label: ClassVar[str] = "eval settings"
     """how a one-line error names these settings"""
     protocols: ClassVar[Mapping[str, EvalProtocol]] = {}
     """the environment's protocol table (names in episode_counts must be in it)"""
     protocol_kind: ClassVar[str] = "protocol"
-
-    def __post_init__(self) -> None:
-        if self.episodes_scale <= 0:
-            raise BenchError(f"episodes_scale must be positive, got {self.episodes_scale}")
 
     def episodes(self, protocol: EvalProtocol) -> int:
         fixed = dict(self.episode_counts)
@@ -90,21 +89,18 @@ class EpisodeSettings:
 
     @classmethod
     def from_mapping(cls, values: Mapping[str, Any]) -> Self:
-        """From a preset's [eval] table, where counts (and an environment's own tables) are
-        TOML tables."""
-        values = cls._from_tables(dict(values))
-        if isinstance(values.get("episode_counts"), dict):
-            for name in values["episode_counts"]:
-                lookup_protocol(cls.protocols, name, cls.protocol_kind)
-            values["episode_counts"] = tuple(values["episode_counts"].items())
-        try:
-            return cls(**values)
-        except TypeError as error:
-            raise BenchError(f"bad {cls.label}: {error}") from None
+        """From a preset's [eval] table (schema.Settings.from_dict, named as the harnesses
+        call it)."""
+        return cls.from_dict(values)
 
     @classmethod
     def _from_tables(cls, values: dict[str, Any]) -> dict[str, Any]:
-        """An environment's own TOML tables as its fields hold them (none here)."""
+        """The counts table as (protocol, episodes) pairs, each protocol looked up in the
+        environment's registry (the schema knows no environment's protocols)."""
+        if "episode_counts" in values:
+            for name in values["episode_counts"]:
+                lookup_protocol(cls.protocols, name, cls.protocol_kind)
+            values["episode_counts"] = tuple(values["episode_counts"].items())
         return values
 
     def to_dict(self) -> dict[str, Any]:

@@ -9,7 +9,6 @@ for terabytes of memory or years of compute.
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 from benchmark.errors import BenchError
@@ -62,37 +61,10 @@ MAX_NESTING_DEPTH = 32
 writes or reads is 4); a deeper file is refused, never a RecursionError"""
 
 
-# --- checks of values built in code (files and tables are checked by benchmark.schema) -------
+# --- one integer outside any table (bench eval's --episodes); tables: benchmark.schema -------
 def integer(name: str, value: Any, low: int, high: int) -> int:
     """``value`` if it is an integer (not a bool) in ``low..high``; otherwise a one-line error
     naming the setting, the value and the range allowed."""
     if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
         raise BenchError(f"{name} must be an integer in {low}..{high}, got {value!r:.60}")
     return value
-
-
-def fraction(name: str, value: Any, low: float = 0.0, high: float = 1.0) -> float:
-    """``value`` if it is a finite number in ``[low, high)``."""
-    if (isinstance(value, bool) or not isinstance(value, int | float)
-            or not math.isfinite(value) or not low <= value < high):
-        raise BenchError(f"{name} must be a number in [{low}, {high}), got {value!r:.60}")
-    return float(value)
-
-
-def positive(name: str, value: Any) -> float:
-    """``value`` if it is a finite number above 0."""
-    if (isinstance(value, bool) or not isinstance(value, int | float)
-            or not math.isfinite(value) or value <= 0):
-        raise BenchError(f"{name} must be a finite number above 0, got {value!r:.60}")
-    return float(value)
-
-
-def known_keys(what: str, values: Any, allowed: set[str] | frozenset[str]) -> dict[str, Any]:
-    """``values`` as a dict if it is a table whose keys are all ``allowed``."""
-    if not isinstance(values, dict):
-        raise BenchError(f"{what} must be a table of settings, got {values!r:.60}")
-    unknown = sorted(set(values) - set(allowed))
-    if unknown:
-        raise BenchError(f"{what}: unknown setting {unknown[0]!r:.60}; allowed: "
-                         f"{', '.join(sorted(allowed))}")
-    return dict(values)

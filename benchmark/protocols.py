@@ -16,6 +16,7 @@ import pandas as pd
 import torch
 from tqdm import tqdm
 
+from benchmark import schema
 from benchmark.agents import Agent
 from benchmark.craftworld.core import CraftWorldBatch, random_worlds
 from benchmark.craftworld.rules import required_counts
@@ -37,7 +38,6 @@ from benchmark.evaluation import summarise as summarise_episodes
 
 # The reference's step caps, keyed by the total number of skills of an episode.
 STEP_CAPS = {1: 90, 2: 90, 4: 160, 8: 280, 16: 550}
-CRITERIA = ("inclusion", "ordered")
 
 
 @dataclass(frozen=True)
@@ -82,13 +82,8 @@ class EvalSettings(EpisodeSettings):
     step_caps: tuple[tuple[int, int], ...] = tuple(STEP_CAPS.items())
     """(total skills, step cap) pairs"""
 
+    table_bounds = schema.CRAFT_EVAL
     protocols = PROTOCOLS
-
-    def __post_init__(self) -> None:
-        if self.criterion not in CRITERIA:
-            raise BenchError(f"unknown criterion {self.criterion!r}; allowed: "
-                             f"{', '.join(CRITERIA)}")
-        super().__post_init__()
 
     def cap(self, total_skills: int) -> int:
         caps = dict(self.step_caps)
@@ -99,8 +94,10 @@ class EvalSettings(EpisodeSettings):
 
     @classmethod
     def _from_tables(cls, values: dict[str, Any]) -> dict[str, Any]:
-        if isinstance(values.get("step_caps"), dict):
-            values["step_caps"] = tuple((int(k), int(v)) for k, v in values["step_caps"].items())
+        """The caps table (its keys, numbers of skills, are text in TOML) as pairs."""
+        values = super()._from_tables(values)
+        if "step_caps" in values:
+            values["step_caps"] = tuple((int(k), v) for k, v in values["step_caps"].items())
         return values
 
     def to_dict(self) -> dict[str, Any]:

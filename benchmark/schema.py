@@ -9,8 +9,11 @@ the file, the key path, the bad value and what is allowed (the limit too, where 
 
 The models only check: callers keep the tables they read (unit keys and logged params are
 computed from those, so they do not change for any valid input) and build their dataclasses
-from them. The allowed choices (learning-rate schedules, precisions, criteria ...) are defined
-here and imported by the modules that act on them.
+from them. A settings dataclass (``Settings``: TrainSettings, the eval settings, the dataset
+configs) names its table's bounds and rules and is checked against them whenever it is made,
+from a file or in code, so no module keeps a hand-written check of its own values. The allowed
+choices (learning-rate schedules, precisions, criteria ...) are defined here and imported by
+the modules that act on them.
 
 This module sits low in the house (it imports only ``limits`` and ``errors``) so that dataset,
 agent and map code can use it without an import cycle.
@@ -20,9 +23,9 @@ import dataclasses
 import math
 import types
 import typing
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from functools import cache
-from typing import Annotated, Any, Literal, Union
+from typing import Annotated, Any, ClassVar, Literal, Self, Union
 
 from pydantic import (
     AfterValidator,
@@ -152,17 +155,19 @@ NAV_DATASET = {  # navigation's [dataset]: benchmark.navigation.data.NavDatasetC
 ProtocolName = Annotated[str, Field(min_length=1, max_length=100)]
 EpisodeCounts = Annotated[dict[ProtocolName, Episodes], Field(max_length=100)]
 EpisodesScale = number(gt=0, le=limits.MAX_EPISODES_SCALE, limit="MAX_EPISODES_SCALE")
+EPISODES = {  # what every environment's [eval] holds: benchmark.evaluation.EpisodeSettings
+    "episodes_scale": EpisodesScale, "greedy": bool, "episode_counts": EpisodeCounts,
+    "seed": Seed,
+}
 CRAFT_EVAL = {  # [eval]: benchmark.protocols.EvalSettings (its pairs written as TOML tables)
-    "episodes_scale": EpisodesScale, "greedy": bool, "criterion": Literal[CRITERIA],
+    **EPISODES, "criterion": Literal[CRITERIA],
     "step_caps": dict[Annotated[str, Field(pattern=r"^[1-9][0-9]{0,2}$"),
                                 Allowed("a number of skills, 1 to 999")], EpisodeSteps],
-    "episode_counts": EpisodeCounts, "seed": Seed,
 }
 NAV_EVAL = {  # navigation's [eval]: benchmark.navigation.protocols.NavEvalSettings
-    "episodes_scale": EpisodesScale, "episode_counts": EpisodeCounts, "greedy": bool,
-    "step_cap_factor": number(gt=0, le=1000), "step_cap_floor": EpisodeSteps,
+    **EPISODES, "step_cap_factor": number(gt=0, le=1000), "step_cap_floor": EpisodeSteps,
     "map_set": Annotated[str, Field(min_length=1, max_length=4096)],
-    "min_free": integer(1, limits.MAX_GRID_CELLS ** 2), "seed": Seed,
+    "min_free": integer(1, limits.MAX_GRID_CELLS ** 2),
 }
 ANALYSIS = {  # [analysis]: skill.analysis.AnalysisSettings
     "demonstrations": Samples, "held_out": Samples, "probe_steps": Steps,
@@ -172,6 +177,7 @@ ANALYSIS = {  # [analysis]: skill.analysis.AnalysisSettings
 }
 
 
+# Rules between the keys of one table (each raises ValueError, which ``validated`` words).
 def min_skills_first(table: Any) -> None:
     """A CraftWorld dataset's rule between two keys."""
     if table.min_skills > table.max_skills:
@@ -179,22 +185,33 @@ def min_skills_first(table: Any) -> None:
                          f"allowed: 1 <= min_skills <= max_skills <= {MAX_SKILL_LIST}")
 
 
+def best_needs_validation(table: Any) -> None:
+    """[train]: the best checkpoint exists only where validation picks it."""
+    if table.eval_checkpoint == "best" and not table.validate_every:
+        raise ValueError("eval_checkpoint 'best' needs validation during training "
+                         "(validate_every > 0)")
+
+
 _TABLE_MODELS: dict[tuple, type[BaseModel]] = {}
+_NO_BOUNDS: Mapping[str, Any] = types.MappingProxyType({})
 
 
 def table_model(config_class: type, bounds: Mapping[str, Any] | None = None,
-                rules: tuple = (), lax: bool = False) -> type[BaseModel]:
+                lax: bool = False) -> type[BaseModel]:
     """The schema of a dataclass's table: its fields and defaults, each field of the type
-    ``bounds`` gives it or else of the type (bounds included, as ``Annotated`` types such as
-    ``schema.Width``) the dataclass declares; ``rules`` check relations between fields (each
-    raises ValueError). Unknown keys are refused; ``lax`` lets text stand for numbers."""
-    key = (config_class, id(bounds), rules, lax)  # the bounds are this module's constants
+    ``bounds`` (default: the class's ``table_bounds``) gives it or else of the type (bounds
+    included, as ``Annotated`` types such as ``schema.Width``) the dataclass declares; the
+    class's ``table_rules`` check relations between fields. Unknown keys are refused; ``lax``
+    lets text stand for numbers."""
+    if bounds is None:
+        bounds = getattr(config_class, "table_bounds", _NO_BOUNDS)
+    key = (config_class, id(bounds), lax)  # the bounds are this module's constants
     if key not in _TABLE_MODELS:
-        _TABLE_MODELS[key] = _build_table_model(config_class, bounds or {}, rules, lax)
+        _TABLE_MODELS[key] = _build_table_model(config_class, bounds, lax)
     return _TABLE_MODELS[key]
 
 
-def _build_table_model(config_class: type, bounds: Mapping[str, Any], rules: tuple,
+def _build_table_model(config_class: type, bounds: Mapping[str, Any],
                        lax: bool) -> type[BaseModel]:
     hints = typing.get_type_hints(config_class, include_extras=True)
     chosen = dict(bounds)
@@ -203,6 +220,7 @@ def _build_table_model(config_class: type, bounds: Mapping[str, Any], rules: tup
         default = item.default if item.default is not dataclasses.MISSING else (
             item.default_factory() if item.default_factory is not dataclasses.MISSING else ...)
         fields[item.name] = (chosen.get(item.name, hints[item.name]), default)
+    rules = getattr(config_class, "table_rules", ())
     validators = {f"rule_{index}": model_validator(mode="after")(_rule(rule))
                   for index, rule in enumerate(rules)}
     return create_model(f"{config_class.__name__}Table", __config__=LAX if lax else STRICT,
@@ -215,6 +233,45 @@ def _rule(rule: Any) -> Any:
         return self
 
     return check
+
+
+class Settings:
+    """A frozen dataclass of settings that a table holds (a preset's [train], [eval] or
+    [dataset], a manifest's config), checked against that table's schema whenever one is made,
+    read from a file or built in code: ``table_bounds`` say what each field may hold (fields
+    they leave out keep their declared type, strictly), ``table_rules`` relate fields. Made
+    once per run, unit or evaluation, never per step or episode, so the check costs nothing
+    that counts."""
+
+    table_bounds: ClassVar[Mapping[str, Any]] = _NO_BOUNDS
+    table_rules: ClassVar[tuple[Callable[[Any], None], ...]] = ()
+    label: ClassVar[str] = "settings"
+    """how a one-line error names settings built in code"""
+
+    def __post_init__(self) -> None:
+        validated(self.table(), self.to_dict(), self.label)
+
+    @classmethod
+    def table(cls) -> type[BaseModel]:
+        """The schema of the table these settings are read from."""
+        return table_model(cls)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The settings as their table holds them."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: Any, what: str | None = None, at: str = "") -> Self:
+        """Settings from a table, checked as the file holds it: one line naming ``what`` (the
+        file; default: ``label``) and the key path below ``at`` when it is not allowed."""
+        validated(cls.table(), values, what or cls.label, at)
+        return cls(**cls._from_tables(dict(values)))
+
+    @classmethod
+    def _from_tables(cls, values: dict[str, Any]) -> dict[str, Any]:
+        """A checked table's values as the fields hold them (its lists and tables as
+        tuples, for a subclass that has some)."""
+        return values
 
 
 def agent_config_model(config_class: type, lax: bool = False) -> type[BaseModel]:

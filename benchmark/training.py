@@ -12,7 +12,7 @@ import functools
 import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -20,8 +20,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from benchmark import limits
-from benchmark.acceleration import accelerate, check_acceleration
+from benchmark import schema
+from benchmark.acceleration import accelerate
 from benchmark.agents import LATER_FIELD, Agent, load_checkpoint, save_checkpoint
 from benchmark.data.batches import BatchSampler
 from benchmark.errors import BenchError
@@ -30,12 +30,11 @@ MetricSink = Callable[[dict[str, float], int], None]
 NOT_IN_KEY = "changes_no_result"
 """TrainSettings field metadata: what the field sets is drawn or saved, never computed into a
 metric (rollout pictures), so it is never part of a unit key."""
-EVAL_CHECKPOINTS = ("last", "best")
 MAX_EPISODES = 100_000
 
 
 @dataclass(frozen=True)
-class TrainSettings:
+class TrainSettings(schema.Settings):
     steps: int = 1000
     """optimiser updates"""
     batch_size: int = 256
@@ -72,32 +71,11 @@ class TrainSettings:
     rollout_protocol: str = field(default="", metadata={NOT_IN_KEY: True})
     """the protocol those episodes follow ('': the suite's protocol of the fewest skills)"""
 
-    def __post_init__(self) -> None:
-        check_acceleration(self.acceleration)
-        self._check_evaluation()
-        if self.precision not in PRECISIONS:
-            raise BenchError(f"unknown precision {self.precision!r}; allowed: "
-                             f"{', '.join(PRECISIONS)}")
-        for name in ("steps", "batch_size", "checkpoint_every", "log_every"):
-            if getattr(self, name) < 1:
-                raise BenchError(f"{name} must be a positive integer, got {getattr(self, name)}")
-        if self.lr_schedule not in LR_SCHEDULES:
-            raise BenchError(f"unknown lr_schedule {self.lr_schedule!r}; allowed: "
-                             f"{', '.join(LR_SCHEDULES)}")
-
-    def _check_evaluation(self) -> None:
-        limits.integer("validate_every", self.validate_every, 0, 10**9)
-        limits.integer("validation_episodes", self.validation_episodes, 1, MAX_EPISODES)
-        limits.integer("rollout_episodes", self.rollout_episodes, 0, 16)
-        if self.eval_checkpoint not in EVAL_CHECKPOINTS:
-            raise BenchError(f"unknown eval_checkpoint {self.eval_checkpoint!r}; allowed: "
-                             f"{', '.join(EVAL_CHECKPOINTS)}")
-        if self.eval_checkpoint == "best" and not self.validate_every:
-            raise BenchError("eval_checkpoint 'best' needs validation during training "
-                             "(validate_every > 0)")
-
-    def to_dict(self) -> dict:
-        return asdict(self)
+    # What each field may hold and the rule between eval_checkpoint and validate_every:
+    # benchmark.schema's [train] table, checked whenever settings are made (schema.Settings).
+    table_bounds = schema.TRAIN
+    table_rules = (schema.best_needs_validation,)
+    label = "train settings"
 
 
 def key_train(values: dict[str, Any]) -> dict[str, Any]:

@@ -81,7 +81,7 @@ def test_auto_is_the_default_and_unknown_precisions_are_refused():
     for bad in ("float16", "fp32", "", "AUTO"):
         with pytest.raises(BenchError, match=rf"unknown precision '{bad}'; allowed: auto, "):
             resolve_precision(bad, "cpu")
-        with pytest.raises(BenchError, match="unknown precision"):
+        with pytest.raises(BenchError, match=rf"precision = '{bad}'; allowed: one of 'auto', "):
             TrainSettings(precision=bad)
 
 

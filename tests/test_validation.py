@@ -142,13 +142,15 @@ def test_validation_protocols_follow_the_training_lists():
 def test_train_settings_for_validation_are_checked():
     with pytest.raises(BenchError, match="eval_checkpoint 'best' needs validation"):
         TrainSettings(eval_checkpoint="best")
-    with pytest.raises(BenchError, match="unknown eval_checkpoint 'first'"):
+    with pytest.raises(BenchError, match="eval_checkpoint = 'first'; allowed: one of 'last', "
+                                         "'best'"):
         TrainSettings(eval_checkpoint="first", validate_every=5)
-    with pytest.raises(BenchError, match=r"validate_every must be an integer in 0\.\."):
+    with pytest.raises(BenchError, match=r"validate_every = -1; allowed: an integer in 0\.\."):
         TrainSettings(validate_every=-1)
-    with pytest.raises(BenchError, match=r"validation_episodes must be an integer in 1\.\."):
+    with pytest.raises(BenchError, match=r"validation_episodes = 0; allowed: an integer in "
+                                         r"1\.\.100000 \(limit MAX_EPISODES\)"):
         TrainSettings(validation_episodes=0)
-    with pytest.raises(BenchError, match=r"rollout_episodes must be an integer in 0\.\.16"):
+    with pytest.raises(BenchError, match=r"rollout_episodes = 99; allowed: an integer in 0\.\.16"):
         TrainSettings(rollout_episodes=99)
 
 

@@ -9,15 +9,13 @@ stored as initial state plus actions; frames are replayed through the batched co
 from __future__ import annotations
 
 import contextlib
-import hashlib
-import json
 import multiprocessing
 import signal
 import zipfile
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from tqdm import tqdm
@@ -26,6 +24,7 @@ from benchmark import schema
 from benchmark.craftworld.env import ENV_VERSION
 from benchmark.data import generate
 from benchmark.data.generate import ROLES, DemoBlock
+from benchmark.dataset_config import DatasetSettings
 from benchmark.errors import BenchError
 from benchmark.storage import (
     building,
@@ -46,7 +45,7 @@ DATA_FILES = ("train.npz", "test_references.npz")
 
 
 @dataclass(frozen=True)
-class DatasetConfig:
+class DatasetConfig(DatasetSettings):
     """Everything that decides a dataset's content (its hash names the cache folder)."""
 
     num_samples: int = 50_000
@@ -65,9 +64,12 @@ class DatasetConfig:
     """list lengths n of the test references"""
     seed: int = 0
 
-    def __post_init__(self) -> None:
-        # Built in code (bench data make, studies) as well as from files: the schema checks both.
-        schema.validated(table(), self.to_dict(), "dataset config")
+    # Built in code (bench data make, studies) as well as from files: the schema checks both.
+    table_bounds = schema.CRAFT_DATASET
+    table_rules = (schema.min_skills_first,)
+    label = "dataset config"
+    versions: ClassVar[Mapping[str, Any]] = {"format": FORMAT_VERSION,
+                                             "generator": GENERATOR_VERSION, "env": ENV_VERSION}
 
     def to_dict(self) -> dict:
         values = asdict(self)
@@ -75,22 +77,15 @@ class DatasetConfig:
         return values
 
     @classmethod
-    def from_dict(cls, values: Any, what: str = "dataset", at: str = "") -> DatasetConfig:
-        """A config from a table of settings (a preset's [dataset], a manifest's config),
-        checked against its schema (``table``): one line naming ``what`` when it is not."""
-        schema.validated(table(), values, what, at)
-        return cls(**{key: tuple(value) if key == "test_lengths" else value
-                      for key, value in values.items()})
-
-    def digest(self) -> str:
-        canonical = json.dumps({"format": FORMAT_VERSION, "generator": GENERATOR_VERSION,
-                                "env": ENV_VERSION, **self.to_dict()}, sort_keys=True)
-        return hashlib.sha256(canonical.encode()).hexdigest()[:16]
+    def _from_tables(cls, values: dict[str, Any]) -> dict[str, Any]:
+        if "test_lengths" in values:
+            values["test_lengths"] = tuple(values["test_lengths"])
+        return values
 
 
 def table() -> type:
     """The schema of a [dataset] table and a manifest's config (schema.CRAFT_DATASET)."""
-    return schema.table_model(DatasetConfig, schema.CRAFT_DATASET, (schema.min_skills_first,))
+    return DatasetConfig.table()
 
 
 # --- building ------------------------------------------------------------------------------

@@ -14,17 +14,18 @@ A dataset folder holds ``manifest.json`` (config, counts, sha256 of each file) a
 
 from __future__ import annotations
 
-import hashlib
-import json
 import zipfile
-from dataclasses import asdict, dataclass, fields
+from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from benchmark import limits
+from benchmark import schema
+from benchmark.dataset_config import DatasetSettings
 from benchmark.errors import BenchError
 from benchmark.navigation.core import MOVES, expert_paths, sample_tasks
 from benchmark.navigation.env import ENV_VERSION
@@ -52,7 +53,7 @@ HELD_OUT_PURPOSE = 2
 
 
 @dataclass(frozen=True)
-class NavDatasetConfig:
+class NavDatasetConfig(DatasetSettings):
     """Everything that decides a navigation dataset's content (its hash names the folder)."""
 
     num_samples: int = 50_000
@@ -68,30 +69,11 @@ class NavDatasetConfig:
     validation_fraction: float = 0.05
     seed: int = 0
 
-    def __post_init__(self) -> None:
-        limits.integer("num_samples", self.num_samples, 1, limits.MAX_DATASET_SAMPLES)
-        # Skill partners need another map than their sample's.
-        limits.integer("num_maps", self.num_maps, 2, limits.MAX_MAPS)
-        limits.integer("grid_size", self.grid_size, 4, limits.MAX_GRID_CELLS)
-        limits.integer("min_distance", self.min_distance, 1, 2 * limits.MAX_GRID_CELLS)
-        limits.positive("cell_size", self.cell_size)
-        GridSettings(cell_size=self.cell_size)
-        limits.fraction("validation_fraction", self.validation_fraction)
-        limits.integer("seed", self.seed, 0, limits.MAX_SEED - 1)  # the split hashes seed + 1
-
-    @classmethod
-    def from_dict(cls, values: dict, what: str = "navigation dataset") -> NavDatasetConfig:
-        """A config from a table of settings: unknown settings are one-line errors."""
-        return cls(**limits.known_keys(what, values, {f.name for f in fields(cls)}))
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    def digest(self) -> str:
-        canonical = json.dumps({"format": FORMAT_VERSION, "generator": GENERATOR_VERSION,
-                                "env": f"navigation-{ENV_VERSION}", **self.to_dict()},
-                               sort_keys=True)
-        return hashlib.sha256(canonical.encode()).hexdigest()[:16]
+    table_bounds = schema.NAV_DATASET
+    label = "navigation dataset config"
+    versions: ClassVar[Mapping[str, Any]] = {"format": FORMAT_VERSION,
+                                             "generator": GENERATOR_VERSION,
+                                             "env": f"navigation-{ENV_VERSION}"}
 
     @property
     def grid_settings(self) -> GridSettings:
@@ -284,12 +266,9 @@ def build_dataset(config: NavDatasetConfig, folder: Path, progress: bool = True)
 
 
 def read_manifest(folder: Path, verify: bool = True) -> dict:
-    manifest = read_manifest_object(folder, "navigation dataset")
+    manifest = read_manifest_object(folder, "navigation dataset")  # it holds a config table
     path = Path(folder) / "manifest.json"
-    try:
-        config = NavDatasetConfig.from_dict(manifest["config"], f"{path}: config")
-    except KeyError as error:
-        raise BenchError(f"{path}: not a navigation manifest ({error})") from None
+    config = NavDatasetConfig.from_dict(manifest["config"], str(path), "config")
     if (manifest.get("format_version") != FORMAT_VERSION
             or manifest.get("config_hash") != config.digest()):
         raise BenchError(f"{path}: format or config hash does not match this version")

@@ -20,6 +20,7 @@ import pandas as pd
 import torch
 from tqdm import tqdm
 
+from benchmark import schema
 from benchmark.agents import Agent
 from benchmark.errors import BenchError
 from benchmark.evaluation import EpisodeSettings, EvalProtocol, choose, lookup_protocol
@@ -61,14 +62,10 @@ class NavEvalSettings(EpisodeSettings):
     min_free: int = 20
     """a real map's window needs this many connected free cells"""
 
+    table_bounds = schema.NAV_EVAL
     label = "navigation eval settings"
     protocols = PROTOCOLS
     protocol_kind = "navigation protocol"
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        if self.step_cap_factor <= 0 or self.step_cap_floor < 1:
-            raise BenchError("step_cap_factor must be positive and step_cap_floor at least 1")
 
 
 def map_set_files(folder: str | Path) -> list[Path]:
