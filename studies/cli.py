@@ -7,6 +7,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from benchmark import executors
 from benchmark.cli_values import int_csv
 
 # name -> (default agent, field, low, high, log): the paper's two knobs.
@@ -34,8 +35,11 @@ def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--study-name", help="resume a study by its name (default from the "
                         "search)")
     parser.add_argument("--n-trials", type=int, default=10, help="trials in this invocation")
-    parser.add_argument("--timeout", type=float, help="seconds per worker")
-    parser.add_argument("--workers", type=int, default=1, help="local processes")
+    parser.add_argument("--timeout", type=float,
+                        help="seconds per worker (with an engine: no trial starts after that)")
+    parser.add_argument("--workers", type=int,
+                        help="local processes (default 1; with --executor ray or slurm the "
+                        "engine runs as many trials at once as it has room for)")
     parser.add_argument("--pruner", default="wilcoxon",
                         help="wilcoxon, median, none or threshold:LOW")
     parser.add_argument("--sampler-seed", type=int, default=0,
@@ -45,6 +49,7 @@ def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--work-dir", type=Path, default=Path(".bench"),
                         help="datasets and checkpoints (default .bench)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    executors.add_arguments(parser)  # --executor local|ray|slurm: where the trials run
 
 
 def register(commands: argparse._SubParsersAction) -> None:
@@ -78,6 +83,7 @@ def _command_study(args: argparse.Namespace) -> None:
     from studies.space import search_space
     from studies.study import run_study
 
+    options = executors.options_from(args)
     space = search_space(args.agent, args.field, args.low, args.high, args.log)
     kind = args.study_kind if args.study_kind in STUDIES else args.field
     name = args.study_name or f"{kind}-{args.agent}-{args.preset}"
@@ -87,8 +93,9 @@ def _command_study(args: argparse.Namespace) -> None:
         torch.set_num_threads(args.threads)
     result = run_study(space, args.preset, [p for p in args.protocols.split(",") if p.strip()],
                        args.seeds, args.storage, name, args.tracking_uri,
-                       args.n_trials, args.timeout, args.workers, args.work_dir, args.pruner,
-                       args.sampler_seed, args.threads, not args.no_progress)
+                       args.n_trials, args.timeout, 1 if args.workers is None else args.workers,
+                       executors.work_dir(args), args.pruner, args.sampler_seed, args.threads,
+                       not args.no_progress, options)
     print(f"study {result.study_name} (preset {result.preset}): {result.trials} trials in the "
           f"storage; MLflow parent run {result.parent_run_id}")
     if result.best_value is None:

@@ -17,6 +17,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -29,13 +30,16 @@ from studies.objective import (
     Objective,
     StudySettings,
 )
+from studies.search import make_pruner, make_sampler
 from studies.space import SearchSpace
 from studies.storage import check_storage, open_storage, redact
+
+if TYPE_CHECKING:
+    from benchmark.executors.options import ExecutorOptions
 
 EXPERIMENT = STUDY_EXPERIMENT
 STORAGE_TAG = "optuna.storage"
 STUDY_KIND = "study"
-PRUNERS = ("wilcoxon", "median", "none", "threshold:LOW")
 
 
 @dataclass(frozen=True)
@@ -50,36 +54,6 @@ class StudyResult:
     tied: int = 0
     """how many completed trials share one value when all of them do (0: they differ, or
     fewer than two completed): a "best" of tied trials is only the first of them"""
-
-
-def make_pruner(name: str):
-    """wilcoxon (instances compared with the best trial's), median, none, or threshold:LOW
-    (prune any trial whose reported success falls below LOW)."""
-    import optuna
-
-    if name == "wilcoxon":
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-            return optuna.pruners.WilcoxonPruner(p_threshold=0.1)
-    if name == "median":
-        return optuna.pruners.MedianPruner(n_startup_trials=2)
-    if name == "none":
-        return optuna.pruners.NopPruner()
-    if name.startswith("threshold:"):
-        try:
-            return optuna.pruners.ThresholdPruner(lower=float(name.split(":", 1)[1]))
-        except ValueError:
-            pass
-    raise BenchError(f"unknown pruner {name!r}; allowed: {', '.join(PRUNERS)}")
-
-
-def make_sampler(seed: int, worker: int, trials_before: int, workers: int):
-    """TPE, seeded per worker and per resumption: the same seed everywhere would make every
-    worker (and every resumed run) start from the same random points."""
-    import optuna
-
-    entropy = np.random.SeedSequence([seed, worker, trials_before]).generate_state(1)[0]
-    return optuna.samplers.TPESampler(seed=int(entropy), constant_liar=workers > 1)
 
 
 def _worker(settings: StudySettings, parent_id: str, worker: int, workers: int,
@@ -296,7 +270,8 @@ def all_tied(study) -> int:
 
 def _check_inputs(protocols: list[str], seeds: list[int], storage: str, study_name: str,
                   n_trials: int, timeout: float | None, workers: int, pruner: str,
-                  threads: int, tracking_uri: str | None) -> tuple[str, ...]:
+                  threads: int, tracking_uri: str | None,
+                  executor: str = "local") -> tuple[str, ...]:
     """Every check that can fail on bad input, before anything is written; returns the
     protocols' names."""
     from benchmark.protocols import get_protocol
@@ -314,7 +289,7 @@ def _check_inputs(protocols: list[str], seeds: list[int], storage: str, study_na
         raise BenchError(f"study name {study_name!r}: use letters, digits, '.', '_' and '-'")
     make_pruner(pruner)
     check_storage(storage)
-    if workers > 1 and storage.startswith("sqlite:"):
+    if (workers > 1 or executor != "local") and storage.startswith("sqlite:"):
         warnings.warn("several workers on one SQLite file can hit 'database is locked'; a "
                       "journal file (--storage study.log) is the safer choice", RuntimeWarning,
                       stacklevel=2)
@@ -326,17 +301,23 @@ def run_study(space: SearchSpace, preset: str, protocols: list[str], seeds: list
               storage: str, study_name: str, tracking_uri: str | None = None,
               n_trials: int = 10, timeout: float | None = None, workers: int = 1,
               work_dir: Path = Path(".bench"), pruner: str = "wilcoxon",
-              sampler_seed: int = 0, threads: int = 1, progress: bool = True) -> StudyResult:
-    """Run (or resume) a study; every input is checked before anything is written."""
+              sampler_seed: int = 0, threads: int = 1, progress: bool = True,
+              executor: ExecutorOptions | None = None) -> StudyResult:
+    """Run (or resume) a study; every input is checked, and the engine of ``executor``
+    joined, before anything is written. Its trials run in ``workers`` processes here, or
+    (``executor`` ray or slurm) one engine task each (studies/engines.py)."""
     import optuna
 
     from benchmark.claims import Heartbeat
     from benchmark.data.dataset import DatasetConfig, make_dataset
+    from benchmark.executors import make_executor
     from benchmark.suites import load_preset
     from benchmark.tracking import Tracker
 
     names = _check_inputs(protocols, seeds, storage, study_name, n_trials, timeout, workers,
-                          pruner, threads, tracking_uri)
+                          pruner, threads, tracking_uri,
+                          executor.name if executor is not None else "local")
+    engine = make_executor(executor) if executor is not None else None
     chosen = load_preset(preset)
     tracker = Tracker(tracking_uri)
     folder, _ = make_dataset(DatasetConfig(**chosen.dataset), Path(work_dir) / "data",
@@ -350,8 +331,15 @@ def run_study(space: SearchSpace, preset: str, protocols: list[str], seeds: list
     trials_before = len(study.trials)
     with (Heartbeat(tracker.set_tag) as heartbeat,
           _parent_run(tracker, settings, space, heartbeat) as parent_id):
-        _run_workers(settings, parent_id, n_trials, workers, timeout, trials_before,
-                     Path(work_dir) / "logs", heartbeat)
+        if engine is None:
+            _run_workers(settings, parent_id, n_trials, workers, timeout, trials_before,
+                         Path(work_dir) / "logs", heartbeat)
+        else:
+            from studies.engines import run_on_engine
+
+            run_on_engine(engine, settings, parent_id, n_trials, timeout, trials_before,
+                          Path(work_dir))
+            tracker.fail_stale_runs(experiment_id)  # trial runs of tasks that died
         study = optuna.load_study(study_name=study_name, storage=open_storage(storage))
         best_value, best_params = _log_best(study, tracker, parent_id)
         tied = all_tied(study)

@@ -5,14 +5,12 @@ checkpoint, and metrics equal to `--executor local`. Bad input is one line, exit
 written or submitted.
 
 The engines are optional installs: their tests skip, saying what to install, where they are
-absent. A real Slurm is used only where its controller runs here (`sinfo` answers).
+absent. A real Slurm: tests/test_slurm.py.
 """
 
 from __future__ import annotations
 
-import importlib.util
 import os
-import shutil
 import signal
 import sqlite3
 import subprocess
@@ -28,16 +26,10 @@ from benchmark import cli
 from benchmark.claims import OWNER_TAG, STALE_TAG
 from benchmark.tracking import UNIT_KEY_TAG
 from benchmark.unit import checkpoint_step
+from tests.cluster_helpers import fresh_store, needs_ray, needs_submitit, run_bench
 
 pytestmark = pytest.mark.usefixtures("isolated_mlflow")
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-HAVE_RAY = importlib.util.find_spec("ray") is not None
-HAVE_SUBMITIT = importlib.util.find_spec("submitit") is not None
-needs_ray = pytest.mark.skipif(not HAVE_RAY, reason="Ray is not installed: "
-                               "pip install 'skill-bench[ray]'")
-needs_submitit = pytest.mark.skipif(not HAVE_SUBMITIT, reason="submitit is not installed: "
-                                    "pip install 'skill-bench[slurm]'")
 STEPS = 160
 EXPERIMENT = "skill-bench/cluster-smoke"
 # Two units (one agent, two seeds) of the smoke preset's dataset, trained long enough, with
@@ -76,21 +68,6 @@ def suite_file(tmp_path_factory) -> Path:
 def bench_args(suite: Path, uri: str, work: Path, *extra: str) -> list[str]:
     return ["run", "--suite", str(suite), "--tracking-uri", uri, "--work-dir", str(work),
             "--no-progress", "--threads", "1", *extra]
-
-
-def bench_env() -> dict[str, str]:
-    env = {**os.environ, "PYTHONPATH": str(REPO_ROOT), "MLFLOW_DISABLE_TELEMETRY": "true",
-           "OMP_NUM_THREADS": "1"}
-    env.pop("MLFLOW_TRACKING_URI", None)
-    return env
-
-
-def fresh_store(root: Path, migrated_store: Path, smoke_dataset: Path) -> tuple[Path, str, Path]:
-    """(database, its URI, a work folder already holding the smoke dataset)."""
-    db, work = root / "mlflow.db", root / "work"
-    shutil.copyfile(migrated_store, db)
-    shutil.copytree(smoke_dataset, work / "data" / smoke_dataset.name)
-    return db, f"sqlite:///{db}", work
 
 
 @pytest.fixture(scope="module")
@@ -198,12 +175,6 @@ def check_ending(uri: str, local_metrics: dict, interrupted_key: str, statuses: 
         assert eval_metrics(run) == local_metrics[seed], seed
 
 
-def run_bench(args: list[str]) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "benchmark.cli", *args], cwd=REPO_ROOT,
-                            env=bench_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, start_new_session=True)
-
-
 @pytest.mark.slow
 @needs_ray
 def test_ray_two_nodes_one_killed_mid_unit(tmp_path, monkeypatch, migrated_store,
@@ -296,24 +267,13 @@ def test_a_ray_address_that_is_no_address_is_one_line(capsys, suite_file, tmp_pa
 
 
 @needs_submitit
-@pytest.mark.skipif(shutil.which("sbatch") is not None, reason="Slurm is installed here")
-def test_slurm_without_slurm_is_one_line(capsys, suite_file, tmp_path):
+def test_slurm_without_slurm_is_one_line(capsys, monkeypatch, suite_file, tmp_path):
+    monkeypatch.setenv("PATH", str(tmp_path / "no-programs"))  # no sbatch, no sinfo
     err = refused(capsys, suite_file, tmp_path, "--executor", "slurm")
     assert "needs Slurm's sbatch and sinfo" in err and "--slurm-cluster local" in err
 
 
-def slurm_answers() -> bool:
-    if shutil.which("sinfo") is None:
-        return False
-    return subprocess.run(["sinfo"], capture_output=True, timeout=30).returncode == 0
-
-
-@needs_submitit
-@pytest.mark.skipif(not slurm_answers(), reason="no Slurm controller answers here (sinfo)")
-def test_a_slurm_partition_that_does_not_exist_is_one_line(capsys, suite_file, tmp_path):
-    err = refused(capsys, suite_file, tmp_path, "--executor", "slurm", "--slurm-partition",
-                  "no-such-partition")
-    assert "--slurm-partition 'no-such-partition': no such partition" in err
+# A Slurm partition that does not exist, on a real Slurm: tests/test_slurm.py.
 
 
 @pytest.mark.parametrize(("extra", "names"), [

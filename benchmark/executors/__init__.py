@@ -21,36 +21,39 @@ if TYPE_CHECKING:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The --executor options of `bench run` (engines are imported only when one is used)."""
-    group = parser.add_argument_group("executor (where the units run; docs/cluster.md)")
+    """The --executor options of `bench run` and `bench study` (engines are imported only when
+    one is used)."""
+    group = parser.add_argument_group("executor (where the units or trials run; "
+                                      "docs/cluster.md)")
     group.add_argument("--executor", choices=EXECUTORS, default="local",
                        help="local: worker processes here (default); ray: one Ray task per "
-                            "unit; slurm: a Slurm job array through submitit")
+                            "unit or trial; slurm: Slurm jobs through submitit")
     group.add_argument("--ray-address",
                        help="a running Ray cluster (HOST:PORT, ray://HOST:PORT or auto); "
                             "default: start one on this machine for the run")
     group.add_argument("--max-retries", type=int, default=ExecutorOptions.max_retries,
-                       help="times a unit is retried (Ray: its task; Slurm: requeued after a "
-                            "timeout or preemption), default 3")
+                       help="times a unit or trial is retried (Ray: its task; Slurm: requeued "
+                            "after a timeout or preemption), default 3")
     group.add_argument("--slurm-partition", help="Slurm partition (default: Slurm's own)")
     group.add_argument("--slurm-time", type=int, default=ExecutorOptions.slurm_time_min,
-                       help="time limit of each array task, minutes (default 60)")
+                       help="time limit of each Slurm task, minutes (default 60)")
     group.add_argument("--slurm-parallelism", type=int,
                        default=ExecutorOptions.slurm_parallelism,
-                       help="array tasks running at once (default 16)")
+                       help="Slurm tasks running at once (default 16)")
     group.add_argument("--slurm-cluster", choices=SUBMITIT_CLUSTERS, default="slurm",
-                       help="slurm (default), or local: the same job array in processes on "
-                            "this machine through submitit's local executor")
+                       help="slurm (default), or local: the same jobs in processes on this "
+                            "machine through submitit's local executor")
     group.add_argument("--shared-dir", type=Path,
-                       help="a folder every node sees (datasets and checkpoints of the units, "
+                       help="a folder every node sees (datasets, and the units' checkpoints, "
                             "so a unit retried on another node resumes); default --work-dir")
 
 
 def options_from(args: argparse.Namespace) -> ExecutorOptions:
-    """The options of a parsed `bench run` command line."""
+    """The options of a parsed `bench run` or `bench study` command line (--workers: None
+    when not given)."""
     if args.executor != "local" and getattr(args, "workers", None) is not None:
         raise BenchError(f"--workers is for --executor local; with --executor {args.executor} "
-                         "the engine decides how many units run at once (Ray: the cluster's "
+                         "the engine decides how many run at once (Ray: the cluster's "
                          "CPUs; Slurm: --slurm-parallelism)")
     work_dir(args)  # a --shared-dir that cannot be the work folder: refused before Ray starts
     return ExecutorOptions(args.executor, args.ray_address, args.max_retries,

@@ -14,13 +14,15 @@ import sys
 import tempfile
 import time
 import traceback
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from benchmark.errors import BenchError, WorkerFailed
 from benchmark.executors.options import ExecutorOptions, missing_engine
 from benchmark.executors.remote import UnitOutcome, run_one_unit, split_job
+from benchmark.executors.tasks import Ended
 from benchmark.machine import usable_cores
 from benchmark.runner import SuiteJob
 from benchmark.tracking import UnitSink
@@ -68,7 +70,7 @@ class RayExecutor:
         executor = cls(context.address_info.get("address", "local"), options.max_retries,
                        local, time.monotonic() - started)
         resources = ray.cluster_resources()
-        print(f"bench run: Ray cluster {executor.address} ({'started here' if local else 'joined'}"
+        print(f"bench: Ray cluster {executor.address} ({'started here' if local else 'joined'}"
               f" in {executor.startup_seconds:.1f} s): {len(_alive_nodes())} node(s), "
               f"{resources.get('CPU', 0):g} CPUs, {resources.get('GPU', 0):g} GPUs",
               file=sys.stderr, flush=True)
@@ -91,6 +93,12 @@ class RayExecutor:
                                f"{'; '.join(failures)}; the next `bench run` runs every unit "
                                "not FINISHED")
 
+    def pool(self, threads: int, gpus: int, work_dir: Path, parent_id: str) -> RayPool:
+        """Ray tasks of ``threads`` CPUs and ``gpus`` GPUs, submitted one at a time (a
+        TaskPool); a failed task's traceback goes to ``work_dir``/logs/PARENT-NAME.log."""
+        _check_placeable(threads, gpus)
+        return RayPool(self, threads, gpus, Path(work_dir) / "logs", parent_id)
+
     def _follow(self, jobs: dict[Any, UnitJob], job: SuiteJob) -> list[str]:
         """Wait for the tasks as they end, a line on stderr for each (the driver's progress);
         returns one text per failed task."""
@@ -108,6 +116,65 @@ class RayExecutor:
             done = len(jobs) - len(pending)
             outcome.announce(done, len(jobs), f"on {outcome.host}", started)
         return failures
+
+
+class RayPool:
+    """One Ray task per submission, retried by Ray when its worker or node dies, collected as
+    each ends (benchmark.executors.tasks.TaskPool)."""
+
+    def __init__(self, executor: RayExecutor, threads: int, gpus: int, logs: Path,
+                 parent_id: str) -> None:
+        self._options = {"num_cpus": threads, "num_gpus": gpus,
+                         "max_retries": executor.max_retries}
+        self._stop_cluster = executor.started_here
+        self._logs, self._parent_id = logs, parent_id
+        self._remote: dict[Callable, Any] = {}
+        self._pending: dict[Any, tuple[Any, str]] = {}
+        self.capacity = _slots(threads, gpus)
+
+    def submit(self, function: Callable[[Any], Any], argument: Any, tag: Any,
+               name: str) -> None:
+        import ray
+
+        if function not in self._remote:
+            self._remote[function] = ray.remote(function).options(**self._options)
+        self._pending[self._remote[function].remote(argument)] = (tag, name)
+
+    def wait(self) -> list[Ended]:
+        import ray
+
+        ready, _ = ray.wait(list(self._pending), num_returns=1)
+        ended = []
+        for ref in ready:
+            tag, name = self._pending.pop(ref)
+            try:
+                ended.append(Ended(tag, ray.get(ref), where="Ray task"))
+            except ray.exceptions.RayError as error:
+                log = self._logs / f"{self._parent_id}-{name}.log"
+                ended.append(Ended(tag, error=failure_line(error, "Ray task", log),
+                                   where="Ray task"))
+        return ended
+
+    def close(self, cancel: bool = False) -> None:
+        import ray
+
+        if cancel:
+            for ref in self._pending:
+                ray.cancel(ref, force=True)
+        if self._stop_cluster:
+            ray.shutdown()
+
+
+def _slots(threads: int, gpus: int) -> int:
+    """Tasks of that size the cluster's live nodes hold at once (at least one)."""
+    slots = 0
+    for node in _alive_nodes():
+        resources = node["Resources"]
+        fits = int(resources.get("CPU", 0) // threads)
+        if gpus:
+            fits = min(fits, int(resources.get("GPU", 0) // gpus))
+        slots += fits
+    return max(slots, 1)
 
 
 def probe(address: str) -> None:
@@ -164,14 +231,19 @@ def _check_placeable(threads: int, gpus: int) -> None:
 
 
 def _failure(error: Exception, unit, job: SuiteJob) -> str:
-    """One text for a failed task; an exception of the unit's own goes to a log file, its
+    """One text for a failed unit task."""
+    log = job.work_dir / "logs" / f"{job.parent_id}-{unit.agent}-seed{unit.seed}.log"
+    return failure_line(error, f"{unit.agent} seed {unit.seed}", log)
+
+
+def failure_line(error: Exception, label: str, log: Path) -> str:
+    """One text for a failed task; an exception of the task's own goes to ``log``, its
     traceback with it, as a local worker's does."""
     import ray
 
     cause = error.cause if isinstance(error, ray.exceptions.RayTaskError) else error
     first = (str(cause).strip().splitlines() or [""])[0][:300]
-    text = f"{unit.agent} seed {unit.seed} ({type(cause).__name__}: {first})"
-    log = job.work_dir / "logs" / f"{job.parent_id}-{unit.agent}-seed{unit.seed}.log"
+    text = f"{label} ({type(cause).__name__}: {first})"
     try:
         log.parent.mkdir(parents=True, exist_ok=True)
         log.write_text(f"{text}\n\n{''.join(traceback.format_exception(error))}")

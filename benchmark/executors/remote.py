@@ -73,7 +73,7 @@ def run_one_unit(job: UnitJob, poll_seconds: float = HEARTBEAT_SECONDS) -> UnitO
     """Run the job's unit in this process, under the claim protocol; returns once the unit has
     a FINISHED run (this task's or another attempt's). Raises what the unit raised."""
     started = time.monotonic()
-    with _dataset_lock(Path(job.work_dir) / "data"):  # one build per node, not one per task
+    with dataset_lock(Path(job.work_dir) / "data"):  # one build per node, not one per task
         prepared_inputs(job)
     with UnitSink.opened(job.tracking_uri) as sink:
         while True:
@@ -100,7 +100,10 @@ def _unit_state(sink: UnitSink, job: UnitJob):
 
 
 @contextlib.contextmanager
-def _dataset_lock(folder: Path) -> Iterator[None]:
+def dataset_lock(folder: Path) -> Iterator[None]:
+    """Held while a task builds or loads the dataset cache in ``folder``: tasks of one node
+    that start together build it once instead of each building it (datasets are written
+    atomically, so two nodes that build one at once still leave it whole)."""
     folder.mkdir(parents=True, exist_ok=True)
     with open(folder / ".build.lock", "a") as handle:
         fcntl.flock(handle, fcntl.LOCK_EX)

@@ -14,6 +14,7 @@ import shutil
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -21,6 +22,7 @@ from typing import Any
 from benchmark.errors import BenchError, WorkerFailed
 from benchmark.executors.options import ExecutorOptions, missing_engine
 from benchmark.executors.remote import UnitOutcome, run_one_unit, split_job
+from benchmark.executors.tasks import Ended
 from benchmark.runner import SuiteJob
 from benchmark.tracking import UnitSink
 from benchmark.unit import UnitJob
@@ -31,18 +33,22 @@ _POLL_SECONDS = 2.0
 SIGNAL_DELAY_S = 90
 
 
-class UnitTask:
-    """The callable of one array task. submitit calls ``checkpoint`` on the timeout or
-    preemption signal and requeues what it returns: the same unit, which resumes from its
-    checkpoint (training writes one every checkpoint_every steps)."""
+class RequeuedTask:
+    """The callable of one Slurm task: ``function(argument)``. submitit calls ``checkpoint`` on
+    the timeout or preemption signal and requeues what it returns: the same call, which for a
+    unit resumes from its checkpoint (training writes one every checkpoint_every steps) and for
+    a study's trial trains it again."""
 
-    def __call__(self, job: UnitJob) -> UnitOutcome:
-        return run_one_unit(job)
+    def __init__(self, function: Callable[[Any], Any]) -> None:
+        self.function = function
 
-    def checkpoint(self, job: UnitJob) -> Any:
+    def __call__(self, argument: Any) -> Any:
+        return self.function(argument)
+
+    def checkpoint(self, argument: Any) -> Any:
         from submitit.helpers import DelayedSubmission
 
-        return DelayedSubmission(self, job)
+        return DelayedSubmission(self, argument)
 
 
 @dataclass
@@ -74,8 +80,9 @@ class SlurmExecutor:
     def run(self, job: SuiteJob, sink: UnitSink) -> None:
         unit_jobs = split_job(job)
         folder = unit_jobs[0].work_dir / "submitit" / job.parent_id
-        executor = self._executor(folder, job)
-        submitted = executor.map_array(UnitTask(), unit_jobs)
+        gpus = 1 if job.device.startswith("cuda") else 0
+        executor = self._executor(folder, job.threads, gpus)
+        submitted = executor.map_array(RequeuedTask(run_one_unit), unit_jobs)
         print(f"bench run: {len(submitted)} units submitted as a job array to "
               f"{self.cluster if self.cluster == 'local' else 'Slurm'} "
               f"(job {submitted[0].job_id.split('_')[0]}; logs in {folder})",
@@ -87,10 +94,16 @@ class SlurmExecutor:
                                f"{'; '.join(failures)}; the next `bench run` runs every unit "
                                "not FINISHED")
 
-    def _executor(self, folder: Path, job: SuiteJob) -> Any:
+    def pool(self, threads: int, gpus: int, work_dir: Path, parent_id: str) -> SlurmPool:
+        """Slurm jobs of ``threads`` CPUs and ``gpus`` GPUs, submitted one at a time (a
+        TaskPool, at most --slurm-parallelism at once); their logs in
+        ``work_dir``/submitit/``parent_id``, as a `bench run`'s array's."""
+        folder = Path(work_dir) / "submitit" / parent_id
+        return SlurmPool(self._executor(folder, threads, gpus), self.parallelism)
+
+    def _executor(self, folder: Path, threads: int, gpus: int) -> Any:
         import submitit
 
-        gpus = 1 if job.device.startswith("cuda") else 0
         if self.cluster == "local":
             executor = submitit.LocalExecutor(folder, max_num_timeout=self.max_requeues)
             # its time limit may be a fraction of a minute (the requeue tests use that)
@@ -99,7 +112,7 @@ class SlurmExecutor:
             return executor
         executor = submitit.SlurmExecutor(folder, max_num_timeout=self.max_requeues)
         executor.update_parameters(job_name="skill-bench", time=math.ceil(self.time_min),
-                                   nodes=1, ntasks_per_node=1, cpus_per_task=job.threads,
+                                   nodes=1, ntasks_per_node=1, cpus_per_task=threads,
                                    gpus_per_node=gpus or None,
                                    array_parallelism=self.parallelism,
                                    signal_delay_s=self.signal_delay_s,
@@ -126,6 +139,46 @@ def check_partition(partition: str | None) -> None:
                          f"{', '.join(partitions) or 'none (sinfo lists none)'}")
 
 
+class SlurmPool:
+    """One Slurm job per submission (requeued on timeout or preemption), polled until each
+    ends (benchmark.executors.tasks.TaskPool)."""
+
+    def __init__(self, executor: Any, capacity: int) -> None:
+        self._executor = executor
+        self._pending: dict[Any, Any] = {}
+        self.capacity = capacity
+
+    def submit(self, function: Callable[[Any], Any], argument: Any, tag: Any,
+               name: str) -> None:
+        # submitit names the job's logs by its job id (under the pool's folder): ``name`` unused
+        self._pending[self._executor.submit(RequeuedTask(function), argument)] = tag
+
+    def wait(self) -> list[Ended]:
+        while True:
+            done = [job for job in self._pending if job.done()]
+            if done:
+                return [self._ended(job) for job in done]
+            time.sleep(_POLL_SECONDS)
+
+    def _ended(self, job: Any) -> Ended:
+        tag = self._pending.pop(job)
+        try:
+            return Ended(tag, job.result(), where=f"job {job.job_id}")
+        except Exception as error:  # submitit's FailedJobError, UncompletedJobError
+            return Ended(tag, error=_task_failure(job, error), where=f"job {job.job_id}")
+
+    def close(self, cancel: bool = False) -> None:
+        if cancel:
+            for job in self._pending:
+                job.cancel(check=False)
+
+
+def _task_failure(task: Any, error: Exception) -> str:
+    """A failed job's error: its last line, and where its log is."""
+    last = (str(error).strip().splitlines() or [""])[-1][:300]
+    return f"task {task.job_id}: {last}; log {task.paths.stderr}"
+
+
 def _follow(submitted: list, unit_jobs: list[UnitJob]) -> list[str]:
     """Wait for the array tasks as they end, a line on stderr for each; returns one text per
     failed task (its error's last line and its log)."""
@@ -136,9 +189,7 @@ def _follow(submitted: list, unit_jobs: list[UnitJob]) -> list[str]:
             try:
                 outcome: UnitOutcome = task.result()
             except Exception as error:  # submitit's FailedJobError, UncompletedJobError
-                last = (str(error).strip().splitlines() or [""])[-1][:300]
-                failures.append(f"{unit.agent} seed {unit.seed} (task {task.job_id}: {last}; "
-                                f"log {task.paths.stderr})")
+                failures.append(f"{unit.agent} seed {unit.seed} ({_task_failure(task, error)})")
                 continue
             done = len(submitted) - len(pending)
             outcome.announce(done, len(submitted), f"task {task.job_id}", started)

@@ -1,0 +1,152 @@
+"""`bench study --executor ray|slurm` on real engines: the study's trials run as tasks of a
+2-node local Ray cluster, and as jobs of submitit's local executor (a real Slurm:
+tests/test_slurm.py). Either study ends with every trial COMPLETE in Optuna and FINISHED in
+MLflow under the study's parent run, with the values and parameters of the same study run by
+`--executor local`. Bad input is one line, exit 2, nothing written or submitted.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+from mlflow.tracking import MlflowClient
+
+from benchmark import cli
+from studies.study import EXPERIMENT
+from tests.cluster_helpers import (
+    STUDY_NAME,
+    TRIALS,
+    finished,
+    fresh_store,
+    needs_ray,
+    needs_submitit,
+    run_bench,
+    study_args,
+    trials_of,
+)
+
+pytestmark = pytest.mark.usefixtures("isolated_mlflow")
+
+
+@pytest.fixture(scope="module")
+def local_trials(tmp_path_factory, migrated_store, smoke_dataset, torch_one_thread) -> dict:
+    """The study under `--executor local` (one process, this one)."""
+    root = tmp_path_factory.mktemp("study-local")
+    _, uri, work = fresh_store(root, migrated_store, smoke_dataset)
+    journal = root / "study.log"
+    assert cli.main(study_args(uri, work, str(journal))) == 0
+    trials = trials_of(journal)
+    assert [state for _, _, state in trials.values()] == ["COMPLETE"] * TRIALS
+    return trials
+
+
+def run_on_engine(tmp_path: Path, migrated_store: Path, smoke_dataset: Path,
+                  *extra: str) -> tuple[str, Path, str]:
+    """`bench study ... EXTRA` in a process of its own: (tracking URI, journal, stderr)."""
+    _, uri, work = fresh_store(tmp_path, migrated_store, smoke_dataset)
+    journal = tmp_path / "study.log"
+    out, err = finished(run_bench(study_args(uri, work, str(journal), *extra)))
+    assert f"study {STUDY_NAME} (preset smoke): {TRIALS} trials in the storage" in out
+    return uri, journal, err
+
+
+def check_study(uri: str, journal: Path, err: str, local_trials: dict) -> None:
+    """Every trial COMPLETE with the local study's parameter and value; one FINISHED MLflow
+    run per trial under the study's FINISHED parent; one driver line per trial."""
+    assert trials_of(journal) == local_trials
+    client = MlflowClient(uri)
+    experiment = client.get_experiment_by_name(EXPERIMENT)
+    runs = client.search_runs([experiment.experiment_id],
+                              filter_string=f"tags.`optuna.study_name` = '{STUDY_NAME}'")
+    trials = [run for run in runs if run.data.tags.get("skill_bench.kind") == "trial"]
+    (parent,) = [run for run in runs if run.data.tags.get("skill_bench.kind") == "study"]
+    assert sorted(int(run.data.tags["optuna.trial_number"]) for run in trials) == [0, 1, 2]
+    assert {run.info.status for run in trials} == {"FINISHED"}
+    assert {run.data.tags["optuna.trial_state"] for run in trials} == {"COMPLETE"}
+    assert {run.data.tags["mlflow.parentRunId"] for run in trials} == {parent.info.run_id}
+    assert parent.info.status == "FINISHED"
+    for number in range(TRIALS):
+        assert err.count(f"trial {number} done (") == 1, err
+
+
+@pytest.mark.slow
+@needs_ray
+def test_study_trials_run_as_tasks_of_a_two_node_ray_cluster(tmp_path, monkeypatch,
+                                                              migrated_store, smoke_dataset,
+                                                              local_trials):
+    """Two nodes of one CPU each: two trials at once, one on each node, the third asked when
+    one of them ended."""
+    from ray.cluster_utils import Cluster
+
+    monkeypatch.setenv("RAY_worker_niceness", "0")  # as `bench`'s own cluster (ray_engine)
+    cluster = Cluster(initialize_head=True,
+                      head_node_args={"num_cpus": 1, "include_dashboard": False})
+    cluster.add_node(num_cpus=1)
+    try:
+        uri, journal, err = run_on_engine(tmp_path, migrated_store, smoke_dataset,
+                                          "--executor", "ray", "--ray-address", cluster.address)
+    finally:
+        cluster.shutdown()
+    check_study(uri, journal, err, local_trials)
+    assert "2 node(s), 2 CPUs" in err and err.count("(Ray task on ") == TRIALS
+
+
+@pytest.mark.slow
+@needs_submitit
+def test_study_trials_run_as_submitit_jobs(tmp_path, migrated_store, smoke_dataset,
+                                           local_trials):
+    """Each trial one job of submitit's local executor, two at once."""
+    uri, journal, err = run_on_engine(tmp_path, migrated_store, smoke_dataset,
+                                      "--executor", "slurm", "--slurm-cluster", "local",
+                                      "--slurm-parallelism", "2", "--slurm-time", "30")
+    check_study(uri, journal, err, local_trials)
+    assert err.count("(job ") == TRIALS
+
+
+# --- bad input: one line, exit 2, nothing written or submitted -----------------------------
+def refused(capsys, monkeypatch, tmp_path: Path, *extra: str) -> str:
+    """`bench study` in an empty folder (the default tracking store, a journal storage): it
+    must stay empty."""
+    monkeypatch.chdir(tmp_path)
+    code = cli.main(["study", "epsilon", "--preset", "smoke", "--no-progress", "--storage",
+                     "study.log", *extra])
+    err = capsys.readouterr().err.strip()
+    assert code == 2, err
+    assert len(err.splitlines()) == 1, err
+    assert list(tmp_path.iterdir()) == []
+    return err
+
+
+@pytest.mark.parametrize(("executor", "module", "extra"),
+                         [("ray", "ray", "ray"), ("slurm", "submitit", "slurm")])
+def test_a_study_on_an_engine_not_installed_names_its_extra(capsys, monkeypatch, tmp_path,
+                                                            executor, module, extra):
+    monkeypatch.setitem(sys.modules, module, None)  # import fails, as without the package
+    err = refused(capsys, monkeypatch, tmp_path, "--executor", executor)
+    assert f"pip install 'skill-bench[{extra}]'" in err
+
+
+@needs_ray
+def test_a_study_on_an_unreachable_ray_address_is_one_line(capsys, monkeypatch, tmp_path):
+    import socket
+
+    with socket.socket() as bound:  # a port of this machine that no Ray cluster listens on
+        bound.bind(("127.0.0.1", 0))
+        port = bound.getsockname()[1]
+        err = refused(capsys, monkeypatch, tmp_path, "--executor", "ray", "--ray-address",
+                      f"127.0.0.1:{port}")
+    assert f"--ray-address 127.0.0.1:{port}: no Ray cluster answers there" in err
+
+
+@pytest.mark.parametrize(("extra", "names"), [
+    (["--executor", "ray", "--workers", "2"], "--workers is for --executor local"),
+    (["--executor", "local", "--ray-address", "127.0.0.1:6379"], "--ray-address"),
+    (["--executor", "slurm", "--slurm-parallelism", "0"],
+     "--slurm-parallelism must be an integer >= 1"),
+    (["--executor", "ray", "--shared-dir", __file__], "is a file; it names a folder"),
+])
+def test_study_executor_options_that_do_not_fit_are_one_line(capsys, monkeypatch, tmp_path,
+                                                             extra, names):
+    assert names in refused(capsys, monkeypatch, tmp_path, *extra)
