@@ -8,8 +8,8 @@ they are not rows of episodes.csv, whose worlds and action draws depend on the p
 batch. Frames are the environments' readable RGB pictures (CraftWorld's ``readable_picture``,
 navigation's), with a caption strip saying the protocol, the step and the outcome.
 
-Navigation's rollout loop here also serves validation during training (``benchmark.validation``),
-which runs navigation episodes on the validation split's own maps and tasks.
+Navigation's pictured episodes go through its one episode loop (benchmark.navigation.episodes),
+the protocols' and validation's, recording the agents' cells.
 """
 
 from __future__ import annotations
@@ -29,11 +29,10 @@ from benchmark.craftworld.skills import EventInclusionCheck, OrderedSkillCheck
 from benchmark.data.batches import TorchRenderer
 from benchmark.errors import BenchError
 from benchmark.evaluation import choose
-from benchmark.navigation.core import NUM_ACTIONS, NavigationBatch, readable_picture, sample_tasks
+from benchmark.navigation.core import readable_picture, sample_tasks
 from benchmark.navigation.core import step_cap as navigation_step_cap
-from benchmark.navigation.data import HELD_OUT_PURPOSE, FrameRenderer
-from benchmark.navigation.procedural import procedural_grid
-from benchmark.navigation.protocols import real_windows
+from benchmark.navigation.episodes import navigation_rollout
+from benchmark.navigation.protocols import protocol_worlds
 from benchmark.protocols import encode_references
 
 FRAME_MS = 120
@@ -116,60 +115,12 @@ def _references(available: int, parts: int, count: int, rng: np.random.Generator
     return np.stack(columns, axis=1)
 
 
-@torch.no_grad()
-def navigation_rollout(agent: Agent, free: np.ndarray, start: np.ndarray, target: np.ndarray,
-                       caps: np.ndarray, greedy: bool, rng: np.random.Generator,
-                       record: bool = False) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
-    """Navigation episodes on grids ``free`` (B, H, W) from ``start`` to ``target`` within
-    ``caps`` steps, as the protocols roll them out: (reached, steps, the agents' cells after
-    each step when ``record``)."""
-    torch_rng = torch.Generator(device="cpu").manual_seed(int(rng.integers(2**31)))
-    agent.seed_acting(int(rng.integers(2**31)))
-    count = len(free)
-    render = FrameRenderer(free, agent.device)
-    worlds = np.arange(count)
-    task = agent.encode_task(render(worlds, start, target), render(worlds, target, target))
-    first = render(worlds, start, target)
-    batch = NavigationBatch(free, start, target)
-    active = ~batch.reached
-    cells = [batch.agent.copy()] if record else []
-    for _ in range(int(caps.max(initial=0))):
-        live = np.nonzero(active)[0]
-        if not len(live):
-            break
-        current = render(live, batch.agent[live], target[live])
-        logits = agent.action_logits(task[live], first[live], current)[:, :NUM_ACTIONS]
-        actions = np.full(count, -1, dtype=np.int64)
-        actions[live] = choose(logits, greedy, torch_rng)
-        batch.step(actions)
-        active &= ~batch.reached & (batch.steps < caps)
-        if record:
-            cells.append(batch.agent.copy())
-    return batch.reached.copy(), batch.steps.copy(), cells
-
-
-def _navigation_worlds(protocol, dataset, settings, count: int, rng: np.random.Generator
-                       ) -> np.ndarray:
-    """The protocol's first ``count`` worlds: held-out procedural maps (the i-th depends on i
-    alone, as in the protocol) or windows of the map set's maps, an even share per map."""
-    config = dataset.config
-    if protocol.worlds == "procedural":
-        return np.stack([procedural_grid(np.random.default_rng(
-            [config.seed, HELD_OUT_PURPOSE, settings.seed, i]), config.grid_size,
-            config.grid_settings).free for i in range(count)])
-    by_map = real_windows(settings.map_set, config.grid_size, config.cell_size,
-                          settings.min_free)
-    names = sorted(by_map)
-    chosen = [names[i % len(names)] for i in range(count)]
-    return np.stack([by_map[name][int(rng.integers(len(by_map[name])))] for name in chosen])
-
-
 def navigation_episodes(agent: Agent, dataset, protocol, settings, observation: str,
                         count: int) -> list[Episode]:
     """``count`` episodes of a navigation protocol, each with every frame it showed."""
     rng = _protocol_rng(settings.seed, protocol.name)
     seeds = np.random.default_rng(rng.integers(2**63, size=2))  # the rollout's own draws
-    free = _navigation_worlds(protocol, dataset, settings, count, rng)
+    free, _ = protocol_worlds(protocol, dataset, settings, count, rng)
     start, target, distance = sample_tasks(free, rng)
     caps = navigation_step_cap(distance, settings.step_cap_factor, settings.step_cap_floor)
     reached, steps, cells = navigation_rollout(agent, free, start, target, caps,
@@ -242,4 +193,4 @@ def draw_rollouts(environment: str, agent: Agent, dataset, protocol, settings,
 
 
 __all__ = ["Episode", "craftworld_episodes", "draw_rollouts", "navigation_episodes",
-           "navigation_rollout", "write_gif"]
+           "write_gif"]

@@ -33,7 +33,7 @@ from benchmark.agents import Agent, load_checkpoint
 from benchmark.data.generate import DemoBlock
 from benchmark.errors import BenchError
 from benchmark.navigation.core import step_cap
-from benchmark.rollouts import navigation_rollout
+from benchmark.navigation.episodes import navigation_rollout
 from benchmark.storage import scratch_directory
 from benchmark.training import VALIDATION_SCORE, TrainSettings, Validation
 

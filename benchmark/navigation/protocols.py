@@ -18,15 +18,15 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import torch
-from tqdm import tqdm
 
 from benchmark import schema
 from benchmark.agents import Agent
 from benchmark.errors import BenchError
-from benchmark.evaluation import EpisodeSettings, EvalProtocol, choose, lookup_protocol
+from benchmark.evaluation import EpisodeSettings, EvalProtocol, lookup_protocol
 from benchmark.evaluation import summarise as summarise_episodes
-from benchmark.navigation.core import NUM_ACTIONS, NavigationBatch, sample_tasks, step_cap
-from benchmark.navigation.data import HELD_OUT_PURPOSE, FrameRenderer, NavDataset
+from benchmark.navigation.core import sample_tasks, step_cap
+from benchmark.navigation.data import HELD_OUT_PURPOSE, NavDataset
+from benchmark.navigation.episodes import acting_generator, roll_out
 from benchmark.navigation.grid import GridSettings, quantise, windows
 from benchmark.navigation.maps import load_map
 from benchmark.navigation.procedural import procedural_grid
@@ -93,8 +93,11 @@ def real_windows(folder: str | Path, grid_size: int, cell_size: float, min_free:
     return found
 
 
-def _worlds(protocol: NavProtocol, dataset: NavDataset, settings: NavEvalSettings,
-            count: int, rng: np.random.Generator) -> tuple[np.ndarray, list[str]]:
+def protocol_worlds(protocol: NavProtocol, dataset: NavDataset, settings: NavEvalSettings,
+                    count: int, rng: np.random.Generator) -> tuple[np.ndarray, list[str]]:
+    """The protocol's first ``count`` worlds and their map names: held-out procedural maps (the
+    i-th depends on i alone) or windows of the map set's maps, an even share per map. The
+    rollout pictures draw theirs here too."""
     config = dataset.config
     if protocol.worlds == "procedural":
         grids = [procedural_grid(np.random.default_rng(
@@ -114,37 +117,21 @@ def _worlds(protocol: NavProtocol, dataset: NavDataset, settings: NavEvalSetting
 def run_protocol(agent: Agent, dataset: NavDataset, protocol: NavProtocol,
                  settings: NavEvalSettings, observation: str = "image",
                  progress: bool = False) -> pd.DataFrame:
-    """Roll out every episode of one protocol; one row per episode."""
+    """Roll out every episode of one protocol in one batch (navigation's one episode loop,
+    benchmark.navigation.episodes); one row per episode."""
     rng = np.random.default_rng([settings.seed, sum(map(ord, protocol.name))])
-    torch_rng = torch.Generator(device="cpu").manual_seed(int(rng.integers(2**31)))
-    agent.seed_acting(int(rng.integers(2**31)))
+    generator = acting_generator(agent, rng)  # drawn first: the worlds come after
     count = settings.episodes(protocol)
-    free, map_names = _worlds(protocol, dataset, settings, count, rng)
+    free, map_names = protocol_worlds(protocol, dataset, settings, count, rng)
     start, target, distance = sample_tasks(free, rng)
     caps = step_cap(distance, settings.step_cap_factor, settings.step_cap_floor)
-    device = agent.device
-    render = FrameRenderer(free, device)
-    worlds = np.arange(count)
-    task = agent.encode_task(render(worlds, start, target), render(worlds, target, target))
-    first = render(worlds, start, target)
-    batch = NavigationBatch(free, start, target)
-    active = np.ones(count, dtype=bool)
-    for _ in tqdm(range(int(caps.max())), desc=protocol.name, leave=False,
-                  disable=not progress):
-        live = np.nonzero(active)[0]
-        if not len(live):
-            break
-        current = render(live, batch.agent[live], target[live])
-        logits = agent.action_logits(task[live], first[live], current)[:, :NUM_ACTIONS]
-        actions = np.full(count, -1, dtype=np.int64)
-        actions[live] = choose(logits, settings.greedy, torch_rng)
-        batch.step(actions)
-        active &= ~batch.reached & (batch.steps < caps)
+    done = roll_out(agent, free, start, target, caps, settings.greedy, generator,
+                    progress=protocol.name if progress else None)
     return pd.DataFrame({
-        "protocol": protocol.name, "episode": worlds, "map": map_names,
+        "protocol": protocol.name, "episode": np.arange(count), "map": map_names,
         "start_row": start[:, 0], "start_col": start[:, 1],
         "target_row": target[:, 0], "target_col": target[:, 1],
-        "shortest_length": distance, "success": batch.reached, "length": batch.steps,
+        "shortest_length": distance, "success": done.reached, "length": done.steps,
         "step_cap": caps,
     })
 
@@ -160,4 +147,5 @@ def summarise(episodes: pd.DataFrame) -> dict[str, float]:
 
 
 __all__ = ["DEFAULT_MAP_SET", "PROTOCOLS", "NavEvalSettings", "NavProtocol",
-           "get_protocol", "map_set_files", "real_windows", "run_protocol", "summarise"]
+           "get_protocol", "map_set_files", "protocol_worlds", "real_windows", "run_protocol",
+           "summarise"]
