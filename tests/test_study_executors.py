@@ -2,7 +2,8 @@
 2-node local Ray cluster, and as jobs of submitit's local executor (a real Slurm:
 tests/test_slurm.py). Either study ends with every trial COMPLETE in Optuna and FINISHED in
 MLflow under the study's parent run, with the values and parameters of the same study run by
-`--executor local`. Bad input is one line, exit 2, nothing written or submitted.
+`--executor local` (that a unit's metrics are the same on every engine: tests/test_executors.py).
+Bad input is one line, exit 2, nothing written or submitted.
 """
 
 from __future__ import annotations
@@ -53,8 +54,10 @@ def run_on_engine(tmp_path: Path, migrated_store: Path, smoke_dataset: Path,
 
 
 def check_study(uri: str, journal: Path, err: str, local_trials: dict) -> None:
-    """Every trial COMPLETE with the local study's parameter and value; one FINISHED MLflow
-    run per trial under the study's FINISHED parent; one driver line per trial."""
+    """Every trial COMPLETE with the local study's parameter and value (at the smoke preset
+    every value is 0.0: the parameters, asked of the study's one sampler, are what could
+    differ); one FINISHED MLflow run per trial under the study's FINISHED parent; one driver
+    line per trial."""
     assert trials_of(journal) == local_trials
     client = MlflowClient(uri)
     experiment = client.get_experiment_by_name(EXPERIMENT)
