@@ -46,6 +46,13 @@ def run_bench(args: list[str], **env: str) -> subprocess.Popen:
                             stderr=subprocess.PIPE, text=True, start_new_session=True)
 
 
+def parent_pid(pid: int) -> int | None:
+    try:
+        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+    except (OSError, IndexError, ValueError):
+        return None
+
+
 def finished(process: subprocess.Popen, timeout: float = 1500) -> tuple[str, str]:
     """(stdout, stderr) of a `bench` that must exit 0 within ``timeout`` seconds; killed, with
     its children, if it does not."""

@@ -26,7 +26,7 @@ from benchmark import cli
 from benchmark.claims import OWNER_TAG, STALE_TAG
 from benchmark.tracking import UNIT_KEY_TAG
 from benchmark.unit import checkpoint_step
-from tests.cluster_helpers import fresh_store, needs_ray, needs_submitit, run_bench
+from tests.cluster_helpers import fresh_store, needs_ray, needs_submitit, parent_pid, run_bench
 
 pytestmark = pytest.mark.usefixtures("isolated_mlflow")
 
@@ -119,13 +119,6 @@ class Watch:
 
     def step(self, key: str) -> int:
         return checkpoint_step(self.work / "checkpoints" / f"{key}.pt")
-
-
-def parent_pid(pid: int) -> int | None:
-    try:
-        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
-    except (OSError, IndexError, ValueError):
-        return None
 
 
 def wait_for(process: subprocess.Popen, found: Callable[[], tuple[str, int] | None],

@@ -8,13 +8,19 @@ Bad input is one line, exit 2, nothing written or submitted.
 
 from __future__ import annotations
 
+import os
+import signal
+import sqlite3
 import sys
+import time
 from pathlib import Path
 
 import pytest
 from mlflow.tracking import MlflowClient
 
 from benchmark import cli
+from benchmark.claims import OWNER_TAG
+from benchmark.tracking.layout import KIND_TAG
 from studies.study import EXPERIMENT
 from tests.cluster_helpers import (
     STUDY_NAME,
@@ -23,6 +29,7 @@ from tests.cluster_helpers import (
     fresh_store,
     needs_ray,
     needs_submitit,
+    parent_pid,
     run_bench,
     study_args,
     trials_of,
@@ -53,18 +60,26 @@ def run_on_engine(tmp_path: Path, migrated_store: Path, smoke_dataset: Path,
     return uri, journal, err
 
 
+def study_runs(uri: str) -> list:
+    client = MlflowClient(uri)
+    experiment = client.get_experiment_by_name(EXPERIMENT)
+    return client.search_runs([experiment.experiment_id],
+                              filter_string=f"tags.`optuna.study_name` = '{STUDY_NAME}'")
+
+
+def trial_runs(uri: str) -> list:
+    return [run for run in study_runs(uri) if run.data.tags.get(KIND_TAG) == "trial"]
+
+
 def check_study(uri: str, journal: Path, err: str, local_trials: dict) -> None:
     """Every trial COMPLETE with the local study's parameter and value (at the smoke preset
     every value is 0.0: the parameters, asked of the study's one sampler, are what could
     differ); one FINISHED MLflow run per trial under the study's FINISHED parent; one driver
     line per trial."""
     assert trials_of(journal) == local_trials
-    client = MlflowClient(uri)
-    experiment = client.get_experiment_by_name(EXPERIMENT)
-    runs = client.search_runs([experiment.experiment_id],
-                              filter_string=f"tags.`optuna.study_name` = '{STUDY_NAME}'")
-    trials = [run for run in runs if run.data.tags.get("skill_bench.kind") == "trial"]
-    (parent,) = [run for run in runs if run.data.tags.get("skill_bench.kind") == "study"]
+    runs = study_runs(uri)
+    trials = [run for run in runs if run.data.tags.get(KIND_TAG) == "trial"]
+    (parent,) = [run for run in runs if run.data.tags.get(KIND_TAG) == "study"]
     assert sorted(int(run.data.tags["optuna.trial_number"]) for run in trials) == [0, 1, 2]
     assert {run.info.status for run in trials} == {"FINISHED"}
     assert {run.data.tags["optuna.trial_state"] for run in trials} == {"COMPLETE"}
@@ -94,6 +109,62 @@ def test_study_trials_run_as_tasks_of_a_two_node_ray_cluster(tmp_path, monkeypat
         cluster.shutdown()
     check_study(uri, journal, err, local_trials)
     assert "2 node(s), 2 CPUs" in err and err.count("(Ray task on ") == TRIALS
+
+
+def trial_running_on(db: Path, raylet: int) -> bool:
+    """Whether a RUNNING trial run is owned by a worker of the node whose raylet is ``raylet``
+    (read-only: the store is being written)."""
+    query = ("SELECT o.value FROM runs r "
+             "JOIN tags k ON k.run_uuid = r.run_uuid AND k.key = ? AND k.value = 'trial' "
+             "JOIN tags o ON o.run_uuid = r.run_uuid AND o.key = ? WHERE r.status = 'RUNNING'")
+    try:
+        with sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=5) as connection:
+            owners = connection.execute(query, (KIND_TAG, OWNER_TAG)).fetchall()
+    except sqlite3.OperationalError:  # busy, or not made yet: look again shortly
+        return False
+    return any(parent_pid(int(owner.split("/")[1])) == raylet for (owner,) in owners)
+
+
+@pytest.mark.slow
+@needs_ray
+def test_a_trial_whose_node_dies_fails_and_the_study_says_so(tmp_path, monkeypatch,
+                                                              migrated_store, smoke_dataset):
+    """With --max-retries 0, the trial of a node killed mid-trial is not run again: FAIL in
+    Optuna, its run FAILED, no trial asked after it, and `bench study` exits 1 with one line
+    that names it. (Three seeds a trial: time enough to land the kill mid-trial.)"""
+    from ray.cluster_utils import Cluster
+
+    monkeypatch.setenv("RAY_worker_niceness", "0")
+    db, uri, work = fresh_store(tmp_path, migrated_store, smoke_dataset)
+    journal = tmp_path / "study.log"
+    cluster = Cluster(initialize_head=True,
+                      head_node_args={"num_cpus": 1, "include_dashboard": False})
+    node = cluster.add_node(num_cpus=1)
+    raylet = node.all_processes["raylet"][0].process.pid
+    process = run_bench(study_args(uri, work, str(journal), "--seeds", "0,1,2", "--executor",
+                                   "ray", "--ray-address", cluster.address, "--max-retries",
+                                   "0"))
+    try:
+        deadline = time.monotonic() + 600
+        while not trial_running_on(db, raylet):
+            assert process.poll() is None and time.monotonic() < deadline, process.stderr.read()
+            time.sleep(0.2)
+        cluster.remove_node(node, allow_graceful=False)
+        _, err = process.communicate(timeout=600)
+    finally:
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGKILL)
+        cluster.shutdown()
+    assert process.returncode == 1, err[-3000:]
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("error: 1 of 2 trial tasks failed: trial "), err[-3000:]
+    assert "Ray task (" in last and "rerun the command to resume the study" in last
+    states = {number: state for number, (_, _, state) in trials_of(journal).items()}
+    assert sorted(states.values()) == ["COMPLETE", "FAIL"]  # no third trial asked
+    failed = next(number for number, state in states.items() if state == "FAIL")
+    runs = {int(run.data.tags["optuna.trial_number"]): run for run in trial_runs(uri)}
+    assert runs[failed].info.status == "FAILED"
+    assert runs[failed].data.tags["optuna.trial_state"] == "FAIL"
 
 
 @pytest.mark.slow
