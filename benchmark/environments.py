@@ -7,7 +7,8 @@ instances hold nothing between calls; they bring one environment's data, batches
 evaluation, analysis and unit-key identity (benchmark/craftworld/harness.py,
 benchmark/navigation/harness.py).
 
-Adding an environment is one new module with its adapter and one line in ``BUILT_IN`` (or a
+Adding an environment is one new module with its adapter and one line in ``BUILT_IN`` (in
+``benchmark.environment_registry``, beside the names; or a
 ``register_environment`` call, for an environment defined outside this package). Built-in
 adapters are named as "module:attribute" and imported when first asked for, so that loading a
 suite does not import every environment.
@@ -16,12 +17,21 @@ suite does not import every environment.
 from __future__ import annotations
 
 import importlib
-import re
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol, TypeVar
 
-from benchmark.errors import BenchError
+# The names and what each is registered as live in environment_registry, which the schema
+# reads (this module's interface names modules that use the schema); they are offered here too.
+from benchmark.environment_registry import (
+    BUILT_IN,
+    DEFAULT_ENVIRONMENT,
+    check_environment,
+    environment_names,
+    register_environment,
+    registered_adapter,
+    unregister_environment,
+)
 
 if TYPE_CHECKING:
     import numpy as np
@@ -33,16 +43,6 @@ if TYPE_CHECKING:
     from benchmark.agents import Agent
     from benchmark.evaluation import EpisodeSettings, EvalProtocol
     from benchmark.sampling import SplitSampler
-
-DEFAULT_ENVIRONMENT = "craftworld"
-"""the environment of a suite that names none"""
-
-BUILT_IN: dict[str, str] = {
-    "craftworld": "benchmark.craftworld.harness:CraftWorld",
-    "navigation": "benchmark.navigation.harness:Navigation",
-}
-"""name -> "module:adapter class" of the environments this package ships"""
-
 
 class DataConfig(Protocol):
     """What the harness reads of any environment's dataset config."""
@@ -179,46 +179,10 @@ class Environment(Protocol[ConfigT, DatasetT, ProtocolT, SettingsT]):
         ...
 
 
-Factory = Callable[[], "Environment[Any, Any, Any, Any]"]
-
-_REGISTERED: dict[str, Factory | str] = dict(BUILT_IN)
-_NAME = re.compile(r"[a-z][a-z0-9-]*")
-
-
-def register_environment(name: str, adapter: Factory | str) -> None:
-    """Register ``adapter`` (an adapter class, a factory of adapters, or "module:attribute"
-    naming one) under ``name``; a name already taken is an error."""
-    if not _NAME.fullmatch(name):
-        raise BenchError(f"environment name {name!r}: use lower-case letters, digits and '-'")
-    if name in _REGISTERED:
-        raise BenchError(f"environment {name!r} is already registered")
-    _REGISTERED[name] = adapter
-
-
-def unregister_environment(name: str) -> None:
-    """Remove an environment registered with ``register_environment`` (built-ins stay)."""
-    if name in BUILT_IN:
-        raise BenchError(f"environment {name!r} is built in")
-    _REGISTERED.pop(name, None)
-
-
-def environment_names() -> tuple[str, ...]:
-    """The registered environments, the default first."""
-    return (DEFAULT_ENVIRONMENT, *sorted(set(_REGISTERED) - {DEFAULT_ENVIRONMENT}))
-
-
-def check_environment(name: str) -> str:
-    """``name`` if it is registered; BenchError naming the registered ones otherwise."""
-    if name not in _REGISTERED:
-        raise BenchError(f"unknown environment {name!r}; allowed: "
-                         f"{', '.join(environment_names())}")
-    return name
-
-
 def get_environment(name: str) -> Environment[Any, Any, Any, Any]:
     """The adapter of the environment registered under ``name`` (a new instance each time:
     adapters hold no state, so that is cheap and never shared by accident)."""
-    adapter = _REGISTERED[check_environment(name)]
+    adapter = registered_adapter(name)
     if isinstance(adapter, str):
         module, _, attribute = adapter.partition(":")
         adapter = getattr(importlib.import_module(module), attribute)

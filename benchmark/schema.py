@@ -15,8 +15,9 @@ from a file or in code, so no module keeps a hand-written check of its own value
 choices (learning-rate schedules, precisions, criteria ...) are defined here and imported by
 the modules that act on them.
 
-This module sits low in the house (it imports only ``limits`` and ``errors``) so that dataset,
-agent and map code can use it without an import cycle.
+This module sits low in the house (it imports only ``limits``, ``errors`` and the environment
+registry, which imports nothing else of ours) so that dataset, agent and map code can use it
+without an import cycle.
 """
 
 import dataclasses
@@ -39,6 +40,7 @@ from pydantic import (
 )
 
 from benchmark import limits
+from benchmark.environment_registry import DEFAULT_ENVIRONMENT, environment_names
 from benchmark.errors import BenchError
 
 STRICT = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False, frozen=True)
@@ -49,7 +51,6 @@ stand for 2000, but the range, the finiteness and the known keys are checked all
 
 # The allowed choices, here once; the modules that act on them import them from here.
 OBSERVATIONS = ("image", "symbolic")
-ENVIRONMENTS = ("craftworld", "navigation")
 LR_SCHEDULES = ("constant", "cosine")
 PRECISIONS = ("auto", "float32", "bfloat16")
 ACCELERATIONS = ("plain", "channels-last")
@@ -118,6 +119,24 @@ Rate = number(gt=0, le=limits.MAX_LEARNING_RATE, limit="MAX_LEARNING_RATE")
 """a learning rate: above 0, at most MAX_LEARNING_RATE"""
 Weight = number(ge=0, le=limits.MAX_LOSS_WEIGHT, limit="MAX_LOSS_WEIGHT")
 """a loss weight or margin: 0 (off) up to MAX_LOSS_WEIGHT"""
+CellSize = number(gt=0, le=limits.MAX_CELL_METRES, limit="MAX_CELL_METRES")
+"""metres per navigation cell"""
+
+
+def _registered(name: str) -> str:
+    """The registry, not a list kept here, knows the environments: one registered by a plugin
+    (or a test) may be named in a suite file and a manifest like the built-in ones."""
+    registered = environment_names()
+    if name not in registered:
+        raise ValueError(f"{name!r:.80} is not a registered environment; allowed: "
+                         f"{', '.join(registered)}")
+    return name
+
+
+EnvironmentName = Annotated[str, AfterValidator(_registered),
+                            Allowed("the name of a registered environment (bench suites "
+                                    "lists them)")]
+"""the name of an environment of the registry (benchmark.environments)"""
 
 
 class Table(BaseModel):
@@ -148,9 +167,12 @@ NAV_DATASET = {  # navigation's [dataset]: benchmark.navigation.data.NavDatasetC
     "num_samples": Samples,
     "num_maps": integer(2, limits.MAX_MAPS, "MAX_MAPS"),  # skill partners need another map
     "grid_size": integer(4, limits.MAX_GRID_CELLS, "MAX_GRID_CELLS"),
-    "cell_size": number(gt=0, le=limits.MAX_CELL_METRES, limit="MAX_CELL_METRES"),
+    "cell_size": CellSize,
     "min_distance": integer(1, 2 * limits.MAX_GRID_CELLS), "validation_fraction": Fraction,
     "seed": integer(0, limits.MAX_SEED - 1, "MAX_SEED"),  # the split hashes seed + 1
+}
+NAV_GRID = {  # how a map becomes a navigation grid: benchmark.navigation.grid.GridSettings
+    "cell_size": CellSize, "occupied_share": Fraction, "unknown_share": Fraction,
 }
 ProtocolName = Annotated[str, Field(min_length=1, max_length=100)]
 EpisodeCounts = Annotated[dict[ProtocolName, Episodes], Field(max_length=100)]
@@ -327,7 +349,7 @@ class SuiteTable(Table):
     agent_config: Annotated[dict[Name, dict[str, Any]],
                             Allowed("a table of [agent_config.AGENT] tables")] = {}
     observation: Literal[OBSERVATIONS] | None = None
-    environment: Literal[ENVIRONMENTS] = "craftworld"
+    environment: EnvironmentName = DEFAULT_ENVIRONMENT
     presets: Annotated[dict[PlainName, dict[str, Any]],
                        Allowed("a table of [presets.NAME] tables")] = {}
     reference_results: Annotated[list[ReferenceResult], Field(max_length=1000),
@@ -365,7 +387,8 @@ class Manifest(Table):
 
     format_version: int
     """checked by the dataset's own reader, which knows the formats it reads"""
-    environment: Literal["navigation"] | None = None
+    environment: EnvironmentName | None = None
+    """absent in CraftWorld's manifests"""
     env_version: Annotated[str, Field(max_length=100)]
     config: dict[str, Any]
     """checked by the environment's dataset table (CraftDatasetTable, NavDatasetTable)"""

@@ -191,6 +191,33 @@ def test_an_environment_is_imported_when_first_asked_for():
     assert result.stdout.split() == ["False", "True"]
 
 
+def test_a_suite_file_may_name_any_registered_environment(line_world, tmp_path):
+    """The schema asks the registry: a suite file naming the line world loads while the line
+    is registered and is refused, naming the registered ones, once it is not."""
+    path = tmp_path / "line.toml"
+    path.write_text('environment = "line"\nagents = ["cpv-full"]\nprotocols = ["reach"]\n')
+    assert load_suite(str(path)).environment == "line"
+    unregister_environment("line")
+    try:
+        with pytest.raises(BenchError) as caught:
+            load_suite(str(path))
+    finally:
+        register_environment("line", toy_environment.Line)
+    assert str(caught.value) == (f"suite file {path}: environment: 'line' is not a registered "
+                                 "environment; allowed: craftworld, navigation")
+
+
+def test_a_manifest_may_name_any_registered_environment(line_world):
+    from benchmark import schema
+
+    manifest = {"format_version": 1, "environment": "line", "env_version": "1", "config": {},
+                "config_hash": "0" * 16, "files": {}, "seed": 0, "counts": {}}
+    assert schema.validated(schema.Manifest, manifest, "manifest").environment == "line"
+    with pytest.raises(BenchError, match="manifest: environment: 'mars' is not a registered "
+                                         "environment; allowed: craftworld, line, navigation"):
+        schema.validated(schema.Manifest, {**manifest, "environment": "mars"}, "manifest")
+
+
 def test_a_preset_is_checked_against_its_environments_own_tables(line_world):
     """suites.preset_table asks the registered adapter (preset_tables), so a third environment's
     presets hold its own [dataset] and [eval] keys and no other environment's."""
