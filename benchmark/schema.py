@@ -192,7 +192,9 @@ NAV_EVAL = {  # navigation's [eval]: benchmark.navigation.protocols.NavEvalSetti
     "min_free": integer(1, limits.MAX_GRID_CELLS ** 2),
 }
 ANALYSIS = {  # [analysis]: skill.analysis.AnalysisSettings
-    "demonstrations": Samples, "held_out": Samples, "probe_steps": Steps,
+    # two demonstrations a skill at least (CraftWorld's five skills share them out evenly)
+    "demonstrations": integer(10, limits.MAX_DATASET_SAMPLES, "MAX_DATASET_SAMPLES"),
+    "held_out": Samples, "probe_steps": Steps,
     "decoder_steps": Steps, "decoder_check_every": Steps, "decoder_patience": integer(1, 1000),
     "validation": Samples, "ceiling": bool, "batch_size": BatchSize, "decoder_channels": Width,
     "expert_style": Literal[EXPERT_STYLES], "seed": Seed,
@@ -212,6 +214,13 @@ def best_needs_validation(table: Any) -> None:
     if table.eval_checkpoint == "best" and not table.validate_every:
         raise ValueError("eval_checkpoint 'best' needs validation during training "
                          "(validate_every > 0)")
+
+
+def held_out_below_demonstrations(table: Any) -> None:
+    """[analysis]: the probes need demonstrations left to train on."""
+    if not table.held_out < table.demonstrations:
+        raise ValueError(f"held_out {table.held_out} must be below demonstrations "
+                         f"{table.demonstrations} (the rest train the probes)")
 
 
 _TABLE_MODELS: dict[tuple, type[BaseModel]] = {}

@@ -31,6 +31,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from benchmark import schema
 from benchmark.agents import Agent
 from benchmark.craftworld import render
 from benchmark.craftworld.core import random_worlds
@@ -38,14 +39,15 @@ from benchmark.craftworld.rules import NUM_SKILLS, SKILL_NAMES, required_counts
 from benchmark.data.batches import TorchRenderer
 from benchmark.data.generate import demo_block, run_expert
 from benchmark.data.replay import replay_final
-from benchmark.errors import BenchError
 from skill.losses import Decoder, masked_l1, weighted_bce
 
 CELL_ROWS = render.SYMBOLIC_SHAPE[0] - 1  # symbolic rows 0-9 are cells; row 10 is the status
 
 
 @dataclass(frozen=True)
-class AnalysisSettings:
+class AnalysisSettings(schema.Settings):
+    """A preset's [analysis] table (and bench analyze's --demonstrations and --held-out)."""
+
     demonstrations: int = 2500
     """single-skill demonstrations embedded (equal numbers per skill)"""
     held_out: int = 500
@@ -70,13 +72,17 @@ class AnalysisSettings:
     expert_style: str = "reference"
     seed: int = 0
 
+    # What each field may hold and the rule between held_out and demonstrations:
+    # benchmark.schema's [analysis] table, checked whenever settings are made (schema.Settings).
+    table_bounds = schema.ANALYSIS
+    table_rules = (schema.held_out_below_demonstrations,)
+    label = "analysis settings"
+
     @classmethod
     def from_mapping(cls, values: Mapping[str, Any]) -> AnalysisSettings:
-        """From a preset's [analysis] table (unknown settings: a one-line error)."""
-        try:
-            return cls(**values)
-        except TypeError as error:
-            raise BenchError(f"bad analysis settings: {error}") from None
+        """From a preset's [analysis] table (what the agents' and environments' analyses
+        receive)."""
+        return cls.from_dict(values)
 
 
 def _single_skill_frames(settings: AnalysisSettings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

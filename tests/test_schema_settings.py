@@ -12,12 +12,15 @@ from benchmark.data.dataset import DatasetConfig
 from benchmark.errors import BenchError
 from benchmark.evaluation import EpisodeSettings
 from benchmark.navigation.data import NavDatasetConfig
+from benchmark.navigation.grid import GridSettings
 from benchmark.navigation.protocols import NavEvalSettings
 from benchmark.protocols import EvalSettings
 from benchmark.suites import preset_table
 from benchmark.training import TrainSettings
+from skill.analysis import AnalysisSettings
 
-SETTINGS = (TrainSettings, EvalSettings, NavEvalSettings, DatasetConfig, NavDatasetConfig)
+SETTINGS = (TrainSettings, EvalSettings, NavEvalSettings, DatasetConfig, NavDatasetConfig,
+            GridSettings, AnalysisSettings)
 
 
 @pytest.mark.parametrize("settings, values, words", [
@@ -52,6 +55,18 @@ SETTINGS = (TrainSettings, EvalSettings, NavEvalSettings, DatasetConfig, NavData
      "(limit MAX_CELL_METRES)"),
     (NavDatasetConfig, {"seed": 2**63 - 1}, "navigation dataset config: seed = "
      "9223372036854775807; allowed: an integer in 0..9223372036854775806 (limit MAX_SEED)"),
+    (GridSettings, {"cell_size": -0.5}, "navigation grid settings: cell_size = -0.5; "
+     "allowed: a finite number in (0, 100] (limit MAX_CELL_METRES)"),
+    (GridSettings, {"unknown_share": 1.0}, "navigation grid settings: unknown_share = 1.0; "
+     "allowed: a finite number in [0, 1)"),
+    (GridSettings, {"largest_region": "yes"}, "navigation grid settings: largest_region = "
+     "'yes'; allowed: true or false"),
+    (AnalysisSettings, {"probe_steps": 0}, "analysis settings: probe_steps = 0; allowed: an "
+     "integer in 1..10000000 (limit MAX_TRAIN_STEPS)"),
+    (AnalysisSettings, {"demonstrations": 5}, "analysis settings: demonstrations = 5; "
+     "allowed: an integer in 10..10000000 (limit MAX_DATASET_SAMPLES)"),
+    (AnalysisSettings, {"demonstrations": 100, "held_out": 100}, "analysis settings: held_out "
+     "100 must be below demonstrations 100 (the rest train the probes)"),
 ])
 def test_settings_built_in_code_are_refused_in_one_line(settings, values, words):
     with pytest.raises(BenchError) as caught:
@@ -70,9 +85,10 @@ def test_no_settings_class_keeps_a_check_of_its_own(settings):
 
 
 @pytest.mark.parametrize("environment, tables", [
-    ("craftworld", {"dataset": DatasetConfig, "eval": EvalSettings, "train": TrainSettings}),
+    ("craftworld", {"dataset": DatasetConfig, "eval": EvalSettings, "train": TrainSettings,
+                    "analysis": AnalysisSettings}),
     ("navigation", {"dataset": NavDatasetConfig, "eval": NavEvalSettings,
-                    "train": TrainSettings}),
+                    "train": TrainSettings, "analysis": AnalysisSettings}),
 ])
 def test_a_presets_tables_are_checked_by_their_settings_own_models(environment, tables):
     """A preset's [dataset], [eval] and [train] are validated by the very models its settings
@@ -116,3 +132,12 @@ def test_an_environments_base_settings_are_checked_too():
     assert EpisodeSettings(seed=4).seed == 4
     with pytest.raises(BenchError, match="eval settings: greedy = 1; allowed: true or false"):
         EpisodeSettings(greedy=1)
+
+
+def test_a_presets_analysis_table_is_read_by_the_analysis_settings():
+    """AnalysisSettings.from_mapping (what SKILL's and navigation's analyses get) is the
+    schema's from_dict: an unknown key is one line naming it, not a TypeError's words."""
+    assert AnalysisSettings.from_mapping({"held_out": 25, "demonstrations": 100}).held_out == 25
+    with pytest.raises(BenchError, match="analysis settings: unknown key 'probes'; allowed: "
+                                         "demonstrations, held_out, "):
+        AnalysisSettings.from_mapping({"probes": 3})

@@ -11,11 +11,12 @@ largest 4-connected free region is kept, so every free cell can reach every othe
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage
 
+from benchmark import schema
 from benchmark.errors import BenchError
 from benchmark.navigation.maps import OCCUPIED, UNKNOWN, OccupancyMap
 
@@ -23,7 +24,7 @@ FOUR_NEIGHBOURS = ndimage.generate_binary_structure(2, 1)
 
 
 @dataclass(frozen=True)
-class GridSettings:
+class GridSettings(schema.Settings):
     """How a map becomes a navigation grid; recorded with every result."""
 
     cell_size: float = 0.5
@@ -37,15 +38,10 @@ class GridSettings:
     largest_region: bool = True
     """keep only the largest 4-connected free region (other free cells become blocked)"""
 
-    def __post_init__(self) -> None:
-        if not self.cell_size > 0:
-            raise BenchError(f"cell_size must be positive metres, got {self.cell_size}")
-        for name in ("occupied_share", "unknown_share"):
-            if not 0 <= getattr(self, name) < 1:
-                raise BenchError(f"{name} must be in [0, 1), got {getattr(self, name)}")
-
-    def to_dict(self) -> dict:
-        return asdict(self)
+    # What each field may hold (cell_size within MAX_CELL_METRES, the shares in [0, 1)):
+    # benchmark.schema's grid table, checked whenever settings are made (schema.Settings).
+    table_bounds = schema.NAV_GRID
+    label = "navigation grid settings"
 
 
 @dataclass(frozen=True)
