@@ -118,7 +118,8 @@ def _build_parser() -> argparse.ArgumentParser:
         if name == "train":
             sub.add_argument("--agents", type=csv_items,
                              help="comma-separated agents (default all)")
-            # training.PRECISIONS, spelt out so that parsing does not import torch.
+            # perf_harness.TRAIN_PRECISIONS (schema.PRECISIONS but 'auto'), spelt out so that
+            # parsing does not import torch.
             sub.add_argument("--precision", choices=("float32", "bfloat16", "both"),
                              default="both", help="train steps in this precision, harness and "
                              "bare loop alike (default both, side by side)")

@@ -34,7 +34,6 @@ from benchmark.storage import scratch_directory
 from benchmark.suites import DEFAULT_ENVIRONMENT
 from benchmark.tracking import UNIT_KEY_TAG, Tracker, flatten, resolve_tracking_uri
 from benchmark.tracking.store import quiet_downloads
-from benchmark.training import MAX_EPISODES
 from benchmark.validation import BEST_ARTIFACT
 
 EVAL_KIND = "eval"
@@ -70,8 +69,9 @@ def _count(text: str, what: str) -> int:
     try:
         value = int(text)
     except ValueError:
-        raise BenchError(f"{what}: episodes must be an integer in 1..{MAX_EPISODES}") from None
-    return limits.integer(what, value, 1, MAX_EPISODES)
+        raise BenchError(f"{what}: episodes must be an integer in "
+                         f"1..{limits.MAX_EPISODES}") from None
+    return limits.integer(what, value, 1, limits.MAX_EPISODES)
 
 
 @dataclass(frozen=True)

@@ -30,7 +30,6 @@ MetricSink = Callable[[dict[str, float], int], None]
 NOT_IN_KEY = "changes_no_result"
 """TrainSettings field metadata: what the field sets is drawn or saved, never computed into a
 metric (rollout pictures), so it is never part of a unit key."""
-MAX_EPISODES = 100_000
 
 
 @dataclass(frozen=True)
@@ -89,8 +88,6 @@ def key_train(values: dict[str, Any]) -> dict[str, Any]:
             and (validating or not kinds.get(key, {}).get(LATER_FIELD))}
 
 
-LR_SCHEDULES = ("constant", "cosine")
-PRECISIONS = ("auto", "float32", "bfloat16")
 FAST_BF16_CPU_FLAGS = frozenset({"amx_bf16", "avx512_bf16"})
 """x86 CPU flags (/proc/cpuinfo) of hardware bfloat16 matrix maths: AMX tiles or AVX-512 BF16
 dot products. Without one, oneDNN emulates bfloat16 and a step is slower than in float32."""
@@ -121,8 +118,9 @@ def resolve_precision(requested: str, device: torch.device | str,
     """The precision train steps use: ``requested`` unless it is 'auto', which picks bfloat16
     where the hardware runs it fast and float32 elsewhere. ``flags`` and ``cuda_bf16`` stand in
     for the machine's own capabilities (tests)."""
-    if requested not in PRECISIONS:
-        raise BenchError(f"unknown precision {requested!r}; allowed: {', '.join(PRECISIONS)}")
+    if requested not in schema.PRECISIONS:  # the choices of a preset's [train] precision
+        raise BenchError(f"unknown precision {requested!r}; allowed: "
+                         f"{', '.join(schema.PRECISIONS)}")
     if requested != "auto":
         return requested
     device = torch.device(device)

@@ -27,7 +27,7 @@ import torch
 from mlflow.tracking import MlflowClient
 
 import benchmark
-from benchmark import cli
+from benchmark import cli, schema
 from benchmark.agents import (
     agent_config_fields,
     available_agents,
@@ -49,7 +49,7 @@ from benchmark.protocols import (
 )
 from benchmark.suites import load_preset, load_suite
 from benchmark.tracking import UNIT_KEY_TAG
-from benchmark.training import LR_SCHEDULES, TrainSettings, train
+from benchmark.training import TrainSettings, train
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread", "isolated_mlflow")
 
@@ -339,7 +339,7 @@ def test_summary_after_force_counts_each_seed_once(reruns):
 
 
 # 3. Exact resume ----------------------------------------------------------------------------------
-@pytest.mark.parametrize("schedule", LR_SCHEDULES)
+@pytest.mark.parametrize("schedule", schema.LR_SCHEDULES)
 @pytest.mark.slow
 def test_interrupted_training_resumes_exactly(schedule, dataset, tmp_path):
     sampler = BatchSampler(dataset, "train", "symbolic")
