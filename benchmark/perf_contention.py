@@ -93,11 +93,11 @@ def _wait(process: subprocess.Popen, started: float, timeout: float) -> float:
 
 def _parallelism_of(folder: Path) -> tuple[int, int]:
     """(workers, threads) the lone run chose, from its suite run's params."""
-    from mlflow.tracking import MlflowClient
+    from benchmark.tracking import KIND_TAG, RunQuery
+    from benchmark.tracking.layout import SUITE_KIND
 
-    client = MlflowClient(tracking_uri=f"sqlite:///{folder / 'mlflow.db'}")
-    experiments = [e.experiment_id for e in client.search_experiments()]
-    for run in client.search_runs(experiments):
+    store = RunQuery(f"sqlite:///{folder / 'mlflow.db'}")
+    for run in store.runs_tagged(store.experiment_ids(), {KIND_TAG: SUITE_KIND}):
         if "workers" in run.data.params:
             return int(run.data.params["workers"]), int(run.data.params["threads"])
     raise BenchError("bench perf contention: the lone run logged no workers / threads")

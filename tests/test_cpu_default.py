@@ -159,10 +159,13 @@ def test_usable_cores_are_the_affinity_capped_by_the_quota(tmp_path):
 
 def test_counts_outside_the_cores_are_refused():
     check_count("--workers", 2, 2)
-    with pytest.raises(BenchError, match=r"^--workers must be a positive integer, got 0$"):
+    allowed = "allowed: an integer in 1..2, the CPU cores this process may use"
+    with pytest.raises(BenchError, match=rf"^--workers = 0; {allowed}$"):
         check_count("--workers", 0, 2)
-    with pytest.raises(BenchError, match=r"^--threads 3 is above the 2 CPU cores .* 1 to 2\)$"):
+    with pytest.raises(BenchError, match=rf"^--threads = 3; {allowed}$"):
         check_count("--threads", 3, 2)
+    with pytest.raises(BenchError, match=rf"^--workers = True; {allowed}$"):  # not a count
+        check_count("--workers", True, 2)
 
 
 @pytest.mark.parametrize("value, expected", [("1", 1), ("3", 2), ("64", 2), ("0", None),
@@ -382,3 +385,23 @@ def test_contention_leaves_no_run_behind_when_cut_short():
         with pytest.raises(BenchError, match="a run took over 1 s"):
             _run_together([command, command], "PASSIVE", timeout=1.0)
     assert len(started) == 2 and all(process.poll() is not None for process in started)
+
+
+def test_contention_reads_the_lone_runs_parallelism_from_its_suite_run(tmp_path, migrated_store):
+    """The (workers, threads) a lone run chose are its suite run's params, read through the
+    tracking package from a real store; a unit run's params beside it are not taken for them."""
+    import shutil
+
+    from benchmark.perf_contention import _parallelism_of
+    from benchmark.tracking import KIND_TAG, Tracker
+    from benchmark.tracking.layout import SUITE_KIND
+
+    shutil.copyfile(migrated_store, tmp_path / "mlflow.db")
+    tracker = Tracker(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    experiment = tracker.experiment("skill-bench/sota")
+    with tracker.run(experiment, "sota-smoke", {KIND_TAG: SUITE_KIND}) as suite:
+        tracker.log_params(suite, {"workers": 2, "threads": 1})
+    # Newer, so listed first: a reader of any run with the params would take this one.
+    with tracker.run(experiment, "cpv-full-seed0", {KIND_TAG: "unit"}) as unit:
+        tracker.log_params(unit, {"workers": 7, "threads": 7})
+    assert _parallelism_of(tmp_path) == (2, 1)
