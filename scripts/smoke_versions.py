@@ -7,6 +7,10 @@ whatever else the machine does on both alike; rounds repeat the pair. The wall t
 medians and the ratio head / base are printed as one JSON line, beside the load average.
 
     .venv/bin/python scripts/smoke_versions.py --base 643448f --rounds 1
+
+`--run-args` replaces the smoke suite's options (after `bench run`), e.g. one unit of the main
+job: `--run-args="--suite sota --preset cpu --agents cpv-naive --seeds 0 --workers 1
+--threads 1 --no-progress"`.
 """
 
 from __future__ import annotations
@@ -22,8 +26,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-SMOKE = ["run", "--suite", "sota", "--preset", "smoke", "--workers", "1", "--threads", "1",
-         "--no-progress"]
+SMOKE = "--suite sota --preset smoke --workers 1 --threads 1 --no-progress"
 
 
 def worktree(revision: str, into: Path) -> Path:
@@ -37,10 +40,11 @@ def drop_worktree(path: Path) -> None:
     subprocess.run(["git", "worktree", "remove", "--force", str(path)], cwd=ROOT, check=False)
 
 
-def start(code: Path, scratch: Path) -> subprocess.Popen:
-    """One smoke suite run of the checkout ``code``, its store and work folder in ``scratch``."""
+def start(code: Path, scratch: Path, run_args: list[str]) -> subprocess.Popen:
+    """One `bench run` of the checkout ``code``, its store and work folder in ``scratch``."""
     scratch.mkdir(parents=True)
-    command = [sys.executable, "-m", "benchmark.cli", *SMOKE, "--work-dir", str(scratch / "work"),
+    command = [sys.executable, "-m", "benchmark.cli", "run", *run_args,
+               "--work-dir", str(scratch / "work"),
                "--tracking-uri", f"sqlite:///{scratch / 'mlflow.db'}"]
     # PYTHONPATH first, so the checkout's packages win over the editable install's.
     env = {**os.environ, "PYTHONPATH": str(code), "MLFLOW_DISABLE_TELEMETRY": "true",
@@ -49,9 +53,9 @@ def start(code: Path, scratch: Path) -> subprocess.Popen:
     return subprocess.Popen(command, cwd=code, env=env, stdout=log, stderr=subprocess.STDOUT)
 
 
-def one_round(codes: dict[str, Path], scratch: Path) -> dict[str, float]:
+def one_round(codes: dict[str, Path], scratch: Path, run_args: list[str]) -> dict[str, float]:
     started = time.monotonic()
-    running = {name: start(code, scratch / name) for name, code in codes.items()}
+    running = {name: start(code, scratch / name, run_args) for name, code in codes.items()}
     seconds = {}
     for name, process in running.items():
         if process.wait() != 0:
@@ -65,6 +69,8 @@ def main() -> None:
     parser.add_argument("--base", required=True, help="the commit to compare against")
     parser.add_argument("--head", default="HEAD", help="the commit measured (default HEAD)")
     parser.add_argument("--rounds", type=int, default=1)
+    parser.add_argument("--run-args", default=SMOKE,
+                        help=f"bench run's options (default: {SMOKE!r})")
     options = parser.parse_args()
     times: dict[str, list[float]] = {"base": [], "head": []}
     loads = [os.getloadavg()[0]]
@@ -74,14 +80,16 @@ def main() -> None:
                  "head": worktree(options.head, scratch / "head-code")}
         try:
             for round_ in range(options.rounds):
-                for name, seconds in one_round(codes, scratch / f"round-{round_}").items():
+                rounds = one_round(codes, scratch / f"round-{round_}", options.run_args.split())
+                for name, seconds in rounds.items():
                     times[name].append(round(seconds, 1))
                 loads.append(os.getloadavg()[0])
         finally:
             for code in codes.values():
                 drop_worktree(code)
     medians = {name: statistics.median(values) for name, values in times.items()}
-    print(json.dumps({"base": options.base, "head": options.head, "seconds": times,
+    print(json.dumps({"base": options.base, "head": options.head, "run_args": options.run_args,
+                      "seconds": times,
                       "medians": medians, "ratio_head_to_base": round(medians["head"]
                                                                      / medians["base"], 3),
                       "load_average": loads}))
