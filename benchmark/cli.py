@@ -21,7 +21,7 @@ from pathlib import Path
 if sys.argv[1:2] != ["perf"]:
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-from benchmark import executors
+from benchmark import executors, schema
 from benchmark.cli_values import csv_items, int_csv, named_csv, non_empty
 from benchmark.errors import BenchError, Terminated
 
@@ -270,8 +270,7 @@ def _command_data(args: argparse.Namespace) -> None:
     from benchmark.data.dataset import DatasetConfig, make_dataset
 
     if args.data_command == "make":
-        if args.workers < 1:
-            raise BenchError(f"--workers must be a positive integer, got {args.workers}")
+        schema.flag("--workers", args.workers, schema.Count)
         config = DatasetConfig(num_samples=args.samples, min_skills=args.min_skills,
                                max_skills=args.max_skills, expert_style=args.style,
                                seed=args.seed)
@@ -315,12 +314,14 @@ def _command_perf(args: argparse.Namespace) -> None:
 
 def _command_analyze(args: argparse.Namespace) -> None:
     from benchmark.analyze import analyse_run
+    from skill.analysis import AnalysisSettings
 
-    if args.demonstrations < 10 or not 0 < args.held_out < args.demonstrations:
-        raise BenchError(f"--held-out {args.held_out} must be positive and below "
-                         f"--demonstrations {args.demonstrations} (at least 10)")
-    metrics = analyse_run(args.run, args.tracking_uri,
-                          {"demonstrations": args.demonstrations, "held_out": args.held_out})
+    # Each flag has the bound of its key in a preset's [analysis], the pair the table's rule.
+    settings = {"demonstrations": schema.flag("--demonstrations", args.demonstrations,
+                                              schema.ANALYSIS["demonstrations"]),
+                "held_out": schema.flag("--held-out", args.held_out, schema.ANALYSIS["held_out"])}
+    AnalysisSettings.from_dict(settings, "bench analyze --demonstrations/--held-out")
+    metrics = analyse_run(args.run, args.tracking_uri, settings)
     for key, value in metrics.items():
         print(f"{key}: {value:.4g}")
 

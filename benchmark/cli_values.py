@@ -1,8 +1,9 @@
 """Parsers of command-line option values, for `bench` and the subcommands other packages add to
 it (studies, reports, navigation).
 
-They live low in the house, beside nothing but argparse, so that a package registering a
-subcommand need not import ``benchmark.cli``, which imports that package to register it. Each
+They live low in the house, beside nothing but argparse and the schema (whose types bound the
+values as they bound a file's), so that a package registering a subcommand need not import
+``benchmark.cli``, which imports that package to register it. Each
 raises ``argparse.ArgumentTypeError``: argparse keeps its message (a plain ValueError would be
 replaced by argparse's own), and ``bench`` turns it into one line and exit code 2.
 """
@@ -11,7 +12,8 @@ from __future__ import annotations
 
 import argparse
 
-from benchmark.limits import MAX_SEED
+from benchmark import schema
+from benchmark.errors import BenchError
 
 
 def csv_items(text: str) -> list[str]:
@@ -28,19 +30,14 @@ def named_csv(text: str) -> list[str]:
 
 
 def int_csv(text: str) -> list[int]:
-    """Comma-separated seeds: at least one, each in 0..limits.MAX_SEED."""
-    try:
-        values = [int(item) for item in csv_items(text)]
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"must be comma-separated integers, got {text!r}") from None
-    if not values:
+    """Comma-separated seeds: at least one, each a seed as a suite file's (schema.Seed)."""
+    items = csv_items(text)
+    if not items:
         raise argparse.ArgumentTypeError(f"must name at least one seed, got {text!r}")
-    outside = [value for value in values if not 0 <= value <= MAX_SEED]
-    if outside:
-        raise argparse.ArgumentTypeError(f"seed {outside[0]} is outside 0..{MAX_SEED} "
-                                         "(limit MAX_SEED)")
-    return values
+    try:
+        return [schema.flag("seed", item, schema.Seed) for item in items]
+    except BenchError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
 
 
 def non_empty(text: str) -> str:

@@ -26,7 +26,7 @@ from typing import Any
 import pandas as pd
 import torch
 
-from benchmark import limits
+from benchmark import schema
 from benchmark.agents import get_agent, load_checkpoint, make_config
 from benchmark.errors import BenchError
 from benchmark.runner import environment, git_commit
@@ -57,21 +57,14 @@ class EpisodeRequest:
         every, named = None, []
         for item in items or ():
             name, _, count = item.rpartition("=")
-            value = _count(count, f"--episodes {item!r}")
+            # the bound of a preset's episode counts, and its message, come from the schema
+            value = schema.flag(f"--episodes {name}" if name else "--episodes", count,
+                                schema.Episodes)
             if name:
                 named.append((name, value))
             else:
                 every = value
         return cls(every, tuple(named))
-
-
-def _count(text: str, what: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise BenchError(f"{what}: episodes must be an integer in "
-                         f"1..{limits.MAX_EPISODES}") from None
-    return limits.integer(what, value, 1, limits.MAX_EPISODES)
 
 
 @dataclass(frozen=True)

@@ -9,10 +9,6 @@ for terabytes of memory or years of compute.
 
 from __future__ import annotations
 
-from typing import Any
-
-from benchmark.errors import BenchError
-
 MAX_DATASET_SAMPLES = 10_000_000
 """training samples of a dataset, and samples of an analysis or accuracy estimate (200 x the
 paper's 50,000; a CraftWorld sample keeps six demonstrations, about 2 kB, so 20 GB)"""
@@ -59,12 +55,3 @@ float64 RGBA it takes 0.5 GB, and its header is read before any pixel is"""
 MAX_NESTING_DEPTH = 32
 """how deeply tables and lists may nest in a TOML, YAML or JSON file (the deepest the harness
 writes or reads is 4); a deeper file is refused, never a RecursionError"""
-
-
-# --- one integer outside any table (bench eval's --episodes); tables: benchmark.schema -------
-def integer(name: str, value: Any, low: int, high: int) -> int:
-    """``value`` if it is an integer (not a bool) in ``low..high``; otherwise a one-line error
-    naming the setting, the value and the range allowed."""
-    if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
-        raise BenchError(f"{name} must be an integer in {low}..{high}, got {value!r:.60}")
-    return value

@@ -11,7 +11,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from benchmark.errors import BenchError
+from benchmark import schema
 
 CGROUP_ROOT = Path("/sys/fs/cgroup")
 
@@ -73,11 +73,7 @@ class Parallelism:
 def check_count(flag: str, value: int, cores: int) -> None:
     """--workers / --threads: at least 1 and at most the usable cores (more never runs faster:
     the extra processes or OpenMP threads only take turns on the same cores)."""
-    if value < 1:
-        raise BenchError(f"{flag} must be a positive integer, got {value}")
-    if value > cores:
-        raise BenchError(f"{flag} {value} is above the {cores} CPU cores this process may use "
-                         f"(allowed: 1 to {cores})")
+    schema.flag(flag, value, schema.cores_count(cores))
 
 
 def choose_parallelism(units: int, workers: int | None, threads: int | None,

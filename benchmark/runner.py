@@ -165,11 +165,8 @@ def _check_parallelism(workers: int | str, threads: int | str | None) -> int:
     returns those cores."""
     cores = usable_cores()
     for flag, value in (("--workers", workers), ("--threads", threads)):
-        if value is None or value == AUTO:
-            continue
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise BenchError(f"{flag} must be a positive integer or {AUTO!r}, got {value!r}")
-        check_count(flag, value, cores)
+        if value is not None and value != AUTO:
+            check_count(flag, value, cores)
     return cores
 
 

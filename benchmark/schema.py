@@ -6,6 +6,8 @@ dataclass): unknown keys are refused, types are strict (no "2000" or 20.5 for an
 true for a number), numbers finite, and every count bounded by the limits of
 ``benchmark.limits``. ``validated`` turns the first violation into one BenchError line naming
 the file, the key path, the bad value and what is allowed (the limit too, where one applies).
+Command-line values (``flag``) are checked against the same types, so ``--episodes`` and a
+preset's episode counts, ``--seeds`` and a suite's seeds allow the same and say it alike.
 
 The models only check: callers keep the tables they read (unit keys and logged params are
 computed from those, so they do not change for any valid input) and build their dataclasses
@@ -598,6 +600,33 @@ def _length(metadata: list) -> str:
 @cache
 def _adapter(kind: Any) -> TypeAdapter:
     return TypeAdapter(kind, config=STRICT if not _is_model(kind) else None)
+
+
+# --- command-line values -------------------------------------------------------------------
+Count = Annotated[int, Field(ge=1)]
+"""a count with no limit of its own (bench data make --workers: generator processes)"""
+BootstrapReps = Annotated[int, Field(ge=100),
+                          Allowed("an integer >= 100 (fewer resamples give no 95 % interval)")]
+"""bootstrap resamples of a report's intervals"""
+
+
+def cores_count(cores: int) -> Any:
+    """--workers / --threads: 1 .. the CPU cores this process may use (more never runs faster:
+    the extra processes or threads only take turns on the same cores)."""
+    return Annotated[int, Field(ge=1, le=cores),
+                     Allowed(f"an integer in 1..{cores}, the CPU cores this process may use")]
+
+
+def flag(name: str, value: Any, kind: Any) -> Any:
+    """A command-line value checked against ``kind``, the type (bounds and limit) a file's key
+    of the same meaning has, so a flag and a file allow the same and say it alike: one line
+    naming the flag, the value and what is allowed. Text (a flag as typed) may stand for a
+    number; a value argparse or code made is checked strictly (no bool for an integer)."""
+    lax = isinstance(value, str)
+    try:
+        return TypeAdapter(kind, config=LAX if lax else STRICT).validate_python(value)
+    except ValidationError:
+        raise BenchError(f"{name} = {_shown(value)}; allowed: {_describe(kind, [])}") from None
 
 
 def plain_name(value: Any, what: str) -> str:

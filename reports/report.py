@@ -12,7 +12,7 @@ from pathlib import Path
 
 import matplotlib.pyplot as plt
 
-from benchmark.errors import BenchError
+from benchmark import schema
 from benchmark.protocols import slug
 from benchmark.storage import scratch_directory
 from benchmark.tracking import Tracker
@@ -151,8 +151,7 @@ def make_report(suite: str, out: Path, tracking_uri: str | None = None,
                 ) -> tuple[Report, list[Path], str | None]:
     """Build, write and (by default) log the report; returns it, the files written and the
     report run's id."""
-    if reps < 100:
-        raise BenchError(f"--reps must be at least 100 for a 95 % interval, got {reps}")
+    schema.flag("--reps", reps, schema.BootstrapReps)
     tracker = open_store(tracking_uri)
     results = load_results(tracker, suite, preset, _suite_agents(suite), progress)
     agents = list(dict.fromkeys(results.runs_table["agent"]))

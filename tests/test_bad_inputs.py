@@ -605,7 +605,7 @@ MORE_CASES: dict[str, tuple[Callable[[Place], list[str]], tuple[str, ...]]] = {
                                     ("expert_style = [1]", "'clean'")),
     # command line
     "command-unknown-option": (command("--colour", "red"), ("--colour",)),
-    "command-seeds-not-numbers": (command("--seeds", "a,b"), ("'a,b'",)),
+    "command-seeds-not-numbers": (command("--seeds", "a,b"), ("seed = 'a'", "an integer")),
     "command-device-unknown": (command("--device", "tpu"), ("'tpu'",)),
     "command-observation-unknown": (command("--observation", "smell"), ("'smell'",)),
     "command-preset-unknown": (command("--preset", "huge"), ("'huge'",)),

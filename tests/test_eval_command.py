@@ -164,8 +164,10 @@ def test_eval_on_chosen_protocols_and_counts(craft_unit, capsys):
 @pytest.mark.slow
 @pytest.mark.parametrize(("extra", "fragment"), [
     (("--protocols", "5-skills"), "unknown protocol '5-skills'"),
-    (("--episodes", "0"), "--episodes '0' must be an integer in 1..100000, got 0"),
-    (("--episodes", "many"), "--episodes 'many': episodes must be an integer"),
+    (("--episodes", "0"), "--episodes = '0'; allowed: an integer in 1..100000 (limit "
+                          "MAX_EPISODES)"),
+    (("--episodes", "many"), "--episodes = 'many'; allowed: an integer in 1..100000"),
+    (("--episodes", "1,1=-4"), "--episodes 1,1 = '-4'; allowed: an integer in 1..100000"),
     (("--episodes", "procedural=3"), "unknown protocol 'procedural'"),
     (("--protocols", "1,1", "--episodes", "4-skills=3"),
      "--episodes names protocol '4-skills', which is not evaluated here"),

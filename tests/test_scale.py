@@ -31,6 +31,7 @@ from benchmark.claims import (
     owner,
     process_token,
 )
+from benchmark.machine import usable_cores
 from benchmark.tracking import UNIT_KEY_TAG, Tracker
 
 pytestmark = pytest.mark.usefixtures("isolated_mlflow")
@@ -172,7 +173,9 @@ def test_workers_must_be_positive(tmp_path, tracking_uri, work_dir, capsys):
     code = cli.main(["run", "--suite", "sota", "--preset", "smoke", "--tracking-uri",
                      tracking_uri, "--work-dir", str(work_dir), "--workers", "-3"])
     assert code == 2
-    assert capsys.readouterr().err.strip() == "error: --workers must be a positive integer, got -3"
+    assert capsys.readouterr().err.strip() == ("error: --workers = -3; allowed: an integer in 1.."
+                                                 f"{usable_cores()}, the CPU cores this "
+                                                 "process may use")
 
 
 def check_failed_workers_line(done: subprocess.CompletedProcess, uri: str, failed: int) -> str:
