@@ -22,6 +22,7 @@ import pandas as pd
 import torch
 
 import benchmark
+from benchmark import schema
 from benchmark.claims import Heartbeat, logged, process_token, run_to_the_end, worker_failures
 from benchmark.errors import BenchError, WorkerFailed
 from benchmark.machine import (
@@ -56,9 +57,7 @@ AUTO = "auto"
 def resolve_device(requested: str) -> torch.device:
     """cpu, cuda or cuda:N; a GPU asked for where none is present is refused (the paper
     preset names cuda: `--device cpu` runs it on the CPU, at its GPU-sized budget)."""
-    if requested != "cpu" and requested != "cuda" and not (
-            requested.startswith("cuda:") and requested[5:].isdigit()):
-        raise BenchError(f"unknown device {requested!r}; allowed: cpu, cuda, cuda:N")
+    schema.flag("--device", requested, schema.Device)  # what a preset's device may be
     if requested.startswith("cuda") and not torch.cuda.is_available():
         raise BenchError(f"device {requested!r} asked for but no CUDA GPU is available here "
                          "(--device cpu runs on the CPU)")

@@ -264,6 +264,14 @@ def test_asking_for_a_missing_gpu_is_one_line():
     assert resolve_device("cpu") == torch.device("cpu")
 
 
+def test_a_device_is_what_a_preset_may_name():
+    """--device is checked by the type of a preset's device key (schema.Device)."""
+    for device in ("tpu", "cuda:x", "CPU"):
+        with pytest.raises(BenchError, match=rf"^--device = '{device}'; allowed: cpu, cuda or "
+                                             "cuda:N$"):
+            resolve_device(device)
+
+
 def test_the_paper_preset_runs_on_the_cpu_when_told(tmp_path, tracking_uri, work_dir, capsys):
     """Without a GPU the paper preset (device cuda) is refused before anything is written,
     and its device is the one thing `--device cpu` changes."""
