@@ -133,7 +133,7 @@ BAD_RUNS = {
     "unknown-preset": ("sota", ("--preset", "huge"), ("'huge'",)),
     "unknown-device": ("sota", ("--device", "tpu"), ("'tpu'",)),
     "unknown-observation": ("sota", ("--observation", "weird"), ("'weird'",)),
-    "bad-seeds": ("sota", ("--seeds", "0,x"), ("0,x",)),
+    "bad-seeds": ("sota", ("--seeds", "0,x"), ("--seeds", "seed = 'x'", "MAX_SEED")),
     "bad-threads": ("sota", ("--threads", "0"), ("--threads", "0")),
     "malformed-suite-file": (('name = "mine"\nagents = ["cpv-full"\n', "broken.toml"), (),
                              ("broken.toml",)),
@@ -194,7 +194,7 @@ def test_bad_input_in_a_real_process(tmp_path):
     (("--max-skills", "17"), ("17",)),
     (("--min-skills", "3", "--max-skills", "2"), ("min_skills 3 > max_skills 2",)),
     (("--style", "weird"), ("'weird'",)),
-    (("--workers", "0"), ("--workers", "got 0")),
+    (("--workers", "0"), ("--workers = 0; allowed: an integer >= 1",)),
     (("--samples", "many"), ("'many'",)),
 ])
 def test_bad_data_make_input(extra, named, tmp_path, capsys):

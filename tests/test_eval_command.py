@@ -200,5 +200,6 @@ def test_episode_requests_parse():
     request = EpisodeRequest.parse(["10", "1,1=5", "4-skills=7"])
     assert request.every == 10 and request.by_protocol == (("1,1", 5), ("4-skills", 7))
     assert EpisodeRequest.parse(None) == EpisodeRequest()
-    with pytest.raises(BenchError, match=r"must be an integer in 1\.\.100000, got -2"):
+    with pytest.raises(BenchError, match=r"^--episodes 1,1 = '-2'; allowed: an integer in "
+                                         r"1\.\.100000 \(limit MAX_EPISODES\)$"):
         EpisodeRequest.parse(["1,1=-2"])
