@@ -6,6 +6,7 @@ saying why, where Slurm is not installed or cannot start here.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -57,6 +58,17 @@ def queued(slurm: SingleNodeSlurm) -> list[str]:
                          ).stdout.split()
 
 
+def drained(slurm: SingleNodeSlurm, grace: float = 60.0) -> list[str]:
+    """The jobs still queued once ``grace`` seconds have passed without the queue emptying.
+    An array task whose result the driver has read may still be exiting (Python's teardown,
+    the job step's end): it stays RUNNING for a moment after `bench` returns (seen once in
+    CI), which is no job left behind; one still there after the grace is."""
+    deadline = time.monotonic() + grace
+    while (jobs := queued(slurm)) and time.monotonic() < deadline:
+        time.sleep(0.5)
+    return jobs
+
+
 def test_the_fixture_cluster_is_one_idle_node(slurm):
     nodes = slurm.command(["sinfo", "--noheader", "--format=%P %D %T"]).stdout.split()
     assert nodes == [f"{PARTITION}*", "1", "idle"]
@@ -83,7 +95,7 @@ def test_smoke_suite_runs_as_a_slurm_job_array(slurm, tmp_path, migrated_store, 
     assert len({run.data.tags[UNIT_KEY_TAG] for run in done}) == len(done) == len(runs)
     logs = list((work / "submitit").rglob("*_log.out"))
     assert len(logs) == 4, logs
-    assert queued(slurm) == []
+    assert drained(slurm) == []
 
 
 def test_a_study_runs_its_trials_as_slurm_jobs(slurm, tmp_path, migrated_store, smoke_dataset):
@@ -97,7 +109,7 @@ def test_a_study_runs_its_trials_as_slurm_jobs(slurm, tmp_path, migrated_store, 
     assert sorted(trials) == list(range(TRIALS))
     assert {state for _, _, state in trials.values()} == {"COMPLETE"}
     assert err.count("(job ") == TRIALS, err
-    assert queued(slurm) == []
+    assert drained(slurm) == []
 
 
 @pytest.mark.parametrize("command", ["run", "study"])
