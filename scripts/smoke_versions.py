@@ -56,11 +56,16 @@ def start(code: Path, scratch: Path, run_args: list[str]) -> subprocess.Popen:
 def one_round(codes: dict[str, Path], scratch: Path, run_args: list[str]) -> dict[str, float]:
     started = time.monotonic()
     running = {name: start(code, scratch / name, run_args) for name, code in codes.items()}
-    seconds = {}
-    for name, process in running.items():
-        if process.wait() != 0:
-            raise SystemExit(f"{name} failed; see {scratch / name / 'run.log'}")
-        seconds[name] = time.monotonic() - started
+    seconds: dict[str, float] = {}
+    while len(seconds) < len(running):
+        # Polled, not waited in turn: each run's own end is timed, whichever ends first.
+        for name, process in running.items():
+            if name in seconds or process.poll() is None:
+                continue
+            if process.returncode != 0:
+                raise SystemExit(f"{name} failed; see {scratch / name / 'run.log'}")
+            seconds[name] = time.monotonic() - started
+        time.sleep(0.1)
     return seconds
 
 
