@@ -86,3 +86,17 @@ def trials_of(journal: Path) -> dict[int, tuple[dict, float | None, str]]:
         optuna.storages.journal.JournalFileBackend(str(journal)))
     study = optuna.load_study(study_name=STUDY_NAME, storage=storage)
     return {t.number: (t.params, t.value, t.state.name) for t in study.trials}
+
+
+class socket_bound:
+    """A TCP port bound but not listening: a connection to it is refused."""
+
+    def __enter__(self) -> int:
+        import socket
+
+        self.socket = socket.socket()
+        self.socket.bind(("127.0.0.1", 0))
+        return self.socket.getsockname()[1]
+
+    def __exit__(self, *_: object) -> None:
+        self.socket.close()

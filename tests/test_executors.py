@@ -26,7 +26,14 @@ from benchmark import cli
 from benchmark.claims import OWNER_TAG, STALE_TAG
 from benchmark.tracking import UNIT_KEY_TAG
 from benchmark.unit import checkpoint_step
-from tests.cluster_helpers import fresh_store, needs_ray, needs_submitit, parent_pid, run_bench
+from tests.cluster_helpers import (
+    fresh_store,
+    needs_ray,
+    needs_submitit,
+    parent_pid,
+    run_bench,
+    socket_bound,
+)
 
 pytestmark = pytest.mark.usefixtures("isolated_mlflow")
 
@@ -283,16 +290,3 @@ def test_executor_options_that_do_not_fit_are_one_line(capsys, suite_file, tmp_p
                                                        names):
     assert names in refused(capsys, suite_file, tmp_path, *extra)
 
-
-class socket_bound:
-    """A TCP port bound but not listening: a connection to it is refused."""
-
-    def __enter__(self) -> int:
-        import socket
-
-        self.socket = socket.socket()
-        self.socket.bind(("127.0.0.1", 0))
-        return self.socket.getsockname()[1]
-
-    def __exit__(self, *_: object) -> None:
-        self.socket.close()

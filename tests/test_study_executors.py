@@ -31,6 +31,7 @@ from tests.cluster_helpers import (
     needs_submitit,
     parent_pid,
     run_bench,
+    socket_bound,
     study_args,
     trials_of,
 )
@@ -204,11 +205,7 @@ def test_a_study_on_an_engine_not_installed_names_its_extra(capsys, monkeypatch,
 
 @needs_ray
 def test_a_study_on_an_unreachable_ray_address_is_one_line(capsys, monkeypatch, tmp_path):
-    import socket
-
-    with socket.socket() as bound:  # a port of this machine that no Ray cluster listens on
-        bound.bind(("127.0.0.1", 0))
-        port = bound.getsockname()[1]
+    with socket_bound() as port:  # a port of this machine that no Ray cluster listens on
         err = refused(capsys, monkeypatch, tmp_path, "--executor", "ray", "--ray-address",
                       f"127.0.0.1:{port}")
     assert f"--ray-address 127.0.0.1:{port}: no Ray cluster answers there" in err
