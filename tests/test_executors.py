@@ -209,6 +209,53 @@ def test_ray_two_nodes_one_killed_mid_unit(tmp_path, monkeypatch, migrated_store
 
 
 @pytest.mark.slow
+@needs_ray
+def test_ray_places_gpu_tasks_only_on_a_node_with_a_gpu(tmp_path, monkeypatch):
+    """Ray's accounting of GPUs, on a node that declares one (Ray takes a node's word for its
+    GPUs; this machine has none to compute on, so the tasks only report where they ran). On a
+    cluster of CPUs only, tasks of one GPU are refused before anything is submitted; once a
+    node with one GPU joins, the pool holds one such task at a time, and each runs on that
+    node with the GPU Ray gave it in CUDA_VISIBLE_DEVICES."""
+    import ray
+    from ray.cluster_utils import Cluster
+
+    from benchmark.errors import BenchError
+    from benchmark.executors.options import ExecutorOptions
+    from benchmark.executors.ray_engine import RayExecutor
+    from benchmark.executors.remote import unit_gpus
+
+    def where_it_ran(_: int) -> tuple[str, str | None]:
+        import os
+
+        import ray
+        return ray.get_runtime_context().get_node_id(), os.environ.get("CUDA_VISIBLE_DEVICES")
+
+    assert (unit_gpus("cuda:1"), unit_gpus("cuda"), unit_gpus("cpu")) == (1, 1, 0)
+    monkeypatch.setenv("RAY_worker_niceness", "0")
+    cluster = Cluster(initialize_head=True,
+                      head_node_args={"num_cpus": 2, "include_dashboard": False})
+    try:
+        executor = RayExecutor.connect(ExecutorOptions("ray", ray_address=cluster.address))
+        with pytest.raises(BenchError, match="no node of the Ray cluster has a GPU"):
+            executor.pool(1, 1, tmp_path, "parent")
+        gpu_node = cluster.add_node(num_cpus=2, num_gpus=1)
+        cluster.wait_for_nodes()
+        assert executor.pool(1, 0, tmp_path, "parent").capacity == 4  # CPUs only: both nodes
+        pool = executor.pool(1, 1, tmp_path, "parent")
+        assert pool.capacity == 1
+        for tag in range(3):
+            pool.submit(where_it_ran, tag, tag, f"task-{tag}")
+        ended = []
+        while len(ended) < 3:
+            ended += pool.wait()
+    finally:
+        ray.shutdown()
+        cluster.shutdown()
+    assert sorted(end.tag for end in ended) == [0, 1, 2]
+    assert {end.result for end in ended} == {(gpu_node.node_id, "0")}, ended
+
+
+@pytest.mark.slow
 @needs_submitit
 def test_submitit_array_task_preempted_mid_unit(tmp_path, migrated_store, smoke_dataset,
                                                 suite_file, local_metrics):

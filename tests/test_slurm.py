@@ -126,3 +126,23 @@ def test_a_slurm_partition_that_does_not_exist_is_one_line(slurm_env, command, c
     assert f"--slurm-partition 'no-such-partition': no such partition; allowed: {PARTITION}" in err
     assert list(tmp_path.iterdir()) == []
     assert queued(slurm_env) == []
+
+
+def test_a_cuda_unit_asks_slurm_for_a_gpu(slurm_env, tmp_path):
+    """The batch script submitit writes for sbatch: the run's threads as CPUs per task, and one
+    GPU per node for a CUDA unit (none for a CPU one). The fixture's node has no GPU to run
+    such a job, so the script is read here, not submitted."""
+    from benchmark.executors.options import ExecutorOptions
+    from benchmark.executors.remote import unit_gpus
+    from benchmark.executors.slurm_engine import SlurmExecutor
+
+    executor = SlurmExecutor.prepare(ExecutorOptions("slurm"))
+
+    def script(device: str) -> str:
+        submitit_executor = executor._executor(tmp_path / device, 2, unit_gpus(device))
+        return submitit_executor._make_submission_file_text("true", "uid")
+
+    assert "#SBATCH --cpus-per-task=2" in script("cuda")
+    assert "#SBATCH --gpus-per-node=1" in script("cuda")
+    assert "--gpus-per-node" not in script("cpu")
+    assert queued(slurm_env) == []

@@ -21,7 +21,7 @@ from typing import Any
 
 from benchmark.errors import BenchError, WorkerFailed
 from benchmark.executors.options import ExecutorOptions, missing_engine
-from benchmark.executors.remote import UnitOutcome, run_one_unit, split_job
+from benchmark.executors.remote import UnitOutcome, run_one_unit, split_job, unit_gpus
 from benchmark.executors.tasks import Ended
 from benchmark.machine import usable_cores
 from benchmark.runner import SuiteJob
@@ -79,10 +79,10 @@ class RayExecutor:
     def run(self, job: SuiteJob, sink: UnitSink) -> None:
         import ray
 
-        gpus = 1 if job.device.startswith("cuda") else 0
+        gpus = unit_gpus(job.device)
         _check_placeable(job.threads, gpus)
-        task = ray.remote(run_one_unit).options(num_cpus=job.threads, num_gpus=gpus,
-                                                max_retries=self.max_retries)
+        task = ray.remote(run_one_unit).options(
+            **task_options(job.threads, gpus, self.max_retries))
         jobs = {task.remote(unit_job): unit_job for unit_job in split_job(job)}
         failures = self._follow(jobs, job)
         if self.started_here:
@@ -124,8 +124,7 @@ class RayPool:
 
     def __init__(self, executor: RayExecutor, threads: int, gpus: int, logs: Path,
                  parent_id: str) -> None:
-        self._options = {"num_cpus": threads, "num_gpus": gpus,
-                         "max_retries": executor.max_retries}
+        self._options = task_options(threads, gpus, executor.max_retries)
         self._stop_cluster = executor.started_here
         self._logs, self._parent_id = logs, parent_id
         self._remote: dict[Callable, Any] = {}
@@ -163,6 +162,12 @@ class RayPool:
                 ray.cancel(ref, force=True)
         if self._stop_cluster:
             ray.shutdown()
+
+
+def task_options(threads: int, gpus: int, max_retries: int) -> dict[str, int]:
+    """The resources (and retries) every Ray task of a run or a study declares: Ray places a
+    task only on a node with that many free CPUs and GPUs, and sets its CUDA_VISIBLE_DEVICES."""
+    return {"num_cpus": threads, "num_gpus": gpus, "max_retries": max_retries}
 
 
 def _slots(threads: int, gpus: int) -> int:

@@ -63,6 +63,11 @@ def absolute_sqlite(uri: str) -> str:
     return uri
 
 
+def unit_gpus(device: str) -> int:
+    """GPUs a unit on ``device`` asks its engine for: one on CUDA, none on the CPU."""
+    return 1 if device.startswith("cuda") else 0
+
+
 def node_device(device: str) -> str:
     """cuda:N on the driver is 'the GPU the engine gave this task' on a node (the engines set
     CUDA_VISIBLE_DEVICES to it): cuda. The CPU stays the CPU."""

@@ -21,7 +21,7 @@ from typing import Any
 
 from benchmark.errors import BenchError, WorkerFailed
 from benchmark.executors.options import ExecutorOptions, missing_engine
-from benchmark.executors.remote import UnitOutcome, run_one_unit, split_job
+from benchmark.executors.remote import UnitOutcome, run_one_unit, split_job, unit_gpus
 from benchmark.executors.tasks import Ended
 from benchmark.runner import SuiteJob
 from benchmark.tracking import UnitSink
@@ -80,8 +80,7 @@ class SlurmExecutor:
     def run(self, job: SuiteJob, sink: UnitSink) -> None:
         unit_jobs = split_job(job)
         folder = unit_jobs[0].work_dir / "submitit" / job.parent_id
-        gpus = 1 if job.device.startswith("cuda") else 0
-        executor = self._executor(folder, job.threads, gpus)
+        executor = self._executor(folder, job.threads, unit_gpus(job.device))
         submitted = executor.map_array(RequeuedTask(run_one_unit), unit_jobs)
         print(f"bench run: {len(submitted)} units submitted as a job array to "
               f"{self.cluster if self.cluster == 'local' else 'Slurm'} "
