@@ -118,10 +118,12 @@ def _rendered_page(url: str, seconds: int = 25) -> str:
     try:
         common = [CHROMIUM, *CHROMIUM_FLAGS, f"--user-data-dir={profile}",
                   "--window-size=1920,1080", f"--virtual-time-budget={seconds * 1000}"]
+        # Chromium's first start on a machine (fonts, profile) has taken over 100 s of wall
+        # clock on top of the virtual time (seen on a fresh AMD machine; the next took 3 s).
         dom = subprocess.run([*common, "--dump-dom", url], capture_output=True, text=True,
-                             timeout=seconds + 90).stdout
+                             timeout=seconds + 300).stdout
         subprocess.run([*common, f"--screenshot={SCREENSHOT}", url], capture_output=True,
-                       timeout=seconds + 90)
+                       timeout=seconds + 300)
         return dom
     finally:
         shutil.rmtree(profile, ignore_errors=True)
