@@ -354,8 +354,36 @@ def _exit_on_sigterm(signum: int, _frame: object) -> None:
     raise Terminated(signum)
 
 
-def main(argv: list[str] | None = None) -> int:
+def _terminate_again(_signum: int, _frame: object) -> None:
+    raise Terminated(signal.SIGTERM)
+
+
+def _redeliver_a_dropped_sigterm(unraisable) -> None:
+    """A SIGTERM that arrives while a finaliser runs (a __del__, a weakref callback: SQLAlchemy
+    has them) raises Terminated there, and Python drops what a finaliser raises (seen in CI:
+    the run then finished, exit 0). It is raised again 10 ms later, outside the finaliser."""
+    if isinstance(unraisable.exc_value, Terminated):
+        signal.setitimer(signal.ITIMER_REAL, 0.01)
+        return
+    _previous_unraisablehook(unraisable)
+
+
+_previous_unraisablehook = sys.__unraisablehook__
+
+
+def install_signal_handlers() -> None:
+    """SIGTERM ends `bench` like Ctrl-C does (see ``_exit_on_sigterm``), even when it lands in
+    a finaliser."""
     signal.signal(signal.SIGTERM, _exit_on_sigterm)
+    signal.signal(signal.SIGALRM, _terminate_again)
+    global _previous_unraisablehook
+    if sys.unraisablehook is not _redeliver_a_dropped_sigterm:  # main() runs again in tests
+        _previous_unraisablehook = sys.unraisablehook
+        sys.unraisablehook = _redeliver_a_dropped_sigterm
+
+
+def main(argv: list[str] | None = None) -> int:
+    install_signal_handlers()
     try:
         args = _build_parser().parse_args(argv)
         handler = getattr(args, "handler", None) or COMMANDS[args.command]

@@ -348,9 +348,14 @@ def test_a_store_killed_at_its_birth_is_whole_or_absent(tmp_path, migrated_store
     whole = store_tables(migrated_store)
     db = tmp_path / "mlflow.db"
 
+    def size_of(path: Path) -> int:
+        try:
+            return path.stat().st_size
+        except FileNotFoundError:  # the store's journal comes and goes as it commits
+            return 0
+
     def scratch_at_least(size: int) -> Callable[[], bool]:
-        return lambda: any(path.stat().st_size >= size for path in store_scratch(tmp_path)
-                           if path.exists())
+        return lambda: any(size_of(path) >= size for path in store_scratch(tmp_path))
 
     outcomes = []
     for point in (scratch_at_least(1), scratch_at_least(100_000), scratch_at_least(600_000)):
@@ -483,3 +488,37 @@ def test_a_checkpoint_scratch_of_a_killed_writer_is_removed_at_the_next_start(
     suite.write_text(TINY_SUITE)
     assert cli.main(bench_command(suite, tracking_uri, work_dir)[3:]) == 0
     assert not left.exists() and live.exists()
+
+
+FINALISER_GETS_SIGTERM = """
+import os, signal, sys, time
+from benchmark.cli import install_signal_handlers
+from benchmark.errors import Terminated
+
+install_signal_handlers()
+
+
+class Finalised:
+    def __del__(self):
+        os.kill(os.getpid(), signal.SIGTERM)
+        for _ in range(1000):  # the handler runs here, inside the finaliser
+            pass
+
+
+try:
+    Finalised()
+    time.sleep(2)
+    sys.exit(0)
+except Terminated as ended:
+    sys.exit(int(ended.code))
+"""
+
+
+def test_a_sigterm_that_lands_in_a_finaliser_still_terminates():
+    """Python drops an exception raised in a __del__ or weakref callback: a SIGTERM landing in
+    one (seen in CI, in SQLAlchemy's) let the run finish with exit 0. It is raised again
+    outside the finaliser, so the process ends 143 as for any other SIGTERM."""
+    ended = subprocess.run([sys.executable, "-c", FINALISER_GETS_SIGTERM], cwd=REPO_ROOT,
+                           env={**os.environ, "PYTHONPATH": str(REPO_ROOT)},
+                           capture_output=True, text=True, timeout=120)
+    assert ended.returncode == 128 + signal.SIGTERM, ended.stderr

@@ -5,8 +5,10 @@ prints opens the runs table in a real (headless Chromium) browser."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -111,20 +113,36 @@ def test_report_is_linked_from_the_suite_run(smoke_store, tmp_path):
     assert report_run.data.tags["skill_bench.suite_runs"] == parent.info.run_id
 
 
-def _rendered_page(url: str, seconds: int = 25) -> str:
-    """The page's DOM after Chromium has run its scripts for ``seconds`` (virtual time), and a
-    screenshot of it at SCREENSHOT."""
+def _chromium(args: list[str], timeout: float) -> str | None:
+    """Chromium's stdout, or None when it has not ended within ``timeout`` seconds (then it is
+    killed with its renderer and helper processes, which would otherwise load the machine)."""
+    process = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                               text=True, start_new_session=True)
+    try:
+        return process.communicate(timeout=timeout)[0]
+    except subprocess.TimeoutExpired:
+        return None
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(process.pid, signal.SIGKILL)
+        process.wait()
+
+
+def _rendered_page(url: str, seconds: int = 25) -> tuple[str, bool]:
+    """The page's DOM after Chromium has run its scripts for ``seconds`` (virtual time), and
+    whether a screenshot of it was written at SCREENSHOT."""
     profile = tempfile.mkdtemp(prefix="chromium-")
     try:
         common = [CHROMIUM, *CHROMIUM_FLAGS, f"--user-data-dir={profile}",
                   "--window-size=1920,1080", f"--virtual-time-budget={seconds * 1000}"]
         # Chromium's first start on a machine (fonts, profile) has taken over 100 s of wall
         # clock on top of the virtual time (seen on a fresh AMD machine; the next took 3 s).
-        dom = subprocess.run([*common, "--dump-dom", url], capture_output=True, text=True,
-                             timeout=seconds + 300).stdout
-        subprocess.run([*common, f"--screenshot={SCREENSHOT}", url], capture_output=True,
-                       timeout=seconds + 300)
-        return dom
+        dom = _chromium([*common, "--dump-dom", url], seconds + 300)
+        assert dom is not None, f"Chromium did not render {url} in {seconds + 300} s"
+        # The screenshot is for people (the closing note), the DOM is what is checked: a
+        # screenshot that hangs (seen once in CI after the DOM was read) is given up.
+        shot = _chromium([*common, f"--screenshot={SCREENSHOT}", url], seconds + 120)
+        return dom, shot is not None
     finally:
         shutil.rmtree(profile, ignore_errors=True)
 
@@ -146,15 +164,16 @@ def test_printed_link_opens_the_runs_table_in_a_browser(smoke_store):
         link = process.stdout.readline().split()[2]
         assert link.endswith("/runs?viewStateShareKey=skill-bench-results")
         time.sleep(1)
-        page = _rendered_page(link)
+        page, screenshot = _rendered_page(link)
     finally:
         process.terminate()
-        process.wait(timeout=30)
+        process.wait(timeout=60)
     assert "sota-smoke" in page  # the suite run's row in the runs table
     assert "Send your first trace" not in page  # not the GenAI page
     assert "shared view state" not in page  # the stored view was found and read
     assert "mean/cpv-naive/4-skills/success_rate" in page  # a key column, shown at once
-    assert SCREENSHOT.stat().st_size > 10_000
+    if screenshot:
+        assert SCREENSHOT.stat().st_size > 10_000
 
 
 def test_rerun_says_its_finished_units_were_skipped(smoke_store, capsys):
