@@ -139,29 +139,44 @@ def _rendered_page(url: str, seconds: int = 25) -> tuple[str, bool]:
         # clock on top of the virtual time (seen on a fresh AMD machine; the next took 3 s).
         dom = _chromium([*common, "--dump-dom", url], seconds + 300)
         assert dom is not None, f"Chromium did not render {url} in {seconds + 300} s"
-        # The screenshot is for people (the closing note), the DOM is what is checked: a
-        # screenshot that hangs (seen once in CI after the DOM was read) is given up.
-        shot = _chromium([*common, f"--screenshot={SCREENSHOT}", url], seconds + 120)
-        return dom, shot is not None
+        # One retry: a screenshot has hung once in CI after the DOM was read.
+        shot = any(_chromium([*common, f"--screenshot={SCREENSHOT}", url], seconds + 120)
+                   is not None for _ in range(2))
+        return dom, shot
     finally:
         shutil.rmtree(profile, ignore_errors=True)
 
 
+def _first_line(path: Path, process: subprocess.Popen, seconds: float = 60) -> str:
+    """The first line ``process`` wrote to ``path``."""
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline and process.poll() is None:
+        text = path.read_text()
+        if "\n" in text:
+            return text.split("\n", 1)[0]
+        time.sleep(0.2)
+    raise AssertionError(f"bench ui wrote no line to {path}: {path.read_text()!r}")
+
+
 @pytest.mark.skipif(CHROMIUM is None, reason="Chromium is not installed (apt-get install -y "
                     "chromium chromium-driver; .ci/run installs it)")
-def test_printed_link_opens_the_runs_table_in_a_browser(smoke_store):
+def test_printed_link_opens_the_runs_table_in_a_browser(smoke_store, tmp_path):
     uri, folder = smoke_store
     port = free_port()
     env = {**os.environ, "PYTHONPATH": str(ROOT), "MLFLOW_DISABLE_TELEMETRY": "true"}
-    process = subprocess.Popen(
-        [sys.executable, "-m", "benchmark.cli", "ui", "--tracking-uri", uri, "--suite",
-         "sota", "--port", str(port)],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=folder)
+    # The server's output goes to a file, not a pipe: a pipe nobody drains fills with the access
+    # log of the page's requests, and then the server (and bench ui's own exit message) block.
+    log = tmp_path / "ui.log"
+    with log.open("w") as sink:
+        process = subprocess.Popen(
+            [sys.executable, "-m", "benchmark.cli", "ui", "--tracking-uri", uri, "--suite",
+             "sota", "--port", str(port)],
+            stdout=sink, stderr=subprocess.STDOUT, text=True, env=env, cwd=folder)
     try:
         # A loaded machine starts the server slowly (seen: over 90 s at load 11 on 2 cores).
         wait_for(f"http://127.0.0.1:{port}/api/2.0/mlflow/experiments/search",
                  {"max_results": 1}, process, seconds=300)
-        link = process.stdout.readline().split()[2]
+        link = _first_line(log, process).split()[2]
         assert link.endswith("/runs?viewStateShareKey=skill-bench-results")
         time.sleep(1)
         page, screenshot = _rendered_page(link)
@@ -172,8 +187,8 @@ def test_printed_link_opens_the_runs_table_in_a_browser(smoke_store):
     assert "Send your first trace" not in page  # not the GenAI page
     assert "shared view state" not in page  # the stored view was found and read
     assert "mean/cpv-naive/4-skills/success_rate" in page  # a key column, shown at once
-    if screenshot:
-        assert SCREENSHOT.stat().st_size > 10_000
+    assert screenshot, "Chromium did not write its screenshot in two tries"
+    assert SCREENSHOT.stat().st_size > 10_000
 
 
 def test_rerun_says_its_finished_units_were_skipped(smoke_store, capsys):

@@ -39,7 +39,9 @@ def post(url: str, body: dict) -> dict:
 def wait_for(url: str, body: dict, process: subprocess.Popen, seconds: float = 90) -> dict:
     deadline = time.monotonic() + seconds
     while time.monotonic() < deadline:
-        assert process.poll() is None, process.stdout.read()
+        # A process whose output goes to a file has no stdout here: its exit code says enough.
+        assert process.poll() is None, (process.stdout.read() if process.stdout
+                                        else f"exit code {process.returncode}")
         try:
             return post(url, body)
         except OSError:
