@@ -24,8 +24,9 @@ run: setup
 test: setup
 	MLFLOW_DISABLE_TELEMETRY=true $(BIN)/python -m pytest -m "not slow"
 
+# --durations: CI's log names the slowest tests, so its time can be read, not guessed.
 check: setup
-	MLFLOW_DISABLE_TELEMETRY=true $(BIN)/python -m pytest
+	MLFLOW_DISABLE_TELEMETRY=true $(BIN)/python -m pytest --durations=30
 
 lint: setup
 	$(BIN)/ruff check .

@@ -120,9 +120,10 @@ def _build_parser() -> argparse.ArgumentParser:
                              help="comma-separated agents (default all)")
             # perf_harness.TRAIN_PRECISIONS (schema.PRECISIONS but 'auto'), spelt out so that
             # parsing does not import torch.
-            sub.add_argument("--precision", choices=("float32", "bfloat16", "both"),
-                             default="both", help="train steps in this precision, harness and "
-                             "bare loop alike (default both, side by side)")
+            sub.add_argument("--precision", choices=("auto", "float32", "bfloat16", "both"),
+                             default="auto", help="train steps in this precision, harness and "
+                             "bare loop alike; both: side by side; auto (default): both where "
+                             "this CPU runs bfloat16 fast, float32 alone elsewhere")
             sub.add_argument("--accelerations", type=named_csv,
                              default=["plain", "channels-last"],
                              help="comma-separated steps to compare (benchmark.acceleration; "

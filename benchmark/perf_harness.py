@@ -30,7 +30,7 @@ from benchmark.data.batches import (
 from benchmark.data.dataset import CraftDataset, DatasetConfig, make_dataset
 from benchmark.protocols import PROTOCOLS, EvalSettings, run_protocol
 from benchmark.storage import scratch_directory
-from benchmark.training import step_in_precision, step_rng
+from benchmark.training import resolve_precision, step_in_precision, step_rng
 
 PAPER_PROTOCOLS = [PROTOCOLS[name] for name in ("4-skills", "8-skills", "16-skills", "1,1", "2,2",
                                                "4,4")]
@@ -126,13 +126,30 @@ def _roofline(row: dict, flops_per_sample: int) -> dict:
             "bare_gflops": row["bare_samples_per_second"] * flops_per_sample / 1e9}
 
 
+def measured_precisions(precision: str, flags: frozenset[str] | None = None
+                        ) -> tuple[tuple[str, ...], dict[str, str]]:
+    """The precisions ``bench perf train --precision`` measures, and those it leaves out with
+    why. "auto" is both where this CPU runs bfloat16 fast and float32 alone elsewhere: without
+    AVX-512 BF16 or AMX, bfloat16 matmuls run emulated, about 70x slower than float32 (an AVX2
+    EPYC: 1.2 against 81 GFLOP/s), so its rows would take most of the run and say only that.
+    ``flags`` stands in for the CPU's own (tests)."""
+    if precision == "both":
+        return TRAIN_PRECISIONS, {}
+    if precision != "auto":
+        return (precision,), {}
+    if resolve_precision("auto", "cpu", flags=flags) == "bfloat16":
+        return TRAIN_PRECISIONS, {}
+    return ("float32",), {"bfloat16": "this CPU has no fast bfloat16 (AVX-512 BF16 or AMX); "
+                                      "--precision both measures it anyway"}
+
+
 def perf_train(output: Path | None, quick: bool = False, agents: list[str] | None = None,
-               precision: str = "both",
+               precision: str = "auto",
                accelerations: tuple[str, ...] = ("plain", "channels-last")) -> dict:
-    """Training samples/s of every agent (or the listed ones) in each precision ("both":
-    float32 and bfloat16) and each acceleration: inside the harness vs a bare torch loop, and
-    the bare loop's GFLOP/s against this machine's GEMM peak in the same precision."""
-    precisions = TRAIN_PRECISIONS if precision == "both" else (precision,)
+    """Training samples/s of every agent (or the listed ones) in each precision (see
+    ``measured_precisions``) and each acceleration: inside the harness vs a bare torch loop,
+    and the bare loop's GFLOP/s against this machine's GEMM peak in the same precision."""
+    precisions, left_out = measured_precisions(precision)
     sizes = (64, 5, 3) if quick else (256, 20, 5)
     # The peak is a ceiling: measured before and after the steps, the higher one counts.
     peak_runs = {name: [gemm_peak_gflops(getattr(torch, name))] for name in precisions}
@@ -151,7 +168,8 @@ def perf_train(output: Path | None, quick: bool = False, agents: list[str] | Non
     for row in results:
         row["peak_share"] = row["bare_gflops"] / peaks[row["precision"]]
     report = {"benchmark": "train", "quick": quick, "torch_threads": torch.get_num_threads(),
-              "precisions": list(precisions), "accelerations": list(accelerations),
+              "precisions": list(precisions), "precisions_left_out": left_out,
+              "accelerations": list(accelerations),
               "gemm_peak_gflops": peaks, "gemm_peak_runs": peak_runs,
               "gemm_peak_matrix_side": PEAK_MATRIX_SIDE,
               "load_average": list(os.getloadavg()), "results": results}
@@ -294,7 +312,10 @@ def _print_train_table(report: dict) -> None:
         table.add_column(heading)
     for row in report["results"]:
         table.add_row(*(form.format(row[key]) for key, _, form in TRAIN_COLUMNS))
-    Console(width=TABLE_WIDTH).print(table)
+    console = Console(width=TABLE_WIDTH)
+    console.print(table)
+    for name, why in report["precisions_left_out"].items():
+        console.print(f"{name} not measured: {why}")
 
 
 def _table(title: str, rows: list[dict]) -> None:
@@ -313,4 +334,4 @@ def _save(report: dict, output: Path | None) -> None:
     output.write_text(json.dumps(report, indent=2, default=float))
 
 
-__all__ = ["perf_eval", "perf_train"]
+__all__ = ["measured_precisions", "perf_eval", "perf_train"]

@@ -11,7 +11,14 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from benchmark.agents import get_agent, make_config
 from benchmark.data.batches import FRAME_KEYS, observation_shape
-from benchmark.perf_harness import PolicyMeter, perf_eval, perf_train, train_step_flops
+from benchmark.perf_harness import (
+    PolicyMeter,
+    measured_precisions,
+    perf_eval,
+    perf_train,
+    train_step_flops,
+)
+from benchmark.training import resolve_precision
 
 
 @pytest.fixture(autouse=True)
@@ -27,15 +34,19 @@ def test_perf_train_compares_the_harness_with_a_bare_loop_against_the_gemm_peak(
     output = tmp_path / "train.json"
     report = perf_train(output, quick=True, agents=["cpv-full", "skill-fs"])
     assert json.loads(output.read_text()) == json.loads(json.dumps(report))
-    assert report["precisions"] == ["float32", "bfloat16"]  # both by default (issue 16)
-    assert set(report["gemm_peak_gflops"]) == {"float32", "bfloat16"}
+    # Both side by side by default (issue 16) where bfloat16 is fast; float32 alone elsewhere.
+    fast = resolve_precision("auto", "cpu") == "bfloat16"
+    expected = ("float32", "bfloat16") if fast else ("float32",)
+    assert report["precisions"] == list(expected)
+    assert set(report["precisions_left_out"]) == ({"bfloat16"} - set(expected))
+    assert set(report["gemm_peak_gflops"]) == set(expected)
     for precision, peak in report["gemm_peak_gflops"].items():
         assert peak == max(report["gemm_peak_runs"][precision]) > 0
         assert len(report["gemm_peak_runs"][precision]) == 2  # before and after the steps
     rows = {(row["agent"], row["observation"], row["precision"], row["acceleration"]): row
             for row in report["results"]}
     assert set(rows) == {(a, o, p, s) for a in ("cpv-full", "skill-fs")
-                         for o in ("symbolic", "image") for p in ("float32", "bfloat16")
+                         for o in ("symbolic", "image") for p in expected
                          for s in ("plain", "channels-last")}
     for (_, _, precision, acceleration), row in rows.items():
         assert row["harness_samples_per_second"] > 0 and row["bare_samples_per_second"] > 0
@@ -53,6 +64,20 @@ def test_perf_train_compares_the_harness_with_a_bare_loop_against_the_gemm_peak(
             counts = {row["mflop_per_sample"] for key, row in rows.items()
                       if key[:2] == (agent, observation)}
             assert len(counts) == 1 and counts.pop() > 1
+
+
+@pytest.mark.parametrize("flags, expected", [
+    (frozenset({"avx2", "avx512f", "avx512_bf16"}), ("float32", "bfloat16")),
+    (frozenset({"avx2", "amx_bf16", "amx_tile"}), ("float32", "bfloat16")),
+    (frozenset({"avx2", "fma"}), ("float32",))])
+def test_perf_train_measures_bfloat16_by_default_only_where_it_is_fast(flags, expected):
+    precisions, left_out = measured_precisions("auto", flags=flags)
+    assert precisions == expected
+    assert set(left_out) == {"bfloat16"} - set(expected)
+    assert "--precision both" in left_out.get("bfloat16", "--precision both")
+    # Asked for by name, a precision is measured whatever the CPU.
+    assert measured_precisions("both", flags=flags) == (("float32", "bfloat16"), {})
+    assert measured_precisions("bfloat16", flags=flags) == (("bfloat16",), {})
 
 
 def test_flop_count_of_a_train_step_counts_forward_and_backward():
