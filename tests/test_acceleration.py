@@ -1,7 +1,7 @@
 """An accelerated train step computes what the plain one does, on every registered agent.
 
 Tolerances: float32 steps agree to float rounding (losses to 1e-5 relative, each gradient to
-1e-4 of its own largest entry): channels-last only reorders memory, so sums may run in another
+1e-3 of its own largest entry): channels-last only reorders memory, so sums may run in another
 order. bfloat16 steps round every conv and matmul to 8 bits of mantissa, differently in each
 layout, so there the losses agree to 2 % and each gradient to 5 % in norm.
 """
@@ -60,8 +60,11 @@ def _assert_gradients_close(plain, fast, precision: str) -> None:
             assert actual.grad is None, name
             continue
         if precision == "float32":
+            # A bias gradient sums thousands of terms that partly cancel (h(b) - h(a)), in
+            # another order in the channels-last kernels: 1.1e-4 of its largest value measured
+            # on an AVX2 EPYC (below 1e-4 on AVX-512 Xeons). A layout bug errs by O(1).
             error = (actual.grad - expected.grad).abs().max()
-            assert error <= 1e-4 * expected.grad.abs().max() + 1e-6 * largest, name
+            assert error <= 1e-3 * expected.grad.abs().max() + 1e-6 * largest, name
         else:
             error = (actual.grad - expected.grad).norm()
             assert error <= 5e-2 * expected.grad.norm() + 1e-3 * largest, name
