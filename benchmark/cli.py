@@ -383,8 +383,14 @@ def install_signal_handlers() -> None:
         sys.unraisablehook = _redeliver_a_dropped_sigterm
 
 
-def main(argv: list[str] | None = None) -> int:
+def run() -> int:
+    """The `bench` command (and `python -m benchmark.cli`): this process's SIGTERM handling, then
+    ``main``. Tests call ``main`` in their own process and keep its signal handlers."""
     install_signal_handlers()
+    return main()
+
+
+def main(argv: list[str] | None = None) -> int:
     try:
         args = _build_parser().parse_args(argv)
         handler = getattr(args, "handler", None) or COMMANDS[args.command]
@@ -402,4 +408,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run())
