@@ -24,9 +24,11 @@ run: setup
 test: setup
 	MLFLOW_DISABLE_TELEMETRY=true $(BIN)/python -m pytest -m "not slow"
 
-# --durations: CI's log names the slowest tests, so its time can be read, not guessed.
+# --durations: CI's log names the slowest tests, so its time can be read, not guessed. Two
+# xdist workers, a test file each at a time: the slow tests wait on processes they start (about
+# 40 % of 2 cores busy when run one by one).
 check: setup
-	MLFLOW_DISABLE_TELEMETRY=true $(BIN)/python -m pytest --durations=30
+	MLFLOW_DISABLE_TELEMETRY=true $(BIN)/python -m pytest -n 2 --dist loadfile --durations=30
 
 lint: setup
 	$(BIN)/ruff check .

@@ -3,11 +3,24 @@
 import os
 
 os.environ["MLFLOW_DISABLE_TELEMETRY"] = "true"
-
 import shutil
 from pathlib import Path
 
 import pytest
+
+# `make check` runs the tests in 2 pytest-xdist workers (a file each at a time). OpenMP threads
+# that spin-wait against another process's run many times slower: they sleep instead (as `bench`
+# sets for itself), and each worker's own torch steps use 1 thread.
+XDIST_WORKER = bool(os.environ.get("PYTEST_XDIST_WORKER"))
+if XDIST_WORKER:
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+
+def pytest_configure(config) -> None:
+    if XDIST_WORKER:
+        import torch
+
+        torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="session")
