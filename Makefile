@@ -22,7 +22,7 @@ run: setup
 
 # The tests marked slow (end-to-end runs, crashes, workers, PostgreSQL, studies) stay out.
 test: setup
-	MLFLOW_DISABLE_TELEMETRY=true $(BIN)/python -m pytest -m "not slow"
+	MLFLOW_DISABLE_TELEMETRY=true $(BIN)/python -m pytest -m "not slow" -n 2 --dist loadfile
 
 # --durations: CI's log names the slowest tests, so its time can be read, not guessed. Two
 # xdist workers, a test file each at a time: the slow tests wait on processes they start (about
