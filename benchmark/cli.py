@@ -118,8 +118,8 @@ def _build_parser() -> argparse.ArgumentParser:
         if name == "train":
             sub.add_argument("--agents", type=csv_items,
                              help="comma-separated agents (default all)")
-            # perf_harness.TRAIN_PRECISIONS (schema.PRECISIONS but 'auto'), spelt out so that
-            # parsing does not import torch.
+            # schema.PRECISIONS and 'both' (perf_harness.measured_precisions), spelt out so
+            # that parsing does not import torch.
             sub.add_argument("--precision", choices=("auto", "float32", "bfloat16", "both"),
                              default="auto", help="train steps in this precision, harness and "
                              "bare loop alike; both: side by side; auto (default): both where "

@@ -10,7 +10,6 @@ import os
 import shutil
 import signal
 import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -27,11 +26,10 @@ from benchmark.tracking.records import (
     REPORT_RUN_TAG,
     SUMMARY_ARTIFACT,
 )
-from tests.test_ui import free_port, wait_for
+from tests.test_ui import first_line, free_port, start_ui, wait_for
 
 # Every test reads one smoke-suite run (and one opens a browser): `make check` runs them.
 pytestmark = [pytest.mark.usefixtures("torch_one_thread", "isolated_mlflow"), pytest.mark.slow]
-ROOT = Path(__file__).resolve().parents[1]
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 # What Chromium needs here: no sandbox as root, and no background connections, which this
 # machine's closed network refuses many at a time.
@@ -147,36 +145,18 @@ def _rendered_page(url: str, seconds: int = 25) -> tuple[str, bool]:
         shutil.rmtree(profile, ignore_errors=True)
 
 
-def _first_line(path: Path, process: subprocess.Popen, seconds: float = 60) -> str:
-    """The first line ``process`` wrote to ``path``."""
-    deadline = time.monotonic() + seconds
-    while time.monotonic() < deadline and process.poll() is None:
-        text = path.read_text()
-        if "\n" in text:
-            return text.split("\n", 1)[0]
-        time.sleep(0.2)
-    raise AssertionError(f"bench ui wrote no line to {path}: {path.read_text()!r}")
-
-
 @pytest.mark.skipif(CHROMIUM is None, reason="Chromium is not installed (apt-get install -y "
                     "chromium chromium-driver; .ci/run installs it)")
 def test_printed_link_opens_the_runs_table_in_a_browser(smoke_store, tmp_path):
     uri, folder = smoke_store
     port = free_port()
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "MLFLOW_DISABLE_TELEMETRY": "true"}
-    # The server's output goes to a file, not a pipe: a pipe nobody drains fills with the access
-    # log of the page's requests, and then the server (and bench ui's own exit message) block.
     log = tmp_path / "ui.log"
-    with log.open("w") as sink:
-        process = subprocess.Popen(
-            [sys.executable, "-m", "benchmark.cli", "ui", "--tracking-uri", uri, "--suite",
-             "sota", "--port", str(port)],
-            stdout=sink, stderr=subprocess.STDOUT, text=True, env=env, cwd=folder)
+    process = start_ui(uri, port, log, folder)
     try:
         # A loaded machine starts the server slowly (seen: over 90 s at load 11 on 2 cores).
         wait_for(f"http://127.0.0.1:{port}/api/2.0/mlflow/experiments/search",
-                 {"max_results": 1}, process, seconds=300)
-        link = _first_line(log, process).split()[2]
+                 {"max_results": 1}, process, log, seconds=300)
+        link = first_line(log, process).split()[2]
         assert link.endswith("/runs?viewStateShareKey=skill-bench-results")
         time.sleep(1)
         page, screenshot = _rendered_page(link)

@@ -36,12 +36,35 @@ def post(url: str, body: dict) -> dict:
         return json.loads(response.read())
 
 
-def wait_for(url: str, body: dict, process: subprocess.Popen, seconds: float = 90) -> dict:
+def start_ui(uri: str, port: int, log: Path, cwd: Path) -> subprocess.Popen:
+    """`bench ui --suite sota` in a process of its own, its output in ``log``. Not a pipe: one
+    nobody drains fills with the server's request log (76 KB for one page load in a browser),
+    and then the server stops answering and bench ui blocks on its exit message."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "MLFLOW_DISABLE_TELEMETRY": "true"}
+    with log.open("w") as sink:
+        return subprocess.Popen(
+            [sys.executable, "-m", "benchmark.cli", "ui", "--tracking-uri", uri, "--suite",
+             "sota", "--port", str(port)],
+            stdout=sink, stderr=subprocess.STDOUT, text=True, env=env, cwd=cwd)
+
+
+def first_line(log: Path, process: subprocess.Popen, seconds: float = 60) -> str:
+    """The first line ``process`` wrote to ``log`` (also after it has ended)."""
+    deadline = time.monotonic() + seconds
+    while True:
+        text = log.read_text()
+        if "\n" in text:
+            return text.split("\n", 1)[0]
+        assert process.poll() is None and time.monotonic() < deadline, (
+            f"bench ui wrote no line to {log}: {text!r}")
+        time.sleep(0.2)
+
+
+def wait_for(url: str, body: dict, process: subprocess.Popen, log: Path,
+             seconds: float = 90) -> dict:
     deadline = time.monotonic() + seconds
     while time.monotonic() < deadline:
-        # A process whose output goes to a file has no stdout here: its exit code says enough.
-        assert process.poll() is None, (process.stdout.read() if process.stdout
-                                        else f"exit code {process.returncode}")
+        assert process.poll() is None, log.read_text()
         try:
             return post(url, body)
         except OSError:
@@ -55,18 +78,15 @@ def port_is_free(port: int) -> bool:
 
 
 @pytest.mark.slow
-def test_ui_serves_the_suite_runs_and_stops_by_pid(tracking_uri, work_dir):
+def test_ui_serves_the_suite_runs_and_stops_by_pid(tracking_uri, work_dir, tmp_path):
     run_suite(load_suite("sota"), load_preset("smoke"), tracking_uri, agents=["cpv-naive"],
               seeds=[0], work_dir=work_dir, progress=False)
     port = free_port()
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "MLFLOW_DISABLE_TELEMETRY": "true"}
-    process = subprocess.Popen(
-        [sys.executable, "-m", "benchmark.cli", "ui", "--tracking-uri", tracking_uri,
-         "--suite", "sota", "--port", str(port)],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=ROOT)
+    log = tmp_path / "ui.log"
+    process = start_ui(tracking_uri, port, log, ROOT)
     try:
         api = f"http://127.0.0.1:{port}/api/2.0/mlflow"
-        found = wait_for(f"{api}/experiments/search", {"max_results": 100}, process)
+        found = wait_for(f"{api}/experiments/search", {"max_results": 100}, process, log)
         experiment = next(e for e in found["experiments"] if e["name"] == "skill-bench/sota")
         runs = post(f"{api}/runs/search", {"experiment_ids": [experiment["experiment_id"]]})
         names = {run["info"]["run_name"] for run in runs["runs"]}
@@ -74,8 +94,8 @@ def test_ui_serves_the_suite_runs_and_stops_by_pid(tracking_uri, work_dir):
     finally:
         process.send_signal(signal.SIGTERM)
         process.wait(timeout=30)
-    first_line = process.stdout.readline()
-    assert first_line.startswith(f"MLflow UI: http://127.0.0.1:{port}/#/experiments/")
+    link = first_line(log, process)
+    assert link.startswith(f"MLflow UI: http://127.0.0.1:{port}/#/experiments/")
     deadline = time.monotonic() + 15
     while not port_is_free(port) and time.monotonic() < deadline:
         time.sleep(0.2)
