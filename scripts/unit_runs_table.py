@@ -1,0 +1,78 @@
+"""One markdown row per FINISHED unit run in an MLflow store: what issue 15 asks of a SKILL run
+(probes from each part, the reconstruction ratio beside its hand-built ceiling, the partner
+distances) and what every unit has (imitation accuracy, success per protocol, training time).
+A CPV run has no analysis: its disentanglement cells are "-".
+
+    .venv/bin/python scripts/unit_runs_table.py sqlite:///mlflow.db [--suite NAME]
+
+Used for docs/skill-disentanglement.md's per-seed tables; `bench report` gives the means with
+intervals.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
+
+from mlflow.tracking import MlflowClient
+
+ANALYSIS = "analysis/"
+PROTOCOLS = ("4-skills", "8-skills", "16-skills", "1,1", "2,2", "4,4")
+PERCENT, PLAIN = 100.0, 1.0
+# (column, metric key, scale): percentages are printed to one decimal, the rest to two.
+COLUMNS = [
+    ("probe u_s %", ANALYSIS + "probe_accuracy_skill", PERCENT),
+    ("probe u_k %", ANALYSIS + "probe_accuracy_knowledge", PERCENT),
+    ("u_k raw %", ANALYSIS + "probe_accuracy_knowledge_unstandardised", PERCENT),
+    ("ratio", ANALYSIS + "reconstruction_ratio_skill_to_knowledge", PLAIN),
+    ("ceiling", ANALYSIS + "ceiling_reconstruction_ratio_skill_to_knowledge", PLAIN),
+    *((f"d(u_{part[0]}, {partner[0]}p)",
+       f"metrics/partner_distance_{part}_part_to_{partner}_partner", PLAIN)
+      for part in ("skill", "knowledge") for partner in ("skill", "knowledge")),
+    ("imitation %", "eval/imitation_accuracy", PERCENT),
+    *((protocol, f"eval/{protocol.replace(',', '_')}/success_rate", PERCENT)
+      for protocol in PROTOCOLS),
+    ("train s", "time/train_seconds", PLAIN),
+]
+
+
+def cell(metrics: dict[str, float], key: str, scale: float) -> str:
+    if key not in metrics:
+        return "-"
+    return f"{metrics[key] * scale:.1f}" if scale == PERCENT else f"{metrics[key]:.2f}"
+
+
+def rows(tracking_uri: str, suite: str | None) -> list[str]:
+    client = MlflowClient(tracking_uri)
+    lines = []
+    for experiment in client.search_experiments():
+        if suite is not None and experiment.name != f"skill-bench/{suite}":
+            continue
+        for run in client.search_runs([experiment.experiment_id],
+                                      "attributes.status = 'FINISHED'",
+                                      order_by=["attributes.run_name"]):
+            metrics, params = run.data.metrics, run.data.params
+            if "eval/imitation_accuracy" not in metrics:  # a suite or report run
+                continue
+            agent, _, seed = run.info.run_name.rpartition("-seed")
+            weight = params.get("agent.similarity_weight", "-")
+            cells = " | ".join(cell(metrics, key, scale) for _, key, scale in COLUMNS)
+            lines.append(f"| {experiment.name} | {agent} | {weight} | {seed} | {cells} |")
+    return lines
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("tracking_uri", help="an MLflow store, e.g. sqlite:///mlflow.db")
+    parser.add_argument("--suite", help="only this suite's experiment (skill-bench/NAME)")
+    args = parser.parse_args()
+    header = ["experiment", "agent", "similarity", "seed", *(name for name, _, _ in COLUMNS)]
+    print("| " + " | ".join(header) + " |")
+    print("|" + "---|" * len(header))
+    print("\n".join(rows(args.tracking_uri, args.suite)))
+
+
+if __name__ == "__main__":
+    main()

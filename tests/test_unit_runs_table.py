@@ -1,0 +1,57 @@
+"""scripts/unit_runs_table.py reads unit runs from a real MLflow store into markdown rows."""
+
+import importlib.util
+from pathlib import Path
+
+from mlflow.tracking import MlflowClient
+
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "unit_runs_table.py"
+
+
+def load_script():
+    spec = importlib.util.spec_from_file_location("unit_runs_table", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def log_run(client: MlflowClient, experiment_id: str, name: str, metrics: dict[str, float],
+            params: dict[str, str], status: str = "FINISHED") -> None:
+    run = client.create_run(experiment_id, run_name=name)
+    for key, value in metrics.items():
+        client.log_metric(run.info.run_id, key, value)
+    for key, value in params.items():
+        client.log_param(run.info.run_id, key, value)
+    client.set_terminated(run.info.run_id, status)
+
+
+def test_rows_show_unit_runs_only_and_format_each_cell(tracking_uri):
+    table = load_script()
+    client = MlflowClient(tracking_uri)
+    suite = client.create_experiment("skill-bench/trial")
+    other = client.create_experiment("skill-bench/other")
+    log_run(client, suite, "skill-fs-dl-seed2",
+            {"eval/imitation_accuracy": 0.5525, "analysis/probe_accuracy_knowledge": 0.298,
+             "analysis/reconstruction_ratio_skill_to_knowledge": 1.8249,
+             "eval/1_1/success_rate": 0.25}, {"agent.similarity_weight": "1.0"})
+    log_run(client, suite, "cpv-full-seed0", {"eval/imitation_accuracy": 0.68}, {})
+    log_run(client, suite, "suite", {"suite/units": 2.0}, {})  # not a unit: no imitation
+    log_run(client, suite, "skill-seed0", {"eval/imitation_accuracy": 0.1}, {}, "FAILED")
+    log_run(client, other, "cpv-full-seed1", {"eval/imitation_accuracy": 0.7}, {})
+
+    rows = table.rows(tracking_uri, "trial")
+
+    assert len(rows) == 2
+    cpv, skill = rows  # ordered by run name
+    cells = [part.strip() for part in skill.strip("|").split("|")]
+    columns = ["experiment", "agent", "similarity", "seed", *(c[0] for c in table.COLUMNS)]
+    by_column = dict(zip(columns, cells, strict=True))
+    assert by_column["agent"] == "skill-fs-dl" and by_column["seed"] == "2"
+    assert by_column["similarity"] == "1.0"
+    assert by_column["probe u_k %"] == "29.8"
+    assert by_column["ratio"] == "1.82"
+    assert by_column["imitation %"] == "55.2"
+    assert by_column["1,1"] == "25.0"
+    assert by_column["probe u_s %"] == "-"
+    assert "| cpv-full | - | 0 |" in cpv
+    assert len(table.rows(tracking_uri, None)) == 3
