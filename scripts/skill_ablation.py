@@ -14,7 +14,6 @@ imitation accuracy; seconds.
 from __future__ import annotations
 
 import argparse
-import csv
 import dataclasses
 import itertools
 import time
@@ -22,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from experiment_rows import append_row, validation_accuracy
 
 from benchmark.agents import get_agent, make_config
 from benchmark.data.batches import BatchSampler, observation_shape
@@ -62,18 +62,6 @@ def combinations() -> list[dict[str, object]]:
     return [dict(zip(OPTIONS, values, strict=True))
             for values in itertools.product(*OPTIONS.values())]
 
-
-def validation_accuracy(agent, sampler: BatchSampler, seed: int, batches: int = 8) -> float:
-    """Imitation accuracy on validation batches, acting in the demonstration itself."""
-    correct = total = 0
-    rng = np.random.default_rng([seed, 99])
-    for _ in range(batches):
-        batch = sampler.batch(rng, 128)
-        task = agent.encode_task(batch["ref_start"], batch["ref_end"])
-        logits = agent.action_logits(task, batch["start"], batch["current"])
-        correct += int((logits.argmax(1) == batch["action"]).sum())
-        total += len(batch["action"])
-    return correct / total
 
 
 def train_one(args, overrides, samplers) -> tuple[object, dict[str, float]]:
@@ -118,18 +106,10 @@ def main() -> None:
         row = {"agent": args.agent, **overrides, "steps": args.steps,
                "batch_size": args.batch_size, **row,
                "seconds": time.perf_counter() - began}
-        write_row(args.out, row)
+        append_row(args.out, row)
         print({key: (round(value, 3) if isinstance(value, float) else value)
                for key, value in row.items()}, flush=True)
 
-
-def write_row(path: Path, row: dict[str, object]) -> None:
-    new = not path.exists()
-    with path.open("a", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(row))
-        if new:
-            writer.writeheader()
-        writer.writerow(row)
 
 
 if __name__ == "__main__":
