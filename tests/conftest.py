@@ -4,6 +4,7 @@ import os
 
 os.environ["MLFLOW_DISABLE_TELEMETRY"] = "true"
 import shutil
+import signal
 from pathlib import Path
 
 import pytest
@@ -14,6 +15,15 @@ import pytest
 XDIST_WORKER = bool(os.environ.get("PYTEST_XDIST_WORKER"))
 if XDIST_WORKER:
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+
+# A shell without job control (a script, `cmd &`, CI runners) starts background jobs with SIGINT
+# ignored, and an ignored signal stays ignored across exec: the Ctrl-C tests then fail, in this
+# process (no KeyboardInterrupt) and in the `bench` processes they start, which inherit it.
+# Tests run as a terminal's foreground job does: a handler set here is reset to the default in
+# every child at exec.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def pytest_configure(config) -> None:
