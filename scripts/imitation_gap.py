@@ -39,6 +39,10 @@ ARMS: list[tuple[str, str, dict[str, object]]] = [
     ("skill-fs, no reconstruction, no similarity, no KL, gate reconstruction", "skill-fs",
      {"similarity_weight": 0.0, "reconstruction_weight": 0.0, "kl_weight": 0.0,
       "gate_scope": "reconstruction"}),
+    # CPV-full's losses in SKILL's network: only the architecture is left different.
+    ("skill-fs, CPV's losses (the above, L_C from the demonstration)", "skill-fs",
+     {"similarity_weight": 0.0, "reconstruction_weight": 0.0, "kl_weight": 0.0,
+      "gate_scope": "reconstruction", "composition_form": "demonstration"}),
 ]
 
 
