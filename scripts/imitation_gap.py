@@ -58,7 +58,6 @@ def arguments() -> argparse.Namespace:
     return parser.parse_args()
 
 
-
 def train_arm(args: argparse.Namespace, arm: tuple[str, str, dict[str, object]],
               samplers: dict[str, BatchSampler]) -> dict[str, object]:
     name, agent_name, overrides = arm
@@ -71,7 +70,6 @@ def train_arm(args: argparse.Namespace, arm: tuple[str, str, dict[str, object]],
         if step % args.check_every == 0:
             row[f"validation_{step}"] = validation_accuracy(
                 agent, samplers["validation"], args.seed, batches=VALIDATION_BATCHES)
-            agent.train_mode()
     row["seconds"] = time.perf_counter() - began
     return row
 
@@ -87,7 +85,6 @@ def main() -> None:
         row = train_arm(args, arm, samplers)
         append_row(args.out, row)
         print(row, flush=True)
-
 
 
 if __name__ == "__main__":

@@ -63,7 +63,6 @@ def combinations() -> list[dict[str, object]]:
             for values in itertools.product(*OPTIONS.values())]
 
 
-
 def train_one(args, overrides, samplers) -> tuple[object, dict[str, float]]:
     agent = get_agent(args.agent)(make_config(args.agent, overrides),
                                   observation_shape("symbolic"), seed=args.seed)
@@ -109,7 +108,6 @@ def main() -> None:
         append_row(args.out, row)
         print({key: (round(value, 3) if isinstance(value, float) else value)
                for key, value in row.items()}, flush=True)
-
 
 
 if __name__ == "__main__":

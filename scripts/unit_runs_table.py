@@ -16,7 +16,15 @@ import os
 
 os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
 
-from mlflow.tracking import MlflowClient
+from benchmark.evaluation import slug
+from benchmark.tracking.layout import (
+    IMITATION_ACCURACY,
+    TRAIN_SECONDS,
+    UNIT_KEY_TAG,
+    eval_metric_key,
+    experiment_name,
+)
+from benchmark.tracking.query import RunQuery
 
 ANALYSIS = "analysis/"
 PROTOCOLS = ("4-skills", "8-skills", "16-skills", "1,1", "2,2", "4,4")
@@ -31,10 +39,10 @@ COLUMNS = [
     *((f"d(u_{part[0]}, {partner[0]}p)",
        f"metrics/partner_distance_{part}_part_to_{partner}_partner", PLAIN)
       for part in ("skill", "knowledge") for partner in ("skill", "knowledge")),
-    ("imitation %", "eval/imitation_accuracy", PERCENT),
-    *((protocol, f"eval/{protocol.replace(',', '_')}/success_rate", PERCENT)
+    ("imitation %", IMITATION_ACCURACY, PERCENT),
+    *((protocol, eval_metric_key(slug(protocol), "success_rate"), PERCENT)
       for protocol in PROTOCOLS),
-    ("train s", "time/train_seconds", PLAIN),
+    ("train s", TRAIN_SECONDS, PLAIN),
 ]
 
 
@@ -45,20 +53,19 @@ def cell(metrics: dict[str, float], key: str, scale: float) -> str:
 
 
 def rows(tracking_uri: str, suite: str | None) -> list[str]:
-    client = MlflowClient(tracking_uri)
+    """One row per FINISHED unit run (a run with a unit key: not a suite, study or report run),
+    by experiment, then by run name."""
+    query = RunQuery(tracking_uri)
     lines = []
-    for experiment in client.search_experiments():
-        if suite is not None and experiment.name != f"skill-bench/{suite}":
+    for experiment in query.client.search_experiments():
+        if suite is not None and experiment.name != experiment_name(suite):
             continue
-        for run in client.search_runs([experiment.experiment_id],
-                                      "attributes.status = 'FINISHED'",
-                                      order_by=["attributes.run_name"]):
-            metrics, params = run.data.metrics, run.data.params
-            if "eval/imitation_accuracy" not in metrics:  # a suite or report run
-                continue
+        units = [run for run in query.finished_runs(experiment.experiment_id)
+                 if UNIT_KEY_TAG in run.data.tags]
+        for run in sorted(units, key=lambda run: run.info.run_name):
             agent, _, seed = run.info.run_name.rpartition("-seed")
-            weight = params.get("agent.similarity_weight", "-")
-            cells = " | ".join(cell(metrics, key, scale) for _, key, scale in COLUMNS)
+            weight = run.data.params.get("agent.similarity_weight", "-")
+            cells = " | ".join(cell(run.data.metrics, key, scale) for _, key, scale in COLUMNS)
             lines.append(f"| {experiment.name} | {agent} | {weight} | {seed} | {cells} |")
     return lines
 

@@ -5,6 +5,8 @@ from pathlib import Path
 
 from mlflow.tracking import MlflowClient
 
+from benchmark.tracking.layout import KIND_TAG, SUITE_KIND, UNIT_KEY_TAG
+
 SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "unit_runs_table.py"
 
 
@@ -16,8 +18,12 @@ def load_script():
 
 
 def log_run(client: MlflowClient, experiment_id: str, name: str, metrics: dict[str, float],
-            params: dict[str, str], status: str = "FINISHED") -> None:
-    run = client.create_run(experiment_id, run_name=name)
+            params: dict[str, str], status: str = "FINISHED",
+            tags: dict[str, str] | None = None) -> None:
+    """A run as `bench run` leaves it: a unit run carries its unit key unless ``tags`` says
+    otherwise."""
+    tags = {UNIT_KEY_TAG: f"key-of-{name}"} if tags is None else tags
+    run = client.create_run(experiment_id, run_name=name, tags=tags)
     for key, value in metrics.items():
         client.log_metric(run.info.run_id, key, value)
     for key, value in params.items():
@@ -31,11 +37,13 @@ def test_rows_show_unit_runs_only_and_format_each_cell(tracking_uri):
     suite = client.create_experiment("skill-bench/trial")
     other = client.create_experiment("skill-bench/other")
     log_run(client, suite, "skill-fs-dl-seed2",
-            {"eval/imitation_accuracy": 0.5525, "analysis/probe_accuracy_knowledge": 0.298,
+            {"eval/imitation_accuracy": 0.5521, "analysis/probe_accuracy_knowledge": 0.298,
              "analysis/reconstruction_ratio_skill_to_knowledge": 1.8249,
              "eval/1_1/success_rate": 0.25}, {"agent.similarity_weight": "1.0"})
     log_run(client, suite, "cpv-full-seed0", {"eval/imitation_accuracy": 0.68}, {})
-    log_run(client, suite, "suite", {"suite/units": 2.0}, {})  # not a unit: no imitation
+    # not a unit, although it carries an imitation accuracy: no unit key
+    log_run(client, suite, "suite", {"eval/imitation_accuracy": 0.6}, {},
+            tags={KIND_TAG: SUITE_KIND})
     log_run(client, suite, "skill-seed0", {"eval/imitation_accuracy": 0.1}, {}, "FAILED")
     log_run(client, other, "cpv-full-seed1", {"eval/imitation_accuracy": 0.7}, {})
 
