@@ -33,6 +33,9 @@ MAX_NETWORK_WIDTH = 8_192
 """an agent's hidden, embedding and latent widths and decoder channels (32 x the paper's 256):
 a dense layer of this width on an equally wide input holds 67 M weights, 0.8 GB with Adam's
 two moments; twice the width is four times that"""
+MAX_POLICY_HIDDEN_LAYERS = 16
+"""hidden layers of an agent's policy MLP (4 x the paper's SKILL, 4): a plain ReLU stack without
+residual paths or normalisation; each layer adds a width-squared block of weights"""
 MAX_LEARNING_RATE = 10.0
 """a learning rate above this diverges at once with Adam (the built-in agents use 1e-3)"""
 MAX_LOSS_WEIGHT = 1e6

@@ -27,7 +27,8 @@ from benchmark.training import step_rng
 
 # 16 batches of 128: a 2,048-sample accuracy, as the cpu preset's imitation_samples.
 VALIDATION_BATCHES = 16
-# (name, agent, overrides): each SKILL arm switches off one more part than the one before it.
+# (name, agent, overrides): arms 1-6 each switch off one more part of SKILL than the one before;
+# 7-8 change the policy's depth.
 ARMS: list[tuple[str, str, dict[str, object]]] = [
     ("cpv-full", "cpv-full", {}),
     ("skill-fs (default)", "skill-fs", {}),
@@ -43,6 +44,12 @@ ARMS: list[tuple[str, str, dict[str, object]]] = [
     ("skill-fs, CPV's losses (the above, L_C from the demonstration)", "skill-fs",
      {"similarity_weight": 0.0, "reconstruction_weight": 0.0, "kl_weight": 0.0,
       "gate_scope": "reconstruction", "composition_form": "demonstration"}),
+    # The policy's depth apart: CPV's 2 hidden layers instead of the paper's 4.
+    ("skill-fs, 2 policy hidden layers", "skill-fs", {"policy_hidden_layers": 2}),
+    ("skill-fs, CPV's losses, 2 policy hidden layers", "skill-fs",
+     {"similarity_weight": 0.0, "reconstruction_weight": 0.0, "kl_weight": 0.0,
+      "gate_scope": "reconstruction", "composition_form": "demonstration",
+      "policy_hidden_layers": 2}),
 ]
 
 

@@ -44,7 +44,7 @@ class SkillConfig:
     skill_ratio: schema.number(gt=0, lt=1) = 0.5
     """Share of the latent that is the skill part u_s (the paper keeps the parts equal)."""
     hidden_dim: schema.Width = 256
-    """Width of the 5-layer policy and of the current-state branch."""
+    """Width of the policy's hidden layers and of the current-state branch."""
     sample_latent: bool = True
     """Reparameterised samples of u (False: fixed sampling, the mean; training and evaluation)."""
     use_current_state: bool = True
@@ -132,6 +132,10 @@ class SkillConfig:
     similarity_temperature: schema.number(gt=0, le=100) = field(default=0.1,
                                                                 metadata={LATER_FIELD: True})
     """Temperature of the partner similarity loss's cosine similarities."""
+    policy_hidden_layers: schema.Layers = field(default=4, metadata={LATER_FIELD: True})
+    """Hidden layers of the policy MLP before its output layer. 4 is the paper's "5-layer
+    policy network"; CPV's policy has 2. A measurement option (scripts/imitation_gap.py): how
+    much of SKILL's imitation gap to CPV-full is the deeper policy."""
 
     def __post_init__(self) -> None:
         skill_size = round(self.latent_dim * self.skill_ratio)
@@ -196,7 +200,7 @@ class SkillNetwork(nn.Module):
             state_dim = config.hidden_dim
         layers: list[nn.Module] = []
         width_in = config.latent_dim + state_dim
-        for _ in range(4):
+        for _ in range(config.policy_hidden_layers):
             layers += [nn.Linear(width_in, config.hidden_dim), nn.ReLU()]
             width_in = config.hidden_dim
         self.policy = nn.Sequential(*layers, nn.Linear(width_in, NUM_ACTIONS))

@@ -265,11 +265,12 @@ def test_new_options_are_later_fields_and_the_chosen_defaults_are_in_unit_keys()
     later = {field.name: field.default for field in fields(SkillConfig)
              if field.metadata.get(LATER_FIELD)}
     assert later == {"gate_scope": "reconstruction", "training_modes": "target",
-                     "similarity_weight": 0.0, "similarity_temperature": 0.1}
+                     "similarity_weight": 0.0, "similarity_temperature": 0.1,
+                     "policy_hidden_layers": 4}
     for name in SKILL_AGENTS:
         key = key_config(name, asdict(make_config(name)))
         assert key["gate_scope"] == "all" and key["similarity_weight"] == 0.3, name
-        assert "training_modes" not in key and "similarity_temperature" not in key, name
+        assert not {"training_modes", "similarity_temperature", "policy_hidden_layers"} & set(key)
         acting = key_config(name, asdict(make_config(name, {"training_modes": "acting"})))
         assert acting["training_modes"] == "acting"
 
@@ -310,11 +311,24 @@ def test_variants_differ_where_the_spec_says():
     assert configs["skill-fs-sl"].skill_ratio == 0.75
 
 
+@pytest.mark.parametrize("layers", [1, 2, 4])
+def test_policy_has_the_hidden_layers_asked_for_and_still_acts(layers):
+    agent = get_agent("skill-fs")(make_config("skill-fs", {"policy_hidden_layers": layers}),
+                                  SHAPE, seed=0)
+    linears = [module for module in agent.model.policy if isinstance(module, torch.nn.Linear)]
+    assert len(linears) == layers + 1  # the hidden layers and the output layer
+    assert linears[-1].out_features == 6
+    losses = agent.losses(batch_of(MODE_ORIGINAL))
+    losses["losses/total"].backward()
+    assert all(layer.weight.grad is not None for layer in linears)
+
+
 @pytest.mark.parametrize("overrides", [
     {"skill_ratio": 0.0}, {"skill_ratio": 1.0}, {"skill_ratio": 1.5},
     {"skill_ratio": 0.001}, {"skill_ratio": 0.999}, {"epsilon": -0.1},
     {"kl_weight": -1.0}, {"reconstruction_weight": -2}, {"dynamic_loss_reading": "both"},
-    {"reconstruction_loss": "mse"},
+    {"reconstruction_loss": "mse"}, {"policy_hidden_layers": 0},
+    {"policy_hidden_layers": 17}, {"policy_hidden_layers": 2.5},
 ])
 def test_bad_configs_are_one_line_errors(overrides):
     with pytest.raises(BenchError) as error:
