@@ -727,10 +727,6 @@ SCHEMA_CASES: dict[str, tuple[Callable[[Place], list[str]], tuple[str, ...]]] = 
     "agent-config-width-beyond-the-limit": (
         suite_file(SUITE + AGENT + "hidden_dim = 1_000_000_000\n"),
         ("agent_config.cpv-full.hidden_dim = 1000000000", "MAX_NETWORK_WIDTH")),
-    "agent-config-policy-depth-beyond-the-limit": (
-        suite_file(SUITE.replace("cpv-full", "skill-fs")
-                   + "[agent_config.skill-fs]\npolicy_hidden_layers = 17\n"),
-        ("agent_config.skill-fs.policy_hidden_layers = 17", "MAX_POLICY_HIDDEN_LAYERS")),
     "agent-config-learning-rate-infinite": (
         suite_file(SUITE + AGENT + "learning_rate = inf\n"),
         ("agent_config.cpv-full.learning_rate = inf", "MAX_LEARNING_RATE")),

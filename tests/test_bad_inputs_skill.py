@@ -1,5 +1,5 @@
-"""Bad values of SKILL's disentanglement options (gate_scope, training_modes, the partner
-similarity loss) set in a suite file: through `bench run`, one line naming the value and what is
+"""Bad values of SKILL's options (gate_scope, training_modes, the partner similarity loss, the
+policy's depth) set in a suite file: through `bench run`, one line naming the value and what is
 allowed, exit code 2, no traceback, nothing written (the store and the work folder unchanged)."""
 
 from __future__ import annotations
@@ -26,6 +26,10 @@ CASES = {
     "similarity-temperature-negative": ("similarity_temperature = -1\n",
                                         ("similarity_temperature", "-1")),
     "similarity-weight-not-a-number": ('similarity_weight = "lots"\n', ("similarity_weight",)),
+    "policy-depth-beyond-the-limit": ("policy_hidden_layers = 17\n",
+                                      ("policy_hidden_layers = 17", "MAX_POLICY_HIDDEN_LAYERS")),
+    "policy-depth-zero": ("policy_hidden_layers = 0\n", ("policy_hidden_layers = 0", "1..16")),
+    "policy-depth-a-fraction": ("policy_hidden_layers = 2.5\n", ("policy_hidden_layers = 2.5",)),
 }
 
 
