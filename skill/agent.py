@@ -132,10 +132,11 @@ class SkillConfig:
     similarity_temperature: schema.number(gt=0, le=100) = field(default=0.1,
                                                                 metadata={LATER_FIELD: True})
     """Temperature of the partner similarity loss's cosine similarities."""
-    policy_hidden_layers: schema.Layers = field(default=4, metadata={LATER_FIELD: True})
+    policy_hidden_layers: schema.PolicyLayers = field(default=4, metadata={LATER_FIELD: True})
     """Hidden layers of the policy MLP before its output layer. 4 is the paper's "5-layer
-    policy network"; CPV's policy has 2. A measurement option (scripts/imitation_gap.py): how
-    much of SKILL's imitation gap to CPV-full is the deeper policy."""
+    policy network"; CPV's policy has 2. A measurement option: at the cpu preset 2 layers gave
+    skill-fs-dl 3.3 points more imitation accuracy and no more success (3 seeds,
+    docs/skill-disentanglement.md), so the variants keep the paper's depth."""
 
     def __post_init__(self) -> None:
         skill_size = round(self.latent_dim * self.skill_ratio)

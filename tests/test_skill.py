@@ -312,7 +312,7 @@ def test_variants_differ_where_the_spec_says():
 
 
 @pytest.mark.parametrize("layers", [1, 2, 4])
-def test_policy_has_the_hidden_layers_asked_for_and_still_acts(layers):
+def test_policy_has_the_hidden_layers_asked_for_and_trains_through_all(layers):
     agent = get_agent("skill-fs")(make_config("skill-fs", {"policy_hidden_layers": layers}),
                                   SHAPE, seed=0)
     linears = [module for module in agent.model.policy if isinstance(module, torch.nn.Linear)]
