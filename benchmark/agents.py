@@ -30,7 +30,7 @@ import torch
 
 from benchmark import schema
 from benchmark.errors import BenchError
-from benchmark.storage import new_scratch_file, signals_deferred
+from benchmark.storage import new_scratch_file, remove_own_scratch, signals_deferred
 
 ENTRY_POINT_GROUP = "skill_bench.agents"
 NUM_ACTIONS = 6
@@ -218,15 +218,17 @@ def save_checkpoint(
     # The scratch name says who writes it: one left by a writer killed with SIGKILL is removed
     # by the next write (or run). Ctrl-C and SIGTERM wait for the write to end: an exception
     # inside torch.save leaves its zip writer broken and replaces the interrupt with its error.
-    temporary = new_scratch_file(path, suffix=".tmp")
+    # A signal can also land between the scratch's creation and its name reaching `temporary`:
+    # the cleanup removes this process's scratch of `path` by its prefix, not by that name.
     try:
+        temporary = new_scratch_file(path, suffix=".tmp")
         with signals_deferred(), open(temporary, "wb") as file:
             torch.save(state, file)
             file.flush()
             os.fsync(file.fileno())
         os.replace(temporary, path)
     except BaseException:
-        temporary.unlink(missing_ok=True)
+        remove_own_scratch(path)
         raise
 
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import glob
 import hashlib
 import json
 import os
@@ -104,6 +105,18 @@ def remove_abandoned(folder: Path, target_name: str = "*") -> int:
     return removed
 
 
+def remove_own_scratch(target: Path) -> None:
+    """Remove every scratch file and folder of ``target`` that this process made. Called on
+    the way out of a failed or interrupted write: a signal handled between the scratch's
+    creation and the line that names it leaves a scratch that no variable holds yet."""
+    target = Path(target)
+    for scratch in target.parent.glob(glob.escape(scratch_prefix(target)) + "*"):
+        if scratch.is_dir() and not scratch.is_symlink():
+            shutil.rmtree(scratch, ignore_errors=True)
+        else:
+            scratch.unlink(missing_ok=True)
+
+
 def new_scratch_file(target: Path, suffix: str = "") -> Path:
     """A new empty scratch file beside ``target`` (abandoned scratch of it removed first)."""
     target = Path(target)
@@ -191,13 +204,13 @@ def create_once(path: Path, create: Callable[[Path], None],
     with folder_lock(path.parent):
         if made(path):
             return False  # another process made it while this one waited
-        scratch = new_scratch_file(path)
         try:
+            scratch = new_scratch_file(path)
             os.chmod(scratch, 0o666 & ~_umask())  # as a plain open() would have made it
             create(scratch)
             os.replace(scratch, path)
         except BaseException:
-            _remove_with_companions(scratch)
+            remove_own_scratch(path)  # its journal too: the companions share the prefix
             raise
         _remove_with_companions(scratch)  # a journal that outlived its database, if any
         _sync_folder(path.parent)
@@ -224,12 +237,12 @@ def building(folder: Path) -> Iterator[Path]:
     make_folder(folder.parent)
     _check_replaceable(folder)  # before the build, not after it
     remove_abandoned(folder.parent, folder.name)
-    scratch = Path(tempfile.mkdtemp(prefix=scratch_prefix(folder), dir=folder.parent))
     try:
+        scratch = Path(tempfile.mkdtemp(prefix=scratch_prefix(folder), dir=folder.parent))
         yield scratch
         replace_folder(scratch, folder)
     except BaseException:
-        shutil.rmtree(scratch, ignore_errors=True)
+        remove_own_scratch(folder)
         raise
     _sync_folder(folder.parent)
 

@@ -113,3 +113,37 @@ def test_no_temporary_folder_outlives_a_kill_unswept():
                 if "TemporaryDirectory(" in line or "mkdtemp(" in line:
                     offenders.append(f"{path.relative_to(root)}:{number}")
     assert offenders == []
+
+
+@pytest.mark.parametrize("write", ["checkpoint", "create_once", "building"])
+def test_an_interrupt_just_after_the_scratch_is_made_leaves_none(write, tmp_path, monkeypatch):
+    """Ctrl-C handled between the scratch's creation and the line that names it (the moment a
+    SIGTERM test hit in CI: it signals as the scratch appears): the write's cleanup still
+    finds it, by this process's prefix."""
+    import tempfile
+
+    from benchmark import storage
+    from benchmark.agents import get_agent, make_config, save_checkpoint
+    from benchmark.storage import building, create_once
+
+    def interrupted_after(make):
+        def making(*args, **kwargs):
+            make(*args, **kwargs)
+            assert list(tmp_path.glob(".*.tmp~*")), "the scratch exists when the interrupt comes"
+            raise KeyboardInterrupt
+        return making
+
+    monkeypatch.setattr(storage.tempfile, "mkstemp", interrupted_after(tempfile.mkstemp))
+    monkeypatch.setattr(storage.tempfile, "mkdtemp", interrupted_after(tempfile.mkdtemp))
+    with pytest.raises(KeyboardInterrupt):
+        if write == "checkpoint":
+            agent = get_agent("cpv-full")(make_config("cpv-full", {"embedding_dim": 8,
+                                                                   "hidden_dim": 8}),
+                                          (9, 11, 10), seed=0)
+            save_checkpoint(agent, tmp_path / "agent.pt")
+        elif write == "create_once":
+            create_once(tmp_path / "store.db", lambda scratch: scratch.write_text("x"))
+        else:
+            with building(tmp_path / "data"):
+                pass
+    assert sorted(path.name for path in tmp_path.iterdir()) == []
