@@ -95,14 +95,18 @@ def remove_abandoned(folder: Path, target_name: str = "*") -> int:
         return 0
     removed = 0
     for scratch in folder.glob(f".{target_name}{_SCRATCH_MARK}*~*~*"):
-        if not _abandoned(scratch):
-            continue
-        if scratch.is_dir() and not scratch.is_symlink():
-            shutil.rmtree(scratch, ignore_errors=True)
-        else:
-            scratch.unlink(missing_ok=True)
-        removed += 1
+        if _abandoned(scratch):
+            _remove_scratch(scratch)
+            removed += 1
     return removed
+
+
+def _remove_scratch(scratch: Path) -> None:
+    """Remove one scratch file or folder (a link is removed, not followed)."""
+    if scratch.is_dir() and not scratch.is_symlink():
+        shutil.rmtree(scratch, ignore_errors=True)
+    else:
+        scratch.unlink(missing_ok=True)
 
 
 def remove_own_scratch(target: Path) -> None:
@@ -111,10 +115,7 @@ def remove_own_scratch(target: Path) -> None:
     creation and the line that names it leaves a scratch that no variable holds yet."""
     target = Path(target)
     for scratch in target.parent.glob(glob.escape(scratch_prefix(target)) + "*"):
-        if scratch.is_dir() and not scratch.is_symlink():
-            shutil.rmtree(scratch, ignore_errors=True)
-        else:
-            scratch.unlink(missing_ok=True)
+        _remove_scratch(scratch)
 
 
 def new_scratch_file(target: Path, suffix: str = "") -> Path:
@@ -209,10 +210,10 @@ def create_once(path: Path, create: Callable[[Path], None],
             os.chmod(scratch, 0o666 & ~_umask())  # as a plain open() would have made it
             create(scratch)
             os.replace(scratch, path)
-        except BaseException:
-            remove_own_scratch(path)  # its journal too: the companions share the prefix
-            raise
-        _remove_with_companions(scratch)  # a journal that outlived its database, if any
+        finally:
+            # On a failure the scratch and its journal (companions share the prefix); after
+            # the rename, a journal that outlived its database, if any.
+            remove_own_scratch(path)
         _sync_folder(path.parent)
     return True
 
@@ -221,11 +222,6 @@ def _umask() -> int:
     mask = os.umask(0o022)
     os.umask(mask)
     return mask
-
-
-def _remove_with_companions(scratch: Path) -> None:
-    for suffix in ("", "-journal", "-wal", "-shm"):
-        Path(f"{scratch}{suffix}").unlink(missing_ok=True)
 
 
 # --- folders built atomically -------------------------------------------------------------------

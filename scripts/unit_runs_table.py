@@ -20,7 +20,6 @@ from benchmark.evaluation import slug
 from benchmark.tracking.layout import (
     IMITATION_ACCURACY,
     TRAIN_SECONDS,
-    UNIT_KEY_TAG,
     eval_metric_key,
     experiment_name,
 )
@@ -57,11 +56,10 @@ def rows(tracking_uri: str, suite: str | None) -> list[str]:
     by experiment, then by run name."""
     query = RunQuery(tracking_uri)
     lines = []
-    for experiment in query.client.search_experiments():
+    for experiment in query.experiments():
         if suite is not None and experiment.name != experiment_name(suite):
             continue
-        units = [run for run in query.finished_runs(experiment.experiment_id)
-                 if UNIT_KEY_TAG in run.data.tags]
+        units = query.finished_unit_runs(experiment.experiment_id)
         for run in sorted(units, key=lambda run: run.info.run_name):
             agent, _, seed = run.info.run_name.rpartition("-seed")
             weight = run.data.params.get("agent.similarity_weight", "-")

@@ -74,10 +74,14 @@ class RunQuery(StoreConnection):
         return self._search_all(experiment_id, "attributes.status = 'FINISHED'",
                                 ["attributes.start_time DESC"])
 
+    def finished_unit_runs(self, experiment_id: str) -> list:
+        """Every FINISHED run of the experiment that has a unit key (newest first)."""
+        return [run for run in self.finished_runs(experiment_id) if UNIT_KEY_TAG in run.data.tags]
+
     def finished_units(self, experiment_id: str) -> dict[str, str]:
         """unit key -> run id of every FINISHED child run of the experiment."""
         return {run.data.tags[UNIT_KEY_TAG]: run.info.run_id
-                for run in self.finished_runs(experiment_id) if UNIT_KEY_TAG in run.data.tags}
+                for run in self.finished_unit_runs(experiment_id)}
 
     def runs_tagged(self, experiment_ids: list[str] | str, tags: Mapping[str, str],
                     max_results: int | None = None) -> list:
@@ -91,9 +95,13 @@ class RunQuery(StoreConnection):
         return [run for experiment_id in ids for run in self._search_all(
             experiment_id, filter_string, ["attributes.start_time DESC"])]
 
-    def experiment_ids(self) -> list[str]:
+    def experiments(self) -> list[Experiment]:
         """Every experiment of the store."""
-        return [found.experiment_id for found in self.client.search_experiments()]
+        return list(self.client.search_experiments())
+
+    def experiment_ids(self) -> list[str]:
+        """The id of every experiment of the store."""
+        return [found.experiment_id for found in self.experiments()]
 
     def unit_runs(self, experiment_id: str, key: str) -> list:
         """Every run of the experiment tagged with unit ``key`` (any status, all pages)."""
