@@ -31,8 +31,10 @@ from benchmark.claims import (
     owner,
     process_token,
 )
+from benchmark.errors import WorkerFailed
+from benchmark.executors.remote import end_failed_units
 from benchmark.machine import usable_cores
-from benchmark.tracking import UNIT_KEY_TAG, Tracker
+from benchmark.tracking import UNIT_KEY_TAG, Tracker, UnitSink
 
 pytestmark = pytest.mark.usefixtures("isolated_mlflow")
 
@@ -307,6 +309,25 @@ def test_stale_runs_are_failed_and_live_ones_kept(tracking_uri):
         "dead": "FAILED", "alive": "RUNNING", "far-and-silent": "FAILED",
         "far-and-beating": "RUNNING"}
     assert owners["dead"] in status["dead"].data.tags[STALE_TAG]
+
+
+def test_an_engine_whose_units_failed_ends_in_one_line_with_no_run_left_running(tracking_uri):
+    """Ray's and Slurm's executors end a suite with failed tasks through end_failed_units: the
+    runs the dead tasks left RUNNING are FAILED and the error names each failure; without
+    failures nothing happens."""
+    tracker = Tracker(tracking_uri)
+    experiment = tracker.experiment("skill-bench/engine")
+    host = owner().split("/")[0]
+    left = tracker.client.create_run(experiment, run_name="cpv-full-seed0", tags={
+        OWNER_TAG: f"{host}/{dead_pid()}/1", HEARTBEAT_TAG: f"{time.time():.0f}"})
+    sink = UnitSink(tracker)
+    end_failed_units([], 2, "Ray tasks", sink, experiment)
+    assert tracker.client.get_run(left.info.run_id).info.status == "RUNNING"
+    with pytest.raises(WorkerFailed) as error:
+        end_failed_units(["cpv-full seed 0: node died"], 2, "Ray tasks", sink, experiment)
+    assert str(error.value) == ("1 of 2 Ray tasks failed: cpv-full seed 0: node died; the next "
+                                "`bench run` runs every unit not FINISHED")
+    assert tracker.client.get_run(left.info.run_id).info.status == "FAILED"
 
 
 def test_the_oldest_live_claim_wins(tracking_uri):

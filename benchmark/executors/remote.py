@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from benchmark.claims import HEARTBEAT_SECONDS, OWNER_TAG, is_live, machine, owner
+from benchmark.errors import WorkerFailed
 from benchmark.runner import SuiteJob
 from benchmark.tracking import UnitSink
 from benchmark.unit import UnitJob, prepared_inputs, run_unit
@@ -54,6 +55,18 @@ def split_job(job: SuiteJob) -> list[UnitJob]:
     return [dataclasses.replace(unit_job, work_dir=work_dir, tracking_uri=uri, progress=False,
                                 device=node_device(job.device))
             for unit_job in job.unit_jobs()]
+
+
+def end_failed_units(failures: list[str], submitted: int, what: str, sink: UnitSink,
+                     experiment_id: str) -> None:
+    """Nothing when no unit failed; otherwise the runs the failed tasks left RUNNING are marked
+    FAILED (no orphan RUNNING run) and the suite ends in one line naming each failure
+    (``what``: the engine's word for its tasks)."""
+    if not failures:
+        return
+    sink.tracker.fail_stale_runs(experiment_id)
+    raise WorkerFailed(f"{len(failures)} of {submitted} {what} failed: {'; '.join(failures)}; "
+                       "the next `bench run` runs every unit not FINISHED")
 
 
 def absolute_sqlite(uri: str) -> str:

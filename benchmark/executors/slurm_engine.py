@@ -19,9 +19,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from benchmark.errors import BenchError, WorkerFailed
+from benchmark.errors import BenchError
 from benchmark.executors.options import ExecutorOptions, missing_engine
-from benchmark.executors.remote import UnitOutcome, run_one_unit, split_job, unit_gpus
+from benchmark.executors.remote import (
+    UnitOutcome,
+    end_failed_units,
+    run_one_unit,
+    split_job,
+    unit_gpus,
+)
 from benchmark.executors.tasks import Ended
 from benchmark.runner import SuiteJob
 from benchmark.tracking import UnitSink
@@ -87,11 +93,7 @@ class SlurmExecutor:
               f"(job {submitted[0].job_id.split('_')[0]}; logs in {folder})",
               file=sys.stderr, flush=True)
         failures = _follow(submitted, unit_jobs)
-        if failures:
-            sink.tracker.fail_stale_runs(job.experiment_id)
-            raise WorkerFailed(f"{len(failures)} of {len(submitted)} array tasks failed: "
-                               f"{'; '.join(failures)}; the next `bench run` runs every unit "
-                               "not FINISHED")
+        end_failed_units(failures, len(submitted), "array tasks", sink, job.experiment_id)
 
     def pool(self, threads: int, gpus: int, work_dir: Path, parent_id: str) -> SlurmPool:
         """Slurm jobs of ``threads`` CPUs and ``gpus`` GPUs, submitted one at a time (a
