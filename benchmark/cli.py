@@ -22,7 +22,7 @@ if sys.argv[1:2] != ["perf"]:
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from benchmark import executors, schema
-from benchmark.cli_values import csv_items, int_csv, named_csv, non_empty
+from benchmark.cli_values import csv_items, int_csv, named_csv, non_empty, show_progress
 from benchmark.errors import BenchError, Terminated
 
 # Exit codes (a BenchError carries its own): 0 done; 2 bad input or a broken artefact, refused
@@ -234,8 +234,7 @@ def _command_run(args: argparse.Namespace) -> None:
     summary = run_suite(suite, preset, tracking_uri=args.tracking_uri, agents=args.agents,
                         seeds=args.seeds, work_dir=executors.work_dir(args), force=args.force,
                         device=args.device,
-                        # bars redraw with carriage returns: only a terminal shows them right
-                        progress=not args.no_progress and sys.stderr.isatty(),
+                        progress=show_progress(args),
                         workers=AUTO if args.workers is None else args.workers,
                         threads=AUTO if args.threads is None else args.threads,
                         executor=executor)
@@ -341,7 +340,7 @@ def _command_eval(args: argparse.Namespace) -> None:
     with torch_threads(args.threads or torch.get_num_threads()):
         result = evaluate_run(args.run, args.tracking_uri, args.checkpoint, args.protocols,
                               request, args.work_dir, device,
-                              progress=not args.no_progress and sys.stderr.isatty())
+                              progress=show_progress(args))
     print("\n".join(summary_lines(result)))
 
 

@@ -11,6 +11,7 @@ replaced by argparse's own), and ``bench`` turns it into one line and exit code 
 from __future__ import annotations
 
 import argparse
+import sys
 
 from benchmark import schema
 from benchmark.errors import BenchError
@@ -45,3 +46,9 @@ def non_empty(text: str) -> str:
     if not text.strip():
         raise argparse.ArgumentTypeError(f"must not be empty, got {text!r}")
     return text
+
+
+def show_progress(args: argparse.Namespace) -> bool:
+    """Progress bars unless ``--no-progress``, and only on a terminal: a bar redraws itself with
+    carriage returns, so a file or a pipe would keep every frame."""
+    return not args.no_progress and sys.stderr.isatty()

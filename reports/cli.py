@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
+
+from benchmark.cli_values import show_progress
 
 DEFAULT_REPS = 2000
 
@@ -33,7 +34,7 @@ def _command_report(args: argparse.Namespace) -> None:
     out = args.out or Path("bench-reports") / Path(args.suite).stem
     report, written, run_id = make_report(args.suite, out, args.tracking_uri, args.preset,
                                           args.reps, args.seed, not args.no_mlflow,
-                                          not args.no_progress and sys.stderr.isatty())
+                                          show_progress(args))
     print(to_markdown(report).split("\n## ")[0].rstrip())
     print(f"\nwrote {len(written)} files to {out}"
           + (f"; logged as MLflow run {run_id}" if run_id else ""))

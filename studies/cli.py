@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from benchmark import executors
-from benchmark.cli_values import int_csv
+from benchmark.cli_values import int_csv, show_progress
 
 # name -> (default agent, field, low, high, log): the paper's two knobs.
 STUDIES = {
@@ -95,7 +95,7 @@ def _command_study(args: argparse.Namespace) -> None:
                        args.seeds, args.storage, name, args.tracking_uri,
                        args.n_trials, args.timeout, 1 if args.workers is None else args.workers,
                        executors.work_dir(args), args.pruner, args.sampler_seed, args.threads,
-                       not args.no_progress, options)
+                       show_progress(args), options)
     print(f"study {result.study_name} (preset {result.preset}): {result.trials} trials in the "
           f"storage; MLflow parent run {result.parent_run_id}")
     if result.best_value is None:

@@ -23,6 +23,8 @@ from studies.validation import validation_dataset
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread", "isolated_mlflow")
 
+README = Path(__file__).resolve().parents[1] / "README.md"
+
 # cpv-full trains fastest; 1,1 and 2,2 run one and two validation episodes at the smoke preset.
 PROTOCOLS = ["1_1", "2_2"]
 
@@ -291,3 +293,21 @@ def test_a_trial_optuna_failed_ends_its_run_failed(tracking_uri, tmp_path):
         Objective(settings, parent_id).record_state(study, study.trials[0])
     run = MlflowClient(tracking_uri).get_run(run_id)
     assert run.info.status == "FAILED" and run.data.tags["optuna.trial_state"] == "FAIL"
+
+
+@pytest.mark.slow
+def test_readme_study_example_runs_as_written(tracking_uri, tmp_path, monkeypatch, capsys):
+    """The README's `bench study` line, read from the README and run word for word in a fresh
+    folder: it names its preset, stores its trials where the line says, and, with stderr not a
+    terminal (as under capsys), draws no progress bar (no carriage return)."""
+    line = next(text for text in README.read_text().splitlines()
+                if text.startswith("bench study "))
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", tracking_uri)
+    monkeypatch.chdir(tmp_path)
+    assert cli.main(line.split("#")[0].split()[1:]) == 0
+    out, err = capsys.readouterr()
+    assert "(preset smoke)" in out
+    assert "\r" not in err, err[:300]
+    summaries = optuna.get_all_study_summaries("sqlite:///optuna.db")
+    assert [summary.n_trials for summary in summaries] == [2]
+
