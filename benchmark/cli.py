@@ -89,6 +89,8 @@ def _build_parser() -> argparse.ArgumentParser:
     make.add_argument("--workers", type=int, default=2,
                       help="generator processes (default 2)")
     make.add_argument("--force", action="store_true", help="rebuild even when cached")
+    make.add_argument("--no-progress", action="store_true",
+                      help="no progress bars (they are drawn only on a terminal anyway)")
     info = data_commands.add_parser("info", help="summarise a dataset folder")
     info.add_argument("path", type=Path, help="a dataset folder (under .bench/data)")
     info.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -274,7 +276,8 @@ def _command_data(args: argparse.Namespace) -> None:
         config = DatasetConfig(num_samples=args.samples, min_skills=args.min_skills,
                                max_skills=args.max_skills, expert_style=args.style,
                                seed=args.seed)
-        folder, reused = make_dataset(config, args.root, workers=args.workers, force=args.force)
+        folder, reused = make_dataset(config, args.root, workers=args.workers, force=args.force,
+                                      progress=show_progress(args))
         print(f"{'reused' if reused else 'built'} {folder}")
         return
     from benchmark.data.stats import dataset_summary, format_summary

@@ -204,6 +204,15 @@ def test_bad_data_make_input(extra, named, tmp_path, capsys):
     assert not root.exists()
 
 
+def test_data_make_draws_no_bar_off_a_terminal(tmp_path, capsys):
+    """stderr is not a terminal under capsys: the build says what it made and draws no bar (a
+    bar redraws with carriage returns, which a file or pipe would keep)."""
+    code, out, err = bench(capsys, "data", "make", "--samples", "64", "--workers", "1",
+                           "--root", str(tmp_path / "data"))
+    assert code == 0 and out.startswith("built ")
+    assert "\r" not in err, err[:300]
+
+
 @pytest.mark.parametrize("make_folder", [True, False])
 def test_data_info_without_manifest(make_folder, tmp_path, capsys):
     folder = tmp_path / "not-a-dataset"
