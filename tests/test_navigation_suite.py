@@ -23,6 +23,7 @@ from benchmark.navigation.inference import Policy, plan
 from benchmark.navigation.maps import FREE, OCCUPIED, load_map
 from benchmark.navigation.procedural import procedural_map
 from benchmark.training import TrainSettings, train
+from tests.readme import readme_command
 from tests.test_navigation_maps import MAPS, needs_maps
 
 AGENTS = ["cpv-full", "skill-fs", "skill-fs-dl", "skill-fs-kl", "skill-fs-sl"]
@@ -314,8 +315,9 @@ def test_show_without_a_display_says_where_the_file_is(tmp_path, capsys, monkeyp
 def test_readme_plan_example_runs_as_written(tmp_path, tracking_uri, capsys, monkeypatch,
                                              untrained_checkpoint, isolated_mlflow) -> None:
     """The README's `bench maps plan --map ../shared/maps/willow-full-0.05.yaml --pose=20,15
-    --goal=24,18 --run RUN_ID`, word for word, on a navigation run in a real MLflow store (its
-    checkpoint untrained: the command's path, not the policy's skill, is under test)."""
+    --goal=24,18 --run RUN_ID`, read from the README and run word for word (RUN_ID: the id of
+    a navigation run in a real MLflow store, its checkpoint untrained: the command's path, not
+    the policy's skill, is under test)."""
     from benchmark.tracking import Tracker
 
     tracker = Tracker(tracking_uri)
@@ -327,8 +329,7 @@ def test_readme_plan_example_runs_as_written(tmp_path, tracking_uri, capsys, mon
     (tmp_path / "main").mkdir()
     (tmp_path / "shared").symlink_to(MAPS.parent)  # ../shared/maps, as from the checkout
     monkeypatch.chdir(tmp_path / "main")
-    line = ("maps plan --map ../shared/maps/willow-full-0.05.yaml --pose=20,15 --goal=24,18 "
-            f"--run {run_id}")
-    code, out, err = _bench(capsys, *line.split())
+    argv = [run_id if word == "RUN_ID" else word for word in readme_command("bench maps plan ")]
+    code, out, err = _bench(capsys, *argv)
     assert code == 0, err
     assert "move: " in out and "path (x, y m): " in out

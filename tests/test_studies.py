@@ -20,10 +20,9 @@ from studies.space import search_space
 from studies.storage import check_storage
 from studies.study import EXPERIMENT, _run_workers, run_study
 from studies.validation import validation_dataset
+from tests.readme import readme_command
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread", "isolated_mlflow")
-
-README = Path(__file__).resolve().parents[1] / "README.md"
 
 # cpv-full trains fastest; 1,1 and 2,2 run one and two validation episodes at the smoke preset.
 PROTOCOLS = ["1_1", "2_2"]
@@ -300,11 +299,9 @@ def test_readme_study_example_runs_as_written(tracking_uri, tmp_path, monkeypatc
     """The README's `bench study` line, read from the README and run word for word in a fresh
     folder: it names its preset, stores its trials where the line says, and, with stderr not a
     terminal (as under capsys), draws no progress bar (no carriage return)."""
-    line = next(text for text in README.read_text().splitlines()
-                if text.startswith("bench study "))
     monkeypatch.setenv("MLFLOW_TRACKING_URI", tracking_uri)
     monkeypatch.chdir(tmp_path)
-    assert cli.main(line.split("#")[0].split()[1:]) == 0
+    assert cli.main(readme_command("bench study ")) == 0
     out, err = capsys.readouterr()
     assert "(preset smoke)" in out
     assert "\r" not in err, err[:300]
