@@ -54,8 +54,12 @@ def analyse_run(run_id: str, tracking_uri: str | None = None,
                          "SKILL run (skill, skill-no-ot, skill-fs, ...)")
     observation = run.data.params.get("observation", "image")
     settings = {**(settings or {}), "seed": int(run.data.tags.get("seed", 0))}
+    # At the run's last training step, where the unit logged its own analysis: the latest
+    # value of each metric is then this one, even after analyses during training.
+    steps = run.data.params.get("train.steps", "0")
+    step = int(steps) if steps.isdigit() else 0
     metrics = log_analysis(tracker, run_id, agent, observation, settings, env,
-                           run_dataset_config(env, run))
+                           run_dataset_config(env, run), step)
     return metrics or {}
 
 

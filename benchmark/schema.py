@@ -201,6 +201,7 @@ ANALYSIS = {  # [analysis]: skill.analysis.AnalysisSettings
     "decoder_steps": Steps, "decoder_check_every": Steps, "decoder_patience": integer(1, 1000),
     "validation": Samples, "ceiling": bool, "batch_size": BatchSize, "decoder_channels": Width,
     "expert_style": Literal[EXPERT_STYLES], "seed": Seed,
+    "every": integer(0, limits.MAX_TRAIN_STEPS, "MAX_TRAIN_STEPS"),
 }
 
 

@@ -173,6 +173,27 @@ class Validation:
     best_path: Path
 
 
+@dataclass(frozen=True)
+class MidwayAnalysis:
+    """The agent's own analysis (SKILL's disentanglement) every ``every`` steps before the last,
+    so that the split's course over training is a curve and not one point: ``run(agent, step)``
+    measures and logs it. The unit runs the last one itself, after its evaluation."""
+
+    every: int
+    run: Callable[[Agent, int], None]
+
+
+def _analyse_midway(agent: Agent, analysis: MidwayAnalysis, done: int) -> None:
+    """One analysis at step ``done``; the model is put back in training mode. Training goes on
+    exactly as without it: every step reseeds torch and draws its batch from its own generator,
+    and the analysis trains probes and decoders of its own, never the agent's weights."""
+    agent.eval_mode()
+    try:
+        analysis.run(agent, done)
+    finally:
+        agent.train_mode()
+
+
 def _best_so_far(extra: dict[str, Any], validation: Validation | None) -> tuple[float, int]:
     """(score, step) of the best validation that a resumed checkpoint recorded."""
     if (validation is None or not validation.best_path.is_file()
@@ -204,10 +225,11 @@ def _validate(agent: Agent, validation: Validation, done: int, samples: int,
 
 def train(agent: Agent, sampler: BatchSampler, settings: TrainSettings,
           checkpoint: Path, log: MetricSink | None = None, progress: bool = True,
-          stop_after: int | None = None, validation: Validation | None = None
-          ) -> dict[str, float]:
+          stop_after: int | None = None, validation: Validation | None = None,
+          analysis: MidwayAnalysis | None = None) -> dict[str, float]:
     """Train to ``settings.steps``, resuming from ``checkpoint`` when it exists; with
-    ``validation``, evaluate on the validation split as it says.
+    ``validation``, evaluate on the validation split as it says; with ``analysis``, analyse
+    the agent as it says.
 
     ``stop_after`` ends the call early after that many steps (for tests of interruption).
     Returns the last logged metrics plus throughput."""
@@ -249,6 +271,10 @@ def train(agent: Agent, sampler: BatchSampler, settings: TrainSettings,
                 best = _validate(agent, validation, done, done * settings.batch_size,
                                  best, log)
                 window_start += time.perf_counter() - began  # throughput counts training only
+            if analysis is not None and done % analysis.every == 0 and done < settings.steps:
+                began = time.perf_counter()  # before the checkpoint: a crash redoes it
+                _analyse_midway(agent, analysis, done)
+                window_start += time.perf_counter() - began
             if done % settings.checkpoint_every == 0 or done == settings.steps:
                 record = {"step": done}
                 if best[0] > -math.inf:  # the best so far, for a resumed run to go on from

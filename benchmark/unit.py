@@ -48,7 +48,13 @@ from benchmark.tracking.layout import (
     flatten,
 )
 from benchmark.tracking.records import log_dataset_input
-from benchmark.training import TrainSettings, Validation, resolve_precision, train
+from benchmark.training import (
+    MidwayAnalysis,
+    TrainSettings,
+    Validation,
+    resolve_precision,
+    train,
+)
 from benchmark.unit_evaluation import UnitExtras
 
 CHECKPOINT_POINTER = ".pt.txt"
@@ -169,12 +175,14 @@ def train_settings(preset: Preset, seed: int, device: torch.device | str) -> Tra
 
 def train_agent(agent, sampler, settings: TrainSettings, checkpoint: Path,
                 log: Callable[[dict[str, float], int], None] | None = None,
-                progress: bool = False, validation: Validation | None = None) -> float:
+                progress: bool = False, validation: Validation | None = None,
+                analysis: MidwayAnalysis | None = None) -> float:
     """The harness's training loop (resuming from ``checkpoint``; validating as
-    ``validation`` says); returns its seconds."""
+    ``validation`` says, analysing as ``analysis`` says); returns its seconds, those of the
+    midway analyses included."""
     started = time.perf_counter()
     train(agent, sampler, settings, checkpoint, log=log, progress=progress,
-          validation=validation)
+          validation=validation, analysis=analysis)
     return time.perf_counter() - started
 
 
@@ -222,10 +230,13 @@ def _run(job: UnitJob, sink: UnitSink, inputs: Prepared) -> UnitResult:
         tracker.log_params(run_id, params)
         log_dataset_input(tracker, run_id, getattr(dataset, "folder", job.work_dir / "data"),
                           dataset.config.digest(), dataset.config.to_dict())
+        analysis_settings = {**preset.analysis, "seed": unit.seed}
+        midway = midway_analysis(tracker, run_id, agent, preset.observation,
+                                 analysis_settings, env, dataset.config)
         train_seconds = train_agent(agent, samplers["train"], settings, checkpoint,
                                     lambda metrics, step: tracker.log_metrics(run_id, metrics,
                                                                               step),
-                                    job.progress, extras.validation)
+                                    job.progress, extras.validation, midway)
         started = time.perf_counter()
         evaluated = extras.evaluation_agent(agent, unit.seed)  # the last weights, or the best
         episodes, results = evaluate(env, evaluated, dataset, job.suite.protocols, unit_eval,
@@ -238,8 +249,8 @@ def _run(job: UnitJob, sink: UnitSink, inputs: Prepared) -> UnitResult:
                         EVAL_SECONDS: time.perf_counter() - started})
         tracker.log_metrics(run_id, metrics, settings.steps)
         _log_artifacts(tracker, run_id, agent, unit, params, episodes)
-        log_analysis(tracker, run_id, agent, preset.observation,
-                     {**preset.analysis, "seed": unit.seed}, env, dataset.config)
+        log_analysis(tracker, run_id, agent, preset.observation, analysis_settings, env,
+                     dataset.config, settings.steps)
         extras.log(tracker, run_id, evaluated, dataset)
     _keep_checkpoint_once(checkpoint, run_id)
     extras.finished(run_id)
@@ -288,20 +299,36 @@ def _keep_checkpoint_once(checkpoint: Path, run_id: str) -> None:
 
 
 def log_analysis(tracker, run_id: str, agent, observation: str, settings: dict[str, Any],
-                 env: Environment, dataset_config: DataConfig) -> dict[str, float] | None:
+                 env: Environment, dataset_config: DataConfig, step: int,
+                 figures: bool = True) -> dict[str, float] | None:
     """Run the agent's analysis in its environment (if it has one there), on worlds drawn like
-    those of ``dataset_config``, logged into the run."""
+    those of ``dataset_config``, logged into the run at training step ``step`` (its figures
+    too, unless ``figures`` is false)."""
+    import matplotlib.pyplot as plt
+
     result = env.analyse(agent, observation, settings, dataset_config)
     if result is None:
         return None
-    metrics, figures = result
-    tracker.log_metrics(run_id, metrics)
-    for name, figure in figures.items():
-        tracker.log_figure(run_id, figure, name)
-        import matplotlib.pyplot as plt
-
+    metrics, drawn = result
+    tracker.log_metrics(run_id, metrics, step)
+    for name, figure in drawn.items():
+        if figures:
+            tracker.log_figure(run_id, figure, name)
         plt.close(figure)
     return metrics
+
+
+def midway_analysis(tracker, run_id: str, agent, observation: str, settings: dict[str, Any],
+                    env: Environment, dataset_config: DataConfig) -> MidwayAnalysis | None:
+    """The analyses during training that ``[analysis] every`` asks for (None when it is 0 or
+    the agent has no analysis): their metrics are logged at their step, so MLflow draws the
+    split's curve; the figures are the last analysis's only."""
+    every = int(settings.get("every", 0))
+    if not every or not env.supports_analysis(agent):
+        return None
+    return MidwayAnalysis(every, lambda trained, step: log_analysis(
+        tracker, run_id, trained, observation, settings, env, dataset_config, step,
+        figures=False))
 
 
 def _log_artifacts(tracker, run_id: str, agent, unit: Unit, params: dict,

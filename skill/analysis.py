@@ -71,6 +71,9 @@ class AnalysisSettings(schema.Settings):
     default decoder width (SkillConfig.decoder_channels) and costs about half of 32"""
     expert_style: str = "reference"
     seed: int = 0
+    every: int = 0
+    """a unit's training steps between two analyses before its last (the split's curve over
+    training, logged at each step; each costs one analysis); 0: the last one only"""
 
     # What each field may hold and the rule between held_out and demonstrations:
     # benchmark.schema's [analysis] table, checked whenever settings are made (schema.Settings).

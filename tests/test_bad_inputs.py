@@ -689,6 +689,8 @@ SCHEMA_CASES: dict[str, tuple[Callable[[Place], list[str]], tuple[str, ...]]] = 
     "analysis-decoder-channels-beyond-the-limit": (
         suite_preset(TINY + ANALYSIS + "decoder_channels = 1_000_000\n"),
         ("analysis.decoder_channels = 1000000", "MAX_NETWORK_WIDTH")),
+    "analysis-every-negative": (suite_preset(TINY + ANALYSIS + "every = -600\n"),
+                                ("analysis.every = -600", "MAX_TRAIN_STEPS")),
     # [train], [dataset] and the preset's own keys: the limits
     "train-steps-beyond-the-limit": (
         suite_preset(TINY + TRAIN + "steps = 1_000_000_000_000_000_000_000\n"),

@@ -1,0 +1,132 @@
+"""`[analysis] every`: SKILL's disentanglement analysis during training, logged at its steps so
+that MLflow draws the split's curve, without changing what the unit trains or reports."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import mlflow
+import numpy as np
+import pytest
+import torch
+from mlflow.tracking import MlflowClient
+
+from benchmark import cli
+from benchmark.agents import get_agent, make_config
+from benchmark.data.batches import BatchSampler, observation_shape
+from benchmark.data.dataset import CraftDataset
+from benchmark.training import MidwayAnalysis, TrainSettings, train
+
+pytestmark = pytest.mark.usefixtures("torch_one_thread", "isolated_mlflow")
+
+PROBE = "analysis/probe_accuracy_knowledge"
+RATIO = "analysis/reconstruction_ratio_skill_to_knowledge"
+
+
+def suite_text(every: int | None) -> str:
+    """skill-fs, one seed, at the smoke preset's sizes (its dataset), analysed every ``every``
+    steps (None: the line left out, as every suite before the option)."""
+    line = "" if every is None else f"every = {every}\n"
+    return f"""name = "midway"
+agents = ["skill-fs"]
+protocols = ["1,1"]
+seeds = [0]
+preset = "tiny"
+[presets.tiny]
+observation = "symbolic"
+device = "cpu"
+imitation_samples = 64
+[presets.tiny.dataset]
+num_samples = 256
+test_references_per_skill = 2
+[presets.tiny.train]
+steps = 20
+batch_size = 32
+checkpoint_every = 10
+log_every = 5
+[presets.tiny.eval]
+episodes_scale = 0.05
+[presets.tiny.analysis]
+demonstrations = 100
+held_out = 25
+probe_steps = 20
+decoder_steps = 5
+batch_size = 32
+{line}"""
+
+
+def run_suite(root: Path, migrated_store: Path, smoke_dataset: Path, every: int | None
+              ) -> tuple[MlflowClient, str]:
+    """The suite run by `bench run` into a fresh store; (client, the unit's run id)."""
+    root.mkdir()
+    shutil.copyfile(migrated_store, root / "mlflow.db")
+    shutil.copytree(smoke_dataset, root / "work" / "data" / smoke_dataset.name)
+    (root / "midway.toml").write_text(suite_text(every))
+    uri = f"sqlite:///{root / 'mlflow.db'}"
+    code = cli.main(["run", "--suite", str(root / "midway.toml"), "--tracking-uri", uri,
+                     "--work-dir", str(root / "work"), "--no-progress", "--workers", "1",
+                     "--threads", "1"])
+    assert code == 0
+    client = MlflowClient(uri)
+    runs = mlflow.search_runs(experiment_names=["skill-bench/midway"], output_format="list")
+    units = [run for run in runs if run.data.tags.get("agent") == "skill-fs"]
+    assert len(units) == 1
+    return client, units[0].info.run_id
+
+
+def history(client: MlflowClient, run_id: str, key: str) -> list[tuple[int, float]]:
+    return sorted((point.step, point.value) for point in client.get_metric_history(run_id, key))
+
+
+@pytest.mark.slow
+def test_analysis_every_n_steps_draws_a_curve_and_changes_nothing_else(
+        tmp_path, migrated_store, smoke_dataset):
+    """every = 10 of 20 steps: the analysis metrics at steps 10 and 20 (the latest value is
+    the last step's); losses, evaluation and the last analysis equal those of the same unit
+    without the option, which logs its one analysis at step 20."""
+    plain_client, plain = run_suite(tmp_path / "plain", migrated_store, smoke_dataset, None)
+    mlflow.set_tracking_uri(None)
+    client, watched = run_suite(tmp_path / "watched", migrated_store, smoke_dataset, 10)
+    for key in (PROBE, RATIO):
+        curve = history(client, watched, key)
+        assert [step for step, _ in curve] == [10, 20]
+        assert history(plain_client, plain, key) == curve[1:]  # the last analysis, equal
+        assert client.get_run(watched).data.metrics[key] == curve[-1][1]
+    metrics = client.get_run(watched).data.metrics
+    plain_metrics = plain_client.get_run(plain).data.metrics
+    assert {key for key in plain_metrics if key.startswith("analysis/")} > {PROBE, RATIO}
+    for key in plain_metrics:
+        expected = history(plain_client, plain, key)
+        if key.startswith("analysis/"):  # every analysis metric: the same at the last step
+            assert history(client, watched, key)[-1:] == expected, key
+        elif key.startswith(("losses/", "eval/", "metrics/")):
+            assert history(client, watched, key) == expected, key
+    assert metrics["eval/1_1/success_rate"] == plain_metrics["eval/1_1/success_rate"]
+    # The figures are the last analysis's only: one disentanglement.png.
+    names = [item.path for item in client.list_artifacts(watched)]
+    assert names.count("disentanglement.png") == 1
+
+
+def test_midway_analysis_runs_at_its_steps_and_leaves_training_alone(smoke_dataset, tmp_path):
+    """The hook runs at every multiple of ``every`` before the last step, on a model in eval
+    mode that is back in training mode after; it may draw from torch's and numpy's global
+    generators (as an analysis does) and the trained weights are the same as without it."""
+    dataset = CraftDataset.load(smoke_dataset)
+    settings = TrainSettings(steps=12, batch_size=16, checkpoint_every=6, log_every=4, seed=2)
+    seen: list[tuple[int, bool]] = []
+
+    def meddle(agent, step: int) -> None:
+        seen.append((step, agent.model.training))
+        torch.rand(1000), np.random.rand(1000)  # draws, as an analysis does
+
+    weights = []
+    for name, analysis in (("plain", None), ("watched", MidwayAnalysis(4, meddle))):
+        agent = get_agent("skill-fs")(make_config("skill-fs", {}), observation_shape("symbolic"),
+                                      "cpu", 2)
+        train(agent, BatchSampler(dataset, "train", "symbolic", partners=True), settings,
+              tmp_path / f"{name}.pt", progress=False, analysis=analysis)
+        weights.append(agent.model.state_dict())
+    assert seen == [(4, False), (8, False)]
+    for key, tensor in weights[0].items():
+        assert torch.equal(tensor, weights[1][key]), key
