@@ -88,12 +88,24 @@ def _read_toml(path: Path) -> dict[str, Any]:
                          f"{error.start})") from None
 
 
+def is_suite_file(name_or_path: str) -> bool:
+    """Whether ``name_or_path`` is a suite file's path (as load_suite reads it), not a name."""
+    path = Path(name_or_path)
+    return path.suffix == ".toml" or path.exists()
+
+
+def suite_name(name_or_path: str) -> str:
+    """The name a suite's runs are stored under: a suite file's own name (its ``name``, else
+    the file's stem), or the name given (a store may hold suites that are not built in)."""
+    return load_suite(name_or_path).name if is_suite_file(name_or_path) else name_or_path
+
+
 def load_suite(name_or_path: str) -> Suite:
     """A built-in suite by name, or a suite file by path, checked against schema.SuiteTable
     (its own presets against the environment's preset table, its agent_config tables against
     each agent's config schema)."""
     path = Path(name_or_path)
-    if not (path.suffix == ".toml" or path.exists()):
+    if not is_suite_file(name_or_path):
         if name_or_path not in builtin_suites():
             raise BenchError(f"unknown suite {name_or_path!r}; allowed: "
                              f"{', '.join(builtin_suites())} or a path to a .toml file")

@@ -137,6 +137,37 @@ def training_curves(curves: dict[str, pd.DataFrame], agents: list[str]):
     """One panel per loss term (``curves``: term -> agent, seed, step, value): the mean over
     seeds against the step, the seeds' range as a band, for the agents that train that term."""
     terms = [term for term in LOSS_TERMS if term in curves and not curves[term].empty]
+    return _curve_panels(curves, terms, agents, {},
+                         "training loss per term (mean over seeds; band: range over seeds)")
+
+
+SEPARATION_TERMS = ("analysis/probe_accuracy_skill", "analysis/probe_accuracy_knowledge",
+                    "analysis/reconstruction_ratio_skill_to_knowledge",
+                    "metrics/partner_distance_skill_part_to_skill_partner",
+                    "metrics/partner_distance_knowledge_part_to_knowledge_partner",
+                    "metrics/partner_distance_knowledge_part_to_skill_partner")
+"""What shows SKILL's latent split forming: the analysis's probes and reconstruction ratio
+(curves where units ran it during training, [analysis] every) and the partner distances that
+every SKILL step logs."""
+CEILING_OF = {term: term.replace("analysis/", "analysis/ceiling_")
+              for term in SEPARATION_TERMS[:3]}
+"""the hand-built encoder's value of each analysis term, drawn as its reference line"""
+
+
+def separation_curves(curves: dict[str, pd.DataFrame], agents: list[str],
+                      references: dict[str, float]):
+    """The split over training (``curves``: term -> agent, seed, step, value), one panel per
+    term that has two steps or more; ``references`` (term -> the hand-built encoder's value)
+    as dashed lines. None when no term has a curve."""
+    terms = [term for term in SEPARATION_TERMS
+             if term in curves and curves[term]["step"].nunique() >= 2]
+    return _curve_panels(curves, terms, agents, references,
+                         "the latent split over training (mean over seeds; band: range; "
+                         "dashed: the hand-built encoder's value)")
+
+
+def _curve_panels(curves: dict[str, pd.DataFrame], terms: list[str], agents: list[str],
+                  references: dict[str, float], title: str):
     if not terms:
         return None
     columns = min(3, len(terms))
@@ -152,15 +183,18 @@ def training_curves(curves: dict[str, pd.DataFrame], agents: list[str]):
                 continue
             by_step = own.groupby("step")["value"]
             steps = by_step.mean().index.to_numpy()
-            axis.plot(steps, by_step.mean().to_numpy(), color=colours[agent], label=agent)
+            axis.plot(steps, by_step.mean().to_numpy(), color=colours[agent], label=agent,
+                      marker="o" if len(steps) <= 20 else None, markersize=3)
             axis.fill_between(steps, by_step.min().to_numpy(), by_step.max().to_numpy(),
                               color=colours[agent], alpha=0.15)
+        if term in references:
+            axis.axhline(references[term], color="grey", linestyle="--", linewidth=1)
         axis.set_title(term, fontsize=9)
         axis.set_xlabel("training step")
         axis.legend(fontsize=7)
     for axis in list(axes.flat)[len(terms):]:
         axis.set_visible(False)
-    figure.suptitle("training loss per term (mean over seeds; band: range over seeds)")
+    figure.suptitle(title)
     figure.tight_layout()
     return figure
 

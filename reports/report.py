@@ -42,10 +42,13 @@ MARKDOWN, LATEX, CELLS, AGGREGATES = "report.md", "table.tex", "cells.csv", "agg
 
 
 def _suite_agents(suite: str) -> list[str]:
-    """The suite file's agent order when the suite is built in (a store may hold others)."""
-    from benchmark.suites import builtin_suites, load_suite
+    """The suite file's agent order when the suite is built in or given as a file (a store may
+    hold others)."""
+    from benchmark.suites import builtin_suites, is_suite_file, load_suite
 
-    return list(load_suite(suite).agents) if suite in builtin_suites() else []
+    if suite in builtin_suites() or is_suite_file(suite):
+        return list(load_suite(suite).agents)
+    return []
 
 
 def _duration(seconds: float) -> str:
@@ -87,10 +90,13 @@ def evaluated_weights(runs: list) -> str:
 def _save_figures(report: Report, tracker: Tracker, results: SuiteResults,
                   folder: Path) -> list[str]:
     curves = {term: training_curves(tracker, results, term) for term in figures.LOSS_TERMS}
+    split = {term: training_curves(tracker, results, term) for term in figures.SEPARATION_TERMS}
     drawn = {"success-vs-skills.png": figures.success_by_skills(report),
              "success.png": figures.success_by_protocol(report),
              "episode-length.png": figures.episode_lengths(report),
-             "training-curves.png": figures.training_curves(curves, report.agents)}
+             "training-curves.png": figures.training_curves(curves, report.agents),
+             "separation-curves.png": figures.separation_curves(split, report.agents,
+                                                                separation_references(results))}
     names = []
     for name, figure in drawn.items():
         if figure is None:
@@ -108,6 +114,18 @@ def _save_figures(report: Report, tracker: Tracker, results: SuiteResults,
         names.append("reconstruction.png")
     shutil.rmtree(folder / "downloads", ignore_errors=True)
     return names
+
+
+def separation_references(results: SuiteResults) -> dict[str, float]:
+    """The dashed lines of the separation curves: each analysis term's hand-built ceiling
+    (the mean over the reported runs that logged it)."""
+    references = {}
+    for term, ceiling in figures.CEILING_OF.items():
+        values = [run.data.metrics[ceiling] for run in results.runs
+                  if ceiling in run.data.metrics]
+        if values:
+            references[term] = sum(values) / len(values)
+    return references
 
 
 def write_report(report: Report, folder: Path) -> list[Path]:
@@ -155,7 +173,9 @@ def make_report(suite: str, out: Path, tracking_uri: str | None = None,
     tracker = open_store(tracking_uri)
     results = load_results(tracker, suite, preset, _suite_agents(suite), progress)
     agents = list(dict.fromkeys(results.runs_table["agent"]))
-    report = build_report(spec_for(suite), results.preset, results.episodes,
+    from benchmark.suites import suite_name
+
+    report = build_report(spec_for(suite_name(suite)), results.preset, results.episodes,
                           results.runs_table, agents, reps, seed)
     report.provenance = provenance(results)
     out = Path(out)

@@ -81,9 +81,15 @@ def current_key_sets(suite: str, preset: str, runs: list) -> list[set[str]] | No
     keys are computed as ``bench run`` computes them; no dataset is built (only its digest)."""
     from benchmark.agents import get_agent
     from benchmark.planning import environment, plan_units
-    from benchmark.suites import OBSERVATIONS, builtin_suites, load_suite, preset_for
+    from benchmark.suites import (
+        OBSERVATIONS,
+        builtin_suites,
+        is_suite_file,
+        load_suite,
+        preset_for,
+    )
 
-    if suite not in builtin_suites():
+    if suite not in builtin_suites() and not is_suite_file(suite):
         return None
     definition = load_suite(suite)
     env = environment(definition.environment)
@@ -187,11 +193,15 @@ def _run_row(run) -> dict:
 
 def load_results(tracker: Tracker, suite: str, preset: str | None = None,
                  agent_order: list[str] | None = None, progress: bool = True) -> SuiteResults:
-    """The suite's results at ``preset`` (default: the preset of its newest finished run)."""
-    runs = _agent_runs(tracker, suite)
+    """The suite's results at ``preset`` (default: the preset of its newest finished run);
+    ``suite`` is a name or a suite file's path."""
+    from benchmark.suites import suite_name
+
+    name = suite_name(suite)
+    runs = _agent_runs(tracker, name)
     if not runs:
         raise BenchError(f"suite {suite!r} has no finished runs in {tracker.uri} "
-                         f"(experiment {experiment_name(suite)}); run `bench run --suite {suite}` "
+                         f"(experiment {experiment_name(name)}); run `bench run --suite {suite}` "
                          "first")
     chosen = preset or runs[0].data.tags.get("preset", "")
     at_preset = [run for run in runs if run.data.tags.get("preset") == chosen]

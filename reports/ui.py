@@ -61,10 +61,11 @@ def _experiment_address(store: str, suite: str | None, port: int) -> str:
     address = f"http://{HOST}:{port}"
     if suite is None:
         return address
+    from benchmark.suites import suite_name
     from benchmark.tracking import experiment_name
     from reports.store import open_store
 
-    experiment = open_store(store).experiment_by_name(experiment_name(suite))
+    experiment = open_store(store).experiment_by_name(experiment_name(suite_name(suite)))
     if experiment is None:
         raise BenchError(f"suite {suite!r} has no experiment in {store}")
     # The runs table itself (MLflow 3.18's route), not the experiment's overview page, in the

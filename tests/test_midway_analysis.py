@@ -17,6 +17,7 @@ from benchmark.agents import get_agent, make_config
 from benchmark.data.batches import BatchSampler, observation_shape
 from benchmark.data.dataset import CraftDataset
 from benchmark.training import MidwayAnalysis, TrainSettings, train
+from reports.ui import _experiment_address
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread", "isolated_mlflow")
 
@@ -106,6 +107,18 @@ def test_analysis_every_n_steps_draws_a_curve_and_changes_nothing_else(
     # The figures are the last analysis's only: one disentanglement.png.
     names = [item.path for item in client.list_artifacts(watched)]
     assert names.count("disentanglement.png") == 1
+    # bench report draws the curve; it and bench ui take the suite file `bench run` took (its
+    # "next:" lines name it so), which stores its runs under the file's own name.
+    root = tmp_path / "watched"
+    experiment = client.get_experiment_by_name("skill-bench/midway").experiment_id
+    address = _experiment_address(f"sqlite:///{root / 'mlflow.db'}", str(root / "midway.toml"),
+                                  5000)
+    assert f"/experiments/{experiment}/" in address
+    out = tmp_path / "report"
+    assert cli.main(["report", "--suite", str(root / "midway.toml"), "--preset", "tiny",
+                     "--tracking-uri", f"sqlite:///{root / 'mlflow.db'}", "--out", str(out),
+                     "--no-progress"]) == 0
+    assert (out / "separation-curves.png").is_file()
 
 
 def test_midway_analysis_runs_at_its_steps_and_leaves_training_alone(smoke_dataset, tmp_path):

@@ -94,6 +94,28 @@ def test_training_curves_compare_one_term_at_a_time():
     assert per_panel == [2, 1]
 
 
+def test_separation_curves_draw_the_terms_that_have_a_curve():
+    """A term analysed at two steps or more is a panel, with its ceiling dashed; one analysed
+    once (a unit without [analysis] every) is not; nothing to draw is None."""
+    def points(steps, agent="skill-fs-dl"):
+        return pd.DataFrame({"agent": agent, "seed": 0, "step": steps,
+                             "value": np.linspace(0.6, 0.3, len(steps))})
+
+    ratio = "analysis/reconstruction_ratio_skill_to_knowledge"
+    curves = {"analysis/probe_accuracy_knowledge": points([600, 1200, 1800]),
+              ratio: points([600, 1200, 1800]),
+              "analysis/probe_accuracy_skill": points([2400])}
+    figure = figures.separation_curves(curves, ["skill-fs-dl"], {ratio: 2.9})
+    shown = [axis for axis in figure.axes if axis.get_visible()]
+    titles = [axis.get_title() for axis in shown]
+    dashed = [[line.get_linestyle() for line in axis.get_lines()].count("--") for axis in shown]
+    plt.close(figure)
+    assert titles == ["analysis/probe_accuracy_knowledge", ratio]
+    assert dashed == [0, 1]
+    assert figures.separation_curves({"analysis/probe_accuracy_skill": points([2400])},
+                                     ["skill-fs-dl"], {}) is None
+
+
 def test_reconstruction_names_agent_seed_and_rows():
     figure = figures.reconstruction(np.zeros((300, 500, 3)), "skill", 2, "abcdef0123456789")
     texts = " ".join(text.get_text() for text in figure.texts)

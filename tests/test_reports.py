@@ -65,6 +65,7 @@ def test_report_from_a_smoke_suite(smoke_store, tmp_path):
     names = {path.name for path in written}
     assert {"report.md", "table.tex", "cells.csv", "aggregates.csv", "success-vs-skills.png",
             "episode-length.png", "training-curves.png"} <= names
+    assert "separation-curves.png" not in names  # no SKILL run: no split to draw
     markdown = (out / "report.md").read_text()
     assert "| paper: CPV-FULL | - | 71.8 / 83.3 | 37.3 / 142.8 |" in markdown
     assert "(2 seeds, " in markdown
