@@ -3,7 +3,11 @@
 distances) and what every unit has (imitation accuracy, success per protocol, training time).
 A CPV run has no analysis: its disentanglement cells are "-".
 
-    .venv/bin/python scripts/unit_runs_table.py sqlite:///mlflow.db [--suite NAME]
+    .venv/bin/python scripts/unit_runs_table.py sqlite:///mlflow.db [--suite NAME] [--curve]
+
+With --curve, one row per run and analysis step instead (units analysed during training,
+[analysis] every): the analysis there and the partner distances and training accuracy logged
+at that step.
 
 Used for docs/skill-disentanglement.md's per-seed tables; `bench report` gives the means with
 intervals.
@@ -68,15 +72,48 @@ def rows(tracking_uri: str, suite: str | None) -> list[str]:
     return lines
 
 
+CURVE_COLUMNS = [*COLUMNS[:9], ("train accuracy %", "metrics/accuracy", PERCENT)]
+"""the columns that have a value at each analysis step"""
+
+
+def curve_rows(tracking_uri: str, suite: str | None) -> list[str]:
+    """One row per FINISHED unit run and step of its analyses, by experiment, run name, step."""
+    query = RunQuery(tracking_uri)
+    lines = []
+    for experiment in query.experiments():
+        if suite is not None and experiment.name != experiment_name(suite):
+            continue
+        units = query.finished_unit_runs(experiment.experiment_id)
+        for run in sorted(units, key=lambda run: run.info.run_name):
+            agent, _, seed = run.info.run_name.rpartition("-seed")
+            at = {key: {point.step: point.value
+                        for point in query.metric_history(run.info.run_id, key)}
+                  for _, key, _ in CURVE_COLUMNS}
+            for step in sorted(at[CURVE_COLUMNS[1][1]]):  # the steps the probe was measured
+                cells = " | ".join(cell({key: at[key][step]} if step in at[key] else {}, key,
+                                        scale) for _, key, scale in CURVE_COLUMNS)
+                lines.append(f"| {experiment.name} | {agent} | {seed} | {step} | {cells} |")
+    return lines
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("tracking_uri", help="an MLflow store, e.g. sqlite:///mlflow.db")
     parser.add_argument("--suite", help="only this suite's experiment (skill-bench/NAME)")
+    parser.add_argument("--curve", action="store_true",
+                        help="one row per analysis step (units analysed during training)")
     args = parser.parse_args()
-    header = ["experiment", "agent", "similarity", "seed", *(name for name, _, _ in COLUMNS)]
+    if args.curve:
+        header = ["experiment", "agent", "seed", "step",
+                  *(name for name, _, _ in CURVE_COLUMNS)]
+        lines = curve_rows(args.tracking_uri, args.suite)
+    else:
+        header = ["experiment", "agent", "similarity", "seed",
+                  *(name for name, _, _ in COLUMNS)]
+        lines = rows(args.tracking_uri, args.suite)
     print("| " + " | ".join(header) + " |")
     print("|" + "---|" * len(header))
-    print("\n".join(rows(args.tracking_uri, args.suite)))
+    print("\n".join(lines))
 
 
 if __name__ == "__main__":

@@ -63,3 +63,33 @@ def test_rows_show_unit_runs_only_and_format_each_cell(tracking_uri):
     assert by_column["probe u_s %"] == "-"
     assert "| cpv-full | - | 0 |" in cpv
     assert len(table.rows(tracking_uri, None)) == 3
+
+
+def test_curve_rows_give_each_analysis_step_its_own_row(tracking_uri):
+    """--curve: a row per step where the probe was measured, each cell the value logged at that
+    step (a metric not logged there is "-"), for finished unit runs only."""
+    table = load_script()
+    client = MlflowClient(tracking_uri)
+    suite = client.create_experiment("skill-bench/curve")
+    run = client.create_run(suite, run_name="skill-fs-dl-seed1",
+                            tags={UNIT_KEY_TAG: "key-of-curve"}).info.run_id
+    for step, probe, distance in ((600, 0.41, 0.30), (1200, 0.35, 0.29)):
+        client.log_metric(run, "analysis/probe_accuracy_knowledge", probe, step=step)
+        client.log_metric(run, "metrics/partner_distance_knowledge_part_to_knowledge_partner",
+                          distance, step=step)
+    client.log_metric(run, "analysis/reconstruction_ratio_skill_to_knowledge", 1.5, step=1200)
+    client.log_metric(run, "metrics/accuracy", 0.5, step=900)  # no analysis at 900: no row
+    client.set_terminated(run, "FINISHED")
+    log_run(client, suite, "skill-fs-dl-seed2", {"analysis/probe_accuracy_knowledge": 0.3}, {},
+            "FAILED")
+
+    rows = table.curve_rows(tracking_uri, "curve")
+
+    columns = ["experiment", "agent", "seed", "step", *(c[0] for c in table.CURVE_COLUMNS)]
+    cells = [dict(zip(columns, [part.strip() for part in row.strip("|").split("|")],
+                      strict=True)) for row in rows]
+    assert [(row["seed"], row["step"]) for row in cells] == [("1", "600"), ("1", "1200")]
+    assert [row["probe u_k %"] for row in cells] == ["41.0", "35.0"]
+    assert [row["ratio"] for row in cells] == ["-", "1.50"]
+    assert [row["d(u_k, kp)"] for row in cells] == ["0.30", "0.29"]
+    assert [row["train accuracy %"] for row in cells] == ["-", "-"]
