@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import argparse
 import os
+from collections.abc import Iterator
+from typing import TYPE_CHECKING
 
 os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
 
@@ -28,6 +30,9 @@ from benchmark.tracking.layout import (
     experiment_name,
 )
 from benchmark.tracking.query import RunQuery
+
+if TYPE_CHECKING:
+    from mlflow.entities import Run
 
 ANALYSIS = "analysis/"
 PROTOCOLS = ("4-skills", "8-skills", "16-skills", "1,1", "2,2", "4,4")
@@ -55,20 +60,25 @@ def cell(metrics: dict[str, float], key: str, scale: float) -> str:
     return f"{metrics[key] * scale:.1f}" if scale == PERCENT else f"{metrics[key]:.2f}"
 
 
-def rows(tracking_uri: str, suite: str | None) -> list[str]:
-    """One row per FINISHED unit run (a run with a unit key: not a suite, study or report run),
-    by experiment, then by run name."""
-    query = RunQuery(tracking_uri)
-    lines = []
+def finished_units(query: RunQuery, suite: str | None) -> Iterator[tuple[str, str, str, Run]]:
+    """(experiment name, agent, seed, run) of each FINISHED unit run (a run with a unit key:
+    not a suite, study or report run), by experiment, then by run name."""
     for experiment in query.experiments():
         if suite is not None and experiment.name != experiment_name(suite):
             continue
         units = query.finished_unit_runs(experiment.experiment_id)
         for run in sorted(units, key=lambda run: run.info.run_name):
             agent, _, seed = run.info.run_name.rpartition("-seed")
-            weight = run.data.params.get("agent.similarity_weight", "-")
-            cells = " | ".join(cell(run.data.metrics, key, scale) for _, key, scale in COLUMNS)
-            lines.append(f"| {experiment.name} | {agent} | {weight} | {seed} | {cells} |")
+            yield experiment.name, agent, seed, run
+
+
+def rows(tracking_uri: str, suite: str | None) -> list[str]:
+    """One row per FINISHED unit run."""
+    lines = []
+    for experiment, agent, seed, run in finished_units(RunQuery(tracking_uri), suite):
+        weight = run.data.params.get("agent.similarity_weight", "-")
+        cells = " | ".join(cell(run.data.metrics, key, scale) for _, key, scale in COLUMNS)
+        lines.append(f"| {experiment} | {agent} | {weight} | {seed} | {cells} |")
     return lines
 
 
@@ -77,22 +87,17 @@ CURVE_COLUMNS = [*COLUMNS[:9], ("train accuracy %", "metrics/accuracy", PERCENT)
 
 
 def curve_rows(tracking_uri: str, suite: str | None) -> list[str]:
-    """One row per FINISHED unit run and step of its analyses, by experiment, run name, step."""
+    """One row per FINISHED unit run and step of its analyses, by run, then by step."""
     query = RunQuery(tracking_uri)
     lines = []
-    for experiment in query.experiments():
-        if suite is not None and experiment.name != experiment_name(suite):
-            continue
-        units = query.finished_unit_runs(experiment.experiment_id)
-        for run in sorted(units, key=lambda run: run.info.run_name):
-            agent, _, seed = run.info.run_name.rpartition("-seed")
-            at = {key: {point.step: point.value
-                        for point in query.metric_history(run.info.run_id, key)}
-                  for _, key, _ in CURVE_COLUMNS}
-            for step in sorted(at[CURVE_COLUMNS[1][1]]):  # the steps the probe was measured
-                cells = " | ".join(cell({key: at[key][step]} if step in at[key] else {}, key,
-                                        scale) for _, key, scale in CURVE_COLUMNS)
-                lines.append(f"| {experiment.name} | {agent} | {seed} | {step} | {cells} |")
+    for experiment, agent, seed, run in finished_units(query, suite):
+        at = {key: {point.step: point.value
+                    for point in query.metric_history(run.info.run_id, key)}
+              for _, key, _ in CURVE_COLUMNS}
+        for step in sorted(at[CURVE_COLUMNS[1][1]]):  # the steps the probe was measured
+            cells = " | ".join(cell({key: at[key][step]} if step in at[key] else {}, key, scale)
+                               for _, key, scale in CURVE_COLUMNS)
+            lines.append(f"| {experiment} | {agent} | {seed} | {step} | {cells} |")
     return lines
 
 

@@ -13,6 +13,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from benchmark import cli
+from tests.tiny_suites import tiny_suite
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread", "isolated_mlflow")
 SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "continue_unit.py"
@@ -28,27 +29,9 @@ def load_script():
 def suite_file(folder: Path, steps: int, schedule: str = "constant") -> Path:
     """cpv-full, seed 0, at the smoke preset's sizes and ``steps`` steps."""
     path = folder / f"steps{steps}-{schedule}.toml"
-    path.write_text(f"""name = "longer{steps}{schedule}"
-agents = ["cpv-full"]
-protocols = ["1,1"]
-seeds = [0]
-preset = "tiny"
-[presets.tiny]
-observation = "symbolic"
-device = "cpu"
-imitation_samples = 64
-[presets.tiny.dataset]
-num_samples = 256
-test_references_per_skill = 2
-[presets.tiny.train]
-steps = {steps}
-batch_size = 32
-checkpoint_every = 5
-log_every = 5
-lr_schedule = "{schedule}"
-[presets.tiny.eval]
-episodes_scale = 0.05
-""")
+    path.write_text(tiny_suite(f"longer{steps}{schedule}", "cpv-full",
+                               f"steps = {steps}\nbatch_size = 32\ncheckpoint_every = 5\n"
+                               f'log_every = 5\nlr_schedule = "{schedule}"\n'))
     return path
 
 

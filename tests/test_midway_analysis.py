@@ -18,6 +18,7 @@ from benchmark.data.batches import BatchSampler, observation_shape
 from benchmark.data.dataset import CraftDataset
 from benchmark.training import MidwayAnalysis, TrainSettings, train
 from reports.ui import _experiment_address
+from tests.tiny_suites import tiny_suite
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread", "isolated_mlflow")
 
@@ -29,32 +30,10 @@ def suite_text(every: int | None) -> str:
     """skill-fs, one seed, at the smoke preset's sizes (its dataset), analysed every ``every``
     steps (None: the line left out, as every suite before the option)."""
     line = "" if every is None else f"every = {every}\n"
-    return f"""name = "midway"
-agents = ["skill-fs"]
-protocols = ["1,1"]
-seeds = [0]
-preset = "tiny"
-[presets.tiny]
-observation = "symbolic"
-device = "cpu"
-imitation_samples = 64
-[presets.tiny.dataset]
-num_samples = 256
-test_references_per_skill = 2
-[presets.tiny.train]
-steps = 20
-batch_size = 32
-checkpoint_every = 10
-log_every = 5
-[presets.tiny.eval]
-episodes_scale = 0.05
-[presets.tiny.analysis]
-demonstrations = 100
-held_out = 25
-probe_steps = 20
-decoder_steps = 5
-batch_size = 32
-{line}"""
+    return tiny_suite("midway", "skill-fs",
+                      "steps = 20\nbatch_size = 32\ncheckpoint_every = 10\nlog_every = 5\n",
+                      "[presets.tiny.analysis]\ndemonstrations = 100\nheld_out = 25\n"
+                      f"probe_steps = 20\ndecoder_steps = 5\nbatch_size = 32\n{line}")
 
 
 def run_suite(root: Path, migrated_store: Path, smoke_dataset: Path, every: int | None
