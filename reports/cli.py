@@ -14,7 +14,8 @@ def register(commands: argparse._SubParsersAction) -> None:
     """Adds `bench report` to the command line."""
     parser = commands.add_parser("report", help="rebuild a paper table from the tracking store")
     parser.add_argument("--suite", required=True, help="sota (Table III), ablation (Table I), "
-                        "nav (Table II), or any suite with runs")
+                        "nav (Table II), any suite with runs, or the suite file "
+                        "`bench run` ran")
     parser.add_argument("--tracking-uri", help="MLflow store (default sqlite:///mlflow.db)")
     parser.add_argument("--out", type=Path, help="output folder (default bench-reports/SUITE)")
     parser.add_argument("--preset", help="report the runs of this preset (default: the preset "
@@ -44,7 +45,8 @@ def register_ui(commands: argparse._SubParsersAction) -> None:
     """Adds `bench ui` to the command line."""
     parser = commands.add_parser("ui", help="the MLflow UI (and Optuna dashboard) on 127.0.0.1")
     parser.add_argument("--tracking-uri", help="MLflow store (default sqlite:///mlflow.db)")
-    parser.add_argument("--suite", help="print the address of this suite's experiment")
+    parser.add_argument("--suite", help="print the address of this suite's experiment (a name or "
+                        "a suite file)")
     parser.add_argument("--port", type=int, default=5000,
                         help="port of the MLflow UI on 127.0.0.1 (default 5000)")
     parser.add_argument("--study-storage", help="also serve optuna-dashboard on this Optuna "
