@@ -94,6 +94,12 @@ def is_suite_file(name_or_path: str) -> bool:
     return path.suffix == ".toml" or path.exists()
 
 
+def has_definition(name_or_path: str) -> bool:
+    """Whether load_suite can read the suite's definition: a built-in name or a suite file (a
+    store may also hold runs of suites that are neither)."""
+    return name_or_path in builtin_suites() or is_suite_file(name_or_path)
+
+
 def suite_name(name_or_path: str) -> str:
     """The name a suite's runs are stored under: a suite file's own name (its ``name``, else
     the file's stem), or the name given (a store may hold suites that are not built in)."""

@@ -304,11 +304,11 @@ def log_analysis(tracker, run_id: str, agent, observation: str, settings: dict[s
     """Run the agent's analysis in its environment (if it has one there), on worlds drawn like
     those of ``dataset_config``, logged into the run at training step ``step`` (its figures
     too, unless ``figures`` is false)."""
-    import matplotlib.pyplot as plt
-
     result = env.analyse(agent, observation, settings, dataset_config)
     if result is None:
         return None
+    import matplotlib.pyplot as plt  # here: agents without an analysis never load it
+
     metrics, drawn = result
     tracker.log_metrics(run_id, metrics, step)
     for name, figure in drawn.items():

@@ -44,11 +44,9 @@ MARKDOWN, LATEX, CELLS, AGGREGATES = "report.md", "table.tex", "cells.csv", "agg
 def _suite_agents(suite: str) -> list[str]:
     """The suite file's agent order when the suite is built in or given as a file (a store may
     hold others)."""
-    from benchmark.suites import builtin_suites, is_suite_file, load_suite
+    from benchmark.suites import has_definition, load_suite
 
-    if suite in builtin_suites() or is_suite_file(suite):
-        return list(load_suite(suite).agents)
-    return []
+    return list(load_suite(suite).agents) if has_definition(suite) else []
 
 
 def _duration(seconds: float) -> str:

@@ -81,15 +81,9 @@ def current_key_sets(suite: str, preset: str, runs: list) -> list[set[str]] | No
     keys are computed as ``bench run`` computes them; no dataset is built (only its digest)."""
     from benchmark.agents import get_agent
     from benchmark.planning import environment, plan_units
-    from benchmark.suites import (
-        OBSERVATIONS,
-        builtin_suites,
-        is_suite_file,
-        load_suite,
-        preset_for,
-    )
+    from benchmark.suites import OBSERVATIONS, has_definition, load_suite, preset_for
 
-    if suite not in builtin_suites() and not is_suite_file(suite):
+    if not has_definition(suite):
         return None
     definition = load_suite(suite)
     env = environment(definition.environment)

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import torch
 
+from benchmark.agents import get_agent, make_config, save_checkpoint
 from benchmark.errors import BenchError
 from benchmark.planning import environment, plan_units
 from benchmark.storage import scratch_directory
@@ -55,21 +56,24 @@ def continued_checkpoint(tracking_uri: str, run_id: str, suite_path: str, seed: 
     if run.data.tags.get("seed") != str(seed):
         raise BenchError(f"run {run_id} is seed {run.data.tags.get('seed')}, not {seed}")
     unit = plan_units(suite, [agent], [seed])[0]
-    with scratch_directory() as scratch:
-        path = tracker.download_artifact(run_id, CHECKPOINT_ARTIFACT, scratch)
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    if state["config"] != unit.config:
-        raise BenchError(f"run {run_id}'s {agent} config differs from the suite's")
     learnt_from = [item.dataset.digest for item in run.inputs.dataset_inputs]
     if learnt_from != [digest]:
         raise BenchError(f"run {run_id} learnt from dataset {learnt_from}, the suite's is "
                          f"{digest}")
-    state["extra"] = {"step": done}
     target = work_dir / "checkpoints" / f"{unit.key(suite, preset, digest)}.pt"
     if target.exists():
         raise BenchError(f"{target} exists: the unit has a checkpoint of its own")
-    target.parent.mkdir(parents=True, exist_ok=True)
-    torch.save(state, target)
+    with scratch_directory() as scratch:
+        path = tracker.download_artifact(run_id, CHECKPOINT_ARTIFACT, scratch)
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        if state["config"] != unit.config:
+            raise BenchError(f"run {run_id}'s {agent} config differs from the suite's")
+        # Into the suite's own agent and out through the harness's atomic checkpoint writer,
+        # with the step a resumed unit starts from.
+        continued = get_agent(agent)(make_config(agent, unit.config),
+                                     tuple(state["observation_shape"]), "cpu", seed)
+        continued.load_state_dict(state)
+    save_checkpoint(continued, target, extra={"step": done})
     return target
 
 

@@ -35,12 +35,13 @@ if TYPE_CHECKING:
     from mlflow.entities import Run
 
 ANALYSIS = "analysis/"
+KNOWLEDGE_PROBE = ANALYSIS + "probe_accuracy_knowledge"
 PROTOCOLS = ("4-skills", "8-skills", "16-skills", "1,1", "2,2", "4,4")
 PERCENT, PLAIN = 100.0, 1.0
 # (column, metric key, scale): percentages are printed to one decimal, the rest to two.
 COLUMNS = [
     ("probe u_s %", ANALYSIS + "probe_accuracy_skill", PERCENT),
-    ("probe u_k %", ANALYSIS + "probe_accuracy_knowledge", PERCENT),
+    ("probe u_k %", KNOWLEDGE_PROBE, PERCENT),
     ("u_k raw %", ANALYSIS + "probe_accuracy_knowledge_unstandardised", PERCENT),
     ("ratio", ANALYSIS + "reconstruction_ratio_skill_to_knowledge", PLAIN),
     ("ceiling", ANALYSIS + "ceiling_reconstruction_ratio_skill_to_knowledge", PLAIN),
@@ -94,7 +95,7 @@ def curve_rows(tracking_uri: str, suite: str | None) -> list[str]:
         at = {key: {point.step: point.value
                     for point in query.metric_history(run.info.run_id, key)}
               for _, key, _ in CURVE_COLUMNS}
-        for step in sorted(at[CURVE_COLUMNS[1][1]]):  # the steps the probe was measured
+        for step in sorted(at[KNOWLEDGE_PROBE]):  # the steps the analysis ran at
             cells = " | ".join(cell({key: at[key][step]} if step in at[key] else {}, key, scale)
                                for _, key, scale in CURVE_COLUMNS)
             lines.append(f"| {experiment} | {agent} | {seed} | {step} | {cells} |")
