@@ -4,7 +4,6 @@ continue is a one-line error."""
 
 from __future__ import annotations
 
-import importlib.util
 import shutil
 from pathlib import Path
 
@@ -13,17 +12,10 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from benchmark import cli
+from tests.script_loader import load_script
 from tests.tiny_suites import tiny_suite
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread", "isolated_mlflow")
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "continue_unit.py"
-
-
-def load_script():
-    spec = importlib.util.spec_from_file_location("continue_unit", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def suite_file(folder: Path, steps: int, schedule: str = "constant") -> Path:
@@ -57,7 +49,7 @@ def store(root: Path, migrated_store: Path, smoke_dataset: Path) -> tuple[str, P
 
 def test_a_continued_unit_ends_where_an_uninterrupted_one_does(tmp_path, migrated_store,
                                                                 smoke_dataset, capsys):
-    script = load_script()
+    script = load_script("continue_unit")
     short, long = suite_file(tmp_path, 10), suite_file(tmp_path, 20)
     whole_uri, whole_work = store(tmp_path / "whole", migrated_store, smoke_dataset)
     whole = bench_run(long, whole_uri, whole_work)

@@ -1,20 +1,9 @@
 """scripts/unit_runs_table.py reads unit runs from a real MLflow store into markdown rows."""
 
-import importlib.util
-from pathlib import Path
-
 from mlflow.tracking import MlflowClient
 
 from benchmark.tracking.layout import KIND_TAG, SUITE_KIND, UNIT_KEY_TAG
-
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "unit_runs_table.py"
-
-
-def load_script():
-    spec = importlib.util.spec_from_file_location("unit_runs_table", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+from tests.script_loader import load_script
 
 
 def log_run(client: MlflowClient, experiment_id: str, name: str, metrics: dict[str, float],
@@ -32,7 +21,7 @@ def log_run(client: MlflowClient, experiment_id: str, name: str, metrics: dict[s
 
 
 def test_rows_show_unit_runs_only_and_format_each_cell(tracking_uri):
-    table = load_script()
+    table = load_script("unit_runs_table")
     client = MlflowClient(tracking_uri)
     suite = client.create_experiment("skill-bench/trial")
     other = client.create_experiment("skill-bench/other")
@@ -68,7 +57,7 @@ def test_rows_show_unit_runs_only_and_format_each_cell(tracking_uri):
 def test_curve_rows_give_each_analysis_step_its_own_row(tracking_uri):
     """--curve: a row per step where the probe was measured, each cell the value logged at that
     step (a metric not logged there is "-"), for finished unit runs only."""
-    table = load_script()
+    table = load_script("unit_runs_table")
     client = MlflowClient(tracking_uri)
     suite = client.create_experiment("skill-bench/curve")
     run = client.create_run(suite, run_name="skill-fs-dl-seed1",
