@@ -4,12 +4,12 @@ its environment's analysis of it run and logged into that run."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import torch
-
-from benchmark.agents import get_agent, load_checkpoint, make_config
+from benchmark.agents import get_agent
 from benchmark.errors import BenchError
+from benchmark.evaluate import load_agent
 from benchmark.planning import Environment, environment
 from benchmark.storage import scratch_directory
 from benchmark.suites import DEFAULT_ENVIRONMENT
@@ -20,6 +20,7 @@ from benchmark.unit import log_analysis
 if TYPE_CHECKING:
     from mlflow.entities import Run
 
+    from benchmark.agents import Agent
     from benchmark.environments import DataConfig
 
 
@@ -28,30 +29,12 @@ def analyse_run(run_id: str, tracking_uri: str | None = None,
     """`bench analyze disentanglement`: rebuild a tracked run's agent from its checkpoint
     artifact, run its environment's analysis of it (on worlds drawn like those of the run's
     dataset) and log it into that run."""
-    from mlflow.exceptions import MlflowException
-
     tracker = Tracker(tracking_uri)
-    run = tracker.get_run(run_id)
-    name = run.data.tags.get("agent")
-    if name is None:
-        raise BenchError(f"run {run_id} is not an agent run of a suite (no agent tag)")
+    agent, run = load_run_agent(tracker, run_id)
     env = environment(run.data.tags.get("environment", DEFAULT_ENVIRONMENT))
-    agent_class = get_agent(name)
-    with scratch_directory() as scratch:
-        try:
-            path = tracker.download_artifact(run_id, CHECKPOINT_ARTIFACT, scratch)
-        except (MlflowException, OSError):
-            raise BenchError(f"run {run_id} has no {CHECKPOINT_ARTIFACT} artifact") from None
-        try:
-            state = torch.load(path, map_location="cpu", weights_only=True)
-            config, shape = state["config"], tuple(state["observation_shape"])
-        except Exception as error:
-            raise BenchError(f"run {run_id}: unreadable checkpoint ({error!r:.120})") from None
-        agent = agent_class(make_config(name, config), shape, "cpu")
-        load_checkpoint(agent, path)
     if not env.supports_analysis(agent):
-        raise BenchError(f"run {run_id} is a {name} run; the disentanglement analysis needs a "
-                         "SKILL run (skill, skill-no-ot, skill-fs, ...)")
+        raise BenchError(f"run {run_id} is a {run.data.tags['agent']} run; the disentanglement "
+                         "analysis needs a SKILL run (skill, skill-no-ot, skill-fs, ...)")
     observation = run.data.params.get("observation", "image")
     settings = {**(settings or {}), "seed": int(run.data.tags.get("seed", 0))}
     # At the run's last training step, where the unit logged its own analysis: the latest
@@ -61,6 +44,26 @@ def analyse_run(run_id: str, tracking_uri: str | None = None,
     metrics = log_analysis(tracker, run_id, agent, observation, settings, env,
                            run_dataset_config(env, run), step)
     return metrics or {}
+
+
+def load_run_agent(tracker: Tracker, run_id: str) -> tuple[Agent, Run]:
+    """A tracked unit run's agent on the CPU, holding its checkpoint artifact's weights and
+    accelerated as the unit's was (its own analysis embedded so: the same float rounding), and
+    the run."""
+    from mlflow.exceptions import MlflowException
+
+    run = tracker.get_run(run_id)
+    name = run.data.tags.get("agent")
+    if name is None:
+        raise BenchError(f"run {run_id} is not an agent run of a suite (no agent tag)")
+    get_agent(name)  # an unknown agent is its own one-line error, before any download
+    with scratch_directory() as scratch:
+        try:
+            path = tracker.download_artifact(run_id, CHECKPOINT_ARTIFACT, scratch)
+        except (MlflowException, OSError):
+            raise BenchError(f"run {run_id} has no {CHECKPOINT_ARTIFACT} artifact") from None
+        agent = load_agent(run, Path(path), "cpu")
+    return agent, run
 
 
 def run_dataset_config(env: Environment, run: Run) -> DataConfig:

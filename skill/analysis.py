@@ -88,7 +88,9 @@ class AnalysisSettings(schema.Settings):
         return cls.from_dict(values)
 
 
-def _single_skill_frames(settings: AnalysisSettings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def single_skill_frames(settings: AnalysisSettings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The analysis's single-skill demonstrations at ``settings.seed``: first frames, last
+    frames (replayed) and skill labels, equal numbers per skill, in a shuffled order."""
     rng = np.random.default_rng([settings.seed, 404])
     per_skill = -(-settings.demonstrations // NUM_SKILLS) * 2  # failures are dropped below
     lists = np.repeat(np.arange(NUM_SKILLS, dtype=np.int8), per_skill)[:, None]
@@ -270,7 +272,7 @@ def ceiling_metrics(settings: AnalysisSettings, observation: str, shape: tuple[i
     """part_metrics of the hand-built encoder (hand_built_parts) on the analysis's frames, as
     analysis/ceiling_*. It depends on the settings and the frames alone, not on the agent, so
     a process analysing several units computes it once."""
-    first, last, labels = _single_skill_frames(settings)
+    first, last, labels = single_skill_frames(settings)
     renderer, symbolic = TorchRenderer(observation), TorchRenderer("symbolic")
     targets = torch.cat([renderer(first), renderer(last)], 1)
     hand_built = hand_built_parts(symbolic(first), symbolic(last))
@@ -280,28 +282,35 @@ def ceiling_metrics(settings: AnalysisSettings, observation: str, shape: tuple[i
     return metrics
 
 
+def embedded_parts(agent: Agent, observation: str, settings: AnalysisSettings
+                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The agent's skill and knowledge parts of the analysis's demonstrations, their skill
+    labels and the frames (first and last, stacked on channels) the part decoders rebuild."""
+    first, last, labels = single_skill_frames(settings)
+    renderer = TorchRenderer(observation, agent.device)
+    frames_first, frames_last = renderer(first).cpu(), renderer(last).cpu()
+    latent = agent.embed(frames_first, frames_last).cpu()
+    skill_size, _ = agent.latent_parts()
+    return (latent[:, :skill_size], latent[:, skill_size:], torch.as_tensor(labels),
+            torch.cat([frames_first, frames_last], 1))
+
+
 def disentanglement(agent: Agent, observation: str,
                     settings: AnalysisSettings | None = None) -> tuple[dict[str, float],
                                                                       plt.Figure]:
     """Probe accuracies, decoder losses and their ratio, each beside the hand-built encoder's
     (analysis/ceiling_*), and the reconstruction figure."""
     settings = settings or AnalysisSettings()
-    first, last, labels = _single_skill_frames(settings)
-    renderer = TorchRenderer(observation, agent.device)
-    frames_first, frames_last = renderer(first).cpu(), renderer(last).cpu()
-    latent = agent.embed(frames_first, frames_last).cpu()
-    skill_size, _ = agent.latent_parts()
-    labels_t = torch.as_tensor(labels)
-    targets = torch.cat([frames_first, frames_last], 1)
+    skill_part, knowledge_part, labels_t, targets = embedded_parts(agent, observation, settings)
     shape, empty = agent.observation_shape, agent.reconstruction_empty_weight()
-    metrics, reconstructions = part_metrics(latent[:, :skill_size], latent[:, skill_size:],
-                                            labels_t, targets, settings, shape, empty)
+    metrics, reconstructions = part_metrics(skill_part, knowledge_part, labels_t, targets,
+                                            settings, shape, empty)
     if settings.ceiling:
         metrics.update(ceiling_metrics(settings, observation, tuple(shape), empty))
     metrics["analysis/chance_accuracy"] = 1.0 / NUM_SKILLS
     held_out = slice(0, settings.held_out)
-    figure = _figure(targets[held_out], reconstructions, labels[held_out], observation,
-                     shape[0])
+    figure = _figure(targets[held_out], reconstructions, labels_t[held_out].numpy(),
+                     observation, shape[0])
     return metrics, figure
 
 

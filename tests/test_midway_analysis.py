@@ -122,3 +122,27 @@ def test_midway_analysis_runs_at_its_steps_and_leaves_training_alone(smoke_datas
     assert seen == [(4, False), (8, False)]
     for key, tensor in weights[0].items():
         assert torch.equal(tensor, weights[1][key]), key
+
+
+@pytest.mark.slow
+def test_bench_analyze_repeats_the_units_own_analysis(tmp_path, migrated_store, smoke_dataset):
+    """`bench analyze` on a finished unit rebuilds its agent as the unit ran it (channels-last,
+    the default acceleration) and logs the unit's own analysis again, to the last bit. (At
+    this size a plain rebuild happens to agree too; on a 4,800-step unit at the default
+    analysis it rounded the encoder differently and its knowledge probe read 34.2 % against
+    the unit's 35.0 %: scripts/probe_spread.py, docs/skill-disentanglement.md.)"""
+    from benchmark.analyze import analyse_run, load_run_agent
+    from benchmark.tracking import Tracker
+
+    client, run_id = run_suite(tmp_path / "unit", migrated_store, smoke_dataset, None)
+    run = client.get_run(run_id)
+    assert run.data.params["train.acceleration"] == "channels-last"
+    uri = f"sqlite:///{tmp_path / 'unit' / 'mlflow.db'}"
+    agent, _ = load_run_agent(Tracker(uri, create=False), run_id)
+    assert agent.acceleration.applied == "channels-last"
+    settings = {"demonstrations": 100, "held_out": 25, "probe_steps": 20, "decoder_steps": 5,
+                "batch_size": 32}
+    again = analyse_run(run_id, uri, settings)
+    logged = {key: value for key, value in run.data.metrics.items() if key in again}
+    assert len(logged) == len(again) > 10
+    assert again == logged
