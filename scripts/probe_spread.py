@@ -84,7 +84,8 @@ def run_table(tracker: Tracker, run_id: str, repeats: int) -> str:
     shuffles = [probe_row(parts, labels_t, settings, settings.seed,
                           torch.randperm(len(labels_t), generator=torch.Generator().manual_seed(
                               2000 + draw))) for draw in range(repeats)]
-    name = f"{run.data.tags.get('agent')} seed {settings.seed} ({run.info.run_name})"
+    name = (f"{run.data.tags.get('agent')} seed {settings.seed}, "
+            f"{run.data.params.get('train.steps', '?')} steps")
     lines = []
     for column, (part, standardised) in enumerate(PROBES):
         logged = run.data.metrics.get(metric_name(part, standardised), float("nan"))
