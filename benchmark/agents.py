@@ -177,7 +177,9 @@ class Agent(abc.ABC):
         if state["agent"] != self.name:
             raise BenchError(f"checkpoint is for agent {state['agent']!r}, not {self.name!r}")
         own_config = dataclasses.asdict(self.config)
-        saved_config = dict(state["config"])
+        # A checkpoint written before a later field existed ran that field's default (the old
+        # behaviour): it is the same config as an agent still at that default.
+        saved_config = {**later_field_defaults(type(self.config)), **dict(state["config"])}
         differing = sorted(
             key
             for key in own_config.keys() | saved_config.keys()
@@ -382,12 +384,16 @@ LATER_FIELD = "added_after_runs_were_stored"
 unit key, so stored runs still count as the same config and are skipped and reported."""
 
 
+def later_field_defaults(config_class: type) -> dict[str, Any]:
+    """The defaults of ``config_class``'s LATER_FIELDs, by name."""
+    return {field.name: _field_default(field) for field in dataclasses.fields(config_class)
+            if field.metadata.get(LATER_FIELD)}
+
+
 def key_config(name: str, values: Mapping[str, Any]) -> dict[str, Any]:
     """The config values that identify a unit of agent ``name``: every field but the later
     ones left at their defaults."""
-    later_defaults = {field.name: _field_default(field)
-                      for field in dataclasses.fields(get_agent(name).Config)
-                      if field.metadata.get(LATER_FIELD)}
+    later_defaults = later_field_defaults(get_agent(name).Config)
     return {key: value for key, value in values.items()
             if key not in later_defaults or value != later_defaults[key]}
 

@@ -148,6 +148,28 @@ def test_checkpoint_refuses_another_config_or_shape(name, tmp_path):
         load_checkpoint(build(name, IMAGE_SHAPE), path)
 
 
+@pytest.mark.parametrize("name", [name for name in AGENT_NAMES
+                                  if agents.later_field_defaults(get_agent(name).Config)])
+def test_checkpoint_from_before_a_later_field_loads_at_its_default(name, tmp_path):
+    """A checkpoint written before a LATER_FIELD existed has no entry for it and ran its
+    default: it loads into an agent at that default (bench eval and bench analyze of stored
+    runs) and is refused by one set otherwise."""
+    later = agents.later_field_defaults(get_agent(name).Config)
+    path = tmp_path / "agent.pt"
+    save_checkpoint(build(name, SYMBOLIC_SHAPE), path)
+    state = torch.load(path, weights_only=True)
+    state["config"] = {key: value for key, value in state["config"].items() if key not in later}
+    torch.save(state, path)
+    load_checkpoint(build(name, SYMBOLIC_SHAPE), path)
+    counts = [(key, value) for key, value in later.items()
+              if isinstance(value, int) and not isinstance(value, bool)]
+    if not counts:  # no later field whose other values the test can name
+        return
+    field, default = counts[0]
+    with pytest.raises(BenchError, match=f"differs in {field} \\(checkpoint {default}, "):
+        load_checkpoint(build(name, SYMBOLIC_SHAPE, **{field: default + 1}), path)
+
+
 def test_load_checkpoint_reports_missing_and_broken_files(tmp_path):
     agent = build("cpv-full")
     with pytest.raises(BenchError, match="no checkpoint file"):
