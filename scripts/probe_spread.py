@@ -22,7 +22,6 @@ issue 15 (its knowledge-part target reads a single probe), not part of `bench`.
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import statistics
 import sys
@@ -32,37 +31,23 @@ os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
 import torch
 
 from benchmark.analyze import load_run_agent
-from benchmark.craftworld.rules import NUM_SKILLS
 from benchmark.errors import BenchError
+from benchmark.evaluation import wilson_interval
 from benchmark.tracking import Tracker
-from skill.analysis import AnalysisSettings, embedded_parts, train_probe
+from skill.analysis import AnalysisSettings, embedded_parts, probe_accuracies
 
-PROBES = [(part, standardised) for part in ("skill", "knowledge") for standardised in (True, False)]
-WILSON_Z = 1.96
-
-
-def metric_name(part: str, standardised: bool) -> str:
-    """The analysis's metric key of one probe."""
-    return f"analysis/probe_accuracy_{part}{'' if standardised else '_unstandardised'}"
+PREFIX = "analysis/probe_accuracy_"
 
 
-def probe_row(parts: dict[str, torch.Tensor], labels: torch.Tensor, settings: AnalysisSettings,
-              seed: int, order: torch.Tensor | None = None) -> list[float]:
-    """The four probes' held-out accuracies, trained as part_metrics trains them (one generator
-    through all four, in its order), on the rows reordered by ``order`` when given."""
-    generator = torch.Generator().manual_seed(seed)
-    train, test = slice(settings.held_out, None), slice(0, settings.held_out)
+def probe_row(skill_part: torch.Tensor, knowledge_part: torch.Tensor, labels: torch.Tensor,
+              settings: AnalysisSettings, seed: int, order: torch.Tensor | None = None
+              ) -> dict[str, float]:
+    """The four probes' held-out accuracies by metric key, trained as the analysis trains them
+    (skill.analysis.probe_accuracies from a generator seeded ``seed``), on the rows reordered
+    by ``order`` when given."""
     rows = slice(None) if order is None else order
-    return [train_probe(parts[part][rows], labels[rows], train, test, settings.probe_steps,
-                        generator, NUM_SKILLS, standardised) for part, standardised in PROBES]
-
-
-def wilson(accuracy: float, count: int) -> tuple[float, float]:
-    """The Wilson score interval (95 %) of an accuracy measured on ``count`` rows."""
-    centre = (accuracy + WILSON_Z**2 / (2 * count)) / (1 + WILSON_Z**2 / count)
-    half = (WILSON_Z / (1 + WILSON_Z**2 / count)) * math.sqrt(
-        accuracy * (1 - accuracy) / count + WILSON_Z**2 / (4 * count**2))
-    return centre - half, centre + half
+    return probe_accuracies(skill_part[rows], knowledge_part[rows], labels[rows], settings,
+                            torch.Generator().manual_seed(seed))
 
 
 def spread(values: list[float]) -> str:
@@ -78,23 +63,23 @@ def run_table(tracker: Tracker, run_id: str, repeats: int) -> str:
     settings = AnalysisSettings(seed=int(run.data.tags.get("seed", 0)))
     skill_part, knowledge_part, labels_t, _ = embedded_parts(
         agent, run.data.params.get("observation", "image"), settings)
-    parts = {"skill": skill_part.detach(), "knowledge": knowledge_part.detach()}
-    as_analysed = probe_row(parts, labels_t, settings, settings.seed)
-    inits = [probe_row(parts, labels_t, settings, 1000 + draw) for draw in range(repeats)]
-    shuffles = [probe_row(parts, labels_t, settings, settings.seed,
-                          torch.randperm(len(labels_t), generator=torch.Generator().manual_seed(
-                              2000 + draw))) for draw in range(repeats)]
+    parts = (skill_part.detach(), knowledge_part.detach(), labels_t, settings)
+    as_analysed = probe_row(*parts, settings.seed)
+    inits = [probe_row(*parts, 1000 + draw) for draw in range(repeats)]
+    shuffles = [probe_row(*parts, settings.seed, torch.randperm(
+        len(labels_t), generator=torch.Generator().manual_seed(2000 + draw)))
+        for draw in range(repeats)]
     name = (f"{run.data.tags.get('agent')} seed {settings.seed}, "
             f"{run.data.params.get('train.steps', '?')} steps")
     lines = []
-    for column, (part, standardised) in enumerate(PROBES):
-        logged = run.data.metrics.get(metric_name(part, standardised), float("nan"))
-        low, high = wilson(as_analysed[column], settings.held_out)
+    for key, accuracy in as_analysed.items():
+        logged = run.data.metrics.get(key, float("nan"))
+        low, high = wilson_interval(round(accuracy * settings.held_out), settings.held_out)
+        probe = key.removeprefix(PREFIX).replace("_unstandardised", " raw")
         lines.append(
-            f"| {name} | {part}{'' if standardised else ' raw'} | {100 * logged:.1f} | "
-            f"{100 * as_analysed[column]:.1f} | {100 * low:.1f}-{100 * high:.1f} | "
-            f"{spread([row[column] for row in inits])} | "
-            f"{spread([row[column] for row in shuffles])} |")
+            f"| {name} | {probe} | {100 * logged:.1f} | {100 * accuracy:.1f} | "
+            f"{100 * low:.1f}-{100 * high:.1f} | {spread([row[key] for row in inits])} | "
+            f"{spread([row[key] for row in shuffles])} |")
     return "\n".join(lines)
 
 

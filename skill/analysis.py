@@ -221,6 +221,22 @@ def hand_built_parts(first: torch.Tensor, last: torch.Tensor) -> torch.Tensor:
 HAND_BUILT_SKILL_SIZE = render.SYMBOLIC_SHAPE[2]  # one count per symbolic plane
 
 
+def probe_accuracies(skill_part: torch.Tensor, knowledge_part: torch.Tensor,
+                     labels: torch.Tensor, settings: AnalysisSettings,
+                     generator: torch.Generator, prefix: str = "analysis/") -> dict[str, float]:
+    """The skill label's held-out probe accuracy from each part, standardised and not, each
+    probe initialised from ``generator`` in that order (part_metrics draws its decoders from
+    the same generator after them)."""
+    train, test = slice(settings.held_out, None), slice(0, settings.held_out)
+    accuracies = {}
+    for name, part in (("skill", skill_part), ("knowledge", knowledge_part)):
+        for standardised, suffix in ((True, ""), (False, "_unstandardised")):
+            accuracies[f"{prefix}probe_accuracy_{name}{suffix}"] = train_probe(
+                part, labels, train, test, settings.probe_steps, generator, NUM_SKILLS,
+                standardised)
+    return accuracies
+
+
 def part_metrics(skill_part: torch.Tensor, knowledge_part: torch.Tensor, labels: torch.Tensor,
                  targets: torch.Tensor, settings: AnalysisSettings,
                  shape: tuple[int, int, int], empty_weight: float, prefix: str = "analysis/"
@@ -229,12 +245,8 @@ def part_metrics(skill_part: torch.Tensor, knowledge_part: torch.Tensor, labels:
     ratio for one split latent, with the held-out reconstructions of each part."""
     train, test = slice(settings.held_out, None), slice(0, settings.held_out)
     generator = torch.Generator().manual_seed(settings.seed)
-    metrics, reconstructions = {}, {}
-    for name, part in (("skill", skill_part), ("knowledge", knowledge_part)):
-        for standardised, suffix in ((True, ""), (False, "_unstandardised")):
-            metrics[f"{prefix}probe_accuracy_{name}{suffix}"] = train_probe(
-                part, labels, train, test, settings.probe_steps, generator, NUM_SKILLS,
-                standardised)
+    metrics = probe_accuracies(skill_part, knowledge_part, labels, settings, generator, prefix)
+    reconstructions = {}
     for name, part in (("full", torch.cat([skill_part, knowledge_part], 1)),
                        ("skill", skill_part), ("knowledge", knowledge_part)):
         decoder, steps = fit_decoder(part, targets, train, settings, shape, empty_weight,
