@@ -29,6 +29,7 @@ from benchmark.storage import scratch_directory
 from benchmark.suites import load_suite, preset_for
 from benchmark.tracking import Tracker
 from benchmark.tracking.layout import CHECKPOINT_ARTIFACT
+from benchmark.tracking.store import quiet_downloads
 from benchmark.training import TrainSettings
 
 
@@ -64,12 +65,13 @@ def continued_checkpoint(tracking_uri: str, run_id: str, suite_path: str, seed: 
     if target.exists():
         raise BenchError(f"{target} exists: the unit has a checkpoint of its own")
     with scratch_directory() as scratch:
-        path = tracker.download_artifact(run_id, CHECKPOINT_ARTIFACT, scratch)
+        with quiet_downloads():  # a refusal below stays one line on stderr
+            path = tracker.download_artifact(run_id, CHECKPOINT_ARTIFACT, scratch)
         state = torch.load(path, map_location="cpu", weights_only=True)
-        if state["config"] != unit.config:
-            raise BenchError(f"run {run_id}'s {agent} config differs from the suite's")
-        # Into the suite's own agent and out through the harness's atomic checkpoint writer,
-        # with the step a resumed unit starts from.
+        # Into the suite's own agent, whose load_state_dict is the config check (the one bench
+        # eval and a resume use: a field the checkpoint predates counts at its default), and
+        # out through the harness's atomic checkpoint writer, with the step a resumed unit
+        # starts from.
         continued = get_agent(agent)(make_config(agent, unit.config),
                                      tuple(state["observation_shape"]), "cpu", seed)
         continued.load_state_dict(state)

@@ -18,12 +18,13 @@ from tests.tiny_suites import tiny_suite
 pytestmark = pytest.mark.usefixtures("torch_one_thread", "isolated_mlflow")
 
 
-def suite_file(folder: Path, steps: int, schedule: str = "constant") -> Path:
-    """cpv-full, seed 0, at the smoke preset's sizes and ``steps`` steps."""
-    path = folder / f"steps{steps}-{schedule}.toml"
+def suite_file(folder: Path, steps: int, schedule: str = "constant", more: str = "") -> Path:
+    """cpv-full, seed 0, at the smoke preset's sizes and ``steps`` steps; ``more``: further
+    tables of the suite file."""
+    path = folder / f"steps{steps}-{schedule}{len(more)}.toml"
     path.write_text(tiny_suite(f"longer{steps}{schedule}", "cpv-full",
                                f"steps = {steps}\nbatch_size = 32\ncheckpoint_every = 5\n"
-                               f'log_every = 5\nlr_schedule = "{schedule}"\n'))
+                               f'log_every = 5\nlr_schedule = "{schedule}"\n', more))
     return path
 
 
@@ -68,12 +69,15 @@ def test_a_continued_unit_ends_where_an_uninterrupted_one_does(tmp_path, migrate
                                                                           "losses/total")]
     assert steps == [15, 20]
     # What it cannot continue: one line, exit 2, no checkpoint written.
+    wider = "[agent_config.cpv-full]\nhidden_dim = 48\n"
     capsys.readouterr()
     for args, words in (
             (["--seed", "1", "--suite", str(long)], "is seed 0, not 1"),
             (["--seed", "0", "--suite", str(short)], "nothing to continue"),
             (["--seed", "0", "--suite", str(suite_file(tmp_path, 20, "cosine"))],
-             "lr_schedule 'constant'")):
+             "lr_schedule 'constant'"),
+            (["--seed", "0", "--suite", str(suite_file(tmp_path, 20, more=wider))],
+             "differs in hidden_dim")):
         before = sorted((work / "checkpoints").iterdir())
         assert script.main(["--tracking-uri", uri, "--run", first, "--work-dir", str(work),
                             *args]) == 2
