@@ -197,6 +197,31 @@ def progress_line(done: int, total: int, unit: Unit, elapsed: float) -> str:
             f"{_clock(elapsed)}, ETA {eta}")
 
 
+def finished_line(done: int, total: int, unit: Unit, seconds: float, elapsed: float) -> str:
+    """'unit 3/6: skill seed 0 finished in 0:12:01; elapsed 0:20:00, ETA 0:20:00': a worker's
+    line as one of a run's units ends, counted over all the run's workers."""
+    eta = _clock(elapsed / done * (total - done))
+    return (f"unit {done}/{total}: {unit.agent} seed {unit.seed} finished in {_clock(seconds)}; "
+            f"elapsed {_clock(elapsed)}, ETA {eta}")
+
+
+@dataclass(frozen=True)
+class SharedProgress:
+    """The units a run's worker processes have finished, so that each worker's line as a unit
+    ends counts them all (workers announce no start: they skip units another one holds)."""
+
+    count: object  # a multiprocessing Value("i"), handed to each worker as it starts
+    total: int
+    started: float  # time.time() when the run's workers started: one clock for them all
+
+    def unit_finished(self, unit: Unit, seconds: float) -> None:
+        with self.count.get_lock():
+            self.count.value += 1
+            done = self.count.value
+        print(finished_line(done, self.total, unit, seconds, time.time() - self.started),
+              file=sys.stderr, flush=True)
+
+
 @dataclass(frozen=True)
 class SuiteJob:
     """The units one invocation runs and what they share (picklable: sent to workers)."""
@@ -245,16 +270,19 @@ class LocalExecutor:
 
 
 def _run_units(jobs: tuple[UnitJob, ...], sink: UnitSink, first: int = 0,
-               announce: bool = True) -> None:
+               shared: SharedProgress | None = None) -> None:
     """Run ``jobs`` starting at index ``first`` and wrapping round; a unit that another
-    process has finished or holds meanwhile is skipped. With ``announce``, a line on stderr
-    as each unit starts: unit k/n, elapsed time, ETA."""
+    process has finished or holds meanwhile is skipped. Alone (no ``shared``), a line on
+    stderr as each unit starts: unit k/n, elapsed time, ETA; in a worker, one as each unit it
+    ran ends, counted over all workers (``shared``)."""
     started = time.monotonic()
     for index, job in enumerate(jobs[first:] + jobs[:first]):
-        if announce:
+        if shared is None:
             print(progress_line(index, len(jobs), job.unit, time.monotonic() - started),
                   file=sys.stderr, flush=True)
-        run_unit(job, sink)
+        unit_started = time.monotonic()
+        if run_unit(job, sink).ran and shared is not None:
+            shared.unit_finished(job.unit, time.monotonic() - unit_started)
 
 
 def _run_in_processes(job: SuiteJob, workers: int, tracker: Tracker) -> None:
@@ -265,9 +293,10 @@ def _run_in_processes(job: SuiteJob, workers: int, tracker: Tracker) -> None:
     logs = {f"bench-worker-{index}": job.work_dir / "logs" / f"{job.parent_id}-worker-{index}.log"
             for index in range(workers)}
     jobs = tuple(dataclasses.replace(unit_job, progress=False) for unit_job in job.unit_jobs())
+    shared = SharedProgress(context.Value("i", 0), len(jobs), time.time())
     processes = [context.Process(target=logged, name=name,
                                  args=(str(log), _worker, jobs, index * len(jobs) // workers,
-                                       me))
+                                       me, shared))
                  for index, (name, log) in enumerate(logs.items())]
     failed = run_to_the_end(processes)
     if failed:
@@ -281,12 +310,13 @@ def _run_in_processes(job: SuiteJob, workers: int, tracker: Tracker) -> None:
                            "`bench run` runs every unit not FINISHED")
 
 
-def _worker(jobs: tuple[UnitJob, ...], first: int, parent: tuple[int, str | None]) -> None:
+def _worker(jobs: tuple[UnitJob, ...], first: int, parent: tuple[int, str | None],
+            shared: SharedProgress) -> None:
     """One worker process: run units (their dataset reused from the parent's cache)."""
     signal.signal(signal.SIGTERM, _exit_on_sigterm)
     torch.set_num_threads(jobs[0].threads)
     with UnitSink.opened(jobs[0].tracking_uri, watch=parent) as sink:
-        _run_units(jobs, sink, first, announce=False)
+        _run_units(jobs, sink, first, shared)
 
 
 def _exit_on_sigterm(signum: int, _frame: object) -> None:

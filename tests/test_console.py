@@ -10,7 +10,7 @@ import pandas as pd
 import pytest
 
 from benchmark import cli
-from benchmark.runner import Unit, progress_line
+from benchmark.runner import Unit, finished_line, progress_line
 from reports.console import next_commands, summary_text
 
 AGENTS = ["cpv-naive", "cpv-full", "skill", "skill-fs-dl", "cpv-additive"]
@@ -52,6 +52,13 @@ def test_progress_line_gives_unit_elapsed_and_eta():
     assert progress_line(0, 6, unit, 0.0) == "unit 1/6: skill seed 1; elapsed 0:00:00, ETA unknown"
     assert progress_line(2, 6, unit, 120.0) == ("unit 3/6: skill seed 1; elapsed 0:02:00, "
                                                 "ETA 0:04:00")
+
+
+def test_finished_line_counts_the_units_done_over_all_workers():
+    unit = Unit("cpv-full", 2, {})
+    assert finished_line(3, 12, unit, 801.4, 1800.0) == (
+        "unit 3/12: cpv-full seed 2 finished in 0:13:21; elapsed 0:30:00, ETA 1:30:00")
+    assert finished_line(12, 12, unit, 60.0, 6000.0).endswith("ETA 0:00:00")
 
 
 def _options(parser: argparse.ArgumentParser, path: list[str]):

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import shutil
 import signal
 import sqlite3
@@ -76,6 +77,10 @@ def test_two_workers_share_one_sqlite_store(tmp_path, tracking_uri, work_dir, mi
     done = bench_process(tmp_path, *args, "--workers", "2")
     assert done.returncode == 0, done.stderr[-3000:]
     assert "locked" not in done.stderr and "Traceback" not in done.stderr
+    # The terminal hears of each unit as it ends, counted over both workers.
+    finished = re.findall(r"^unit (\d)/2: cpv-full seed (\d) finished in ", done.stderr, re.M)
+    assert sorted(count for count, _ in finished) == ["1", "2"]
+    assert sorted(seed for _, seed in finished) == ["0", "1"]
     runs = suite_runs(tracking_uri)
     children = check_one_finished_run_per_unit(runs, 2)
     parents = [run for run in runs if run.data.tags.get("skill_bench.kind") == "suite"]
