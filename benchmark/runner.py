@@ -15,6 +15,7 @@ import subprocess
 import sys
 import time
 from dataclasses import dataclass
+from multiprocessing.sharedctypes import Synchronized
 from pathlib import Path
 from typing import Literal, Protocol
 
@@ -189,10 +190,15 @@ def _clock(seconds: float) -> str:
     return f"{minutes // 60}:{minutes % 60:02d}:{rest:02d}"
 
 
+def _eta(done: int, total: int, elapsed: float) -> str:
+    """The time the units left take if they take as long on average as those done."""
+    return _clock(elapsed / done * (total - done)) if done else "unknown"
+
+
 def progress_line(done: int, total: int, unit: Unit, elapsed: float) -> str:
-    """'unit 3/6: skill seed 0; elapsed 0:01:10, ETA 0:01:10': the ETA assumes the units left
-    take as long on average as those done (none done: unknown)."""
-    eta = _clock(elapsed / done * (total - done)) if done else "unknown"
+    """'unit 3/6: skill seed 0; elapsed 0:01:10, ETA 0:01:10' as a unit starts (none done yet:
+    ETA unknown)."""
+    eta = _eta(done, total, elapsed)
     return (f"unit {done + 1}/{total}: {unit.agent} seed {unit.seed}; elapsed "
             f"{_clock(elapsed)}, ETA {eta}")
 
@@ -200,7 +206,7 @@ def progress_line(done: int, total: int, unit: Unit, elapsed: float) -> str:
 def finished_line(done: int, total: int, unit: Unit, seconds: float, elapsed: float) -> str:
     """'unit 3/6: skill seed 0 finished in 0:12:01; elapsed 0:20:00, ETA 0:20:00': a worker's
     line as one of a run's units ends, counted over all the run's workers."""
-    eta = _clock(elapsed / done * (total - done))
+    eta = _eta(done, total, elapsed)
     return (f"unit {done}/{total}: {unit.agent} seed {unit.seed} finished in {_clock(seconds)}; "
             f"elapsed {_clock(elapsed)}, ETA {eta}")
 
@@ -210,7 +216,7 @@ class SharedProgress:
     """The units a run's worker processes have finished, so that each worker's line as a unit
     ends counts them all (workers announce no start: they skip units another one holds)."""
 
-    count: object  # a multiprocessing Value("i"), handed to each worker as it starts
+    count: Synchronized[int]  # a multiprocessing Value("i"), handed to each worker as it starts
     total: int
     started: float  # time.time() when the run's workers started: one clock for them all
 
