@@ -15,6 +15,7 @@ from benchmark.storage import scratch_directory
 from benchmark.suites import DEFAULT_ENVIRONMENT
 from benchmark.tracking import Tracker
 from benchmark.tracking.layout import CHECKPOINT_ARTIFACT
+from benchmark.tracking.store import quiet_downloads
 from benchmark.unit import log_analysis
 
 if TYPE_CHECKING:
@@ -57,7 +58,7 @@ def load_run_agent(tracker: Tracker, run_id: str) -> tuple[Agent, Run]:
     if name is None:
         raise BenchError(f"run {run_id} is not an agent run of a suite (no agent tag)")
     get_agent(name)  # an unknown agent is its own one-line error, before any download
-    with scratch_directory() as scratch:
+    with scratch_directory() as scratch, quiet_downloads():  # a refusal stays one line
         try:
             path = tracker.download_artifact(run_id, CHECKPOINT_ARTIFACT, scratch)
         except (MlflowException, OSError):

@@ -22,7 +22,16 @@ if sys.argv[1:2] != ["perf"]:
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from benchmark import executors, schema
-from benchmark.cli_values import csv_items, int_csv, named_csv, non_empty, show_progress
+from benchmark.cli_values import (
+    csv_items,
+    int_csv,
+    named_csv,
+    non_empty,
+    output_file,
+    output_folder,
+    seed,
+    show_progress,
+)
 from benchmark.errors import BenchError, Terminated
 
 # Exit codes (a BenchError carries its own): 0 done; 2 bad input or a broken artefact, refused
@@ -52,8 +61,8 @@ def _build_parser() -> argparse.ArgumentParser:
     run.add_argument("--seeds", type=int_csv, help="comma-separated seeds")
     run.add_argument("--tracking-uri", type=non_empty,
                      help="MLflow store (default sqlite:///mlflow.db)")
-    run.add_argument("--work-dir", type=lambda text: Path(non_empty(text)),
-                     default=Path(".bench"), help="datasets and checkpoints (default .bench)")
+    run.add_argument("--work-dir", type=output_folder,
+                     default=".bench", help="datasets and checkpoints (default .bench)")
     run.add_argument("--device", type=non_empty, help="cpu or cuda (default: the preset's)")
     run.add_argument("--force", action="store_true", help="rerun units already FINISHED")
     run.add_argument("--observation", type=non_empty,
@@ -83,8 +92,8 @@ def _build_parser() -> argparse.ArgumentParser:
     make.add_argument("--max-skills", type=int, default=3,
                       help="most skills in a task (default 3)")
     make.add_argument("--style", default="reference", help="expert style: reference or clean")
-    make.add_argument("--seed", type=int, default=0, help="generation seed (default 0)")
-    make.add_argument("--root", type=Path, default=Path(".bench/data"),
+    make.add_argument("--seed", type=seed, default=0, help="generation seed (default 0)")
+    make.add_argument("--root", type=output_folder, default=".bench/data",
                       help="folder of cached datasets (default .bench/data)")
     make.add_argument("--workers", type=int, default=2,
                       help="generator processes (default 2)")
@@ -102,7 +111,7 @@ def _build_parser() -> argparse.ArgumentParser:
     disentangle = analyses.add_parser(
         "disentanglement", help="probe and decoder tests of a SKILL run's latent parts")
     disentangle.add_argument("--run", required=True, help="MLflow run id of a SKILL unit")
-    disentangle.add_argument("--tracking-uri", help="MLflow store (default sqlite:///mlflow.db)")
+    disentangle.add_argument("--tracking-uri", type=non_empty, help="MLflow store (default sqlite:///mlflow.db)")
     disentangle.add_argument("--demonstrations", type=int, default=2500,
                              help="demonstrations the probes see (default 2500)")
     disentangle.add_argument("--held-out", type=int, default=500,
@@ -114,7 +123,8 @@ def _build_parser() -> argparse.ArgumentParser:
                        ("train", "training samples/s vs a bare torch loop"),
                        ("eval", "evaluation episodes/s of the six protocols")):
         sub = perf_commands.add_parser(name, help=text)
-        sub.add_argument("--output", type=Path, default=Path(f"perf-results/{name}.json"),
+        sub.add_argument("--output", type=output_file,
+                         default=f"perf-results/{name}.json",
                          help=f"JSON report file (default perf-results/{name}.json)")
         sub.add_argument("--quick", action="store_true", help="smaller sizes, seconds")
         if name == "train":
@@ -132,8 +142,8 @@ def _build_parser() -> argparse.ArgumentParser:
                                   "default plain,channels-last: before and after)")
     contention = perf_commands.add_parser(
         "contention", help="two `bench run` side by side against one alone, per wait policy")
-    contention.add_argument("--output", type=Path,
-                            default=Path("perf-results/contention.json"),
+    contention.add_argument("--output", type=output_file,
+                            default="perf-results/contention.json",
                             help="JSON report file (default perf-results/contention.json)")
     contention.add_argument("--scenarios", type=named_csv, default=["unit", "suite"],
                             help="comma-separated: unit (one unit), suite (the smoke suite); "
@@ -166,8 +176,7 @@ def _add_eval_parser(commands: argparse._SubParsersAction) -> None:
                                "the run's own counts)")
     evaluate.add_argument("--tracking-uri", type=non_empty,
                           help="MLflow store (default sqlite:///mlflow.db)")
-    evaluate.add_argument("--work-dir", type=lambda text: Path(non_empty(text)),
-                          default=Path(".bench"),
+    evaluate.add_argument("--work-dir", type=output_folder, default=".bench",
                           help="datasets (default .bench; the run's dataset is rebuilt there "
                                "if missing)")
     evaluate.add_argument("--device", default="cpu", type=non_empty,
@@ -272,7 +281,9 @@ def _command_data(args: argparse.Namespace) -> None:
     from benchmark.data.dataset import DatasetConfig, make_dataset
 
     if args.data_command == "make":
-        schema.flag("--workers", args.workers, schema.Count)
+        from benchmark.machine import check_count, usable_cores
+
+        check_count("--workers", args.workers, usable_cores())  # a pool of 100,000 hangs
         config = DatasetConfig(num_samples=args.samples, min_skills=args.min_skills,
                                max_skills=args.max_skills, expert_style=args.style,
                                seed=args.seed)

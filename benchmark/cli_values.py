@@ -12,9 +12,14 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Callable
+from pathlib import Path
 
 from benchmark import schema
 from benchmark.errors import BenchError
+
+MAX_LISTED = 1000
+"""items of a comma-separated flag (a suite file's lists have the same limit)"""
 
 
 def csv_items(text: str) -> list[str]:
@@ -22,23 +27,82 @@ def csv_items(text: str) -> list[str]:
     return [item.strip() for item in text.split(",") if item.strip()]
 
 
+def _listed(items: list, what: str, text: str) -> list:
+    """``items`` unless there are none, too many, or one is given twice (a repeat would run
+    once but be counted twice)."""
+    if not items:
+        raise argparse.ArgumentTypeError(f"must name at least one{what}, got {text!r}")
+    if len(items) > MAX_LISTED:
+        raise argparse.ArgumentTypeError(f"names {len(items)} items; allowed: at most "
+                                         f"{MAX_LISTED}")
+    repeated = sorted({repr(item) for item in items if items.count(item) > 1})
+    if repeated:
+        raise argparse.ArgumentTypeError(f"{', '.join(repeated)[:80]} given more than once; "
+                                         "name each once")
+    return items
+
+
 def named_csv(text: str) -> list[str]:
     """A comma-separated list that names something: empty is refused, not read as "all"."""
-    items = csv_items(text)
-    if not items:
-        raise argparse.ArgumentTypeError(f"must name at least one, got {text!r}")
-    return items
+    return _listed(csv_items(text), "", text)
 
 
 def int_csv(text: str) -> list[int]:
     """Comma-separated seeds: at least one, each a seed as a suite file's (schema.Seed)."""
-    items = csv_items(text)
-    if not items:
-        raise argparse.ArgumentTypeError(f"must name at least one seed, got {text!r}")
     try:
-        return [schema.flag("seed", item, schema.Seed) for item in items]
+        seeds = [schema.flag("seed", item, schema.Seed) for item in csv_items(text)]
     except BenchError as error:
         raise argparse.ArgumentTypeError(str(error)) from None
+    return _listed(seeds, " seed", text)
+
+
+def of_kind(name: str, kind: object) -> Callable[[str], object]:
+    """An argparse type: the text checked as ``kind``, the schema type that a file's key of the
+    same meaning has (schema.flag), so that a flag allows what a file allows."""
+    def parse(text: str) -> object:
+        try:
+            return schema.flag(name, text, kind)
+        except BenchError as error:
+            raise argparse.ArgumentTypeError(str(error)) from None
+
+    return parse
+
+
+seed = of_kind("seed", schema.Seed)
+"""a seed flag (a generation, bootstrap or sampler seed): 0..MAX_SEED, as a suite's seeds"""
+
+
+def unwritable(path: Path, folder: bool) -> str | None:
+    """Why nothing can be written at ``path`` as a folder (``folder``) or a file, from what
+    already exists there; None when it can. Checked before any work, so that a long run
+    does not end in IsADirectoryError, or after half of its output was logged."""
+    try:
+        if path.exists() and path.is_dir() != folder:
+            found, wanted = ("file", "folder") if folder else ("folder", "file")
+            return f"it is a {found}; give a {wanted}"
+        blocking = next((parent for parent in path.parents if parent.exists()), None)
+    except OSError as error:
+        return error.strerror or str(error)
+    if blocking is not None and not blocking.is_dir():
+        return f"{blocking} is a file, so nothing can be made inside it"
+    return None
+
+
+def _writable(kind: str, folder: bool) -> Callable[[str], Path]:
+    def parse(text: str) -> Path:
+        path = Path(non_empty(text))
+        reason = unwritable(path, folder)
+        if reason:
+            raise argparse.ArgumentTypeError(f"{kind} {text!r:.80} cannot be written: {reason}")
+        return path
+
+    return parse
+
+
+output_folder = _writable("folder", folder=True)
+"""a folder the command writes into (made if absent)"""
+output_file = _writable("file", folder=False)
+"""a file the command writes (its folder made if absent)"""
 
 
 def non_empty(text: str) -> str:

@@ -58,3 +58,15 @@ float64 RGBA it takes 0.5 GB, and its header is read before any pixel is"""
 MAX_NESTING_DEPTH = 32
 """how deeply tables and lists may nest in a TOML, YAML or JSON file (the deepest the harness
 writes or reads is 4); a deeper file is refused, never a RecursionError"""
+MAX_TEXT_FILE_BYTES = 4 * 1024 * 1024
+"""bytes of a text file a user hands in (a suite file, a map YAML; the built-in suites are
+under 2 kB): read whole and parsed, so its size bounds the memory before a byte is parsed"""
+MAX_BOOTSTRAP_REPS = 100_000
+"""bootstrap resamples of a report's intervals (the default: 2,000); each resample redraws
+every seed and episode of every cell"""
+MAX_RETRIES = 100
+"""times an engine may retry a failed unit (the default: 2)"""
+MAX_PARALLEL_TASKS = 100_000
+"""engine tasks (Slurm array jobs, Ray tasks) at once: above any cluster's partition"""
+MAX_TASK_MINUTES = 43_200
+"""the time limit of one engine task, minutes (30 days; Slurm's own default is often 1 hour)"""

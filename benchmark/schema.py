@@ -28,6 +28,7 @@ import types
 import typing
 from collections.abc import Callable, Mapping
 from functools import cache
+from pathlib import Path
 from typing import Annotated, Any, ClassVar, Literal, Self, Union
 
 from pydantic import (
@@ -345,7 +346,14 @@ class ReferenceResult(Table):
     episode_length: Figure | None = None
 
 
-NameList = Annotated[list[Name], Field(min_length=1, max_length=1000)]
+def _each_once(items: list) -> list:
+    repeated = sorted({repr(item) for item in items if items.count(item) > 1})
+    if repeated:
+        raise ValueError(f"{', '.join(repeated)[:80]} given more than once; name each once")
+    return items
+
+
+NameList = Annotated[list[Name], Field(min_length=1, max_length=1000), AfterValidator(_each_once)]
 
 
 class SuiteTable(Table):
@@ -357,7 +365,8 @@ class SuiteTable(Table):
     description: Text = ""
     agents: NameList
     protocols: NameList
-    seeds: Annotated[list[Seed], Field(min_length=1, max_length=1000)] = [0]
+    seeds: Annotated[list[Seed], Field(min_length=1, max_length=1000),
+                     AfterValidator(_each_once)] = [0]
     preset: PlainName = "cpu"
     agent_config: Annotated[dict[Name, dict[str, Any]],
                             Allowed("a table of [agent_config.AGENT] tables")] = {}
@@ -605,11 +614,16 @@ def _adapter(kind: Any) -> TypeAdapter:
 
 
 # --- command-line values -------------------------------------------------------------------
-Count = Annotated[int, Field(ge=1)]
-"""a count with no limit of its own (bench data make --workers: generator processes)"""
-BootstrapReps = Annotated[int, Field(ge=100),
-                          Allowed("an integer >= 100 (fewer resamples give no 95 % interval)")]
+BootstrapReps = Annotated[int, Field(ge=100, le=limits.MAX_BOOTSTRAP_REPS),
+                          Allowed(f"an integer in 100..{limits.MAX_BOOTSTRAP_REPS} (fewer "
+                                  "resamples give no 95 % interval; limit MAX_BOOTSTRAP_REPS)")]
 """bootstrap resamples of a report's intervals"""
+Retries = integer(0, limits.MAX_RETRIES, "MAX_RETRIES")
+"""times an engine retries a failed unit or trial"""
+TaskMinutes = integer(1, limits.MAX_TASK_MINUTES, "MAX_TASK_MINUTES")
+"""the time limit of one engine task, minutes"""
+ParallelTasks = integer(1, limits.MAX_PARALLEL_TASKS, "MAX_PARALLEL_TASKS")
+"""engine tasks running at once"""
 
 
 def cores_count(cores: int) -> Any:
@@ -664,3 +678,15 @@ def check_nesting(value: Any, what: str) -> Any:
         raise BenchError(f"{what} nests tables or lists deeper than "
                          f"{limits.MAX_NESTING_DEPTH} levels (limit MAX_NESTING_DEPTH)")
     return value
+
+
+# --- sizes of files read whole --------------------------------------------------------------
+def read_text(path: Path, what: str) -> str:
+    """The text of a file a user hands in (a suite file, a map YAML), refused beyond
+    MAX_TEXT_FILE_BYTES before a byte is read: it is read whole and parsed, and a parser holds
+    several times the file. OSError and UnicodeDecodeError are the caller's to word."""
+    size = Path(path).stat().st_size
+    if size > limits.MAX_TEXT_FILE_BYTES:
+        raise BenchError(f"{what} holds {size} bytes; allowed: at most "
+                         f"{limits.MAX_TEXT_FILE_BYTES} (limit MAX_TEXT_FILE_BYTES)")
+    return Path(path).read_text()

@@ -75,7 +75,8 @@ def builtin_suites() -> list[str]:
 
 def _read_toml(path: Path) -> dict[str, Any]:
     try:
-        return schema.check_nesting(tomllib.loads(path.read_text()), f"suite file {path}")
+        text = schema.read_text(path, f"suite file {path}")
+        return schema.check_nesting(tomllib.loads(text), f"suite file {path}")
     except RecursionError:  # tomllib parses nested arrays and inline tables recursively
         raise BenchError(f"suite file {path} nests tables or lists deeper than "
                          f"{limits.MAX_NESTING_DEPTH} levels (limit MAX_NESTING_DEPTH)") from None
@@ -91,7 +92,7 @@ def _read_toml(path: Path) -> dict[str, Any]:
 def is_suite_file(name_or_path: str) -> bool:
     """Whether ``name_or_path`` is a suite file's path (as load_suite reads it), not a name."""
     path = Path(name_or_path)
-    return path.suffix == ".toml" or path.exists()
+    return path.suffix == ".toml" or path.is_file()  # a folder named sota hides no suite
 
 
 def has_definition(name_or_path: str) -> bool:
@@ -131,7 +132,8 @@ def load_suite(name_or_path: str) -> Suite:
     for name in presets:
         load_preset(name, presets, table.environment, what, f"presets.{name}")
     # The tables as written (validated, never rewritten): unit keys and params hash them.
-    return Suite(name=table.name or path.stem, agents=tuple(table.agents),
+    name = table.name or schema.plain_name(path.stem, f"{what} has no name, and its stem")
+    return Suite(name=name, agents=tuple(table.agents),
                  protocols=tuple(table.protocols), seeds=tuple(table.seeds),
                  preset=table.preset, description=table.description,
                  agent_config=dict(data.get("agent_config", {})),

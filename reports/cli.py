@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from benchmark.cli_values import show_progress
+from benchmark.cli_values import output_folder, seed, show_progress, unwritable
 
 DEFAULT_REPS = 2000
 
@@ -17,11 +17,12 @@ def register(commands: argparse._SubParsersAction) -> None:
                         "nav (Table II), any suite with runs, or the suite file "
                         "`bench run` ran")
     parser.add_argument("--tracking-uri", help="MLflow store (default sqlite:///mlflow.db)")
-    parser.add_argument("--out", type=Path, help="output folder (default bench-reports/SUITE)")
+    parser.add_argument("--out", type=output_folder,
+                        help="output folder (default bench-reports/SUITE)")
     parser.add_argument("--preset", help="report the runs of this preset (default: the preset "
                         "of the newest finished run)")
     parser.add_argument("--reps", type=int, default=DEFAULT_REPS, help="bootstrap resamples")
-    parser.add_argument("--seed", type=int, default=0, help="bootstrap seed")
+    parser.add_argument("--seed", type=seed, default=0, help="bootstrap seed")
     parser.add_argument("--no-mlflow", action="store_true", help="do not log a report run")
     parser.add_argument("--no-progress", action="store_true",
                         help="no progress bars (they are shown only on a terminal anyway)")
@@ -32,13 +33,27 @@ def _command_report(args: argparse.Namespace) -> None:
     from reports.report import make_report
     from reports.tables import to_markdown
 
-    out = args.out or Path("bench-reports") / Path(args.suite).stem
+    out = args.out or _default_out(args.suite)
     report, written, run_id = make_report(args.suite, out, args.tracking_uri, args.preset,
                                           args.reps, args.seed, not args.no_mlflow,
                                           show_progress(args))
     print(to_markdown(report).split("\n## ")[0].rstrip())
     print(f"\nwrote {len(written)} files to {out}"
           + (f"; logged as MLflow run {run_id}" if run_id else ""))
+
+
+def _default_out(suite: str) -> Path:
+    """bench-reports/SUITE: the suite's name as its runs are stored (a plain name, so the
+    folder stays inside bench-reports), checked as --out is."""
+    from benchmark.errors import BenchError
+    from benchmark.schema import plain_name
+    from benchmark.suites import suite_name
+
+    out = Path("bench-reports") / plain_name(suite_name(suite), "suite")
+    reason = unwritable(out, folder=True)
+    if reason:
+        raise BenchError(f"report folder {out} cannot be written: {reason}; give --out")
+    return out
 
 
 def register_ui(commands: argparse._SubParsersAction) -> None:

@@ -13,6 +13,8 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 
 from benchmark import schema
+from benchmark.cli_values import unwritable
+from benchmark.errors import BenchError
 from benchmark.protocols import slug
 from benchmark.storage import scratch_directory
 from benchmark.tracking import Tracker
@@ -168,6 +170,10 @@ def make_report(suite: str, out: Path, tracking_uri: str | None = None,
     """Build, write and (by default) log the report; returns it, the files written and the
     report run's id."""
     schema.flag("--reps", reps, schema.BootstrapReps)
+    schema.flag("--seed", seed, schema.Seed)
+    reason = unwritable(Path(out), folder=True)
+    if reason:  # before anything is read or logged: a report run without its folder misleads
+        raise BenchError(f"--out {out} cannot be written: {reason}")
     tracker = open_store(tracking_uri)
     results = load_results(tracker, suite, preset, _suite_agents(suite), progress)
     agents = list(dict.fromkeys(results.runs_table["agent"]))

@@ -5,10 +5,9 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
-from benchmark import executors
-from benchmark.cli_values import int_csv, show_progress
+from benchmark import executors, schema
+from benchmark.cli_values import int_csv, non_empty, of_kind, output_folder, seed, show_progress
 
 # name -> (default agent, field, low, high, log): the paper's two knobs.
 STUDIES = {
@@ -32,21 +31,21 @@ def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--storage", default=DEFAULT_STORAGE,
                         help=f"Optuna storage URL or a journal file path (default "
                         f"{DEFAULT_STORAGE})")
-    parser.add_argument("--study-name", help="resume a study by its name (default from the "
-                        "search)")
+    parser.add_argument("--study-name", type=non_empty,
+                        help="resume a study by its name (default from the search)")
     parser.add_argument("--n-trials", type=int, default=10, help="trials in this invocation")
-    parser.add_argument("--timeout", type=float,
+    parser.add_argument("--timeout", type=of_kind("--timeout", schema.Positive),
                         help="seconds per worker (with an engine: no trial starts after that)")
     parser.add_argument("--workers", type=int,
                         help="local processes (default 1; with --executor ray or slurm the "
                         "engine runs as many trials at once as it has room for)")
     parser.add_argument("--pruner", default="wilcoxon",
                         help="wilcoxon, median, none or threshold:LOW")
-    parser.add_argument("--sampler-seed", type=int, default=0,
+    parser.add_argument("--sampler-seed", type=seed, default=0,
                         help="seed of the TPE sampler (default 0)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per worker")
     parser.add_argument("--tracking-uri", help="MLflow store (default sqlite:///mlflow.db)")
-    parser.add_argument("--work-dir", type=Path, default=Path(".bench"),
+    parser.add_argument("--work-dir", type=output_folder, default=".bench",
                         help="datasets and checkpoints (default .bench)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     executors.add_arguments(parser)  # --executor local|ray|slurm: where the trials run

@@ -3,13 +3,14 @@ loads the study."""
 
 from __future__ import annotations
 
+import math
 import warnings
 
 import numpy as np
 
 from benchmark.errors import BenchError
 
-PRUNERS = ("wilcoxon", "median", "none", "threshold:LOW")
+PRUNERS = ("wilcoxon", "median", "none", "threshold:LOW (LOW a finite number)")
 
 
 def make_pruner(name: str):
@@ -27,9 +28,11 @@ def make_pruner(name: str):
         return optuna.pruners.NopPruner()
     if name.startswith("threshold:"):
         try:
-            return optuna.pruners.ThresholdPruner(lower=float(name.split(":", 1)[1]))
+            lower = float(name.split(":", 1)[1])
         except ValueError:
-            pass
+            lower = math.nan
+        if math.isfinite(lower):  # a NaN bound would prune nothing, silently
+            return optuna.pruners.ThresholdPruner(lower=lower)
     raise BenchError(f"unknown pruner {name!r}; allowed: {', '.join(PRUNERS)}")
 
 

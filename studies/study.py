@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from benchmark import schema
 from benchmark.errors import BenchError
 from benchmark.tracking.layout import KIND_TAG, STUDY_EXPERIMENT
 from studies.objective import (
@@ -76,9 +77,26 @@ def _worker(settings: StudySettings, parent_id: str, worker: int, workers: int,
 
     def optimize(beat) -> None:
         objective = Objective(settings, parent_id, beat)
-        study.optimize(objective, n_trials=trials, timeout=timeout,
-                       show_progress_bar=settings.progress and workers == 1,
-                       callbacks=[objective.record_state])
+        begun: list[int] = []
+
+        def trial_of_this_worker(trial) -> float:
+            begun.append(trial.number)
+            try:
+                return objective(trial)
+            except KeyboardInterrupt as interrupt:
+                raise _Interrupted from interrupt
+
+        try:
+            study.optimize(trial_of_this_worker, n_trials=trials, timeout=timeout,
+                           show_progress_bar=settings.progress and workers == 1,
+                           callbacks=[objective.record_state])
+        except (_Interrupted, KeyboardInterrupt, SystemExit) as stopped:
+            # SystemExit: SIGTERM; a bare KeyboardInterrupt: Ctrl-C between Optuna's asking
+            # for a trial and calling the objective
+            _fail_if_running(study, begun[-1:])
+            if isinstance(stopped, _Interrupted):
+                raise KeyboardInterrupt from None
+            raise
 
     if parent is None:
         optimize(heartbeat)
@@ -90,6 +108,24 @@ def _worker(settings: StudySettings, parent_id: str, worker: int, workers: int,
 
 def _exit_on_sigterm(signum: int, _frame: object) -> None:
     raise SystemExit(128 + signum)  # unwinds like Ctrl-C: the trial's run ends KILLED
+
+
+class _Interrupted(BaseException):
+    """Ctrl-C inside a trial, carried past Optuna: Optuna would log the KeyboardInterrupt as a
+    failed trial with its whole traceback. The worker fails the trial itself and raises the
+    KeyboardInterrupt again, so `bench` says `interrupted` in one line."""
+
+
+def _fail_if_running(study, numbers: list[int]) -> None:
+    """Mark the trials ``numbers`` FAIL if they are still RUNNING: Optuna finishes a trial
+    only when its objective returns or raises an Exception, so a trial stopped by SIGTERM or
+    Ctrl-C would stay RUNNING in the storage for good and be counted by every resume."""
+    import optuna
+
+    running = optuna.trial.TrialState.RUNNING
+    for trial in study.get_trials(deepcopy=False, states=(running,)):
+        if trial.number in numbers:
+            study.tell(trial.number, state=optuna.trial.TrialState.FAIL)
 
 
 def _shares(trials: int, workers: int) -> list[int]:
@@ -271,7 +307,7 @@ def all_tied(study) -> int:
 def _check_inputs(protocols: list[str], seeds: list[int], storage: str, study_name: str,
                   n_trials: int, timeout: float | None, workers: int, pruner: str,
                   threads: int, tracking_uri: str | None,
-                  executor: str = "local") -> tuple[str, ...]:
+                  executor: str = "local", sampler_seed: int = 0) -> tuple[str, ...]:
     """Every check that can fail on bad input, before anything is written; returns the
     protocols' names."""
     from benchmark.protocols import get_protocol
@@ -285,6 +321,7 @@ def _check_inputs(protocols: list[str], seeds: list[int], storage: str, study_na
         raise BenchError(f"--timeout must be positive seconds, got {timeout}")
     if not seeds or min(seeds) < 0:
         raise BenchError("--seeds must be non-negative integers")
+    schema.flag("--sampler-seed", sampler_seed, schema.Seed)
     if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", study_name):
         raise BenchError(f"study name {study_name!r}: use letters, digits, '.', '_' and '-'")
     make_pruner(pruner)
@@ -316,7 +353,7 @@ def run_study(space: SearchSpace, preset: str, protocols: list[str], seeds: list
 
     names = _check_inputs(protocols, seeds, storage, study_name, n_trials, timeout, workers,
                           pruner, threads, tracking_uri,
-                          executor.name if executor is not None else "local")
+                          executor.name if executor is not None else "local", sampler_seed)
     engine = make_executor(executor) if executor is not None else None
     chosen = load_preset(preset)
     tracker = Tracker(tracking_uri)

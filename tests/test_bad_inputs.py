@@ -791,6 +791,91 @@ SCHEMA_CASES: dict[str, tuple[Callable[[Place], list[str]], tuple[str, ...]]] = 
 CASES.update(SCHEMA_CASES)
 
 
+# --- flags checked by kind: outputs, seeds, counts, repeats (found by a reviewer's probe) ---------
+def a_file(place: Place) -> str:
+    return str(place.write("a-file", "not a folder"))
+
+
+def with_file(build: Callable[[Place, str], list[str]]) -> Callable[[Place], list[str]]:
+    return lambda place: build(place, a_file(place))
+
+
+def report(place: Place, *extra: str) -> list[str]:
+    return ["report", "--suite", "sota", "--tracking-uri", place.uri, "--no-progress", *extra]
+
+
+def data_make(place: Place, *extra: str) -> list[str]:
+    return ["data", "make", "--samples", "64", "--root", str(place.work / "data"),
+            "--no-progress", *extra]
+
+
+def study_with(*extra: str) -> Callable[[Place], list[str]]:
+    return lambda place: [*study(place, str(place.root / "j.log")), *extra]
+
+
+def named_file(name: str, text: str) -> Callable[[Place], list[str]]:
+    return lambda place: place.run(suite=str(place.write(name, text)))
+
+
+KIND_CASES: dict[str, tuple[Callable[[Place], list[str]], tuple[str, ...]]] = {
+    "command-agents-repeated": (command("--agents", "cpv-full,cpv-full"),
+                                ("'cpv-full' given more than once",)),
+    "command-seeds-repeated": (command("--seeds", "0,0"), ("0 given more than once",)),
+    "command-seeds-too-many": (command("--seeds", ",".join(map(str, range(1001)))),
+                               ("names 1001 items", "at most 1000")),
+    "command-work-dir-a-file": (with_file(lambda place, path: place.run("--work-dir", path)),
+                                ("--work-dir", "it is a file; give a folder")),
+    "command-work-dir-inside-a-file": (
+        with_file(lambda place, path: place.run("--work-dir", f"{path}/work")),
+        ("a-file is a file, so nothing can be made inside it",)),
+    "command-max-retries-beyond-the-limit": (
+        command("--executor", "ray", "--max-retries", "99999999999"),
+        ("--max-retries = 99999999999", "MAX_RETRIES")),
+    "command-slurm-parallelism-beyond-the-limit": (
+        command("--executor", "slurm", "--slurm-parallelism", "99999999999"),
+        ("--slurm-parallelism = 99999999999", "MAX_PARALLEL_TASKS")),
+    "suite-agents-repeated": (suite_file(SUITE.replace('["cpv-full"]', '["cpv-full", "cpv-full"]')),
+                              ("agents: 'cpv-full' given more than once",)),
+    "suite-seeds-repeated": (suite_file(SUITE.replace("[0]", "[1, 1]")),
+                             ("seeds: 1 given more than once",)),
+    "suite-stem-not-a-plain-name": (named_file("...toml", SUITE.replace('name = "mine"\n', "")),
+                                    ("has no name, and its stem '..' is not a plain name",)),
+    "suite-stem-with-spaces": (named_file("my suite!.toml", SUITE.replace('name = "mine"\n', "")),
+                               ("its stem 'my suite!' is not a plain name",)),
+    "suite-beyond-the-size-limit": (suite_file(SUITE + "#" * (4 * 1024 * 1024) + "\n"),
+                                    ("MAX_TEXT_FILE_BYTES",)),
+    "data-make-workers-beyond-the-cores": (lambda place: data_make(place, "--workers", "100000"),
+                                           ("--workers = 100000", "CPU cores")),
+    "data-make-seed-negative": (lambda place: data_make(place, "--seed=-1"),
+                                ("seed = '-1'", "MAX_SEED")),
+    "data-make-root-a-file": (with_file(lambda place, path: data_make(place, "--root", path)),
+                              ("--root", "it is a file")),
+    "report-out-a-file": (with_file(lambda place, path: report(place, "--out", path)),
+                          ("--out", "it is a file; give a folder")),
+    "report-reps-beyond-the-limit": (lambda place: report(place, "--reps", "100000000000"),
+                                     ("--reps = 100000000000", "MAX_BOOTSTRAP_REPS")),
+    "report-seed-negative": (lambda place: report(place, "--seed=-1"), ("seed = '-1'",)),
+    "report-seed-beyond-64-bits": (lambda place: report(place, "--seed", str(10**23)),
+                                   ("MAX_SEED",)),
+    "study-sampler-seed-negative": (study_with("--sampler-seed=-1"), ("seed = '-1'",)),
+    "study-timeout-nan": (study_with("--timeout", "nan"), ("--timeout = 'nan'", "finite")),
+    "study-name-empty": (study_with("--study-name", ""), ("--study-name", "must not be empty")),
+    "study-pruner-threshold-nan": (study_with("--pruner", "threshold:nan"),
+                                   ("'threshold:nan'",)),
+    "study-work-dir-a-file": (with_file(lambda place, path: study_with("--work-dir", path)(place)),
+                              ("--work-dir", "it is a file")),
+    "perf-output-a-folder": (lambda place: ["perf", "env", "--quick", "--output",
+                                            str(place.root)], ("--output", "it is a folder")),
+    "perf-output-inside-a-file": (
+        with_file(lambda place, path: ["perf", "contention", "--output", f"{path}/c.json"]),
+        ("nothing can be made inside it",)),
+    "map-set-a-file": (with_file(lambda place, path: [*map_import(MAP_YAML, PGM)(place),
+                                                      "--map-set", path]),
+                       ("--map-set", "it is a file")),
+}
+CASES.update(KIND_CASES)
+
+
 @pytest.fixture
 def place(tmp_path, tracking_uri, work_dir, smoke_dataset, monkeypatch) -> Place:
     monkeypatch.chdir(tmp_path)  # a stray ./mlflow.db or ./.bench would show in the snapshot

@@ -194,7 +194,7 @@ def test_bad_input_in_a_real_process(tmp_path):
     (("--max-skills", "17"), ("17",)),
     (("--min-skills", "3", "--max-skills", "2"), ("min_skills 3 > max_skills 2",)),
     (("--style", "weird"), ("'weird'",)),
-    (("--workers", "0"), ("--workers = 0; allowed: an integer >= 1",)),
+    (("--workers", "0"), ("--workers = 0; allowed: an integer in 1..", "the CPU cores")),
     (("--samples", "many"), ("'many'",)),
 ])
 def test_bad_data_make_input(extra, named, tmp_path, capsys):

@@ -8,6 +8,7 @@ import re
 import pytest
 
 from benchmark.cli_values import csv_items, int_csv, named_csv, non_empty
+from benchmark.machine import usable_cores
 
 
 def test_lists_are_stripped_and_empty_items_dropped():
@@ -55,9 +56,11 @@ def test_bench_and_its_subcommands_refuse_them_in_one_line(argv, fragment, capsy
     (["analyze", "disentanglement", "--run", "r", "--demonstrations", "500", "--held-out",
       "500"], "bench analyze --demonstrations/--held-out: held_out 500 must be below "
      "demonstrations 500 (the rest train the probes)"),
-    (["data", "make", "--workers", "0"], "--workers = 0; allowed: an integer >= 1"),
+    (["data", "make", "--workers", "0"], f"--workers = 0; allowed: an integer in "
+     f"1..{usable_cores()}, the CPU cores this process may use"),
     (["report", "--suite", "sota", "--reps", "99"],
-     "--reps = 99; allowed: an integer >= 100 (fewer resamples give no 95 % interval)"),
+     "--reps = 99; allowed: an integer in 100..100000 (fewer resamples give no 95 % interval; "
+     "limit MAX_BOOTSTRAP_REPS)"),
 ])
 def test_flags_are_bounded_by_the_schema_before_anything_is_made(argv, message, capsys,
                                                                  tmp_path, monkeypatch):

@@ -326,11 +326,13 @@ def test_slurm_without_slurm_is_one_line(capsys, monkeypatch, suite_file, tmp_pa
 @pytest.mark.parametrize(("extra", "names"), [
     (["--executor", "local", "--ray-address", "127.0.0.1:6379"], "--ray-address"),
     (["--executor", "local", "--shared-dir", "/tmp"], "--shared-dir"),
-    (["--executor", "ray", "--max-retries", "-1"], "--max-retries must be an integer >= 0"),
-    (["--executor", "slurm", "--slurm-time", "0"], "--slurm-time must be an integer >= 1"),
+    (["--executor", "ray", "--max-retries", "-1"],
+     "--max-retries = -1; allowed: an integer in 0..100 (limit MAX_RETRIES)"),
+    (["--executor", "slurm", "--slurm-time", "0"],
+     "--slurm-time = 0; allowed: an integer in 1..43200 (limit MAX_TASK_MINUTES)"),
     (["--executor", "kubernetes"], "invalid choice: 'kubernetes'"),
     (["--executor", "ray", "--workers", "2"], "--workers is for --executor local"),
-    (["--executor", "ray", "--shared-dir", __file__], "is a file; it names a folder"),
+    (["--executor", "ray", "--shared-dir", __file__], "it is a file; give a folder"),
     (["--executor", "ray", "--shared-dir", "/tmp/elsewhere"], "give one"),
 ])
 def test_executor_options_that_do_not_fit_are_one_line(capsys, suite_file, tmp_path, extra,

@@ -13,6 +13,8 @@ import argparse
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from benchmark import schema
+from benchmark.cli_values import output_folder
 from benchmark.errors import BenchError
 from benchmark.executors.options import EXECUTORS, SUBMITIT_CLUSTERS, ExecutorOptions
 
@@ -43,7 +45,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--slurm-cluster", choices=SUBMITIT_CLUSTERS, default="slurm",
                        help="slurm (default), or local: the same jobs in processes on this "
                             "machine through submitit's local executor")
-    group.add_argument("--shared-dir", type=Path,
+    group.add_argument("--shared-dir", type=output_folder,
                        help="a folder every node sees (datasets, and the units' checkpoints, "
                             "so a unit retried on another node resumes); default --work-dir")
 
@@ -68,8 +70,6 @@ def work_dir(args: argparse.Namespace) -> Path:
     shared = args.shared_dir
     if shared is None:
         return args.work_dir
-    if shared.exists() and not shared.is_dir():
-        raise BenchError(f"--shared-dir {shared} is a file; it names a folder every node sees")
     if args.work_dir != Path(".bench") and args.work_dir != shared:
         raise BenchError(f"--work-dir {args.work_dir} and --shared-dir {shared}: give one (with "
                          "an engine, --shared-dir is the work folder)")
@@ -102,11 +102,11 @@ def make_executor(options: ExecutorOptions) -> Executor | None:
 
 
 def _check_counts(options: ExecutorOptions) -> None:
-    for flag, value, lowest in (("--max-retries", options.max_retries, 0),
-                                ("--slurm-time", options.slurm_time_min, 1),
-                                ("--slurm-parallelism", options.slurm_parallelism, 1)):
-        if isinstance(value, bool) or not isinstance(value, int) or value < lowest:
-            raise BenchError(f"{flag} must be an integer >= {lowest}, got {value!r}")
+    for flag, value, kind in (("--max-retries", options.max_retries, schema.Retries),
+                              ("--slurm-time", options.slurm_time_min, schema.TaskMinutes),
+                              ("--slurm-parallelism", options.slurm_parallelism,
+                               schema.ParallelTasks)):
+        schema.flag(flag, value, kind)
     if options.slurm_cluster not in SUBMITIT_CLUSTERS:
         raise BenchError(f"--slurm-cluster {options.slurm_cluster!r}; allowed: "
                          f"{', '.join(SUBMITIT_CLUSTERS)}")

@@ -10,6 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmark.cli_values import output_file, output_folder
+
 DEFAULT_MAP_SET = Path(".bench/maps")
 PREVIEW_SUFFIX = ".preview.png"
 
@@ -32,7 +34,7 @@ def register(commands: argparse._SubParsersAction) -> None:
     sub = maps.add_subparsers(dest="maps_command", required=True, parser_class=type(maps))
     add = sub.add_parser("import", help="add map_server maps (YAML + PGM/PNG) to a map set")
     add.add_argument("files", nargs="+", type=Path, help="map YAML files")
-    add.add_argument("--map-set", type=Path, default=DEFAULT_MAP_SET,
+    add.add_argument("--map-set", type=output_folder, default=str(DEFAULT_MAP_SET),
                      help=f"map set folder (default {DEFAULT_MAP_SET})")
     add.add_argument("--cell-size", type=float, default=0.5, help="metres per navigation cell")
     add.add_argument("--show", action="store_true",
@@ -52,7 +54,7 @@ def register(commands: argparse._SubParsersAction) -> None:
     route.add_argument("--cell-size", type=float, default=0.5,
                        help="metres per cell for --checkpoint (a run records its own)")
     route.add_argument("--tracking-uri", help="MLflow store (default sqlite:///mlflow.db)")
-    route.add_argument("--picture", type=Path,
+    route.add_argument("--picture", type=output_file,
                        help="write a PNG of the window in metres: the agent's planned path "
                        "beside the shortest one")
 
@@ -109,7 +111,7 @@ def import_map(yaml_path: Path, map_set: Path, cell_size: float = 0.5,
     map_set.mkdir(parents=True, exist_ok=True)
     name = Path(yaml_path).stem
     image = settings["image"]
-    raw = yaml.safe_load(Path(yaml_path).read_text())
+    raw = yaml.safe_load(Path(yaml_path).read_text())  # read_yaml checked its size
     raw["image"] = f"{name}{image.suffix.lower()}"
     _write_atomically(map_set / raw["image"], image.read_bytes())
     _write_atomically(map_set / f"{name}.yaml", yaml.safe_dump(raw, sort_keys=False).encode())

@@ -80,7 +80,7 @@ def read_yaml(path: Path) -> dict[str, Any]:
     if not path.is_file():
         raise BenchError(f"map file {path} does not exist")
     try:
-        data = yaml.safe_load(path.read_text())
+        data = yaml.safe_load(schema.read_text(path, f"map file {path}"))
     except (yaml.YAMLError, UnicodeDecodeError) as error:
         raise BenchError(f"map file {path} is not valid YAML ({_first_line(error)})") from None
     except RecursionError:  # PyYAML composes nested collections recursively
