@@ -830,10 +830,10 @@ KIND_CASES: dict[str, tuple[Callable[[Place], list[str]], tuple[str, ...]]] = {
         ("a-file is a file, so nothing can be made inside it",)),
     "command-max-retries-beyond-the-limit": (
         command("--executor", "ray", "--max-retries", "99999999999"),
-        ("--max-retries = 99999999999", "MAX_RETRIES")),
+        ("--max-retries = '99999999999'", "MAX_RETRIES")),
     "command-slurm-parallelism-beyond-the-limit": (
         command("--executor", "slurm", "--slurm-parallelism", "99999999999"),
-        ("--slurm-parallelism = 99999999999", "MAX_PARALLEL_TASKS")),
+        ("--slurm-parallelism = '99999999999'", "MAX_PARALLEL_TASKS")),
     "suite-agents-repeated": (suite_file(SUITE.replace('["cpv-full"]', '["cpv-full", "cpv-full"]')),
                               ("agents: 'cpv-full' given more than once",)),
     "suite-seeds-repeated": (suite_file(SUITE.replace("[0]", "[1, 1]")),

@@ -215,8 +215,9 @@ def test_a_study_on_an_unreachable_ray_address_is_one_line(capsys, monkeypatch, 
     (["--executor", "ray", "--workers", "2"], "--workers is for --executor local"),
     (["--executor", "local", "--ray-address", "127.0.0.1:6379"], "--ray-address"),
     (["--executor", "slurm", "--slurm-parallelism", "0"],
-     "--slurm-parallelism must be an integer >= 1"),
-    (["--executor", "ray", "--shared-dir", __file__], "is a file; it names a folder"),
+     "--slurm-parallelism = '0'; allowed: an integer in 1..100000 (limit MAX_PARALLEL_TASKS)"),
+    (["--executor", "ray", "--shared-dir", __file__], "it is a file; give a folder"),
+    (["--executor", "ray", "--slurm-time", "30"], "--slurm-time is for --executor slurm, not ray"),
 ])
 def test_study_executor_options_that_do_not_fit_are_one_line(capsys, monkeypatch, tmp_path,
                                                              extra, names):

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from benchmark import schema
-from benchmark.cli_values import output_folder
+from benchmark.cli_values import of_kind, output_folder
 from benchmark.errors import BenchError
 from benchmark.executors.options import EXECUTORS, SUBMITIT_CLUSTERS, ExecutorOptions
 
@@ -33,14 +33,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--ray-address",
                        help="a running Ray cluster (HOST:PORT, ray://HOST:PORT or auto); "
                             "default: start one on this machine for the run")
-    group.add_argument("--max-retries", type=int, default=ExecutorOptions.max_retries,
+    group.add_argument("--max-retries", type=of_kind("--max-retries", schema.Retries),
                        help="times a unit or trial is retried (Ray: its task; Slurm: requeued "
                             "after a timeout or preemption), default 3")
     group.add_argument("--slurm-partition", help="Slurm partition (default: Slurm's own)")
-    group.add_argument("--slurm-time", type=int, default=ExecutorOptions.slurm_time_min,
+    group.add_argument("--slurm-time", type=of_kind("--slurm-time", schema.TaskMinutes),
                        help="time limit of each Slurm task, minutes (default 60)")
-    group.add_argument("--slurm-parallelism", type=int,
-                       default=ExecutorOptions.slurm_parallelism,
+    group.add_argument("--slurm-parallelism",
+                       type=of_kind("--slurm-parallelism", schema.ParallelTasks),
                        help="Slurm tasks running at once (default 16)")
     group.add_argument("--slurm-cluster", choices=SUBMITIT_CLUSTERS, default="slurm",
                        help="slurm (default), or local: the same jobs in processes on this "
@@ -58,9 +58,32 @@ def options_from(args: argparse.Namespace) -> ExecutorOptions:
                          "the engine decides how many run at once (Ray: the cluster's "
                          "CPUs; Slurm: --slurm-parallelism)")
     work_dir(args)  # a --shared-dir that cannot be the work folder: refused before Ray starts
-    return ExecutorOptions(args.executor, args.ray_address, args.max_retries,
-                           args.slurm_partition, args.slurm_time, args.slurm_parallelism,
-                           args.slurm_cluster, args.shared_dir)
+    _check_engine_flags(args)
+    defaults = ExecutorOptions()
+    return ExecutorOptions(
+        args.executor, args.ray_address,
+        _given(args.max_retries, defaults.max_retries), args.slurm_partition,
+        _given(args.slurm_time, defaults.slurm_time_min),
+        _given(args.slurm_parallelism, defaults.slurm_parallelism), args.slurm_cluster,
+        args.shared_dir)
+
+
+def _given(value: int | None, default: int) -> int:
+    return default if value is None else value
+
+
+def _check_engine_flags(args: argparse.Namespace) -> None:
+    """An engine's flag given for another executor is refused, not ignored (their defaults
+    are filled in only after this, so a flag left out is told from one given)."""
+    slurm_only = [flag for flag, value in (("--slurm-time", args.slurm_time),
+                                           ("--slurm-parallelism", args.slurm_parallelism))
+                  if value is not None]
+    if args.executor == "local" and args.max_retries is not None:
+        slurm_only.insert(0, "--max-retries")
+    if slurm_only and args.executor != "slurm":
+        engines = "ray or slurm" if slurm_only[0] == "--max-retries" else "slurm"
+        raise BenchError(f"{slurm_only[0]} is for --executor {engines}, not "
+                         f"{args.executor}")
 
 
 def work_dir(args: argparse.Namespace) -> Path:
