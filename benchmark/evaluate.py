@@ -60,6 +60,9 @@ class EpisodeRequest:
             # the bound of a preset's episode counts, and its message, come from the schema
             value = schema.flag(f"--episodes {name}" if name else "--episodes", count,
                                 schema.Episodes)
+            given = [known for known, _ in named] + (["every protocol"] if every else [])
+            if (name or "every protocol") in given:  # the last would win, silently
+                raise BenchError(f"--episodes gives {name or 'N'} twice; give each once")
             if name:
                 named.append((name, value))
             else:

@@ -169,6 +169,8 @@ def test_eval_on_chosen_protocols_and_counts(craft_unit, capsys):
     (("--episodes", "many"), "--episodes = 'many'; allowed: an integer in 1..100000"),
     (("--episodes", "1,1=-4"), "--episodes 1,1 = '-4'; allowed: an integer in 1..100000"),
     (("--episodes", "procedural=3"), "unknown protocol 'procedural'"),
+    (("--episodes", "1,1=5", "1,1=6"), "--episodes gives 1,1 twice; give each once"),
+    (("--episodes", "5", "6"), "--episodes gives N twice"),
     (("--protocols", "1,1", "--episodes", "4-skills=3"),
      "--episodes names protocol '4-skills', which is not evaluated here"),
     (("--checkpoint", "best"), "has no best.pt artifact"),
