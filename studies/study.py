@@ -8,6 +8,7 @@ workers never race to migrate a fresh database.
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import os
 import re
@@ -123,9 +124,12 @@ def _fail_if_running(study, numbers: list[int]) -> None:
     import optuna
 
     running = optuna.trial.TrialState.RUNNING
-    for trial in study.get_trials(deepcopy=False, states=(running,)):
-        if trial.number in numbers:
-            study.tell(trial.number, state=optuna.trial.TrialState.FAIL)
+    # A storage that fails now must not turn the one-line ending into a traceback: the trial
+    # then stays RUNNING, as before this mend.
+    with contextlib.suppress(Exception):
+        for trial in study.get_trials(deepcopy=False, states=(running,)):
+            if trial.number in numbers:
+                study.tell(trial.number, state=optuna.trial.TrialState.FAIL)
 
 
 def _shares(trials: int, workers: int) -> list[int]:
