@@ -280,6 +280,8 @@ CASES: dict[str, tuple[Callable[[Place], list[str]], tuple[str, ...]]] = {
     # storage URLs
     "tracking-postgres-refused": (command("--tracking-uri", "postgresql://x@127.0.0.1:9/none"),
                                   ("postgresql://",)),
+    "tracking-sqlite-in-memory": (command("--tracking-uri", "sqlite:///:memory:"),
+                                  ("an in-memory store keeps nothing",)),
     "tracking-sqlite-folder": (lambda place: place.run("--tracking-uri",
                                                        f"sqlite:///{place.work}"),
                                ("sqlite:///",)),

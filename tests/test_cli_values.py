@@ -72,3 +72,13 @@ def test_flags_are_bounded_by_the_schema_before_anything_is_made(argv, message, 
     code = main(argv)
     assert (code, capsys.readouterr().err) == (2, f"error: {message}\n")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_sqlite_store_under_home_is_one_place(monkeypatch, tmp_path):
+    """'~' in a SQLite URI is expanded once, where the URI is resolved, so the database and
+    its artifacts (a folder beside it) land in the same home folder, not in a literal ./~/."""
+    from benchmark.tracking.store import resolve_tracking_uri
+
+    monkeypatch.setenv("HOME", str(tmp_path))
+    assert resolve_tracking_uri("sqlite:///~/runs.db") == f"sqlite:///{tmp_path}/runs.db"
+    assert resolve_tracking_uri("sqlite:///plain.db") == "sqlite:///plain.db"

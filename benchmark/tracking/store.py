@@ -36,6 +36,12 @@ def resolve_tracking_uri(uri: str | None) -> str:
         path = uri[len("sqlite:///"):] if uri.startswith("sqlite:///") else ""
         if not path:
             raise BenchError(f"bad SQLite tracking URI {uri!r}; expected sqlite:///PATH")
+        if path == ":memory:":
+            raise BenchError(f"tracking URI {uri!r}: an in-memory store keeps nothing (and "
+                             "MLflow would make a file of that name); give sqlite:///FILE")
+        if path.startswith("~"):  # one place for the database and its artifacts, not ./~/
+            path = str(Path(path).expanduser())
+            uri = f"sqlite:///{path}"
         parent = Path(path).expanduser().resolve().parent
         if not parent.is_dir():
             raise BenchError(f"tracking URI {uri!r}: folder {parent} does not exist")
