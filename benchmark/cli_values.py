@@ -35,11 +35,10 @@ def _listed(items: list, what: str, text: str) -> list:
     if len(items) > MAX_LISTED:
         raise argparse.ArgumentTypeError(f"names {len(items)} items; allowed: at most "
                                          f"{MAX_LISTED}")
-    repeated = sorted({repr(item) for item in items if items.count(item) > 1})
-    if repeated:
-        raise argparse.ArgumentTypeError(f"{', '.join(repeated)[:80]} given more than once; "
-                                         "name each once")
-    return items
+    try:
+        return schema.each_once(items)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
 
 
 def named_csv(text: str) -> list[str]:

@@ -65,7 +65,7 @@ MAX_BOOTSTRAP_REPS = 100_000
 """bootstrap resamples of a report's intervals (the default: 2,000); each resample redraws
 every seed and episode of every cell"""
 MAX_RETRIES = 100
-"""times an engine may retry a failed unit (the default: 2)"""
+"""times an engine may retry a failed unit (the default: 3)"""
 MAX_PARALLEL_TASKS = 100_000
 """engine tasks (Slurm array jobs, Ray tasks) at once: above any cluster's partition"""
 MAX_TASK_MINUTES = 43_200

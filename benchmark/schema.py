@@ -346,14 +346,16 @@ class ReferenceResult(Table):
     episode_length: Figure | None = None
 
 
-def _each_once(items: list) -> list:
+def each_once(items: list) -> list:
+    """``items`` unless one is given more than once (ValueError naming the repeats): a repeat
+    would run once but be counted twice. Suite files' lists and comma-separated flags alike."""
     repeated = sorted({repr(item) for item in items if items.count(item) > 1})
     if repeated:
         raise ValueError(f"{', '.join(repeated)[:80]} given more than once; name each once")
     return items
 
 
-NameList = Annotated[list[Name], Field(min_length=1, max_length=1000), AfterValidator(_each_once)]
+NameList = Annotated[list[Name], Field(min_length=1, max_length=1000), AfterValidator(each_once)]
 
 
 class SuiteTable(Table):
@@ -366,7 +368,7 @@ class SuiteTable(Table):
     agents: NameList
     protocols: NameList
     seeds: Annotated[list[Seed], Field(min_length=1, max_length=1000),
-                     AfterValidator(_each_once)] = [0]
+                     AfterValidator(each_once)] = [0]
     preset: PlainName = "cpu"
     agent_config: Annotated[dict[Name, dict[str, Any]],
                             Allowed("a table of [agent_config.AGENT] tables")] = {}
