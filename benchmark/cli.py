@@ -23,6 +23,7 @@ if sys.argv[1:2] != ["perf"]:
 
 from benchmark import executors, schema
 from benchmark.cli_values import (
+    batch_size_csv,
     csv_items,
     int_csv,
     named_csv,
@@ -140,6 +141,9 @@ def _build_parser() -> argparse.ArgumentParser:
                              default=["plain", "channels-last"],
                              help="comma-separated steps to compare (benchmark.acceleration; "
                                   "default plain,channels-last: before and after)")
+            sub.add_argument("--batch-sizes", type=batch_size_csv,
+                             help="comma-separated batch sizes to time each step at (default "
+                                  "256, 64 with --quick), the same samples per repeat")
     contention = perf_commands.add_parser(
         "contention", help="two `bench run` side by side against one alone, per wait policy")
     contention.add_argument("--output", type=output_file,
@@ -321,7 +325,8 @@ def _command_perf(args: argparse.Namespace) -> None:
         for acceleration in args.accelerations:
             check_acceleration(acceleration)
         perf_train(args.output, quick=args.quick, agents=args.agents, precision=args.precision,
-                   accelerations=tuple(args.accelerations))
+                   accelerations=tuple(args.accelerations),
+                   batch_sizes=tuple(args.batch_sizes) if args.batch_sizes else None)
     else:
         perf_eval(args.output, quick=args.quick)
 

@@ -46,13 +46,24 @@ def named_csv(text: str) -> list[str]:
     return _listed(csv_items(text), "", text)
 
 
-def int_csv(text: str) -> list[int]:
-    """Comma-separated seeds: at least one, each a seed as a suite file's (schema.Seed)."""
+def _kind_csv(text: str, name: str, kind: object) -> list:
+    """Comma-separated values of schema type ``kind``: at least one, each checked as a file's
+    key of the same meaning (schema.flag)."""
     try:
-        seeds = [schema.flag("seed", item, schema.Seed) for item in csv_items(text)]
+        values = [schema.flag(name, item, kind) for item in csv_items(text)]
     except BenchError as error:
         raise argparse.ArgumentTypeError(str(error)) from None
-    return _listed(seeds, " seed", text)
+    return _listed(values, f" {name}", text)
+
+
+def int_csv(text: str) -> list[int]:
+    """Comma-separated seeds: at least one, each a seed as a suite file's (schema.Seed)."""
+    return _kind_csv(text, "seed", schema.Seed)
+
+
+def batch_size_csv(text: str) -> list[int]:
+    """Comma-separated batch sizes: at least one, each a preset's (schema.BatchSize)."""
+    return _kind_csv(text, "batch size", schema.BatchSize)
 
 
 def of_kind(name: str, kind: object) -> Callable[[str], object]:

@@ -145,12 +145,14 @@ def measured_precisions(precision: str, flags: frozenset[str] | None = None
 
 def perf_train(output: Path | None, quick: bool = False, agents: list[str] | None = None,
                precision: str = "auto",
-               accelerations: tuple[str, ...] = ("plain", "channels-last")) -> dict:
+               accelerations: tuple[str, ...] = ("plain", "channels-last"),
+               batch_sizes: tuple[int, ...] | None = None) -> dict:
     """Training samples/s of every agent (or the listed ones) in each precision (see
-    ``measured_precisions``) and each acceleration: inside the harness vs a bare torch loop,
-    and the bare loop's GFLOP/s against this machine's GEMM peak in the same precision."""
+    ``measured_precisions``), each acceleration and each batch size (default: 256, 64 when
+    ``quick``): inside the harness vs a bare torch loop, and the bare loop's GFLOP/s against
+    this machine's GEMM peak in the same precision."""
     precisions, left_out = measured_precisions(precision)
-    sizes = (64, 5, 3) if quick else (256, 20, 5)
+    base_batch, base_steps, repeats = (64, 5, 3) if quick else (256, 20, 5)
     # The peak is a ceiling: measured before and after the steps, the higher one counts.
     peak_runs = {name: [gemm_peak_gflops(getattr(torch, name))] for name in precisions}
     results = []
@@ -160,8 +162,10 @@ def perf_train(output: Path | None, quick: bool = False, agents: list[str] | Non
             samplers = {partners: BatchSampler(dataset, "train", observation, partners=partners)
                         for partners in (False, True)}
             for name in agents or available_agents():
-                results += _agent_rows(name, observation, samplers, precisions, accelerations,
-                                       sizes)
+                for batch_size in batch_sizes or (base_batch,):
+                    sizes = (batch_size, _steps_for(batch_size, base_batch, base_steps), repeats)
+                    results += _agent_rows(name, observation, samplers, precisions,
+                                           accelerations, sizes)
     for name, runs in peak_runs.items():
         runs.append(gemm_peak_gflops(getattr(torch, name)))
     peaks = {name: max(runs) for name, runs in peak_runs.items()}
@@ -170,12 +174,19 @@ def perf_train(output: Path | None, quick: bool = False, agents: list[str] | Non
     report = {"benchmark": "train", "quick": quick, "torch_threads": torch.get_num_threads(),
               "precisions": list(precisions), "precisions_left_out": left_out,
               "accelerations": list(accelerations),
+              "batch_sizes": list(batch_sizes or (base_batch,)),
               "gemm_peak_gflops": peaks, "gemm_peak_runs": peak_runs,
               "gemm_peak_matrix_side": PEAK_MATRIX_SIDE,
               "load_average": list(os.getloadavg()), "results": results}
     _print_train_table(report)
     _save(report, output)
     return report
+
+
+def _steps_for(batch_size: int, base_batch: int, base_steps: int) -> int:
+    """Steps per timed repeat at ``batch_size``: as many samples as the default batch's steps
+    (at least one step), so that every batch size is timed over about the same work."""
+    return max(1, round(base_steps * base_batch / batch_size))
 
 
 def _agent_rows(name: str, observation: str, samplers: dict[bool, BatchSampler],
@@ -202,7 +213,7 @@ def _agent_rows(name: str, observation: str, samplers: dict[bool, BatchSampler],
             rows.append(row)
     for row in rows:
         base = next(r for r in rows if r["precision"] == row["precision"]
-                    and r["acceleration"] == accelerations[0])
+                    and r["acceleration"] == accelerations[0])  # the same batch size: one call
         row["speedup"] = row["bare_samples_per_second"] / base["bare_samples_per_second"]
     return rows
 
@@ -292,6 +303,7 @@ def _eval_row(observation: str, acceleration: str, protocol: str, episodes: int,
 
 TRAIN_COLUMNS = (("agent", "agent", "{}"), ("observation", "input", "{}"),
                  ("precision", "precision", "{}"), ("acceleration", "step", "{}"),
+                 ("batch_size", "batch", "{}"),
                  ("mflop_per_sample", "MFLOP/sample", "{:.1f}"),
                  ("bare_samples_per_second", "bare samples/s", "{:,.0f}"),
                  ("bare_gflops", "GFLOP/s", "{:.1f}"), ("peak_share", "of peak", "{:.1%}"),

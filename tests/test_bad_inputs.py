@@ -871,6 +871,10 @@ KIND_CASES: dict[str, tuple[Callable[[Place], list[str]], tuple[str, ...]]] = {
     "perf-output-inside-a-file": (
         with_file(lambda place, path: ["perf", "contention", "--output", f"{path}/c.json"]),
         ("nothing can be made inside it",)),
+    "perf-batch-sizes-zero": (lambda place: ["perf", "train", "--quick", "--batch-sizes", "64,0"],
+                              ("batch size = '0'", "MAX_BATCH_SIZE")),
+    "perf-batch-sizes-repeated": (lambda place: ["perf", "train", "--batch-sizes", "64,64"],
+                                  ("64 given more than once",)),
     "map-set-a-file": (with_file(lambda place, path: [*map_import(MAP_YAML, PGM)(place),
                                                       "--map-set", path]),
                        ("--map-set", "it is a file")),

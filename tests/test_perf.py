@@ -9,6 +9,7 @@ import pytest
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
+from benchmark import perf_harness
 from benchmark.agents import get_agent, make_config
 from benchmark.data.batches import FRAME_KEYS, observation_shape
 from benchmark.perf_harness import (
@@ -64,6 +65,22 @@ def test_perf_train_compares_the_harness_with_a_bare_loop_against_the_gemm_peak(
             counts = {row["mflop_per_sample"] for key, row in rows.items()
                       if key[:2] == (agent, observation)}
             assert len(counts) == 1 and counts.pop() > 1
+
+
+@pytest.mark.slow
+def test_perf_train_times_each_batch_size_over_the_same_samples(tmp_path):
+    report = perf_train(None, quick=True, agents=["cpv-full"], precision="float32",
+                        accelerations=("plain",), batch_sizes=(32, 64))
+    assert report["batch_sizes"] == [32, 64]
+    rows = {(row["observation"], row["batch_size"]): row for row in report["results"]}
+    assert set(rows) == {(o, b) for o in ("symbolic", "image") for b in (32, 64)}
+    for observation in ("symbolic", "image"):
+        # FLOPs are per sample, so the batch size does not change them.
+        assert rows[observation, 32]["mflop_per_sample"] == pytest.approx(
+            rows[observation, 64]["mflop_per_sample"])
+        assert all(rows[observation, b]["bare_samples_per_second"] > 0 for b in (32, 64))
+    assert perf_harness._steps_for(128, 256, 20) == 40
+    assert perf_harness._steps_for(4096, 256, 20) == 1
 
 
 @pytest.mark.parametrize("flags, expected", [
