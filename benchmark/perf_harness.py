@@ -1,7 +1,8 @@
 """`bench perf train` and `bench perf eval`: the harness against a bare loop, and rollout speed.
 
-The bare loop trains the same network on random tensors of the same shapes, already in memory,
-so the ratio measures what the harness (sampling, rendering, logging) costs on top of the maths.
+The bare loop trains the same network on one batch of the harness's own, drawn and rendered once
+and kept in memory, so the ratio measures what the harness (sampling, rendering, logging) costs
+on top of the maths.
 """
 
 from __future__ import annotations
@@ -20,13 +21,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from benchmark.acceleration import ACTING_METHODS, accelerate
 from benchmark.agents import Agent, available_agents, get_agent, make_config
-from benchmark.data.batches import (
-    FRAME_KEYS,
-    MODES,
-    PARTNER_KEYS,
-    BatchSampler,
-    observation_shape,
-)
+from benchmark.data.batches import BatchSampler, observation_shape
 from benchmark.data.dataset import CraftDataset, DatasetConfig, make_dataset
 from benchmark.protocols import PROTOCOLS, EvalSettings, run_protocol
 from benchmark.storage import scratch_directory
@@ -78,13 +73,12 @@ def train_step_flops(agent: Agent, batch: dict[str, torch.Tensor]) -> int:
     return counter.get_total_flops()
 
 
-def _fixed_batch(shape: tuple[int, int, int], keys: tuple[str, ...], batch_size: int
-                 ) -> dict[str, torch.Tensor]:
-    """Random tensors of a training batch's shapes, already in memory (the bare loop's)."""
-    fixed = {key: torch.rand(batch_size, *shape) for key in keys}
-    fixed["action"] = torch.randint(0, 6, (batch_size,))
-    fixed["mode"] = fixed["ref_mode"] = torch.randint(0, len(MODES), (batch_size,))
-    return fixed
+def _fixed_batch(sampler: BatchSampler, batch_size: int) -> dict[str, torch.Tensor]:
+    """One batch of ``sampler``'s, drawn and rendered once and kept in memory: the bare loop
+    steps on it again and again, so it times the maths alone. A real batch rather than random
+    tensors of guessed keys, so that the bare step runs every loss the harness's does (SKILL's
+    similarity loss reads the partner keys, and is skipped where they are missing)."""
+    return sampler.batch(step_rng(0, 10**9), batch_size)
 
 
 def _time_steps(agents: dict[str, Agent], sampler: BatchSampler,
@@ -195,8 +189,7 @@ def _agent_rows(name: str, observation: str, samplers: dict[bool, BatchSampler],
     shape = observation_shape(observation)
     batch_size = sizes[0]
     plain = get_agent(name)(make_config(name), shape)
-    keys = FRAME_KEYS + (PARTNER_KEYS if plain.needs_partners else ())
-    fixed = _fixed_batch(shape, keys, batch_size)
+    fixed = _fixed_batch(samplers[plain.needs_partners], batch_size)
     flops_per_sample = train_step_flops(plain, fixed) // batch_size
     agents = {}
     for acceleration in accelerations:

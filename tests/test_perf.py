@@ -5,13 +5,15 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from benchmark import perf_harness
 from benchmark.agents import get_agent, make_config
-from benchmark.data.batches import FRAME_KEYS, observation_shape
+from benchmark.data.batches import FRAME_KEYS, BatchSampler, observation_shape
+from benchmark.data.dataset import CraftDataset
 from benchmark.perf_harness import (
     PolicyMeter,
     measured_precisions,
@@ -107,6 +109,18 @@ def test_flop_count_of_a_train_step_counts_forward_and_backward():
                         batch["current"])
     # Backward costs about twice the forward (input and weight gradients).
     assert 2.5 < train_step_flops(agent, batch) / forward_only.get_total_flops() < 3.5
+
+
+def test_the_bare_loop_runs_every_loss_of_the_harness_step(smoke_dataset):
+    # The bare loop's batch is one of the harness's own: a SKILL step on it trains the
+    # partner similarity loss (it did not when the bare batch was random tensors of FRAME_KEYS
+    # and PARTNER_KEYS alone, so its SKILL rows timed a cheaper step).
+    sampler = BatchSampler(CraftDataset.load(smoke_dataset), "train", "symbolic", partners=True)
+    fixed = perf_harness._fixed_batch(sampler, 16)
+    assert set(fixed) == set(sampler.batch(np.random.default_rng(1), 16))
+    agent = get_agent("skill-fs-dl")(make_config("skill-fs-dl"), observation_shape("symbolic"))
+    assert agent.config.similarity_weight > 0
+    assert "losses/similarity" in agent.losses(fixed)
 
 
 @pytest.mark.slow
