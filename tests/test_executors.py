@@ -337,6 +337,10 @@ def test_slurm_without_slurm_is_one_line(capsys, monkeypatch, suite_file, tmp_pa
     (["--executor", "ray", "--slurm-parallelism", "4"],
      "--slurm-parallelism is for --executor slurm, not ray"),
     (["--max-retries", "1"], "--max-retries is for --executor ray or slurm, not local"),
+    # --slurm-cluster has a default, so it was ignored here (and the suite ran locally)
+    (["--slurm-cluster", "local"], "--slurm-cluster is for --executor slurm, not local"),
+    (["--executor", "ray", "--slurm-cluster", "local"],
+     "--slurm-cluster is for --executor slurm, not ray"),
     (["--executor", "ray", "--shared-dir", "/tmp/elsewhere"], "give one"),
 ])
 def test_executor_options_that_do_not_fit_are_one_line(capsys, suite_file, tmp_path, extra,

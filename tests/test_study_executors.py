@@ -218,6 +218,9 @@ def test_a_study_on_an_unreachable_ray_address_is_one_line(capsys, monkeypatch, 
      "--slurm-parallelism = '0'; allowed: an integer in 1..100000 (limit MAX_PARALLEL_TASKS)"),
     (["--executor", "ray", "--shared-dir", __file__], "it is a file; give a folder"),
     (["--executor", "ray", "--slurm-time", "30"], "--slurm-time is for --executor slurm, not ray"),
+    (["--slurm-cluster", "local"], "--slurm-cluster is for --executor slurm, not local"),
+    (["--executor", "ray", "--slurm-partition", "gpu"],
+     "--slurm-partition is for --executor slurm, not ray"),
 ])
 def test_study_executor_options_that_do_not_fit_are_one_line(capsys, monkeypatch, tmp_path,
                                                              extra, names):

@@ -42,7 +42,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--slurm-parallelism",
                        type=of_kind("--slurm-parallelism", schema.ParallelTasks),
                        help="Slurm tasks running at once (default 16)")
-    group.add_argument("--slurm-cluster", choices=SUBMITIT_CLUSTERS, default="slurm",
+    group.add_argument("--slurm-cluster", choices=SUBMITIT_CLUSTERS,
                        help="slurm (default), or local: the same jobs in processes on this "
                             "machine through submitit's local executor")
     group.add_argument("--shared-dir", type=output_folder,
@@ -64,26 +64,29 @@ def options_from(args: argparse.Namespace) -> ExecutorOptions:
         args.executor, args.ray_address,
         _given(args.max_retries, defaults.max_retries), args.slurm_partition,
         _given(args.slurm_time, defaults.slurm_time_min),
-        _given(args.slurm_parallelism, defaults.slurm_parallelism), args.slurm_cluster,
-        args.shared_dir)
+        _given(args.slurm_parallelism, defaults.slurm_parallelism),
+        args.slurm_cluster or defaults.slurm_cluster, args.shared_dir)
 
 
 def _given(value: int | None, default: int) -> int:
     return default if value is None else value
 
 
+# The executors each engine flag is for. Every one defaults to None on the command line (its
+# default is filled in by options_from), so a flag given is told from one left out.
+ENGINE_FLAGS = {"--ray-address": ("ray",), "--max-retries": ("ray", "slurm"),
+                "--slurm-partition": ("slurm",), "--slurm-time": ("slurm",),
+                "--slurm-parallelism": ("slurm",), "--slurm-cluster": ("slurm",),
+                "--shared-dir": ("ray", "slurm")}
+
+
 def _check_engine_flags(args: argparse.Namespace) -> None:
-    """An engine's flag given for another executor is refused, not ignored (their defaults
-    are filled in only after this, so a flag left out is told from one given)."""
-    slurm_only = [flag for flag, value in (("--slurm-time", args.slurm_time),
-                                           ("--slurm-parallelism", args.slurm_parallelism))
-                  if value is not None]
-    if args.executor == "local" and args.max_retries is not None:
-        slurm_only.insert(0, "--max-retries")
-    if slurm_only and args.executor != "slurm":
-        engines = "ray or slurm" if slurm_only[0] == "--max-retries" else "slurm"
-        raise BenchError(f"{slurm_only[0]} is for --executor {engines}, not "
-                         f"{args.executor}")
+    """An engine's flag given for another executor is refused, not ignored."""
+    for flag, executors in ENGINE_FLAGS.items():
+        if getattr(args, flag[2:].replace("-", "_")) is not None and (
+                args.executor not in executors):
+            raise BenchError(f"{flag} is for --executor {' or '.join(executors)}, not "
+                             f"{args.executor}")
 
 
 def work_dir(args: argparse.Namespace) -> Path:
