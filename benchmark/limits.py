@@ -64,6 +64,9 @@ under 2 kB): read whole and parsed, so its size bounds the memory before a byte 
 MAX_BOOTSTRAP_REPS = 100_000
 """bootstrap resamples of a report's intervals (the default: 2,000); each resample redraws
 every seed and episode of every cell"""
+MAX_TRIALS = 100_000
+"""trials of one `bench study` invocation (--n-trials); each is a unit of minutes or more"""
+
 MAX_RETRIES = 100
 """times an engine may retry a failed unit (the default: 3)"""
 MAX_PARALLEL_TASKS = 100_000

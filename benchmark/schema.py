@@ -356,6 +356,9 @@ def each_once(items: list) -> list:
 
 
 NameList = Annotated[list[Name], Field(min_length=1, max_length=1000), AfterValidator(each_once)]
+SeedList = Annotated[list[Seed], Field(min_length=1, max_length=1000),
+                     AfterValidator(each_once)]
+"""training seeds: a suite file's `seeds`, a study's --seeds"""
 
 
 class SuiteTable(Table):
@@ -367,8 +370,7 @@ class SuiteTable(Table):
     description: Text = ""
     agents: NameList
     protocols: NameList
-    seeds: Annotated[list[Seed], Field(min_length=1, max_length=1000),
-                     AfterValidator(each_once)] = [0]
+    seeds: SeedList = [0]
     preset: PlainName = "cpu"
     agent_config: Annotated[dict[Name, dict[str, Any]],
                             Allowed("a table of [agent_config.AGENT] tables")] = {}
@@ -620,6 +622,8 @@ BootstrapReps = Annotated[int, Field(ge=100, le=limits.MAX_BOOTSTRAP_REPS),
                           Allowed(f"an integer in 100..{limits.MAX_BOOTSTRAP_REPS} (fewer "
                                   "resamples give no 95 % interval; limit MAX_BOOTSTRAP_REPS)")]
 """bootstrap resamples of a report's intervals"""
+Trials = integer(1, limits.MAX_TRIALS, "MAX_TRIALS")
+"""trials of one study invocation"""
 Retries = integer(0, limits.MAX_RETRIES, "MAX_RETRIES")
 """times an engine retries a failed unit or trial"""
 TaskMinutes = integer(1, limits.MAX_TASK_MINUTES, "MAX_TASK_MINUTES")

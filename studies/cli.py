@@ -33,7 +33,8 @@ def _common(parser: argparse.ArgumentParser) -> None:
                         f"{DEFAULT_STORAGE})")
     parser.add_argument("--study-name", type=non_empty,
                         help="resume a study by its name (default from the search)")
-    parser.add_argument("--n-trials", type=int, default=10, help="trials in this invocation")
+    parser.add_argument("--n-trials", type=of_kind("--n-trials", schema.Trials), default=10,
+                        help="trials in this invocation (default 10)")
     parser.add_argument("--timeout", type=of_kind("--timeout", schema.Positive),
                         help="seconds per worker (with an engine: no trial starts after that)")
     parser.add_argument("--workers", type=int,
@@ -86,10 +87,6 @@ def _command_study(args: argparse.Namespace) -> None:
     space = search_space(args.agent, args.field, args.low, args.high, args.log)
     kind = args.study_kind if args.study_kind in STUDIES else args.field
     name = args.study_name or f"{kind}-{args.agent}-{args.preset}"
-    if args.threads >= 1:
-        import torch
-
-        torch.set_num_threads(args.threads)
     result = run_study(space, args.preset, [p for p in args.protocols.split(",") if p.strip()],
                        args.seeds, args.storage, name, args.tracking_uri,
                        args.n_trials, args.timeout, 1 if args.workers is None else args.workers,

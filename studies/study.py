@@ -11,7 +11,6 @@ from __future__ import annotations
 import contextlib
 import multiprocessing
 import os
-import re
 import signal
 import warnings
 from collections.abc import Iterator
@@ -314,20 +313,23 @@ def _check_inputs(protocols: list[str], seeds: list[int], storage: str, study_na
                   executor: str = "local", sampler_seed: int = 0) -> tuple[str, ...]:
     """Every check that can fail on bad input, before anything is written; returns the
     protocols' names."""
+    from benchmark.machine import check_count, usable_cores
     from benchmark.protocols import get_protocol
     from benchmark.tracking import resolve_tracking_uri
 
     names = tuple(get_protocol(name).name for name in protocols)
-    for value, label in ((n_trials, "--n-trials"), (workers, "--workers"), (threads, "--threads")):
-        if value < 1:
-            raise BenchError(f"{label} must be a positive integer, got {value}")
-    if timeout is not None and timeout <= 0:
-        raise BenchError(f"--timeout must be positive seconds, got {timeout}")
-    if not seeds or min(seeds) < 0:
-        raise BenchError("--seeds must be non-negative integers")
+    # The same kinds as `bench run`'s and a suite file's: a thread count beyond the cores was
+    # accepted here and ran a study on 1,000 OpenMP threads.
+    schema.flag("--n-trials", n_trials, schema.Trials)
+    cores = usable_cores()
+    check_count("--threads", threads, cores)
+    if executor == "local":
+        check_count("--workers", workers, cores)
+    if timeout is not None:
+        schema.flag("--timeout", timeout, schema.Positive)
+    schema.flag("--seeds", list(seeds), schema.SeedList)
     schema.flag("--sampler-seed", sampler_seed, schema.Seed)
-    if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", study_name):
-        raise BenchError(f"study name {study_name!r}: use letters, digits, '.', '_' and '-'")
+    schema.plain_name(study_name, "study name")
     make_pruner(pruner)
     check_storage(storage)
     if (workers > 1 or executor != "local") and storage.startswith("sqlite:"):
