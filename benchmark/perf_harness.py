@@ -206,7 +206,7 @@ def _agent_rows(name: str, observation: str, samplers: dict[bool, BatchSampler],
             rows.append(row)
     for row in rows:
         base = next(r for r in rows if r["precision"] == row["precision"]
-                    and r["acceleration"] == accelerations[0])  # the same batch size: one call
+                    and r["acceleration"] == accelerations[0])  # one call: one batch size
         row["speedup"] = row["bare_samples_per_second"] / base["bare_samples_per_second"]
     return rows
 
