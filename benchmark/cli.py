@@ -4,6 +4,7 @@ process one line and exit code 1; never a traceback."""
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import os
 import signal
@@ -33,13 +34,16 @@ from benchmark.cli_values import (
     seed,
     show_progress,
 )
-from benchmark.errors import BenchError, Terminated
+from benchmark.errors import BenchError, Terminated, one_line
 
 # Exit codes (a BenchError carries its own): 0 done; 2 bad input or a broken artefact, refused
 # (BenchError); 1 the input was accepted but a worker process of --workers N raised or was
 # killed (WorkerFailed), as argparse and most tools keep 2 for usage errors and 1 for any other
 # failure, so a script can tell "fix the command" from "look at the worker's log, rerun";
-# 130 interrupted (Ctrl-C); 128+N ended by signal N (SIGTERM: 143).
+# 130 interrupted (Ctrl-C); 128+N ended by signal N (SIGTERM: 143). An OSError that reaches
+# main is a path the system refused: 2 where the path given cannot name a file here (too
+# long, a loop, a file where a folder must be), else 1 (the disk full, permission lost mid-run).
+PATH_REFUSALS = frozenset({errno.ENAMETOOLONG, errno.ELOOP, errno.ENOTDIR, errno.EISDIR})
 
 
 class _Parser(argparse.ArgumentParser):
@@ -414,8 +418,12 @@ def main(argv: list[str] | None = None) -> int:
         handler = getattr(args, "handler", None) or COMMANDS[args.command]
         handler(args)
     except BenchError as error:
-        print(f"error: {error}", file=sys.stderr)
+        print(f"error: {one_line(str(error))}", file=sys.stderr)
         return error.exit_code
+    except OSError as error:  # a path flag or file of any kind: one line, not a traceback
+        where = f"{error.filename}: " if error.filename else ""
+        print(f"error: {one_line(where + (error.strerror or str(error)))}", file=sys.stderr)
+        return 2 if error.errno in PATH_REFUSALS else 1
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130

@@ -571,9 +571,9 @@ def _describe(annotation: Any, metadata: list) -> str:
     if annotation in (int, float):
         return _numeric(annotation, metadata)
     if annotation is str:
-        return f"a{_length(metadata) or ''} string"
+        return f"a string{_length(metadata, 'characters')}"
     if origin is list:
-        return f"a{_length(metadata)} list, each {_describe(args[0], [])}"
+        return f"a list{_length(metadata, 'items')}, each {_describe(args[0], [])}"
     if origin is tuple:
         return f"a list of {len(args)}, each {_describe(args[0], [])}"
     if origin is dict:
@@ -606,10 +606,16 @@ def _plain(bound: float) -> str:
     return str(int(bound)) if float(bound).is_integer() and math.isfinite(bound) else str(bound)
 
 
-def _length(metadata: list) -> str:
+def _length(metadata: list, unit: str) -> str:
+    """A string's or list's length bounds in words (a refusal of a too-long value must say
+    how long it may be)."""
     lowest = next((item.min_length for item in metadata
                    if getattr(item, "min_length", None)), None)
-    return " non-empty" if lowest else ""
+    highest = next((item.max_length for item in metadata
+                    if getattr(item, "max_length", None) is not None), None)
+    if highest is not None:
+        return f" of {lowest or 0}..{highest} {unit}"
+    return f" of at least {lowest} {unit}" if lowest else ""
 
 
 @cache

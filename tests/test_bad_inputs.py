@@ -45,6 +45,7 @@ pytestmark = pytest.mark.usefixtures("isolated_mlflow", "torch_one_thread")
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SUITE = 'name = "mine"\nagents = ["cpv-full"]\nprotocols = ["1,1"]\nseeds = [0]\n'
 MARKER = "unpickled-marker"
+MAX_ERROR_LINE = 2000  # characters: what one refusal may take, whatever the value refused
 
 
 @dataclass
@@ -836,6 +837,18 @@ KIND_CASES: dict[str, tuple[Callable[[Place], list[str]], tuple[str, ...]]] = {
     "command-slurm-parallelism-beyond-the-limit": (
         command("--executor", "slurm", "--slurm-parallelism", "99999999999"),
         ("--slurm-parallelism = '99999999999'", "MAX_PARALLEL_TASKS")),
+    # A huge value is shown shortened (errors.one_line) and a path the OS cannot take is one
+    # line, not an OSError's traceback, whichever flag or file names it.
+    "command-agent-name-huge": (command("--agents", "a" * 100_000),
+                                ("unknown agent 'aaaa", "a...aaaa")),
+    "command-suite-path-too-long": (lambda place: place.run(suite=f"/tmp/{'d' * 5000}.toml"),
+                                    ("File name too long",)),
+    "command-tracking-uri-path-too-long": (
+        command("--tracking-uri", f"sqlite:////tmp/{'d' * 5000}.db"), ("File name too long",)),
+    "data-info-path-too-long": (lambda place: ["data", "info", f"/tmp/{'d' * 5000}"],
+                                ("File name too long",)),
+    "suite-agent-name-too-long": (suite_file(SUITE.replace('"cpv-full"', f'"{"a" * 300}"')),
+                                  ("a string of 1..200 characters",)),
     "suite-agents-repeated": (suite_file(SUITE.replace('["cpv-full"]', '["cpv-full", "cpv-full"]')),
                               ("agents: 'cpv-full' given more than once",)),
     "suite-seeds-repeated": (suite_file(SUITE.replace("[0]", "[1, 1]")),
@@ -913,6 +926,7 @@ def test_bad_input_is_one_line_and_changes_nothing(case, place, capsys):
     assert "Traceback" not in err
     lines = err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: "), err
+    assert len(lines[0]) <= MAX_ERROR_LINE, len(lines[0])  # a huge value is shown shortened
     for word in named:
         assert word in lines[0], (word, lines[0])
     assert "hunter2" not in err  # a password in a storage URL is never printed

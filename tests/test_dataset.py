@@ -320,7 +320,7 @@ def test_missing_manifest(scratch_root: Path, tmp_path: Path) -> None:
     ({"test_references_per_skill": 0}, "test_references_per_skill"),
     ({"test_lengths": (0,)}, r"test_lengths\[0\] = 0"),
     ({"test_lengths": (17,)}, r"test_lengths\[0\] = 17"),
-    ({"test_lengths": ()}, r"test_lengths = \[\]; allowed: a non-empty list"),
+    ({"test_lengths": ()}, r"test_lengths = \[\]; allowed: a list of 1\.\.16 items"),
     ({"num_samples": 10**12}, r"num_samples = 1000000000000; allowed: an integer in "
                               r"1\.\.10000000 \(limit MAX_DATASET_SAMPLES\)"),
     ({"num_samples": "2000"}, "num_samples = '2000'; allowed: an integer"),
