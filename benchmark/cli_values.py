@@ -49,11 +49,8 @@ def named_csv(text: str) -> list[str]:
 def _kind_csv(text: str, name: str, kind: object) -> list:
     """Comma-separated values of schema type ``kind``: at least one, each checked as a file's
     key of the same meaning (schema.flag)."""
-    try:
-        values = [schema.flag(name, item, kind) for item in csv_items(text)]
-    except BenchError as error:
-        raise argparse.ArgumentTypeError(str(error)) from None
-    return _listed(values, f" {name}", text)
+    parse = of_kind(name, kind)
+    return _listed([parse(item) for item in csv_items(text)], f" {name}", text)
 
 
 def int_csv(text: str) -> list[int]:

@@ -147,6 +147,7 @@ def perf_train(output: Path | None, quick: bool = False, agents: list[str] | Non
     this machine's GEMM peak in the same precision."""
     precisions, left_out = measured_precisions(precision)
     base_batch, base_steps, repeats = (64, 5, 3) if quick else (256, 20, 5)
+    batch_sizes = batch_sizes or (base_batch,)
     # The peak is a ceiling: measured before and after the steps, the higher one counts.
     peak_runs = {name: [gemm_peak_gflops(getattr(torch, name))] for name in precisions}
     results = []
@@ -156,7 +157,7 @@ def perf_train(output: Path | None, quick: bool = False, agents: list[str] | Non
             samplers = {partners: BatchSampler(dataset, "train", observation, partners=partners)
                         for partners in (False, True)}
             for name in agents or available_agents():
-                for batch_size in batch_sizes or (base_batch,):
+                for batch_size in batch_sizes:
                     sizes = (batch_size, _steps_for(batch_size, base_batch, base_steps), repeats)
                     results += _agent_rows(name, observation, samplers, precisions,
                                            accelerations, sizes)
@@ -168,7 +169,7 @@ def perf_train(output: Path | None, quick: bool = False, agents: list[str] | Non
     report = {"benchmark": "train", "quick": quick, "torch_threads": torch.get_num_threads(),
               "precisions": list(precisions), "precisions_left_out": left_out,
               "accelerations": list(accelerations),
-              "batch_sizes": list(batch_sizes or (base_batch,)),
+              "batch_sizes": list(batch_sizes),
               "gemm_peak_gflops": peaks, "gemm_peak_runs": peak_runs,
               "gemm_peak_matrix_side": PEAK_MATRIX_SIDE,
               "load_average": list(os.getloadavg()), "results": results}

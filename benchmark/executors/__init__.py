@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, TypeVar
 
 from benchmark import schema
 from benchmark.cli_values import of_kind, output_folder
@@ -65,10 +65,13 @@ def options_from(args: argparse.Namespace) -> ExecutorOptions:
         _given(args.max_retries, defaults.max_retries), args.slurm_partition,
         _given(args.slurm_time, defaults.slurm_time_min),
         _given(args.slurm_parallelism, defaults.slurm_parallelism),
-        args.slurm_cluster or defaults.slurm_cluster, args.shared_dir)
+        _given(args.slurm_cluster, defaults.slurm_cluster), args.shared_dir)
 
 
-def _given(value: int | None, default: int) -> int:
+T = TypeVar("T")
+
+
+def _given(value: T | None, default: T) -> T:
     return default if value is None else value
 
 
@@ -82,11 +85,17 @@ ENGINE_FLAGS = {"--ray-address": ("ray",), "--max-retries": ("ray", "slurm"),
 
 def _check_engine_flags(args: argparse.Namespace) -> None:
     """An engine's flag given for another executor is refused, not ignored."""
-    for flag, executors in ENGINE_FLAGS.items():
-        if getattr(args, flag[2:].replace("-", "_")) is not None and (
-                args.executor not in executors):
-            raise BenchError(f"{flag} is for --executor {' or '.join(executors)}, not "
-                             f"{args.executor}")
+    _refuse_foreign_flags(args.executor, {flag: getattr(args, flag[2:].replace("-", "_"))
+                                          for flag in ENGINE_FLAGS})
+
+
+def _refuse_foreign_flags(executor: str, given: dict[str, object]) -> None:
+    """The ENGINE_FLAGS check on values (None: not given), for a command line and for
+    ExecutorOptions made in code alike."""
+    for flag, value in given.items():
+        if value is not None and executor not in ENGINE_FLAGS[flag]:
+            raise BenchError(f"{flag} is for --executor {' or '.join(ENGINE_FLAGS[flag])}, "
+                             f"not {executor}")
 
 
 def work_dir(args: argparse.Namespace) -> Path:
@@ -109,19 +118,16 @@ def make_executor(options: ExecutorOptions) -> Executor | None:
     if options.name not in EXECUTORS:
         raise BenchError(f"unknown executor {options.name!r}; allowed: {', '.join(EXECUTORS)}")
     _check_counts(options)
+    # The options without a default (the others cannot be told from one left out here).
+    _refuse_foreign_flags(options.name, {"--ray-address": options.ray_address,
+                                         "--slurm-partition": options.slurm_partition,
+                                         "--shared-dir": options.shared_dir})
     if options.name == "local":
-        if options.ray_address or options.slurm_partition or options.shared_dir:
-            raise BenchError("--ray-address, --slurm-* and --shared-dir are for --executor ray "
-                             "or slurm; --executor local runs on this machine")
         return None
     if options.name == "ray":
-        if options.slurm_partition:
-            raise BenchError("--slurm-partition is for --executor slurm, not ray")
         from benchmark.executors.ray_engine import RayExecutor
 
         return RayExecutor.connect(options)
-    if options.ray_address:
-        raise BenchError("--ray-address is for --executor ray, not slurm")
     from benchmark.executors.slurm_engine import SlurmExecutor
 
     return SlurmExecutor.prepare(options)

@@ -42,10 +42,10 @@ def resolve_tracking_uri(uri: str | None) -> str:
         if path.startswith("~"):  # one place for the database and its artifacts, not ./~/
             path = str(Path(path).expanduser())
             uri = f"sqlite:///{path}"
-        parent = Path(path).expanduser().resolve().parent
+        parent = Path(path).resolve().parent
         if not parent.is_dir():
             raise BenchError(f"tracking URI {uri!r}: folder {parent} does not exist")
-        if Path(path).expanduser().is_dir():
+        if Path(path).is_dir():
             raise BenchError(f"tracking URI {uri!r} names a folder, not a database file")
     return uri
 
