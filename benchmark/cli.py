@@ -289,9 +289,9 @@ def _command_data(args: argparse.Namespace) -> None:
     from benchmark.data.dataset import DatasetConfig, make_dataset
 
     if args.data_command == "make":
-        from benchmark.machine import check_count, usable_cores
+        from benchmark.machine import check_counts
 
-        check_count("--workers", args.workers, usable_cores())  # a pool of 100,000 hangs
+        check_counts(workers=args.workers)  # a pool of 100,000 hangs
         config = DatasetConfig(num_samples=args.samples, min_skills=args.min_skills,
                                max_skills=args.max_skills, expert_style=args.style,
                                seed=args.seed)
@@ -351,13 +351,12 @@ def _command_analyze(args: argparse.Namespace) -> None:
 
 def _command_eval(args: argparse.Namespace) -> None:
     from benchmark.evaluate import EpisodeRequest, evaluate_run, summary_lines
-    from benchmark.machine import check_count, usable_cores
+    from benchmark.machine import check_counts
     from benchmark.runner import resolve_device, torch_threads
 
     request = EpisodeRequest.parse(args.episodes)
     device = str(resolve_device(args.device))
-    if args.threads is not None:
-        check_count("--threads", args.threads, usable_cores())
+    check_counts(threads=args.threads)
     import torch
 
     with torch_threads(args.threads or torch.get_num_threads()):

@@ -55,6 +55,10 @@ MAX_EPISODE_STEPS = 100_000
 MAX_MAP_PIXELS = 4096 * 4096
 """pixels of a map_server image (a 4096-pixel side at 5 cm is a 200 m building): decoded as
 float64 RGBA it takes 0.5 GB, and its header is read before any pixel is"""
+MAX_MAP_IMAGE_BYTES = 128 * 1024 * 1024
+"""bytes of a map_server image file: twice the largest honest one (MAX_MAP_PIXELS as 8-bit
+RGBA, stored uncompressed), so that data appended after the pixels is refused before the
+file is read, copied or decoded"""
 MAX_NESTING_DEPTH = 32
 """how deeply tables and lists may nest in a TOML, YAML or JSON file (the deepest the harness
 writes or reads is 4); a deeper file is refused, never a RecursionError"""

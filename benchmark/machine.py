@@ -70,10 +70,16 @@ class Parallelism:
                 f"core{'s' * (self.cores > 1)})")
 
 
-def check_count(flag: str, value: int, cores: int) -> None:
-    """--workers / --threads: at least 1 and at most the usable cores (more never runs faster:
-    the extra processes or OpenMP threads only take turns on the same cores)."""
-    schema.flag(flag, value, schema.cores_count(cores))
+def check_counts(cores: int | None = None, **counts: int | None) -> int:
+    """Each given count (``workers=``, ``threads=``; None: not given), named as its flag
+    (--workers, --threads), at least 1 and at most the usable cores (more never runs faster:
+    the extra processes or OpenMP threads only take turns on the same cores); returns the
+    cores."""
+    cores = usable_cores() if cores is None else cores
+    for name, value in counts.items():
+        if value is not None:
+            schema.flag(f"--{name}", value, schema.cores_count(cores))
+    return cores
 
 
 def choose_parallelism(units: int, workers: int | None, threads: int | None,
@@ -87,10 +93,7 @@ def choose_parallelism(units: int, workers: int | None, threads: int | None,
     rerun with --force or run alone with --agents must get the thread count it had among the
     others, or it would not repeat its numbers. Pass --threads to use more cores for fewer
     units."""
-    cores = usable_cores() if cores is None else cores
-    for flag, value in (("--workers", workers), ("--threads", threads)):
-        if value is not None:
-            check_count(flag, value, cores)
+    cores = check_counts(cores, workers=workers, threads=threads)
     chosen = workers is None or threads is None
     if workers is None:
         workers = max(1, min(units, cores // (threads or 1)))

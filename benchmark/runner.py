@@ -28,10 +28,9 @@ from benchmark.claims import Heartbeat, logged, process_token, run_to_the_end, w
 from benchmark.errors import BenchError, WorkerFailed
 from benchmark.machine import (
     Parallelism,
-    check_count,
+    check_counts,
     choose_parallelism,
     env_threads,
-    usable_cores,
 )
 from benchmark.planning import Unit, environment, plan_units
 from benchmark.storage import remove_abandoned, scratch_directory
@@ -163,11 +162,8 @@ def run_suite(suite: Suite, preset: Preset, tracking_uri: str | None = None,
 def _check_parallelism(workers: int | str, threads: int | str | None) -> int:
     """Given --workers / --threads within 1 .. the usable cores (before anything is written);
     returns those cores."""
-    cores = usable_cores()
-    for flag, value in (("--workers", workers), ("--threads", threads)):
-        if value is not None and value != AUTO:
-            check_count(flag, value, cores)
-    return cores
+    return check_counts(workers=None if workers == AUTO else workers,
+                        threads=None if threads == AUTO else threads)
 
 
 def _parallelism(units: int, workers: int | str, threads: int | str | None,

@@ -313,7 +313,7 @@ def _check_inputs(protocols: list[str], seeds: list[int], storage: str, study_na
                   executor: str = "local", sampler_seed: int = 0) -> tuple[str, ...]:
     """Every check that can fail on bad input, before anything is written; returns the
     protocols' names."""
-    from benchmark.machine import check_count, usable_cores
+    from benchmark.machine import check_counts
     from benchmark.protocols import get_protocol
     from benchmark.tracking import resolve_tracking_uri
 
@@ -321,10 +321,8 @@ def _check_inputs(protocols: list[str], seeds: list[int], storage: str, study_na
     # The same kinds as `bench run`'s and a suite file's: a thread count beyond the cores was
     # accepted here and ran a study on 1,000 OpenMP threads.
     schema.flag("--n-trials", n_trials, schema.Trials)
-    cores = usable_cores()
-    check_count("--threads", threads, cores)
-    if executor == "local":
-        check_count("--workers", workers, cores)
+    # Workers elsewhere (Ray, Slurm) are that cluster's processes, not this machine's.
+    check_counts(threads=threads, workers=workers if executor == "local" else None)
     if timeout is not None:
         schema.flag("--timeout", timeout, schema.Positive)
     schema.flag("--seeds", list(seeds), schema.SeedList)

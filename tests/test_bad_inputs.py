@@ -33,7 +33,7 @@ import pytest
 import torch
 from mlflow.tracking import MlflowClient
 
-from benchmark import cli
+from benchmark import cli, limits
 from benchmark.agents import get_agent, make_config, save_checkpoint
 from benchmark.data.batches import observation_shape
 from benchmark.data.dataset import CraftDataset
@@ -211,10 +211,15 @@ def suite_file(text: str | bytes, *extra: str) -> Callable[[Place], list[str]]:
     return build
 
 
-def map_import(yaml_text: str | None, image: bytes | None = None) -> Callable[[Place], list]:
+def map_import(yaml_text: str | None, image: bytes | None = None,
+               image_size: int | None = None) -> Callable[[Place], list]:
+    """``bench maps import`` of a map.yaml beside map.pgm; ``image_size`` extends the image with
+    a sparse tail (a file that large without writing it)."""
     def build(place: Place) -> list[str]:
         if image is not None:
-            place.write("map.pgm", image)
+            written = place.write("map.pgm", image)
+            if image_size is not None:
+                os.truncate(written, image_size)
         path = place.write("map.yaml", yaml_text) if yaml_text is not None else (
             place.root / "inputs" / "absent.yaml")
         return ["maps", "import", str(path), "--map-set", str(place.work / "maps")]
@@ -778,6 +783,10 @@ SCHEMA_CASES: dict[str, tuple[Callable[[Place], list[str]], tuple[str, ...]]] = 
                                 ("resolution = '0.05'",)),
     "map-image-beyond-the-pixel-limit": (
         map_import(MAP_YAML, b"P5\n100000 100000\n255\n" + bytes(16)), ("MAX_MAP_PIXELS",)),
+    "map-image-beyond-the-byte-limit": (  # a small image with data appended after its pixels
+        map_import(MAP_YAML, b"P5\n4 4\n255\n" + bytes(16),
+                   image_size=limits.MAX_MAP_IMAGE_BYTES + 1),
+        ("map.pgm holds 134217729 bytes", "MAX_MAP_IMAGE_BYTES")),
     # dataset manifests
     "info-manifest-checksum-not-hex": (
         info_of(_manifest_edit(lambda m: m["files"].update({"train.npz": "zz"}))),

@@ -23,7 +23,7 @@ from benchmark.agents import available_agents, get_agent, make_config
 from benchmark.errors import BenchError
 from benchmark.machine import (
     _cgroup_quota,
-    check_count,
+    check_counts,
     choose_parallelism,
     env_threads,
     usable_cores,
@@ -158,14 +158,14 @@ def test_usable_cores_are_the_affinity_capped_by_the_quota(tmp_path):
 
 
 def test_counts_outside_the_cores_are_refused():
-    check_count("--workers", 2, 2)
+    assert check_counts(2, workers=2, threads=None) == 2
     allowed = "allowed: an integer in 1..2, the CPU cores this process may use"
     with pytest.raises(BenchError, match=rf"^--workers = 0; {allowed}$"):
-        check_count("--workers", 0, 2)
+        check_counts(2, workers=0)
     with pytest.raises(BenchError, match=rf"^--threads = 3; {allowed}$"):
-        check_count("--threads", 3, 2)
+        check_counts(2, workers=1, threads=3)
     with pytest.raises(BenchError, match=rf"^--workers = True; {allowed}$"):  # not a count
-        check_count("--workers", True, 2)
+        check_counts(2, workers=True)
 
 
 @pytest.mark.parametrize("value, expected", [("1", 1), ("3", 2), ("64", 2), ("0", None),

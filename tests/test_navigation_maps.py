@@ -2,15 +2,17 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
 import pytest
 from PIL import Image
 
+from benchmark import limits
 from benchmark.errors import BenchError
 from benchmark.navigation.grid import GridSettings, largest_region, quantise
-from benchmark.navigation.maps import FREE, OCCUPIED, UNKNOWN, load_map
+from benchmark.navigation.maps import FREE, OCCUPIED, UNKNOWN, load_map, occupancy_of, read_source
 from benchmark.navigation.procedural import procedural_grids, procedural_map
 
 MAPS = Path(__file__).resolve().parents[2] / "shared" / "maps"
@@ -194,3 +196,30 @@ def test_procedural_maps_are_seeded_and_gmapping_like() -> None:
     assert np.array_equal(grids, procedural_grids(0, 8, 24, GridSettings()))
     for free in grids:
         assert free.mean() >= 0.2 and np.array_equal(largest_region(free), free)
+
+
+def test_a_map_is_read_once_and_decoded_from_what_was_read(tmp_path: Path) -> None:
+    """read_source keeps both files' bytes: the map decodes after the files are gone, so what
+    was checked is what is used (and what `bench maps import` copies)."""
+    Image.fromarray(np.full((3, 5), 254, np.uint8)).save(tmp_path / "m.pgm")
+    (tmp_path / "m.yaml").write_text("image: m.pgm\nresolution: 0.5\n")
+    image_bytes = (tmp_path / "m.pgm").read_bytes()
+    source = read_source(tmp_path / "m.yaml")
+    (tmp_path / "m.pgm").unlink()
+    (tmp_path / "m.yaml").unlink()
+    assert source.image_bytes == image_bytes
+    assert source.document == {"image": "m.pgm", "resolution": 0.5}
+    occupancy = occupancy_of(source)
+    assert occupancy.shape == (3, 5) and occupancy.name == "m"
+    assert (occupancy.classes == FREE).all()
+
+
+def test_an_image_file_beyond_the_byte_limit_is_refused_before_it_is_read(tmp_path: Path) -> None:
+    """A small image with data appended after its pixels: refused from the file's size."""
+    image = tmp_path / "m.pgm"
+    image.write_bytes(b"P5\n4 4\n255\n" + bytes(16))
+    os.truncate(image, limits.MAX_MAP_IMAGE_BYTES + 1)  # sparse: nothing is written
+    (tmp_path / "m.yaml").write_text("image: m.pgm\nresolution: 0.5\n")
+    with pytest.raises(BenchError, match=r"m\.pgm holds 134217729 bytes; allowed: at most "
+                                         r"134217728 \(limit MAX_MAP_IMAGE_BYTES\)"):
+        load_map(tmp_path / "m.yaml")

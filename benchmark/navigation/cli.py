@@ -7,10 +7,14 @@ import argparse
 import os
 import tempfile
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from benchmark.cli_values import output_file, output_folder
+
+if TYPE_CHECKING:
+    from benchmark.navigation.maps import OccupancyMap
 
 DEFAULT_MAP_SET = Path(".bench/maps")
 PREVIEW_SUFFIX = ".preview.png"
@@ -72,12 +76,10 @@ def command_maps(args: argparse.Namespace) -> None:
         _command_plan(args)
 
 
-def preview_picture(yaml_path: Path, cell_size: float) -> tuple[np.ndarray, str]:
+def preview_picture(occupancy: OccupancyMap, cell_size: float) -> tuple[np.ndarray, str]:
     """(RGB picture, one-line summary) of a map: its classes beside its navigation grid."""
     from benchmark.navigation.grid import GridSettings, quantise
-    from benchmark.navigation.maps import load_map
 
-    occupancy = load_map(yaml_path)
     grid = quantise(occupancy, GridSettings(cell_size=cell_size))
     shades = np.array([[250, 250, 250], [20, 20, 20], [160, 160, 170]], dtype=np.uint8)
     left = shades[occupancy.classes]
@@ -100,21 +102,23 @@ def preview_picture(yaml_path: Path, cell_size: float) -> tuple[np.ndarray, str]
 def import_map(yaml_path: Path, map_set: Path, cell_size: float = 0.5,
                show: bool = False) -> str:
     """Copy a map (YAML and image) into the map set and write its preview; returns a line to
-    print. The YAML's image is rewritten to the copied file's bare name."""
+    print. The YAML's image is rewritten to the copied file's bare name. Each file is read
+    once: the bytes checked and decoded are the bytes copied."""
     import yaml
     from PIL import Image
 
-    from benchmark.navigation.maps import read_yaml
+    from benchmark.navigation.maps import occupancy_of, read_source
 
-    settings = read_yaml(yaml_path)
-    picture, summary = preview_picture(yaml_path, cell_size)  # refuses unusable maps first
+    source = read_source(yaml_path)
+    # Decoding refuses unusable maps before anything is written.
+    picture, summary = preview_picture(occupancy_of(source), cell_size)
     map_set.mkdir(parents=True, exist_ok=True)
     name = Path(yaml_path).stem
-    image = settings["image"]
-    raw = yaml.safe_load(Path(yaml_path).read_text())  # read_yaml checked its size
-    raw["image"] = f"{name}{image.suffix.lower()}"
-    _write_atomically(map_set / raw["image"], image.read_bytes())
-    _write_atomically(map_set / f"{name}.yaml", yaml.safe_dump(raw, sort_keys=False).encode())
+    document = dict(source.document)
+    document["image"] = f"{name}{source.settings['image'].suffix.lower()}"
+    _write_atomically(map_set / document["image"], source.image_bytes)
+    _write_atomically(map_set / f"{name}.yaml",
+                      yaml.safe_dump(document, sort_keys=False).encode())
     preview = map_set / f"{name}{PREVIEW_SUFFIX}"
     Image.fromarray(picture).save(preview)
     if show and has_display():

@@ -11,6 +11,7 @@ pixel.
 
 from __future__ import annotations
 
+import io
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -71,12 +72,30 @@ class OccupancyMap:
                 oy + math.sin(yaw) * mx + math.cos(yaw) * my)
 
 
-def read_yaml(path: Path) -> dict[str, Any]:
-    """The map YAML with map_server's defaults filled in, every value checked against
-    schema.MapYaml."""
+@dataclass(frozen=True)
+class MapSource:
+    """A map's two files as read once, checked, and kept: what was checked is what is decoded
+    and what `bench maps import` copies (a second read could find the files changed)."""
+
+    yaml_path: Path
+    document: dict[str, Any]
+    """the YAML mapping as written (its values checked against schema.MapYaml)"""
+    settings: dict[str, Any]
+    """the same with map_server's defaults filled in and ``image`` resolved to a path"""
+    image_bytes: bytes
+
+
+def read_source(path: str | Path) -> MapSource:
+    """Read a map's YAML and its image once, each refused beyond its size limit."""
+    path = Path(path)
+    document = _read_yaml_document(path)
+    settings = _settings(path, schema.validated(schema.MapYaml, document, f"map file {path}"))
+    return MapSource(path, document, settings, _read_image_bytes(settings["image"]))
+
+
+def _read_yaml_document(path: Path) -> Any:
     import yaml
 
-    path = Path(path)
     if not path.is_file():
         raise BenchError(f"map file {path} does not exist")
     try:
@@ -87,7 +106,10 @@ def read_yaml(path: Path) -> dict[str, Any]:
         raise BenchError(f"map file {path} nests deeper than {limits.MAX_NESTING_DEPTH} "
                          "levels (limit MAX_NESTING_DEPTH)") from None
     schema.check_nesting(data, f"map file {path}")
-    values = schema.validated(schema.MapYaml, data, f"map file {path}")
+    return data
+
+
+def _settings(path: Path, values: Any) -> dict[str, Any]:
     image = Path(values.image)
     return {"image": image if image.is_absolute() else path.parent / image,
             "resolution": values.resolution, "origin": values.origin,
@@ -95,15 +117,28 @@ def read_yaml(path: Path) -> dict[str, Any]:
             "occupied_thresh": values.occupied_thresh, "mode": values.mode}
 
 
-def read_image(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
-    """(grey levels (H, W) float64 with colour channels averaged, alpha (H, W) or None)."""
-    from PIL import Image, UnidentifiedImageError
-
-    path = Path(path)
+def _read_image_bytes(path: Path) -> bytes:
     if not path.is_file():
         raise BenchError(f"map image {path} does not exist")
+    size = path.stat().st_size
+    if size > limits.MAX_MAP_IMAGE_BYTES:
+        raise BenchError(f"map image {path} holds {size} bytes; allowed: at most "
+                         f"{limits.MAX_MAP_IMAGE_BYTES} (limit MAX_MAP_IMAGE_BYTES)")
+    with path.open("rb") as stream:  # read at most the limit: the file may grow meanwhile
+        data = stream.read(limits.MAX_MAP_IMAGE_BYTES + 1)
+    if len(data) > limits.MAX_MAP_IMAGE_BYTES:
+        raise BenchError(f"map image {path} grew past {limits.MAX_MAP_IMAGE_BYTES} bytes "
+                         "while it was read (limit MAX_MAP_IMAGE_BYTES)")
+    return data
+
+
+def decode_image(data: bytes, path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    """(grey levels (H, W) float64 with colour channels averaged, alpha (H, W) or None) of the
+    bytes of the image file ``path`` (named in errors)."""
+    from PIL import Image, UnidentifiedImageError
+
     try:
-        with Image.open(path) as image:  # reads the header only: the size comes before pixels
+        with Image.open(io.BytesIO(data)) as image:  # the header only: the size comes first
             if image.format not in IMAGE_FORMATS:
                 raise BenchError(f"map image {path} is {image.format or 'unknown'}; allowed: "
                                  "PGM, PNG")
@@ -172,13 +207,17 @@ def classify(grey: np.ndarray, alpha: np.ndarray | None, settings: dict[str, Any
 
 def load_map(path: str | Path) -> OccupancyMap:
     """Load a map_server map from its YAML file."""
-    path = Path(path)
-    settings = read_yaml(path)
-    grey, alpha = read_image(settings["image"])
+    return occupancy_of(read_source(path))
+
+
+def occupancy_of(source: MapSource) -> OccupancyMap:
+    """The map that ``source``'s files describe."""
+    settings = source.settings
+    grey, alpha = decode_image(source.image_bytes, settings["image"])
     classes, values = classify(grey, alpha, settings)
-    return OccupancyMap(name=path.stem, classes=classes, occupancy=values,
+    return OccupancyMap(name=source.yaml_path.stem, classes=classes, occupancy=values,
                         resolution=settings["resolution"], origin=settings["origin"],
-                        source=str(path))
+                        source=str(source.yaml_path))
 
 
 def _first_line(error: BaseException) -> str:
@@ -186,5 +225,5 @@ def _first_line(error: BaseException) -> str:
     return text.splitlines()[0][:160] if text else type(error).__name__
 
 
-__all__ = ["CLASS_NAMES", "FREE", "OCCUPIED", "UNKNOWN", "OccupancyMap", "classify",
-           "load_map", "read_image", "read_yaml"]
+__all__ = ["CLASS_NAMES", "FREE", "OCCUPIED", "UNKNOWN", "MapSource", "OccupancyMap",
+           "classify", "decode_image", "load_map", "occupancy_of", "read_source"]
