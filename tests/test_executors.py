@@ -324,8 +324,11 @@ def test_slurm_without_slurm_is_one_line(capsys, monkeypatch, suite_file, tmp_pa
 
 
 @pytest.mark.parametrize(("extra", "names"), [
-    (["--executor", "local", "--ray-address", "127.0.0.1:6379"], "--ray-address"),
-    (["--executor", "local", "--shared-dir", "/tmp"], "--shared-dir"),
+    (["--executor", "local", "--ray-address", "127.0.0.1:6379"],
+     "--ray-address is for --executor ray, not local"),
+    # refused as foreign, not as a second work folder beside refused()'s --work-dir
+    (["--executor", "local", "--shared-dir", "/tmp"],
+     "--shared-dir is for --executor ray or slurm, not local"),
     (["--executor", "ray", "--max-retries", "-1"],
      "--max-retries = '-1'; allowed: an integer in 0..100 (limit MAX_RETRIES)"),
     (["--executor", "slurm", "--slurm-time", "0"],

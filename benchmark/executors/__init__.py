@@ -57,8 +57,8 @@ def options_from(args: argparse.Namespace) -> ExecutorOptions:
         raise BenchError(f"--workers is for --executor local; with --executor {args.executor} "
                          "the engine decides how many run at once (Ray: the cluster's "
                          "CPUs; Slurm: --slurm-parallelism)")
+    _check_engine_flags(args)  # first: a --shared-dir given to local is foreign, not misplaced
     work_dir(args)  # a --shared-dir that cannot be the work folder: refused before Ray starts
-    _check_engine_flags(args)
     defaults = ExecutorOptions()
     return ExecutorOptions(
         args.executor, args.ray_address,
