@@ -23,6 +23,7 @@ without an import cycle.
 """
 
 import dataclasses
+import io
 import math
 import types
 import typing
@@ -693,12 +694,26 @@ def check_nesting(value: Any, what: str) -> Any:
 
 
 # --- sizes of files read whole --------------------------------------------------------------
-def read_text(path: Path, what: str) -> str:
-    """The text of a file a user hands in (a suite file, a map YAML), refused beyond
-    MAX_TEXT_FILE_BYTES before a byte is read: it is read whole and parsed, and a parser holds
-    several times the file. OSError and UnicodeDecodeError are the caller's to word."""
+def read_bytes(path: Path, what: str, limit: int, limit_name: str) -> bytes:
+    """The bytes of a file a user hands in, refused beyond ``limit`` (limits.``limit_name``)
+    from its size before a byte is read, and read no further than the limit, so a file that
+    grows meanwhile is refused too. OSError is the caller's to word."""
     size = Path(path).stat().st_size
-    if size > limits.MAX_TEXT_FILE_BYTES:
-        raise BenchError(f"{what} holds {size} bytes; allowed: at most "
-                         f"{limits.MAX_TEXT_FILE_BYTES} (limit MAX_TEXT_FILE_BYTES)")
-    return Path(path).read_text()
+    if size > limit:
+        raise BenchError(f"{what} holds {size} bytes; allowed: at most {limit} "
+                         f"(limit {limit_name})")
+    with Path(path).open("rb") as stream:
+        data = stream.read(limit + 1)
+    if len(data) > limit:
+        raise BenchError(f"{what} grew past {limit} bytes while it was read "
+                         f"(limit {limit_name})")
+    return data
+
+
+def read_text(path: Path, what: str) -> str:
+    """The text of a file a user hands in (a suite file, a map YAML), within
+    MAX_TEXT_FILE_BYTES (``read_bytes``): it is read whole and parsed, and a parser holds
+    several times the file. Decoded as Path.read_text decodes (the locale's encoding,
+    universal newlines). OSError and UnicodeDecodeError are the caller's to word."""
+    data = read_bytes(path, what, limits.MAX_TEXT_FILE_BYTES, "MAX_TEXT_FILE_BYTES")
+    return io.TextIOWrapper(io.BytesIO(data)).read()

@@ -113,7 +113,7 @@ def import_map(yaml_path: Path, map_set: Path, cell_size: float = 0.5,
     # Decoding refuses unusable maps before anything is written.
     picture, summary = preview_picture(occupancy_of(source), cell_size)
     map_set.mkdir(parents=True, exist_ok=True)
-    name = Path(yaml_path).stem
+    name = source.yaml_path.stem
     document = dict(source.document)
     document["image"] = f"{name}{source.settings['image'].suffix.lower()}"
     _write_atomically(map_set / document["image"], source.image_bytes)

@@ -120,16 +120,8 @@ def _settings(path: Path, values: Any) -> dict[str, Any]:
 def _read_image_bytes(path: Path) -> bytes:
     if not path.is_file():
         raise BenchError(f"map image {path} does not exist")
-    size = path.stat().st_size
-    if size > limits.MAX_MAP_IMAGE_BYTES:
-        raise BenchError(f"map image {path} holds {size} bytes; allowed: at most "
-                         f"{limits.MAX_MAP_IMAGE_BYTES} (limit MAX_MAP_IMAGE_BYTES)")
-    with path.open("rb") as stream:  # read at most the limit: the file may grow meanwhile
-        data = stream.read(limits.MAX_MAP_IMAGE_BYTES + 1)
-    if len(data) > limits.MAX_MAP_IMAGE_BYTES:
-        raise BenchError(f"map image {path} grew past {limits.MAX_MAP_IMAGE_BYTES} bytes "
-                         "while it was read (limit MAX_MAP_IMAGE_BYTES)")
-    return data
+    return schema.read_bytes(path, f"map image {path}", limits.MAX_MAP_IMAGE_BYTES,
+                             "MAX_MAP_IMAGE_BYTES")
 
 
 def decode_image(data: bytes, path: Path) -> tuple[np.ndarray, np.ndarray | None]:
