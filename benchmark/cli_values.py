@@ -95,12 +95,16 @@ def unwritable(path: Path, folder: bool) -> str | None:
     return None
 
 
-def _writable(kind: str, folder: bool) -> Callable[[str], Path]:
+def _writable(kind: str, folder: bool, suffix: str | None = None) -> Callable[[str], Path]:
     def parse(text: str) -> Path:
         path = Path(non_empty(text))
         reason = unwritable(path, folder)
         if reason:
             raise argparse.ArgumentTypeError(f"{kind} {text!r:.80} cannot be written: {reason}")
+        if suffix is not None and path.suffix.lower() != suffix:
+            raise argparse.ArgumentTypeError(
+                f"{kind} {text!r:.80} does not end in {suffix}: the file written is "
+                f"{suffix[1:].upper()}")
         return path
 
     return parse
@@ -110,6 +114,8 @@ output_folder = _writable("folder", folder=True)
 """a folder the command writes into (made if absent)"""
 output_file = _writable("file", folder=False)
 """a file the command writes (its folder made if absent)"""
+output_png = _writable("picture", folder=False, suffix=".png")
+"""a PNG picture the command writes (its folder made if absent)"""
 
 
 def non_empty(text: str) -> str:

@@ -30,7 +30,7 @@ from benchmark.data.stats import (
     format_table,
     pool_expert_statistics,
 )
-from benchmark.storage import scratch_directory
+from benchmark.storage import scratch_directory, write_whole
 
 ENV_ID = "SkillBench/CraftWorld-v0"
 BATCH_SIZES = (1, 4, 16, 64, 256, 1024, 4096)
@@ -246,9 +246,7 @@ def perf_env(output: Path | None, quick: bool = False) -> dict:
     }
     print(format_report(report))
     if output is not None:
-        output = Path(output)
-        output.parent.mkdir(parents=True, exist_ok=True)
-        output.write_text(json.dumps(report, indent=2))
+        write_whole(Path(output), lambda scratch: scratch.write_text(json.dumps(report, indent=2)))
     return report
 
 

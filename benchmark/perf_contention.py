@@ -26,7 +26,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from benchmark.errors import BenchError
-from benchmark.storage import scratch_directory
+from benchmark.storage import scratch_directory, write_whole
 
 POLICIES = ("PASSIVE", "ACTIVE")
 SCENARIOS = {
@@ -158,8 +158,7 @@ def perf_contention(output: Path | None, scenarios: list[str], policies: list[st
     if passive:
         report["median_passive_ratio"] = statistics.median(passive)
     if output is not None:
-        output.parent.mkdir(parents=True, exist_ok=True)
-        output.write_text(json.dumps(report, indent=2))
+        write_whole(Path(output), lambda scratch: scratch.write_text(json.dumps(report, indent=2)))
     return report
 
 

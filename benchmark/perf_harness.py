@@ -24,7 +24,7 @@ from benchmark.agents import Agent, available_agents, get_agent, make_config
 from benchmark.data.batches import BatchSampler, observation_shape
 from benchmark.data.dataset import CraftDataset, DatasetConfig, make_dataset
 from benchmark.protocols import PROTOCOLS, EvalSettings, run_protocol
-from benchmark.storage import scratch_directory
+from benchmark.storage import scratch_directory, write_whole
 from benchmark.training import resolve_precision, step_in_precision, step_rng
 
 PAPER_PROTOCOLS = [PROTOCOLS[name] for name in ("4-skills", "8-skills", "16-skills", "1,1", "2,2",
@@ -336,8 +336,8 @@ def _table(title: str, rows: list[dict]) -> None:
 def _save(report: dict, output: Path | None) -> None:
     if output is None:
         return
-    output.parent.mkdir(parents=True, exist_ok=True)
-    output.write_text(json.dumps(report, indent=2, default=float))
+    write_whole(output, lambda scratch: scratch.write_text(json.dumps(report, indent=2,
+                                                                       default=float)))
 
 
 __all__ = ["measured_precisions", "perf_eval", "perf_train"]

@@ -94,7 +94,8 @@ def remove_abandoned(folder: Path, target_name: str = "*") -> int:
     if not folder.is_dir():
         return 0
     removed = 0
-    for scratch in folder.glob(f".{target_name}{_SCRATCH_MARK}*~*~*"):
+    name = target_name if target_name == "*" else glob.escape(target_name)
+    for scratch in folder.glob(f".{name}{_SCRATCH_MARK}*~*~*"):
         if _abandoned(scratch):
             _remove_scratch(scratch)
             removed += 1
@@ -205,17 +206,70 @@ def create_once(path: Path, create: Callable[[Path], None],
     with folder_lock(path.parent):
         if made(path):
             return False  # another process made it while this one waited
-        try:
-            scratch = new_scratch_file(path)
-            os.chmod(scratch, 0o666 & ~_umask())  # as a plain open() would have made it
-            create(scratch)
-            os.replace(scratch, path)
-        finally:
-            # On a failure the scratch and its journal (companions share the prefix); after
-            # the rename, a journal that outlived its database, if any.
-            remove_own_scratch(path)
-        _sync_folder(path.parent)
+        _write_through_scratch(path, create)
     return True
+
+
+def write_whole(path: Path, write: Callable[[Path], None]) -> Path:
+    """Write the file ``path`` with ``write(scratch)``: the scratch (beside ``path``, with its
+    suffix, so that a writer that reads the format from the name still can) is renamed over
+    ``path`` once written. A kill at any moment leaves the old file or the new one, never half
+    of one; a SIGKILL's scratch is removed by the next write of ``path``. Its folder is made
+    if absent. Every file a command writes where its user said goes through here."""
+    path = Path(path)
+    make_folder(path.parent)
+    _write_through_scratch(path, write)
+    return path
+
+
+def _write_through_scratch(path: Path, write: Callable[[Path], None]) -> None:
+    try:
+        scratch = new_scratch_file(path, path.suffix)
+        os.chmod(scratch, 0o666 & ~_umask())  # as a plain open() would have made it
+        write(scratch)
+        os.replace(scratch, path)
+    finally:
+        # On a failure the scratch and its journal (companions share the prefix); after
+        # the rename, a journal that outlived its database, if any.
+        remove_own_scratch(path)
+    _sync_folder(path.parent)
+
+
+def check_placeable(folder: Path, names: tuple[str, ...]) -> None:
+    """Refuse, in one line, when a folder stands where one of ``names`` would go in ``folder``
+    (a rename cannot replace it, nor an unlink remove it): checked before work starts."""
+    for name in names:
+        path = Path(folder) / name
+        if path.is_dir() and not path.is_symlink():
+            raise BenchError(f"cannot write {path}: a folder of that name is in the way")
+
+
+def place_files(files: list[Path], folder: Path, owned: tuple[str, ...] = ()) -> list[Path]:
+    """Copy ``files`` into ``folder`` as one set: each is first copied beside its place under
+    a scratch name (the same file system, so that a rename moves it), then all are renamed in,
+    and the files named in ``owned`` that the new set lacks removed, with SIGINT and SIGTERM
+    held back. So the folder holds the old set or the new one, not a mixture; only a SIGKILL
+    in the microseconds of the renames could split them. Other files in ``folder`` are left
+    alone. Returns the placed paths."""
+    folder = make_folder(folder)
+    names = [Path(path).name for path in files]
+    check_placeable(folder, (*names, *owned))
+    staging = folder / "bench-files"  # the scratch folder's name: .bench-files.tmp~...
+    remove_abandoned(folder, staging.name)
+    try:
+        scratch = Path(tempfile.mkdtemp(prefix=scratch_prefix(staging), dir=folder))
+        for path, name in zip(files, names, strict=True):
+            shutil.copyfile(path, scratch / name)
+        with signals_deferred():
+            for name in sorted(set(owned) - set(names)):
+                (folder / name).unlink(missing_ok=True)
+            for name in names:
+                os.replace(scratch / name, folder / name)
+            scratch.rmdir()  # inside the block: a held SIGTERM may end the process at its end
+    finally:
+        remove_own_scratch(staging)
+    _sync_folder(folder)
+    return [folder / name for name in names]
 
 
 def _umask() -> int:

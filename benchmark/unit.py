@@ -33,7 +33,7 @@ from benchmark.environments import DataConfig
 from benchmark.errors import BenchError
 from benchmark.planning import Environment, Unit, environment
 from benchmark.protocols import imitation_accuracy
-from benchmark.storage import scratch_directory
+from benchmark.storage import scratch_directory, write_whole
 from benchmark.suites import Preset, Suite
 from benchmark.tracking import UnitSink
 from benchmark.tracking.layout import (
@@ -293,8 +293,9 @@ def _keep_checkpoint_once(checkpoint: Path, run_id: str) -> None:
     if not checkpoint.is_file():
         return
     pointer = checkpoint.with_suffix(CHECKPOINT_POINTER)
-    pointer.write_text(f"the checkpoint of this finished unit is artifact checkpoint.pt of "
-                       f"MLflow run {run_id}\n")
+    text = (f"the checkpoint of this finished unit is artifact checkpoint.pt of MLflow run "
+            f"{run_id}\n")
+    write_whole(pointer, lambda scratch: scratch.write_text(text))
     checkpoint.unlink()
 
 

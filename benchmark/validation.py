@@ -34,7 +34,7 @@ from benchmark.data.generate import DemoBlock
 from benchmark.errors import BenchError
 from benchmark.navigation.core import step_cap
 from benchmark.navigation.episodes import navigation_rollout
-from benchmark.storage import scratch_directory
+from benchmark.storage import scratch_directory, write_whole
 from benchmark.training import VALIDATION_SCORE, TrainSettings, Validation
 
 VALIDATION_PURPOSE = 3
@@ -181,9 +181,9 @@ def keep_best_once(checkpoint: Path, run_id: str) -> None:
     best = best_checkpoint(checkpoint)
     if not best.is_file():
         return
-    best.with_suffix(".pt.txt").write_text(
-        f"the best validated weights of this finished unit are artifact {BEST_ARTIFACT} of "
-        f"MLflow run {run_id}\n")
+    text = (f"the best validated weights of this finished unit are artifact {BEST_ARTIFACT} "
+            f"of MLflow run {run_id}\n")
+    write_whole(best.with_suffix(".pt.txt"), lambda scratch: scratch.write_text(text))
     best.unlink()
 
 

@@ -16,7 +16,7 @@ from benchmark import schema
 from benchmark.cli_values import unwritable
 from benchmark.errors import BenchError
 from benchmark.protocols import slug
-from benchmark.storage import scratch_directory
+from benchmark.storage import check_placeable, place_files, scratch_directory
 from benchmark.tracking import Tracker
 from benchmark.tracking.layout import report_experiment_name
 from benchmark.tracking.records import REPORT_RUN_TAG
@@ -41,6 +41,12 @@ from reports.tables import (
 
 REPORT_KIND = "report"
 MARKDOWN, LATEX, CELLS, AGGREGATES = "report.md", "table.tex", "cells.csv", "aggregates.csv"
+RECONSTRUCTION = "reconstruction.png"
+PLOTS = ("success-vs-skills.png", "success.png", "episode-length.png", "training-curves.png",
+         "separation-curves.png")
+# Every name a report may write: a new report removes those it does not write, so that no
+# figure of an older report stays beside the new tables.
+OUTPUTS = (MARKDOWN, LATEX, CELLS, AGGREGATES, *PLOTS, RECONSTRUCTION)
 
 
 def _suite_agents(suite: str) -> list[str]:
@@ -91,12 +97,13 @@ def _save_figures(report: Report, tracker: Tracker, results: SuiteResults,
                   folder: Path) -> list[str]:
     curves = {term: training_curves(tracker, results, term) for term in figures.LOSS_TERMS}
     split = {term: training_curves(tracker, results, term) for term in figures.SEPARATION_TERMS}
-    drawn = {"success-vs-skills.png": figures.success_by_skills(report),
-             "success.png": figures.success_by_protocol(report),
-             "episode-length.png": figures.episode_lengths(report),
-             "training-curves.png": figures.training_curves(curves, report.agents),
-             "separation-curves.png": figures.separation_curves(split, report.agents,
-                                                                separation_references(results))}
+    drawn = dict(zip(PLOTS, (figures.success_by_skills(report),
+                             figures.success_by_protocol(report),
+                             figures.episode_lengths(report),
+                             figures.training_curves(curves, report.agents),
+                             figures.separation_curves(split, report.agents,
+                                                       separation_references(results))),
+                     strict=True))
     names = []
     for name, figure in drawn.items():
         if figure is None:
@@ -109,9 +116,9 @@ def _save_figures(report: Report, tracker: Tracker, results: SuiteResults,
         path, run = found
         figure = figures.reconstruction(plt.imread(path), run.data.tags["agent"],
                                         int(run.data.tags["seed"]), run.info.run_id)
-        figure.savefig(folder / "reconstruction.png", dpi=100)
+        figure.savefig(folder / RECONSTRUCTION, dpi=100)
         plt.close(figure)
-        names.append("reconstruction.png")
+        names.append(RECONSTRUCTION)
     shutil.rmtree(folder / "downloads", ignore_errors=True)
     return names
 
@@ -174,6 +181,7 @@ def make_report(suite: str, out: Path, tracking_uri: str | None = None,
     reason = unwritable(Path(out), folder=True)
     if reason:  # before anything is read or logged: a report run without its folder misleads
         raise BenchError(f"--out {out} cannot be written: {reason}")
+    check_placeable(Path(out), OUTPUTS)
     tracker = open_store(tracking_uri)
     results = load_results(tracker, suite, preset, _suite_agents(suite), progress)
     agents = list(dict.fromkeys(results.runs_table["agent"]))
@@ -183,15 +191,13 @@ def make_report(suite: str, out: Path, tracking_uri: str | None = None,
                           results.runs_table, agents, reps, seed)
     report.provenance = provenance(results)
     out = Path(out)
-    # Built in a scratch folder and copied at the end: a failure leaves the folder untouched.
+    # Built in a scratch folder and placed at the end as one set: a failure or a kill leaves
+    # the folder as it was, and a finished report leaves no file of an older one beside it.
     with scratch_directory() as scratch:
         folder = Path(scratch)
         report.figures = _save_figures(report, tracker, results, folder)
         write_report(report, folder)
         run_id = (_log_report_run(tracker, report, folder, results.parents)
                   if log_run else None)
-        out.mkdir(parents=True, exist_ok=True)
-        written = []
-        for path in sorted(folder.iterdir()):
-            written.append(Path(shutil.copy(path, out / path.name)))
+        written = place_files(sorted(folder.iterdir()), out, OUTPUTS)
     return report, written, run_id

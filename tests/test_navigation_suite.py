@@ -249,6 +249,10 @@ def test_plan_command_and_its_bad_input(tmp_path, capsys, untrained_checkpoint) 
         _one_line_error(code, err, "outside the map")
     code, _, err = _bench(capsys, *base, "--pose", "1,2,3,4", "--goal", "1,2")
     _one_line_error(code, err, "X,Y")
+    code, _, err = _bench(capsys, *base, "--pose={},{}".format(*pose),
+                          "--goal={},{}".format(*goal), "--picture", str(tmp_path / "plan.jpg"))
+    _one_line_error(code, err, "does not end in .png: the file written is PNG")
+    assert not (tmp_path / "plan.jpg").exists()
     code, _, err = _bench(capsys, "maps", "plan", "--map", str(map_file), "--checkpoint",
                           str(tmp_path / "none.pt"), "--pose", "1,1", "--goal", "2,2")
     _one_line_error(code, err, "no checkpoint file")

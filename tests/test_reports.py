@@ -90,6 +90,40 @@ def test_report_command_line(smoke_store, tmp_path, capsys):
     assert (out / "report.md").is_file()
 
 
+@pytest.mark.slow
+def test_a_new_report_replaces_the_old_one_whole(smoke_store, tmp_path):
+    """A figure the new report does not draw (no SKILL run: no split) goes with the old report;
+    a file of the user's stays; no scratch is left in the folder."""
+    out = tmp_path / "out"
+    out.mkdir()
+    for name in ("separation-curves.png", "report.md", "notes.txt"):
+        (out / name).write_text("from an older report")
+    _, written, _ = make_report("sota", out, smoke_store, reps=200, log_run=False,
+                                progress=False)
+    assert sorted(out.iterdir()) == sorted([*written, out / "notes.txt"])
+    assert "separation-curves.png" not in {path.name for path in written}
+    assert (out / "notes.txt").read_text() == "from an older report"
+    assert (out / "report.md").read_text().startswith("# Table III")
+
+
+@pytest.mark.slow
+def test_a_folder_where_a_report_file_goes_is_refused_before_work(smoke_store, tmp_path,
+                                                                   capsys):
+    out = tmp_path / "out"
+    (out / "success.png").mkdir(parents=True)
+    before = len(MlflowClient(smoke_store).search_runs(
+        [e.experiment_id for e in MlflowClient(smoke_store).search_experiments()]))
+    code = cli.main(["report", "--suite", "sota", "--tracking-uri", smoke_store, "--out",
+                     str(out), "--no-progress"])
+    error = capsys.readouterr().err
+    assert code == 2 and error.count("\n") == 1
+    assert error == (f"error: cannot write {out / 'success.png'}: a folder of that name is in "
+                     "the way\n")
+    assert [path.name for path in out.iterdir()] == ["success.png"]
+    assert len(MlflowClient(smoke_store).search_runs(
+        [e.experiment_id for e in MlflowClient(smoke_store).search_experiments()])) == before
+
+
 @pytest.mark.parametrize("case", ["no runs", "no store", "bad preset", "few reps"])
 @pytest.mark.slow
 def test_bad_report_input_is_one_line_and_writes_nothing(case, smoke_store, tmp_path, capsys):

@@ -17,9 +17,11 @@ from benchmark.storage import (
     check_files,
     confined_name,
     create_once,
+    place_files,
     scratch_directory,
     sha256,
     signals_deferred,
+    write_whole,
 )
 
 
@@ -147,3 +149,104 @@ def test_an_interrupt_just_after_the_scratch_is_made_leaves_none(write, tmp_path
             with building(tmp_path / "data"):
                 pass
     assert sorted(path.name for path in tmp_path.iterdir()) == []
+
+
+# --- files written where the user said ----------------------------------------------------------
+def test_write_whole_replaces_a_file_and_leaves_no_scratch(tmp_path):
+    target = tmp_path / "out" / "perf.json"
+    write_whole(target, lambda scratch: scratch.write_text("old"))
+    write_whole(target, lambda scratch: scratch.write_text("new"))
+    assert target.read_text() == "new" and sorted(target.parent.iterdir()) == [target]
+    mask = os.umask(0o022)
+    os.umask(mask)
+    assert target.stat().st_mode & 0o777 == 0o666 & ~mask  # as a plain open() makes it
+
+    def fails(scratch: Path) -> None:
+        scratch.write_text("ha")
+        raise RuntimeError("disk full")
+
+    with pytest.raises(RuntimeError):
+        write_whole(target, fails)
+    assert target.read_text() == "new" and sorted(target.parent.iterdir()) == [target]
+
+
+def test_write_whole_keeps_the_suffix_and_sweeps_a_dead_writers_scratch(tmp_path):
+    target = tmp_path / "plan[1].png"  # a glob character in the name
+    left = tmp_path / f".{target.name}.tmp~{machine()}~{dead_pid()}~abc.png"
+    left.write_bytes(b"half a picture")
+    seen = []
+    write_whole(target, lambda scratch: seen.append(scratch.suffix) or scratch.write_text("x"))
+    assert seen == [".png"] and sorted(tmp_path.iterdir()) == [target]
+
+
+def _fill(folder: Path, files: dict[str, str]) -> list[Path]:
+    folder.mkdir(parents=True, exist_ok=True)
+    for name, text in files.items():
+        (folder / name).write_text(text)
+    return [folder / name for name in files]
+
+
+def test_placed_files_replace_the_old_set_and_leave_foreign_files(tmp_path):
+    out = tmp_path / "out"
+    _fill(out, {"report.md": "old", "separation.png": "old", "notes.txt": "mine"})
+    new = _fill(tmp_path / "new", {"report.md": "new", "cells.csv": "new"})
+    placed = place_files(new, out, ("report.md", "cells.csv", "separation.png"))
+    assert placed == [out / "report.md", out / "cells.csv"]
+    assert {path.name: path.read_text() for path in out.iterdir()} == {
+        "report.md": "new", "cells.csv": "new", "notes.txt": "mine"}
+
+
+def test_a_placement_that_fails_leaves_the_folder_as_it_was(tmp_path):
+    out = tmp_path / "out"
+    _fill(out, {"report.md": "old", "cells.csv": "old"})
+    new = _fill(tmp_path / "new", {"report.md": "new"})
+    with pytest.raises(FileNotFoundError):
+        place_files([*new, tmp_path / "new" / "absent.csv"], out, ("cells.csv",))
+    assert {path.name: path.read_text() for path in out.iterdir()} == {
+        "report.md": "old", "cells.csv": "old"}
+    (out / "table.tex").mkdir()
+    with pytest.raises(BenchError, match=r"table.tex: a folder of that name is in the way"):
+        place_files(new, out, ("table.tex",))
+    assert (out / "report.md").read_text() == "old"
+
+
+_PLACING_CHILD = """
+import os, sys, time
+from pathlib import Path
+from benchmark import storage
+moment = sys.argv[1]
+copy, replace = storage.shutil.copyfile, storage.os.replace
+def paused(real, wanted):
+    def call(*args):
+        real(*args)
+        if moment == wanted:
+            print("paused", flush=True)
+            time.sleep(float(sys.argv[2]))
+    return call
+storage.shutil.copyfile = paused(copy, "staging")
+storage.os.replace = paused(replace, "placing")
+new = sorted(Path("new").iterdir())
+storage.place_files(new, Path("out"), ("a.csv", "b.csv", "c.csv"))
+"""
+
+
+@pytest.mark.parametrize(("moment", "signum", "expected"), [
+    ("staging", signal.SIGKILL, "old"),   # killed while copying: the old set, untouched
+    ("placing", signal.SIGTERM, "new"),   # SIGTERM between renames: held until all are in
+    ("placing", signal.SIGINT, "new"),
+])
+def test_a_kill_during_placement_leaves_one_whole_set(moment, signum, expected, tmp_path):
+    _fill(tmp_path / "out", {"a.csv": "old", "b.csv": "old", "c.csv": "old"})
+    _fill(tmp_path / "new", {"a.csv": "new", "b.csv": "new", "c.csv": "new"})
+    root = Path(__file__).resolve().parents[1]
+    child = subprocess.Popen([sys.executable, "-c", _PLACING_CHILD, moment, "1"],
+                             cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                             text=True, env={**os.environ, "PYTHONPATH": str(root)})
+    assert child.stdout.readline() == "paused\n"
+    child.send_signal(signum)
+    assert child.wait(timeout=30) != 0
+    out = tmp_path / "out"
+    if signum == signal.SIGKILL:  # its scratch stays until the next placement sweeps it
+        place_files([], out)
+    assert {path.name: path.read_text() for path in out.iterdir()} == dict.fromkeys(
+        ("a.csv", "b.csv", "c.csv"), expected)

@@ -5,13 +5,13 @@ from __future__ import annotations
 
 import argparse
 import os
-import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
-from benchmark.cli_values import output_file, output_folder
+from benchmark.cli_values import output_folder, output_png
+from benchmark.storage import write_whole
 
 if TYPE_CHECKING:
     from benchmark.navigation.maps import OccupancyMap
@@ -58,7 +58,7 @@ def register(commands: argparse._SubParsersAction) -> None:
     route.add_argument("--cell-size", type=float, default=0.5,
                        help="metres per cell for --checkpoint (a run records its own)")
     route.add_argument("--tracking-uri", help="MLflow store (default sqlite:///mlflow.db)")
-    route.add_argument("--picture", type=output_file,
+    route.add_argument("--picture", type=output_png,
                        help="write a PNG of the window in metres: the agent's planned path "
                        "beside the shortest one")
 
@@ -112,15 +112,15 @@ def import_map(yaml_path: Path, map_set: Path, cell_size: float = 0.5,
     source = read_source(yaml_path)
     # Decoding refuses unusable maps before anything is written.
     picture, summary = preview_picture(occupancy_of(source), cell_size)
-    map_set.mkdir(parents=True, exist_ok=True)
     name = source.yaml_path.stem
     document = dict(source.document)
     document["image"] = f"{name}{source.settings['image'].suffix.lower()}"
-    _write_atomically(map_set / document["image"], source.image_bytes)
-    _write_atomically(map_set / f"{name}.yaml",
-                      yaml.safe_dump(document, sort_keys=False).encode())
-    preview = map_set / f"{name}{PREVIEW_SUFFIX}"
-    Image.fromarray(picture).save(preview)
+    write_whole(map_set / document["image"],
+                lambda scratch: scratch.write_bytes(source.image_bytes))
+    text = yaml.safe_dump(document, sort_keys=False)
+    write_whole(map_set / f"{name}.yaml", lambda scratch: scratch.write_text(text))
+    preview = write_whole(map_set / f"{name}{PREVIEW_SUFFIX}",
+                          lambda scratch: Image.fromarray(picture).save(scratch, format="PNG"))
     if show and has_display():
         Image.fromarray(picture).show()
     elif show:
@@ -138,17 +138,6 @@ def has_display() -> bool:
     if sys.platform in ("darwin", "win32"):
         return True
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
-
-
-def _write_atomically(path: Path, data: bytes) -> None:
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(handle, "wb") as file:
-            file.write(data)
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
 
 
 def _command_plan(args: argparse.Namespace) -> None:
@@ -241,7 +230,7 @@ def _save_plan_picture(picture: Path, result, size: int) -> None:
     import matplotlib.pyplot as plt
 
     figure = plan_figure(result, size)
-    figure.savefig(picture, dpi=110)
+    write_whole(picture, lambda scratch: figure.savefig(scratch, dpi=110, format="png"))
     plt.close(figure)
     print(f"picture {picture}")
 
