@@ -146,6 +146,7 @@ def write_report(report: Report, folder: Path) -> list[Path]:
 
 def _log_report_run(tracker: Tracker, report: Report, folder: Path, parents: list) -> str:
     experiment = tracker.experiment(report_experiment_name(report.spec.suite))
+    tracker.fail_stale_runs(experiment)  # a report killed by SIGKILL: FAILED, not RUNNING
     tags = {"skill_bench.kind": REPORT_KIND, "suite": report.spec.suite,
             "preset": report.preset,
             "skill_bench.suite_runs": ",".join(p.info.run_id for p in parents)}

@@ -8,6 +8,8 @@ from __future__ import annotations
 import dataclasses
 import os
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -104,6 +106,24 @@ def test_a_new_report_replaces_the_old_one_whole(smoke_store, tmp_path):
     assert "separation-curves.png" not in {path.name for path in written}
     assert (out / "notes.txt").read_text() == "from an older report"
     assert (out / "report.md").read_text().startswith("# Table III")
+
+
+@pytest.mark.slow
+def test_a_report_run_left_running_by_a_killed_report_is_failed_by_the_next(smoke_store,
+                                                                            tmp_path):
+    from benchmark.claims import HEARTBEAT_TAG, OWNER_TAG, machine
+    from benchmark.tracking.layout import report_experiment_name
+
+    ended = subprocess.Popen([sys.executable, "-c", "pass"])
+    ended.wait()
+    tracker = Tracker(smoke_store)
+    experiment = tracker.experiment(report_experiment_name("sota"))
+    orphan = MlflowClient(smoke_store).create_run(experiment, tags={
+        OWNER_TAG: f"{machine()}/{ended.pid}/1", HEARTBEAT_TAG: "0"}).info.run_id
+    _, _, run_id = make_report("sota", tmp_path / "out", smoke_store, reps=200, progress=False)
+    client = MlflowClient(smoke_store)
+    assert client.get_run(orphan).info.status == "FAILED"
+    assert client.get_run(run_id).info.status == "FINISHED"
 
 
 @pytest.mark.slow
