@@ -158,13 +158,23 @@ def _read_episodes(tracker: Tracker, run, scratch: Path) -> pd.DataFrame:
     return table.assign(agent=run.data.tags["agent"], seed=int(run.data.tags["seed"]))
 
 
+PARTNER_DISTANCES = tuple(f"{part}_part_to_{partner}_partner" for part in ("skill", "knowledge")
+                          for partner in ("skill", "knowledge"))
+"""the partner distances a SKILL step logs (metrics/partner_distance_NAME), in table order"""
+
 ANALYSIS_COLUMNS = {
     "probe_skill": "analysis/probe_accuracy_skill",
     "probe_knowledge": "analysis/probe_accuracy_knowledge",
     "probe_chance": "analysis/chance_accuracy",
     "reconstruction_ratio": "analysis/reconstruction_ratio_skill_to_knowledge",
+    # Appended, so that the columns above keep their bootstrap streams (reports.tables).
+    "probe_skill_unstandardised": "analysis/probe_accuracy_skill_unstandardised",
+    "probe_knowledge_unstandardised": "analysis/probe_accuracy_knowledge_unstandardised",
+    "ratio_ceiling": "analysis/ceiling_reconstruction_ratio_skill_to_knowledge",
+    **{f"distance_{name}": f"metrics/partner_distance_{name}" for name in PARTNER_DISTANCES},
 }
-"""runs-table column -> the disentanglement analysis's metric (SKILL runs only)."""
+"""runs-table column -> the run's measure of its split (SKILL runs only): the analysis's
+metrics, its hand-built ceiling, and the partner distances at the last logged train step."""
 
 METRIC_COLUMNS = {
     "imitation_accuracy": IMITATION_ACCURACY,

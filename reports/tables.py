@@ -34,7 +34,7 @@ from reports.paper import (
     PaperRow,
     PaperTable,
 )
-from reports.store import ANALYSIS_COLUMNS
+from reports.store import ANALYSIS_COLUMNS, PARTNER_DISTANCES
 
 
 @dataclass(frozen=True)
@@ -89,7 +89,7 @@ class AgentSummary:
     eval_seconds: float
     samples_per_second: float
     analysis: dict[str, Interval] = field(default_factory=dict)
-    """the disentanglement analysis's ANALYSIS_COLUMNS, mean over the seeds that ran it"""
+    """the split's ANALYSIS_COLUMNS, mean over the seeds that logged each"""
 
 
 @dataclass(frozen=True)
@@ -294,7 +294,7 @@ def improvement_rows(report: Report) -> tuple[list[str], list[list[str]]]:
 def disentanglement_rows(report: Report) -> tuple[list[str], list[list[str]]]:
     """(header, rows) of the analysis table: agents that ran it, then the paper's figures."""
     header = ["agent", "seeds", "probe, skill part %", "probe, knowledge part %", "chance %",
-              "reconstruction ratio, skill / knowledge"]
+              "reconstruction ratio, skill / knowledge", "ratio of a perfect split (ceiling)"]
     rows = []
     for s in report.summaries.values():
         if not s.analysis:
@@ -303,12 +303,33 @@ def disentanglement_rows(report: Report) -> tuple[list[str], list[list[str]]]:
         rows.append([s.agent, str(s.seeds),
                      *(_interval(part(column, NAN_INTERVAL), 100)
                        for column in ("probe_skill", "probe_knowledge", "probe_chance")),
-                     _interval(part("reconstruction_ratio", NAN_INTERVAL), 1, digits=2)])
+                     *(_interval(part(column, NAN_INTERVAL), 1, digits=2)
+                       for column in ("reconstruction_ratio", "ratio_ceiling"))])
     paper = report.spec.paper.disentanglement if report.spec.paper else None
     if rows and paper:
         rows.append(["paper (section IV-B)", "-", _published(paper.probe_skill),
                      _published(paper.probe_knowledge), "-",
-                     f"about {paper.reconstruction_ratio:.0f}"])
+                     f"about {paper.reconstruction_ratio:.0f}", "-"])
+    return header, rows
+
+
+def separation_rows(report: Report) -> tuple[list[str], list[list[str]]]:
+    """(header, rows) beside the analysis table: the probes without per-dimension
+    standardisation and the partner distances, for the agents that logged them."""
+    probes = ("probe_skill_unstandardised", "probe_knowledge_unstandardised")
+    distances = tuple(f"distance_{name}" for name in PARTNER_DISTANCES)
+    header = ["agent", "probe unstandardised, skill part %",
+              "probe unstandardised, knowledge part %",
+              *(name.replace("_part_to_", " part to ").replace("_partner", " partner")
+                for name in PARTNER_DISTANCES)]
+    rows = []
+    for s in report.summaries.values():
+        if not any(column in s.analysis for column in (*probes, *distances)):
+            continue
+        part = s.analysis.get
+        rows.append([s.agent, *(_interval(part(column, NAN_INTERVAL), 100) for column in probes),
+                     *(_interval(part(column, NAN_INTERVAL), 1, digits=2)
+                       for column in distances)])
     return header, rows
 
 
@@ -353,8 +374,17 @@ def to_markdown(report: Report) -> str:
                   "encoder frozen, a probe recovers the task label from each part of the latent "
                   "on held-out embeddings, and a decoder per part reconstructs the frames. A "
                   "ratio above 1 means the knowledge part reconstructs the world better than "
-                  "the skill part. Mean over seeds [bootstrap over seeds].", ""]
+                  "the skill part. The ceiling: the same probes and decoders on a hand-built, "
+                  "perfectly split encoder of the same frames (the largest ratio this analysis "
+                  "can show). Mean over seeds [bootstrap over seeds].", ""]
         lines += _markdown_table(analysis_header, analysis_rows)
+    separation_header, separation = separation_rows(report)
+    if separation:
+        lines += ["", "The same runs: the probes without per-dimension standardisation, and "
+                  "the partner distances at the last logged train step (a part's distance "
+                  "to the partner over its distance to a random sample, 32 samples: 1 is no "
+                  "closer than a stranger; a split has each part near its own partner).", ""]
+        lines += _markdown_table(separation_header, separation)
     if report.provenance:
         lines += ["", "## Provenance", ""]
         lines += [f"- {key}: {value}" for key, value in report.provenance.items()]

@@ -259,7 +259,20 @@ def test_disentanglement_table_lists_the_runs_that_ran_the_analysis():
     assert "| skill | 3 | 95.0 [" in section and "| 50.0 [50.0, 50.0] | 20.0 [20.0, 20.0] |" in (
         section)
     assert "cpv-full" not in section
-    assert "| paper (section IV-B) | - | 99.2 | 12.7 | - | about 300 |" in section
+    assert "| paper (section IV-B) | - | 99.2 | 12.7 | - | about 300 | - |" in section
+    assert "probe unstandardised" not in section  # runs that logged none of it: no table
+    runs["ratio_ceiling"] = np.where(skill_runs, 2.9, np.nan)
+    runs["probe_knowledge_unstandardised"] = np.where(skill_runs, 0.25, np.nan)
+    runs["distance_knowledge_part_to_knowledge_partner"] = np.where(
+        runs["agent"] == "skill-fs", 0.3, np.nan)
+    section = to_markdown(build_report(spec_for("ablation"), "cpu", episodes, runs, reps=200)
+                          ).split("## Disentanglement")[1].split("##")[0]
+    assert "| 2.90 [2.90, 2.90] |" in section  # the ceiling beside the ratio
+    assert ("| agent | probe unstandardised, skill part % | probe unstandardised, knowledge "
+            "part % | skill part to skill partner | skill part to knowledge partner | "
+            "knowledge part to skill partner | knowledge part to knowledge partner |") in section
+    assert "| skill | - | 25.0 [25.0, 25.0] | - | - | - | - |" in section
+    assert "| skill-fs | - | 25.0 [25.0, 25.0] | - | - | - | 0.30 [0.30, 0.30] |" in section
     frame = aggregates_frame(report).set_index("agent")
     assert frame.loc["skill", "reconstruction_ratio"] == pytest.approx(2.5)
     assert pd.isna(frame.loc["cpv-full"].get("reconstruction_ratio", np.nan))
