@@ -103,8 +103,8 @@ def _writable(kind: str, folder: bool, suffix: str | None = None) -> Callable[[s
             raise argparse.ArgumentTypeError(f"{kind} {text!r:.80} cannot be written: {reason}")
         if suffix is not None and path.suffix.lower() != suffix:
             raise argparse.ArgumentTypeError(
-                f"{kind} {text!r:.80} does not end in {suffix}: the file written is "
-                f"{suffix[1:].upper()}")
+                f"{kind} {path.name!r:.80} does not end in {suffix}: the file written is "
+                f"{suffix[1:].upper()}")  # the name, not the path: a long one would cut it
         return path
 
     return parse

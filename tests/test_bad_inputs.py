@@ -911,7 +911,7 @@ KIND_CASES: dict[str, tuple[Callable[[Place], list[str]], tuple[str, ...]]] = {
         lambda place: ["maps", "plan", "--map", str(place.root / "m.yaml"), "--checkpoint",
                        str(place.root / "c.pt"), "--pose", "1,1", "--goal", "2,2", "--picture",
                        str(place.root / "plan.jpg")],
-        ("--picture", "plan.jpg' does not end in .png: the file written is PNG")),
+        ("--picture", "picture 'plan.jpg' does not end in .png: the file written is PNG")),
     "map-set-a-file": (with_file(lambda place, path: [*map_import(MAP_YAML, PGM)(place),
                                                       "--map-set", path]),
                        ("--map-set", "it is a file")),
