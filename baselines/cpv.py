@@ -175,7 +175,8 @@ def kaiming_init(module: nn.Module, generator: torch.Generator) -> None:
     for layer in module.modules():
         if isinstance(layer, nn.Conv2d | nn.Linear):
             nn.init.kaiming_normal_(layer.weight, nonlinearity="relu", generator=generator)
-            nn.init.zeros_(layer.bias)
+            if layer.bias is not None:  # a map kept linear on purpose has none
+                nn.init.zeros_(layer.bias)
 
 
 # Losses.

@@ -21,7 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from baselines.cpv import Encoder, kaiming_init, triplet_loss
+from baselines.cpv import PLAN_INPUTS, Encoder, kaiming_init, triplet_loss
 from benchmark import schema
 from benchmark.agents import LATER_FIELD, NUM_ACTIONS, Agent, register_agent
 from benchmark.errors import BenchError
@@ -132,6 +132,13 @@ class SkillConfig:
     similarity_temperature: schema.number(gt=0, le=100) = field(default=0.1,
                                                                 metadata={LATER_FIELD: True})
     """Temperature of the partner similarity loss's cosine similarities."""
+    plan_inputs: Literal[PLAN_INPUTS] = field(default="stacked", metadata={LATER_FIELD: True})
+    """What the plan encoder g reads. 'stacked' (the paper's, as CPV's reference): both frames
+    on channels, one CNN over the pair. 'difference' (beyond the paper; cpv-additive's encoder):
+    one CNN h per frame with its features summed over the grid, and the latent's mean
+    W (h(b) - h(a)) with no bias, so means add up exactly, g(a, b) + g(b, c) = g(a, c); the
+    log-variance W' (h(b) - h(a)) + b', its bias the variance of "no change". A measurement
+    option (issue 16: the SKILL variants on the additive encoder, if they learn)."""
     policy_hidden_layers: schema.PolicyLayers = field(default=4, metadata={LATER_FIELD: True})
     """Hidden layers of the policy MLP before its output layer. 4 is the paper's "5-layer
     policy network"; CPV's policy has 2. A measurement option: at the cpu preset 2 layers gave
@@ -186,12 +193,36 @@ class GatedVAEDecoder(nn.Module):
         return self.skill(skill) + self.knowledge(knowledge)
 
 
+class DifferenceEncoder(nn.Module):
+    """g(a, b) from h(b) - h(a): one CNN h per frame, its features summed over the grid (CPV's
+    sum pooling), then the mean's linear map without bias (means add up exactly) and the
+    log-variance's with one."""
+
+    def __init__(self, channels: int, height: int, width: int, latent_dim: int) -> None:
+        super().__init__()
+        features = Encoder(channels, height, width, latent_dim, pooling="sum")
+        self.convs = features.convs
+        width_in = features.linear.in_features
+        self.mean = nn.Linear(width_in, latent_dim, bias=False)
+        self.log_variance = nn.Linear(width_in, latent_dim)
+
+    def forward(self, first: torch.Tensor, last: torch.Tensor
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        pooled = self.convs(torch.cat([first, last])).sum(dim=(2, 3))
+        change = pooled[len(first):] - pooled[:len(first)]
+        return self.mean(change), self.log_variance(change)
+
+
 class SkillNetwork(nn.Module):
     def __init__(self, observation_shape: tuple[int, int, int], config: SkillConfig) -> None:
         super().__init__()
         channels, height, width = observation_shape
         self.latent_dim = config.latent_dim
-        self.plan_encoder = Encoder(2 * channels, height, width, 2 * config.latent_dim)
+        self.plan_inputs = config.plan_inputs
+        if config.plan_inputs == "difference":
+            self.plan_encoder = DifferenceEncoder(channels, height, width, config.latent_dim)
+        else:
+            self.plan_encoder = Encoder(2 * channels, height, width, 2 * config.latent_dim)
         self.use_current_state = config.use_current_state
         state_dim = 0
         if config.use_current_state:
@@ -210,7 +241,10 @@ class SkillNetwork(nn.Module):
 
     def encode(self, first: torch.Tensor, last: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """g(first, last) -> (mean, log-variance) of the latent."""
-        mean, log_variance = self.plan_encoder(torch.cat([first, last], 1)).chunk(2, dim=1)
+        if self.plan_inputs == "difference":
+            mean, log_variance = self.plan_encoder(first, last)
+        else:
+            mean, log_variance = self.plan_encoder(torch.cat([first, last], 1)).chunk(2, dim=1)
         return mean, log_variance.clamp(-10.0, 10.0)
 
     def act(self, todo: torch.Tensor, current: torch.Tensor) -> torch.Tensor:

@@ -30,6 +30,8 @@ CASES = {
                                       ("policy_hidden_layers = 17", "MAX_POLICY_HIDDEN_LAYERS")),
     "policy-depth-zero": ("policy_hidden_layers = 0\n", ("policy_hidden_layers = 0", "1..16")),
     "policy-depth-a-fraction": ("policy_hidden_layers = 2.5\n", ("policy_hidden_layers = 2.5",)),
+    "plan-inputs-unknown": ('plan_inputs = "sum"\n', ("plan_inputs", "'sum'", "stacked",
+                                                       "difference")),
 }
 
 

@@ -266,11 +266,12 @@ def test_new_options_are_later_fields_and_the_chosen_defaults_are_in_unit_keys()
              if field.metadata.get(LATER_FIELD)}
     assert later == {"gate_scope": "reconstruction", "training_modes": "target",
                      "similarity_weight": 0.0, "similarity_temperature": 0.1,
-                     "policy_hidden_layers": 4}
+                     "policy_hidden_layers": 4, "plan_inputs": "stacked"}
     for name in SKILL_AGENTS:
         key = key_config(name, asdict(make_config(name)))
         assert key["gate_scope"] == "all" and key["similarity_weight"] == 0.3, name
-        assert not {"training_modes", "similarity_temperature", "policy_hidden_layers"} & set(key)
+        assert not {"training_modes", "similarity_temperature", "policy_hidden_layers",
+                    "plan_inputs"} & set(key)
         acting = key_config(name, asdict(make_config(name, {"training_modes": "acting"})))
         assert acting["training_modes"] == "acting"
 
@@ -323,12 +324,33 @@ def test_policy_has_the_hidden_layers_asked_for_and_trains_through_all(layers):
     assert all(layer.weight.grad is not None for layer in linears)
 
 
+def test_difference_plan_encoder_means_add_up_and_are_gated_per_part():
+    """plan_inputs 'difference': g(a, b) + g(b, c) = g(a, c) for the means (no bias), "no
+    change" has mean 0 and the log-variance bias; the gates reach the rows of each part."""
+    agent = get_agent("skill-fs")(make_config("skill-fs", {"plan_inputs": "difference"}),
+                                  SHAPE, seed=0)
+    frames = batch_of(MODE_ORIGINAL)
+    a, b, c = frames["ref_start"], frames["ref_current"], frames["ref_end"]
+    with torch.no_grad():
+        (ab, _), (bc, _), (ac, _) = (agent.model.encode(*pair) for pair in ((a, b), (b, c), (a, c)))
+        still, still_log_variance = agent.model.encode(a, a)
+    assert torch.allclose(ab + bc, ac, atol=1e-5) and not torch.allclose(ab, ac, atol=1e-3)
+    assert torch.equal(still, torch.zeros_like(still))
+    expected = agent.model.plan_encoder.log_variance.bias.clamp(-10, 10).expand_as(still)
+    assert torch.allclose(still_log_variance, expected)
+    agent.model.train()
+    agent.losses(batch_of(MODE_SKILL))["losses/reconstruction"].backward()
+    rows = agent.model.plan_encoder.mean.weight.grad.abs().sum(1)  # skill-fs: the means
+    size = agent.config.skill_size
+    assert rows[:size].sum() > 0 and rows[size:].sum() == 0  # a skill pair: u_s only
+
+
 @pytest.mark.parametrize("overrides", [
     {"skill_ratio": 0.0}, {"skill_ratio": 1.0}, {"skill_ratio": 1.5},
     {"skill_ratio": 0.001}, {"skill_ratio": 0.999}, {"epsilon": -0.1},
     {"kl_weight": -1.0}, {"reconstruction_weight": -2}, {"dynamic_loss_reading": "both"},
     {"reconstruction_loss": "mse"}, {"policy_hidden_layers": 0},
-    {"policy_hidden_layers": 17}, {"policy_hidden_layers": 2.5},
+    {"policy_hidden_layers": 17}, {"policy_hidden_layers": 2.5}, {"plan_inputs": "sum"},
 ])
 def test_bad_configs_are_one_line_errors(overrides):
     with pytest.raises(BenchError) as error:
