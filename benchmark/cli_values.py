@@ -83,6 +83,9 @@ def unwritable(path: Path, folder: bool) -> str | None:
     """Why nothing can be written at ``path`` as a folder (``folder``) or a file, from what
     already exists there; None when it can. Checked before any work, so that a long run
     does not end in IsADirectoryError, or after half of its output was logged."""
+    kind = schema.special_kind(path)
+    if kind:
+        return f"it is {kind}; give a {'folder' if folder else 'regular file'} or a new name"
     try:
         if path.exists() and path.is_dir() != folder:
             found, wanted = ("file", "folder") if folder else ("folder", "file")

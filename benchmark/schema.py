@@ -25,6 +25,8 @@ without an import cycle.
 import dataclasses
 import io
 import math
+import os
+import stat
 import types
 import typing
 from collections.abc import Callable, Mapping
@@ -694,10 +696,37 @@ def check_nesting(value: Any, what: str) -> Any:
 
 
 # --- sizes of files read whole --------------------------------------------------------------
+_SPECIAL_KINDS = ((stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
+                  (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"))
+
+
+def special_kind(path: Path) -> str | None:
+    """What ``path`` is, links followed, when it exists and is neither a regular file nor a
+    folder: "a FIFO", "a character device", ...; None otherwise. Such a path is never a file
+    to read, write or replace: opening a FIFO blocks until someone writes to it, and a rename
+    over a device node replaces the node (a store named /dev/null would have become one)."""
+    try:
+        mode = os.stat(path).st_mode
+    except (OSError, ValueError):
+        return None
+    if stat.S_ISREG(mode) or stat.S_ISDIR(mode):
+        return None
+    return next((kind for test, kind in _SPECIAL_KINDS if test(mode)), "a special file")
+
+
+def refuse_special(path: Path, what: str) -> None:
+    """One line when ``path`` is a FIFO, a device or a socket (special_kind)."""
+    kind = special_kind(path)
+    if kind:
+        raise BenchError(f"{what} {path} is {kind}; allowed: a regular file or a new name")
+
+
 def read_bytes(path: Path, what: str, limit: int, limit_name: str) -> bytes:
     """The bytes of a file a user hands in, refused beyond ``limit`` (limits.``limit_name``)
     from its size before a byte is read, and read no further than the limit, so a file that
-    grows meanwhile is refused too. OSError is the caller's to word."""
+    grows meanwhile is refused too; a FIFO or device is refused unopened. OSError is the
+    caller's to word."""
+    refuse_special(path, what)
     size = Path(path).stat().st_size
     if size > limit:
         raise BenchError(f"{what} holds {size} bytes; allowed: at most {limit} "

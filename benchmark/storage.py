@@ -60,6 +60,7 @@ def sqlite_tables(path: Path) -> set[str]:
     import sqlite3
 
     path = Path(path)
+    schema.refuse_special(path, "SQLite database")
     if not path.is_file() or path.stat().st_size == 0:
         return set()
     try:
@@ -223,6 +224,7 @@ def write_whole(path: Path, write: Callable[[Path], None]) -> Path:
 
 
 def _write_through_scratch(path: Path, write: Callable[[Path], None]) -> None:
+    schema.refuse_special(path, "output file")  # a rename would replace the node
     try:
         scratch = new_scratch_file(path, path.suffix)
         os.chmod(scratch, 0o666 & ~_umask())  # as a plain open() would have made it
@@ -242,6 +244,7 @@ def check_placeable(folder: Path, names: tuple[str, ...]) -> None:
         path = Path(folder) / name
         if path.is_dir() and not path.is_symlink():
             raise BenchError(f"cannot write {path}: a folder of that name is in the way")
+        schema.refuse_special(path, "output file")
 
 
 def place_files(files: list[Path], folder: Path, owned: tuple[str, ...] = ()) -> list[Path]:

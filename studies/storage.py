@@ -13,6 +13,7 @@ import warnings
 from pathlib import Path
 
 from benchmark.errors import BenchError
+from benchmark.schema import refuse_special
 from benchmark.storage import sqlite_tables
 
 DEFAULT_STORAGE = "sqlite:///optuna.db"
@@ -54,7 +55,9 @@ def check_storage(spec: str) -> str:
 def _check_journal(path: Path) -> None:
     """An existing journal holds Optuna's records, one JSON object a line (a last line cut
     short by a killed writer excepted, as Optuna reads it): anything else is refused before
-    Optuna appends to it or fails on it with a traceback."""
+    Optuna appends to it or fails on it with a traceback; a FIFO or device is refused (Optuna's
+    reader would wait on a FIFO for good)."""
+    refuse_special(path, "journal storage")
     if not path.is_file():
         return
     with path.open("rb") as journal:

@@ -825,6 +825,14 @@ def study_with(*extra: str) -> Callable[[Place], list[str]]:
     return lambda place: [*study(place, str(place.root / "j.log")), *extra]
 
 
+def a_fifo(place: Place) -> str:
+    """A FIFO: opening it blocks, and a rename over it would replace it (a device alike)."""
+    path = place.root / "inputs" / "a-fifo"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    os.mkfifo(path)
+    return str(path)
+
+
 def named_file(name: str, text: str) -> Callable[[Place], list[str]]:
     return lambda place: place.run(suite=str(place.write(name, text)))
 
@@ -907,6 +915,13 @@ KIND_CASES: dict[str, tuple[Callable[[Place], list[str]], tuple[str, ...]]] = {
                               ("batch size = '0'", "MAX_BATCH_SIZE")),
     "perf-batch-sizes-repeated": (lambda place: ["perf", "train", "--batch-sizes", "64,64"],
                                   ("64 given more than once",)),
+    "tracking-store-a-fifo": (
+        lambda place: [*place.run(), "--tracking-uri", f"sqlite:///{a_fifo(place)}"],
+        ("a-fifo is a FIFO; allowed: a regular file or a new name",)),
+    "study-journal-a-fifo": (lambda place: study(place, a_fifo(place)),
+                             ("journal storage", "a-fifo is a FIFO")),
+    "perf-output-a-fifo": (lambda place: ["perf", "env", "--quick", "--output", a_fifo(place)],
+                           ("--output", "it is a FIFO; give a regular file or a new name")),
     "plan-picture-not-png": (
         lambda place: ["maps", "plan", "--map", str(place.root / "m.yaml"), "--checkpoint",
                        str(place.root / "c.pt"), "--pose", "1,1", "--goal", "2,2", "--picture",
