@@ -28,7 +28,7 @@ from typing import Any, ClassVar, TypeVar
 
 import torch
 
-from benchmark import schema
+from benchmark import limits, schema
 from benchmark.errors import BenchError
 from benchmark.storage import new_scratch_file, remove_own_scratch, signals_deferred
 
@@ -200,7 +200,8 @@ class Agent(abc.ABC):
         try:
             self.model.load_state_dict(state["model"])
             self.optimizer.load_state_dict(state["optimizer"])
-        except (RuntimeError, ValueError, KeyError) as error:
+        except (RuntimeError, ValueError, KeyError, TypeError, AttributeError,
+                IndexError) as error:  # a hostile state: any structure a load trips over
             raise BenchError(
                 f"checkpoint weights do not fit {self.name}: {_first_line(error)}"
             ) from error
@@ -236,15 +237,72 @@ def save_checkpoint(
 
 def load_checkpoint(agent: Agent, path: str | os.PathLike[str]) -> dict[str, Any]:
     """Restore ``agent`` from a ``save_checkpoint`` file (onto its device); returns the extra."""
+    state = read_checkpoint(path, agent.device)
+    agent.load_state_dict(state)
+    return checkpoint_extra(state.get("extra", {}), path)
+
+
+def read_checkpoint(path: str | os.PathLike[str], device: torch.device | str = "cpu"
+                    ) -> dict[str, Any]:
+    """A ``save_checkpoint`` file's state, read with ``weights_only`` and checked whole before
+    anything is built from it (checked_state): every checkpoint, from a work folder, a run or
+    a user, is read through here."""
     path = Path(path)
     if not path.is_file():
         raise BenchError(f"no checkpoint file at {path}")
     try:
-        state = torch.load(path, map_location=agent.device, weights_only=True)
+        state = torch.load(path, map_location=device, weights_only=True)
     except Exception as error:
         raise BenchError(f"cannot read checkpoint {path}: {_first_line(error)}") from error
-    agent.load_state_dict(state)
-    return checkpoint_extra(state.get("extra", {}), path)
+    return checked_state(state, path)
+
+
+_STATE_KINDS = {"agent": str, "config": Mapping, "observation_shape": list | tuple,
+                "model": Mapping, "optimizer": Mapping}
+
+
+def checked_state(state: Any, path: str | os.PathLike[str]) -> dict[str, Any]:
+    """``state`` if it has a checkpoint's shape: its keys of their kinds, an observation shape
+    of 3 sizes within the limits, tensors for weights, and no NaN or infinite value anywhere
+    (such weights trained on would only crash the rollouts' sampling)."""
+    where = f"checkpoint {path}"
+    if not isinstance(state, Mapping) or any(key not in state for key in _STATE_KINDS):
+        raise BenchError(f"{where} is not an agent checkpoint: expected the keys "
+                         f"{', '.join(_STATE_KINDS)}")
+    for key, kind in _STATE_KINDS.items():
+        if not isinstance(state[key], kind):
+            raise BenchError(f"{where}: {key} is a {type(state[key]).__name__}, not a "
+                             f"checkpoint's {key}")
+    _check_observation_shape(state["observation_shape"], where)
+    if not all(isinstance(value, torch.Tensor) for value in state["model"].values()):
+        raise BenchError(f"{where}: model holds values that are not tensors")
+    if not all(bool(torch.isfinite(tensor).all()) for tensor in _tensors(state["model"])
+               if tensor.is_floating_point()) or not all(
+            bool(torch.isfinite(tensor).all()) for tensor in _tensors(state["optimizer"])
+            if tensor.is_floating_point()):
+        raise BenchError(f"{where}: its weights or optimiser state hold NaN or infinite values")
+    return dict(state)
+
+
+def _check_observation_shape(shape: Any, where: str) -> None:
+    sizes = list(shape)
+    bounds = (limits.MAX_OBSERVATION_CHANNELS, limits.MAX_GRID_CELLS, limits.MAX_GRID_CELLS)
+    if len(sizes) != 3 or not all(type(size) is int and 1 <= size <= bound
+                                  for size, bound in zip(sizes, bounds, strict=True)):
+        raise BenchError(f"{where}: observation_shape {sizes!r:.80}; allowed: channels, height, "
+                         f"width, integers of at most {bounds[0]} channels and {bounds[1]} a "
+                         "side (limits MAX_OBSERVATION_CHANNELS, MAX_GRID_CELLS)")
+
+
+def _tensors(value: Any, depth: int = 0) -> list[torch.Tensor]:
+    """Every tensor in a nest of mappings and lists (an optimiser state), to a bounded depth."""
+    if isinstance(value, torch.Tensor):
+        return [value]
+    if depth > limits.MAX_NESTING_DEPTH:
+        return []
+    items = value.values() if isinstance(value, Mapping) else (
+        value if isinstance(value, list | tuple) else ())
+    return [tensor for item in items for tensor in _tensors(item, depth + 1)]
 
 
 def checkpoint_extra(extra: Any, path: str | os.PathLike[str],

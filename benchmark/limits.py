@@ -20,6 +20,10 @@ MAX_GRID_CELLS = 512
 """cells per side of a navigation world (the observation is that many pixels a side)"""
 MAX_CELL_METRES = 100.0
 """metres per navigation cell (the built-in presets: 0.5; a whole building in one cell beyond)"""
+MAX_OBSERVATION_CHANNELS = 64
+"""channels of the observation a checkpoint names (CraftWorld's frames have at most 9, a
+navigation window 3; its sides are at most MAX_GRID_CELLS): the agent is built before its
+weights are read, and a shape of 3 x 20,000 x 20,000 allocated 9.6 GB before any refusal"""
 MAX_SEED = 2**63 - 1
 """seeds: numpy, torch and the hashed split all take 64-bit seeds"""
 

@@ -457,6 +457,27 @@ def checkpoint_step(step: object) -> Callable[[Place], list[str]]:
     return build
 
 
+def checkpoint_state(change: Callable[[dict], None]) -> Callable[[Place], list[str]]:
+    """The unit's own checkpoint, its state changed by ``change`` (a hostile structure), for
+    `bench run` to resume from."""
+    def build(place: Place) -> list[str]:
+        agent = get_agent("cpv-full")(make_config("cpv-full"), observation_shape("symbolic"),
+                                      "cpu", 0)
+        state = {**agent.state_dict(), "extra": {"step": 5}}
+        change(state)
+        path = unit_checkpoint(place)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        torch.save(state, path)
+        return place.run()
+
+    return build
+
+
+def _nan_weights(state: dict) -> None:
+    state["model"] = {key: torch.full_like(value, float("nan")) if value.is_floating_point()
+                      else value for key, value in state["model"].items()}
+
+
 def suite_preset(table: str, *extra: str) -> Callable[[Place], list[str]]:
     """A suite file with its own preset ``tiny`` (``table``: the lines of [presets.tiny])."""
     text = SUITE + 'preset = "tiny"\n[presets.tiny]\n' + table
@@ -544,6 +565,25 @@ MORE_CASES: dict[str, tuple[Callable[[Place], list[str]], tuple[str, ...]]] = {
     "checkpoint-step-not-a-number": (checkpoint_step("ten"), ("extra.step = 'ten'",)),
     "checkpoint-step-beyond-the-preset": (checkpoint_step(10**6), (
         "extra.step = 1000000", "0..20, the preset's steps")),
+    "checkpoint-config-not-a-table": (checkpoint_state(lambda state: state.update(config=3)),
+                                      ("config is a int, not a checkpoint's config",)),
+    "checkpoint-model-not-a-table": (checkpoint_state(lambda state: state.update(model=3)),
+                                     ("model is a int",)),
+    "checkpoint-model-not-tensors": (
+        checkpoint_state(lambda state: state.update(model={"w": [1.0]})),
+        ("model holds values that are not tensors",)),
+    "checkpoint-optimizer-a-list": (checkpoint_state(lambda state: state.update(optimizer=[1])),
+                                    ("optimizer is a list",)),
+    "checkpoint-optimizer-state-garbled": (
+        checkpoint_state(lambda state: state["optimizer"].update(param_groups=[1])),
+        ("checkpoint weights do not fit cpv-full",)),
+    "checkpoint-weights-nan": (checkpoint_state(_nan_weights), ("NaN or infinite values",)),
+    "checkpoint-observation-shape-huge": (
+        checkpoint_state(lambda state: state.update(observation_shape=[3, 20000, 20000])),
+        ("observation_shape [3, 20000, 20000]", "MAX_GRID_CELLS")),
+    "checkpoint-observation-shape-not-sizes": (
+        checkpoint_state(lambda state: state.update(observation_shape=["a", 1, 1])),
+        ("observation_shape ['a', 1, 1]",)),
     # suite files
     "suite-malformed-toml": (suite_file("name = \n"), ("suite.toml",)),
     "suite-unknown-key": (suite_file(SUITE + "colour = 1\n"), ("'colour'",)),

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from scipy import ndimage
 
-from benchmark.agents import Agent, get_agent, load_checkpoint, make_config
+from benchmark.agents import Agent, get_agent, load_checkpoint, make_config, read_checkpoint
 from benchmark.errors import BenchError
 from benchmark.evaluation import choose
 from benchmark.navigation.core import (
@@ -76,14 +76,8 @@ class Plan:
 def load_policy(checkpoint: str | Path, cell_size: float = 0.5) -> Policy:
     """A trained agent from a checkpoint file (``checkpoint.pt`` of a run)."""
     path = Path(checkpoint)
-    if not path.is_file():
-        raise BenchError(f"no checkpoint file at {path}")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-        name, config = state["agent"], state["config"]
-        shape = tuple(state["observation_shape"])
-    except Exception as error:
-        raise BenchError(f"unreadable checkpoint {path} ({type(error).__name__})") from None
+    state = read_checkpoint(path)
+    name, config, shape = state["agent"], dict(state["config"]), tuple(state["observation_shape"])
     if len(shape) != 3 or shape[0] != 3 or shape[1] != shape[2]:
         raise BenchError(f"checkpoint {path} is not a navigation agent (observations {shape})")
     agent = get_agent(name)(make_config(name, config), shape, "cpu")

@@ -9,6 +9,7 @@ from contextlib import contextmanager
 
 from benchmark.claims import OWNER_TAG, STALE_TAG, Heartbeat, is_live, machine
 from benchmark.tracking.layout import PARENT_TAG
+from benchmark.tracking.query import tag_equals
 from benchmark.tracking.runs import _METRICS_PER_CALL, RunWriter
 
 
@@ -30,7 +31,7 @@ class UnitClaims(RunWriter):
         """"NAME (run ID, STATUS)" of each child run of ``parent_id`` that process ``pid`` of this
         machine opened and did not finish: what a failed worker process was doing."""
         mine = f"{machine()}/{pid}/"
-        children = self._search_all(experiment_id, f"tags.`{PARENT_TAG}` = '{parent_id}'",
+        children = self._search_all(experiment_id, tag_equals(PARENT_TAG, parent_id),
                                     ["attributes.start_time ASC"])
         return [f"{run.info.run_name} (run {run.info.run_id}, {run.info.status})"
                 for run in children if run.info.status != "FINISHED"

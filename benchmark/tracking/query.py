@@ -22,6 +22,20 @@ if TYPE_CHECKING:
     from mlflow.entities import Experiment, Metric, Run
 
 
+def tag_equals(key: str, value: str) -> str:
+    """The filter clause "tag ``key`` is ``value``" for MLflow's search. Every value goes in
+    through here: MLflow's filter strings have no escape, so a value with a single quote is
+    quoted with double quotes, and one with both is refused in one line (an eval checkpoint
+    named x'y.pt was a traceback from MLflow's parser)."""
+    value = str(value)
+    if "'" not in value:
+        return f"tags.`{key}` = '{value}'"
+    if '"' not in value:
+        return f'tags.`{key}` = "{value}"'
+    raise BenchError(f"cannot search the store for {key} {value!r}: MLflow's filters cannot "
+                     "hold both a single and a double quote; rename it")
+
+
 class RunQuery(StoreConnection):
     """Reads runs of one store."""
 
@@ -87,7 +101,7 @@ class RunQuery(StoreConnection):
                     max_results: int | None = None) -> list:
         """Runs of the experiment(s) that carry every tag of ``tags`` (newest first)."""
         ids = [experiment_ids] if isinstance(experiment_ids, str) else list(experiment_ids)
-        filter_string = " and ".join(f"tags.`{key}` = '{value}'" for key, value in tags.items())
+        filter_string = " and ".join(tag_equals(key, value) for key, value in tags.items())
         if max_results is not None:
             return list(self.client.search_runs(ids, filter_string=filter_string,
                                                 order_by=["attributes.start_time DESC"],
@@ -105,7 +119,7 @@ class RunQuery(StoreConnection):
 
     def unit_runs(self, experiment_id: str, key: str) -> list:
         """Every run of the experiment tagged with unit ``key`` (any status, all pages)."""
-        return self._search_all(experiment_id, f"tags.`{UNIT_KEY_TAG}` = '{key}'")
+        return self._search_all(experiment_id, tag_equals(UNIT_KEY_TAG, key))
 
     def metric_history(self, run_id: str, key: str) -> list[Metric]:
         """Every logged value of metric ``key`` of the run (step, value, timestamp)."""
