@@ -20,6 +20,9 @@ MAX_GRID_CELLS = 512
 """cells per side of a navigation world (the observation is that many pixels a side)"""
 MAX_CELL_METRES = 100.0
 """metres per navigation cell (the built-in presets: 0.5; a whole building in one cell beyond)"""
+MAX_WORLD_METRES = 1e6
+"""|x| and |y| of a pose or goal given to `bench maps plan`, in metres: a map of 4096 pixels a
+side at MAX_CELL_METRES is 409.6 km across; 1e308 overflowed the cell arithmetic"""
 MAX_OBSERVATION_CHANNELS = 64
 """channels of the observation a checkpoint names (CraftWorld's frames have at most 9, a
 navigation window 3; its sides are at most MAX_GRID_CELLS): the agent is built before its

@@ -962,6 +962,14 @@ KIND_CASES: dict[str, tuple[Callable[[Place], list[str]], tuple[str, ...]]] = {
                              ("journal storage", "a-fifo is a FIFO")),
     "perf-output-a-fifo": (lambda place: ["perf", "env", "--quick", "--output", a_fifo(place)],
                            ("--output", "it is a FIFO; give a regular file or a new name")),
+    "plan-pose-not-finite": (
+        lambda place: ["maps", "plan", "--map", "m.yaml", "--checkpoint", "c.pt", "--pose",
+                       "nan,nan", "--goal", "1,1"],
+        ("--pose", "'nan,nan'", "finite numbers within", "MAX_WORLD_METRES")),
+    "plan-goal-beyond-the-limit": (
+        lambda place: ["maps", "plan", "--map", "m.yaml", "--checkpoint", "c.pt", "--pose",
+                       "1,1", "--goal", "1e308,1"],
+        ("--goal", "'1e308,1'", "MAX_WORLD_METRES")),
     "plan-picture-not-png": (
         lambda place: ["maps", "plan", "--map", str(place.root / "m.yaml"), "--checkpoint",
                        str(place.root / "c.pt"), "--pose", "1,1", "--goal", "2,2", "--picture",

@@ -223,3 +223,19 @@ def test_an_image_file_beyond_the_byte_limit_is_refused_before_it_is_read(tmp_pa
     with pytest.raises(BenchError, match=r"m\.pgm holds 134217729 bytes; allowed: at most "
                                          r"134217728 \(limit MAX_MAP_IMAGE_BYTES\)"):
         load_map(tmp_path / "m.yaml")
+
+
+@pytest.mark.parametrize(("image_name", "form", "copied"), [
+    ("pic.yaml", "PPM", "m.pgm"),   # an image named like the map's YAML overwrote it
+    ("pic.PNG", "PNG", "m.png"), ("pic", "PPM", "m.pgm"), ("pic.pgm", "PNG", "m.png"),
+])
+def test_an_imported_image_is_named_by_what_it_is(tmp_path: Path, image_name: str, form: str,
+                                                  copied: str) -> None:
+    from benchmark.navigation.cli import import_map
+
+    Image.fromarray(np.full((6, 6), 254, np.uint8)).save(tmp_path / image_name, format=form)
+    (tmp_path / "m.yaml").write_text(f"image: {image_name}\nresolution: 0.5\n")
+    import_map(tmp_path / "m.yaml", tmp_path / "set")
+    assert sorted(p.name for p in (tmp_path / "set").iterdir()) == sorted(
+        [copied, "m.yaml", "m.preview.png"])
+    assert load_map(tmp_path / "set" / "m.yaml").shape == (6, 6)

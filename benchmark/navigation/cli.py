@@ -4,12 +4,14 @@
 from __future__ import annotations
 
 import argparse
+import math
 import os
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
+from benchmark import limits
 from benchmark.cli_values import output_folder, output_png
 from benchmark.storage import write_whole
 
@@ -24,9 +26,14 @@ def _pair(text: str) -> tuple[float, ...]:
     try:
         values = tuple(float(v) for v in text.split(","))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"must be X,Y in metres, got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"must be X,Y in metres, got {text!r:.80}") from None
     if len(values) not in (2, 3):
-        raise argparse.ArgumentTypeError(f"must be X,Y (or X,Y,YAW), got {text!r}")
+        raise argparse.ArgumentTypeError(f"must be X,Y (or X,Y,YAW), got {text!r:.80}")
+    bound = limits.MAX_WORLD_METRES
+    if not all(math.isfinite(value) and abs(value) <= bound for value in values):
+        raise argparse.ArgumentTypeError(
+            f"{text!r:.80}: allowed: finite numbers within +-{bound:,.0f} "
+            "(metres; limit MAX_WORLD_METRES)")
     return values
 
 
@@ -107,14 +114,16 @@ def import_map(yaml_path: Path, map_set: Path, cell_size: float = 0.5,
     import yaml
     from PIL import Image
 
-    from benchmark.navigation.maps import occupancy_of, read_source
+    from benchmark.navigation.maps import image_suffix, occupancy_of, read_source
 
     source = read_source(yaml_path)
     # Decoding refuses unusable maps before anything is written.
     picture, summary = preview_picture(occupancy_of(source), cell_size)
     name = source.yaml_path.stem
     document = dict(source.document)
-    document["image"] = f"{name}{source.settings['image'].suffix.lower()}"
+    # Named by what it is, not by its own suffix: an image named pic.yaml was copied over
+    # the map's YAML of the same stem.
+    document["image"] = f"{name}{image_suffix(source.image_bytes)}"
     write_whole(map_set / document["image"],
                 lambda scratch: scratch.write_bytes(source.image_bytes))
     text = yaml.safe_dump(document, sort_keys=False)

@@ -146,9 +146,20 @@ def decode_image(data: bytes, path: Path) -> tuple[np.ndarray, np.ndarray | None
     except Image.DecompressionBombError:  # PIL's own bound, far above ours, from its header
         raise BenchError(f"map image {path} is larger than {limits.MAX_MAP_PIXELS} pixels "
                          "(limit MAX_MAP_PIXELS)") from None
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as error:
+    except UnidentifiedImageError:  # its text names the in-memory buffer, not the file
+        raise BenchError(f"map image {path} is not a readable PGM or PNG (not an image "
+                         "Pillow knows)") from None
+    except (OSError, SyntaxError, ValueError) as error:
         raise BenchError(f"map image {path} is not a readable PGM or PNG "
                          f"({_first_line(error)})") from None
+
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def image_suffix(data: bytes) -> str:
+    """The suffix that names a decodable map image by what it is: .png or .pgm."""
+    return ".png" if data.startswith(PNG_SIGNATURE) else ".pgm"
 
 
 def _grey_and_alpha(image) -> tuple[np.ndarray, np.ndarray | None]:
