@@ -13,7 +13,7 @@ from benchmark.evaluate import load_agent
 from benchmark.planning import Environment, environment
 from benchmark.storage import scratch_directory
 from benchmark.suites import DEFAULT_ENVIRONMENT
-from benchmark.tracking import Tracker
+from benchmark.tracking import Tracker, open_existing_store
 from benchmark.tracking.layout import CHECKPOINT_ARTIFACT
 from benchmark.tracking.store import quiet_downloads
 from benchmark.unit import log_analysis
@@ -30,7 +30,7 @@ def analyse_run(run_id: str, tracking_uri: str | None = None,
     """`bench analyze disentanglement`: rebuild a tracked run's agent from its checkpoint
     artifact, run its environment's analysis of it (on worlds drawn like those of the run's
     dataset) and log it into that run."""
-    tracker = Tracker(tracking_uri)
+    tracker = open_existing_store(tracking_uri)
     agent, run = load_run_agent(tracker, run_id)
     env = environment(run.data.tags.get("environment", DEFAULT_ENVIRONMENT))
     if not env.supports_analysis(agent):

@@ -50,6 +50,16 @@ class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # argparse's own usage errors: one line, exit 2
         raise BenchError(f"{self.prog}: {message}")
 
+    def _get_values(self, action: argparse.Action, arg_strings: list[str]):
+        # Every value of every flag and argument, by kind: an empty one is refused, where it
+        # would silently mean the default (`report --preset=`, `--tracking-uri=`) or the
+        # current folder (`run --map-set=`).
+        if not isinstance(action, argparse._SubParsersAction) and any(
+                not text.strip() for text in arg_strings):
+            name = "/".join(action.option_strings) or action.dest
+            self.error(f"argument {name}: must not be empty, got {arg_strings!r:.80}")
+        return super()._get_values(action, arg_strings)
+
 
 def _build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="bench", description="SKILL-Bench: multi-task imitation learning.")

@@ -32,7 +32,7 @@ from benchmark.errors import BenchError
 from benchmark.runner import environment, git_commit
 from benchmark.storage import scratch_directory
 from benchmark.suites import DEFAULT_ENVIRONMENT
-from benchmark.tracking import UNIT_KEY_TAG, Tracker, flatten, resolve_tracking_uri
+from benchmark.tracking import UNIT_KEY_TAG, Tracker, flatten, open_existing_store
 from benchmark.tracking.store import quiet_downloads
 from benchmark.validation import BEST_ARTIFACT
 
@@ -78,15 +78,6 @@ class EvalResult:
     results: dict[str, dict[str, float]]
     """protocol name -> its summary (success_rate, success_low, success_high, episodes, ...)"""
     episodes: pd.DataFrame
-
-
-def open_existing_store(tracking_uri: str | None) -> Tracker:
-    """The tracking store, which must exist already (bench eval reads runs; it makes none)."""
-    uri = resolve_tracking_uri(tracking_uri)
-    if uri.startswith("sqlite:///") and not Path(uri[len("sqlite:///"):]).expanduser().is_file():
-        raise BenchError(f"no tracking store at {uri} (bench run makes one; --tracking-uri "
-                         "names another)")
-    return Tracker(uri)
 
 
 def unit_run(tracker: Tracker, source: str) -> tuple[Any, Path | None]:

@@ -19,7 +19,7 @@ from tqdm import tqdm
 
 from benchmark.errors import BenchError
 from benchmark.storage import scratch_directory
-from benchmark.tracking import Tracker
+from benchmark.tracking import Tracker, open_existing_store
 from benchmark.tracking.layout import (
     EPISODES_ARTIFACT,
     EVAL_SECONDS,
@@ -50,20 +50,9 @@ class SuiteResults:
     """the suite runs (``bench run`` invocations) that the reported runs belong to"""
 
 
-def existing_store_uri(tracking_uri: str | None) -> str:
-    """The resolved URI of a store that exists: reading results never creates an empty SQLite
-    database as a side effect."""
-    from benchmark.tracking import resolve_tracking_uri
-
-    uri = resolve_tracking_uri(tracking_uri)
-    if uri.startswith("sqlite:///") and not Path(uri[len("sqlite:///"):]).expanduser().is_file():
-        raise BenchError(f"no tracking store at {uri}; run `bench run` first")
-    return uri
-
-
 def open_store(tracking_uri: str | None) -> Tracker:
     """The tracker of an existing store."""
-    return Tracker(existing_store_uri(tracking_uri))
+    return open_existing_store(tracking_uri)
 
 
 def _agent_runs(tracker: Tracker, suite: str) -> list:

@@ -34,7 +34,7 @@ def _check_port(port: int) -> None:
 
 
 def _store_uri(tracking_uri: str | None) -> str:
-    from reports.store import existing_store_uri
+    from benchmark.tracking import existing_store_uri
 
     uri = existing_store_uri(tracking_uri)
     if uri.startswith(("http://", "https://")):

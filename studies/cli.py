@@ -7,7 +7,15 @@ import argparse
 import sys
 
 from benchmark import executors, schema
-from benchmark.cli_values import int_csv, non_empty, of_kind, output_folder, seed, show_progress
+from benchmark.cli_values import (
+    int_csv,
+    named_csv,
+    non_empty,
+    of_kind,
+    output_folder,
+    seed,
+    show_progress,
+)
 
 # name -> (default agent, field, low, high, log): the paper's two knobs.
 STUDIES = {
@@ -23,7 +31,7 @@ def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", default="cpu",
                         help="training budget per trial: smoke, cpu, paper or prototype "
                         "(default cpu; the output names the preset used)")
-    parser.add_argument("--protocols", default=DEFAULT_PROTOCOLS,
+    parser.add_argument("--protocols", type=named_csv, default=named_csv(DEFAULT_PROTOCOLS),
                         help="comma-separated protocols of the objective; 1_1 for 1,1 "
                         f"(default {DEFAULT_PROTOCOLS})")
     parser.add_argument("--seeds", type=int_csv, default=[0],
@@ -87,7 +95,7 @@ def _command_study(args: argparse.Namespace) -> None:
     space = search_space(args.agent, args.field, args.low, args.high, args.log)
     kind = args.study_kind if args.study_kind in STUDIES else args.field
     name = args.study_name or f"{kind}-{args.agent}-{args.preset}"
-    result = run_study(space, args.preset, [p for p in args.protocols.split(",") if p.strip()],
+    result = run_study(space, args.preset, args.protocols,
                        args.seeds, args.storage, name, args.tracking_uri,
                        args.n_trials, args.timeout, 1 if args.workers is None else args.workers,
                        executors.work_dir(args), args.pruner, args.sampler_seed, args.threads,

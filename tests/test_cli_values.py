@@ -38,7 +38,8 @@ def test_bad_values_name_themselves(parser, text, message):
 
 @pytest.mark.parametrize("argv, fragment", [
     (["run", "--suite", "sota", "--seeds", "0,x"], "--seeds: seed = 'x'; allowed: an integer"),
-    (["study", "epsilon", "--seeds", ""], "--seeds: must name at least one seed"),
+    (["study", "epsilon", "--seeds", " , "], "--seeds: must name at least one seed"),
+    (["study", "epsilon", "--seeds", ""], "--seeds: must not be empty, got ['']"),
 ])
 def test_bench_and_its_subcommands_refuse_them_in_one_line(argv, fragment, capsys):
     from benchmark.cli import main

@@ -89,9 +89,9 @@ def load_run(run_id: str, tracking_uri: str | None = None) -> Policy:
     """A trained agent from a nav-suite run in MLflow (its checkpoint.pt artifact)."""
     from mlflow.exceptions import MlflowException
 
-    from benchmark.tracking import Tracker
+    from benchmark.tracking import open_existing_store
 
-    tracker = Tracker(tracking_uri)
+    tracker = open_existing_store(tracking_uri)
     run = tracker.get_run(run_id)
     if run.data.tags.get("environment") != "navigation":
         raise BenchError(f"run {run_id} is not a navigation run")

@@ -53,6 +53,26 @@ class Tracker(UnitClaims):
     (UnitClaims), with explicit run ids."""
 
 
+def existing_store_uri(tracking_uri: str | None) -> str:
+    """The resolved URI of a store that exists: a command that only reads runs (report, eval,
+    analyze, maps plan, ui) never creates an empty SQLite store as a side effect, even when it
+    refuses (a refused `bench analyze` left a new 1 MB store behind)."""
+    from pathlib import Path
+
+    from benchmark.errors import BenchError
+
+    uri = resolve_tracking_uri(tracking_uri)
+    if uri.startswith("sqlite:///") and not Path(uri[len("sqlite:///"):]).expanduser().is_file():
+        raise BenchError(f"no tracking store at {uri} (bench run makes one; --tracking-uri "
+                         "names another)")
+    return uri
+
+
+def open_existing_store(tracking_uri: str | None) -> Tracker:
+    """The tracker of a store that exists (existing_store_uri)."""
+    return Tracker(existing_store_uri(tracking_uri))
+
+
 @dataclass
 class UnitSink:
     """The tracking side of a unit (``benchmark.unit.run_unit``): the store its run is logged
@@ -75,5 +95,6 @@ class UnitSink:
 __all__ = ["DEFAULT_TRACKING_URI", "EVAL_PREFIX", "EXPERIMENT_PREFIX", "KIND_TAG",
            "KNOWN_SCHEMES", "PARENT_TAG", "STUDY_EXPERIMENT", "UNIT_KEY_TAG", "RunQuery",
            "RunWriter", "Tracker", "UnitClaims", "UnitSink", "_redact", "eval_metric_key",
-           "experiment_name", "flatten", "key_part", "parse_eval_metric_key",
+           "existing_store_uri", "experiment_name", "flatten", "key_part", "open_existing_store",
+           "parse_eval_metric_key",
            "prepare_sqlite_store", "resolve_tracking_uri"]
