@@ -17,6 +17,7 @@ from pathlib import Path
 import pandas as pd
 from tqdm import tqdm
 
+from benchmark import schema
 from benchmark.errors import BenchError
 from benchmark.storage import scratch_directory
 from benchmark.tracking import Tracker, open_existing_store
@@ -59,8 +60,17 @@ def _agent_runs(tracker: Tracker, suite: str) -> list:
     experiment_id = tracker.find_experiment(experiment_name(suite))
     if experiment_id is None:
         return []
-    return [run for run in tracker.finished_runs(experiment_id)
+    return [_checked_tags(run) for run in tracker.finished_runs(experiment_id)
             if "agent" in run.data.tags and "seed" in run.data.tags]
+
+
+def _checked_tags(run):
+    """``run``, refused in one line naming it when the tags a report reads are not of their
+    kind (a store edited by hand, or by another tool): a seed, a plain agent name."""
+    where = f"run {run.info.run_id}: tag"
+    schema.flag(f"{where} seed", run.data.tags["seed"], schema.Seed)
+    schema.plain_name(run.data.tags["agent"], f"{where} agent")
+    return run
 
 
 def current_key_sets(suite: str, preset: str, runs: list) -> list[set[str]] | None:
@@ -139,7 +149,13 @@ def _read_episodes(tracker: Tracker, run, scratch: Path) -> pd.DataFrame:
     except Exception:
         raise BenchError(f"run {run_id} ({run.data.tags['agent']}, seed "
                          f"{run.data.tags['seed']}) has no {EPISODES_ARTIFACT} artifact") from None
-    table = pd.read_csv(path, dtype={"protocol": str})
+    try:
+        table = pd.read_csv(path, dtype={"protocol": str})
+    except (pd.errors.EmptyDataError, pd.errors.ParserError, UnicodeDecodeError,
+            ValueError) as error:  # an artifact replaced or damaged after the run
+        first = (str(error).strip().splitlines() or [type(error).__name__])[0]
+        raise BenchError(f"run {run_id}: {EPISODES_ARTIFACT} is not a readable table "
+                         f"({first:.120})") from None
     missing = [column for column in NEEDED_COLUMNS if column not in table]
     if missing:
         raise BenchError(f"run {run_id}: {EPISODES_ARTIFACT} lacks column {missing[0]!r}")

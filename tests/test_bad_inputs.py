@@ -233,6 +233,11 @@ def study(place: Place, storage: str) -> list[str]:
             "--no-progress"]
 
 
+def command_of(*args: str) -> Callable[[Place], list[str]]:
+    """A whole command line, as given (no store or work folder of the place)."""
+    return lambda place: list(args)
+
+
 def command(*args: str) -> Callable[[Place], list[str]]:
     return lambda place: place.run(*args)
 
@@ -980,6 +985,8 @@ KIND_CASES: dict[str, tuple[Callable[[Place], list[str]], tuple[str, ...]]] = {
         lambda place: ["maps", "plan", "--map", "m.yaml", "--run", "abc", "--pose", "1,1",
                        "--goal", "1,1", "--tracking-uri", f"sqlite:///{place.root / 'none.db'}"],
         ("no tracking store at",)),
+    "suite-name-with-terminal-escapes": (command_of("run", "--suite", "\x1b[2J\x1b[31mx.toml"),
+                                         ("\\x1b[2J\\x1b[31mx.toml",)),
     "plan-pose-not-finite": (
         lambda place: ["maps", "plan", "--map", "m.yaml", "--checkpoint", "c.pt", "--pose",
                        "nan,nan", "--goal", "1,1"],
@@ -1024,6 +1031,7 @@ def test_bad_input_is_one_line_and_changes_nothing(case, place, capsys):
     assert len(lines[0]) <= MAX_ERROR_LINE, len(lines[0])  # a huge value is shown shortened
     for word in named:
         assert word in lines[0], (word, lines[0])
+    assert "\x1b" not in err  # a value's control characters are shown escaped
     assert "hunter2" not in err  # a password in a storage URL is never printed
     assert snapshot(place.root, place.uri) == before
     assert not (place.root / MARKER).exists() and not Path(MARKER).exists()

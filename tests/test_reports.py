@@ -160,6 +160,31 @@ def test_bad_report_input_is_one_line_and_writes_nothing(case, smoke_store, tmp_
     assert len(MlflowClient(smoke_store).search_experiments()) == before
 
 
+@pytest.mark.slow
+def test_a_store_edited_by_hand_is_refused_in_one_line(tracking_uri, work_dir, tmp_path,
+                                                       capsys):
+    """What a report reads from runs goes through the schema: an emptied or binary
+    episodes.csv and a seed tag that is no seed are one line naming the run, not a traceback."""
+    run_suite(load_suite("sota"), load_preset("smoke"), tracking_uri, agents=["cpv-naive"],
+              seeds=[0], work_dir=work_dir, progress=False)
+    capsys.readouterr()
+    store = Path(tracking_uri[len("sqlite:///"):])
+    (episodes,) = (store.parent / "mlartifacts").rglob("episodes.csv")
+    unit = episodes.parent.parent.name
+    args = ["report", "--suite", "sota", "--tracking-uri", tracking_uri, "--out",
+            str(tmp_path / "out"), "--no-mlflow", "--no-progress"]
+    for damage in (b"", b"\xff\xfe\x00garbage"):
+        episodes.write_bytes(damage)
+        assert cli.main(args) == 2
+        error = capsys.readouterr().err
+        assert error.startswith(f"error: run {unit}: episodes.csv is not a readable table")
+        assert error.count("\n") == 1
+    MlflowClient(tracking_uri).set_tag(unit, "seed", "abc")
+    assert cli.main(args) == 2
+    assert capsys.readouterr().err.startswith(f"error: run {unit}: tag seed = 'abc'; allowed:")
+    assert not (tmp_path / "out").exists()
+
+
 @pytest.mark.parametrize("change", ["agent config", "preset", "suite without a file"])
 @pytest.mark.slow
 def test_report_holds_only_the_current_config(change, tracking_uri, work_dir):
