@@ -20,6 +20,10 @@ MAX_GRID_CELLS = 512
 """cells per side of a navigation world (the observation is that many pixels a side)"""
 MAX_CELL_METRES = 100.0
 """metres per navigation cell (the built-in presets: 0.5; a whole building in one cell beyond)"""
+MAX_DATASET_BYTES_PER_SAMPLE = 1024 * 1024
+"""uncompressed bytes one stated sample (or test reference) may take in a dataset's archives:
+built datasets take about 1 KB (50 MB for 50,000 CraftWorld samples); checked from the zip
+directory before anything is decompressed (an archive of 2.9 MB declared 3 GB of zeros)"""
 MAX_WORLD_METRES = 1e6
 """|x| and |y| of a pose or goal given to `bench maps plan`, in metres: a map of 4096 pixels a
 side at MAX_CELL_METRES is 409.6 km across; 1e308 overflowed the cell arithmetic"""

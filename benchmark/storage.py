@@ -21,6 +21,7 @@ import os
 import shutil
 import signal
 import tempfile
+import zipfile
 from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
@@ -355,7 +356,7 @@ def read_manifest_object(folder: Path, what: str = "dataset") -> dict[str, Any]:
     if not path.is_file():
         raise BenchError(f"{folder} is not a {what} folder: no {MANIFEST}")
     try:
-        manifest = json.loads(path.read_text())
+        manifest = json.loads(schema.read_text(path, f"{path}: manifest"))
     except (json.JSONDecodeError, UnicodeDecodeError) as error:
         reason = getattr(error, "msg", None) or getattr(error, "reason", "")
         raise BenchError(f"{path}: manifest is not valid JSON ({reason})") from None
@@ -365,6 +366,23 @@ def read_manifest_object(folder: Path, what: str = "dataset") -> dict[str, Any]:
     schema.check_nesting(manifest, f"{path}: manifest")
     schema.validated(schema.Manifest, manifest, f"{path}: manifest")
     return manifest
+
+
+def check_archive_size(path: Path, rows: int, extra_bytes: int = 0) -> None:
+    """Refuse the .npz ``path`` when its members declare more bytes uncompressed than ``rows``
+    stated samples may take (limits.MAX_DATASET_BYTES_PER_SAMPLE each) plus ``extra_bytes``:
+    read from the zip directory, before any member is decompressed. (A member that inflates
+    past its declared size fails zipfile's own check.)"""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            declared = sum(info.file_size for info in archive.infolist())
+    except (OSError, zipfile.BadZipFile) as error:
+        raise BenchError(f"{path} is not a readable archive ({error})") from None
+    bound = rows * limits.MAX_DATASET_BYTES_PER_SAMPLE + extra_bytes
+    if declared > bound:
+        raise BenchError(f"{path} declares {declared} bytes uncompressed; allowed: at most "
+                         f"{bound} for the {rows} samples its manifest states (limit "
+                         "MAX_DATASET_BYTES_PER_SAMPLE)")
 
 
 def check_files(folder: Path, files: Any, names: tuple[str, ...], verify: bool = True) -> None:

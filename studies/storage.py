@@ -52,6 +52,10 @@ def check_storage(spec: str) -> str:
     return spec
 
 
+MAX_JOURNAL_LINE = 4 * 1024 * 1024
+"""bytes of one journal record: Optuna writes a trial's operation a line (well under 1 MB)"""
+
+
 def _check_journal(path: Path) -> None:
     """An existing journal holds Optuna's records, one JSON object a line (a last line cut
     short by a killed writer excepted, as Optuna reads it): anything else is refused before
@@ -61,7 +65,13 @@ def _check_journal(path: Path) -> None:
     if not path.is_file():
         return
     with path.open("rb") as journal:
-        for number, line in enumerate(journal, 1):
+        # Bounded lines: a journal of one 1 GB line was read whole (2.4 GB) before its refusal.
+        for number, line in enumerate(iter(lambda: journal.readline(MAX_JOURNAL_LINE + 1),
+                                           b""), 1):
+            if len(line) > MAX_JOURNAL_LINE:
+                raise BenchError(f"journal storage {path}: line {number} is longer than "
+                                 f"{MAX_JOURNAL_LINE} bytes; name a new file or an Optuna "
+                                 "journal")
             if not line.endswith(b"\n") and line.startswith(b"{"):
                 return  # a record cut short: Optuna skips it
             try:

@@ -195,6 +195,19 @@ def _truncate(folder: Path) -> None:
     (folder / "train.npz").write_bytes(data[: len(data) // 2])
 
 
+def _inflating_references(folder: Path) -> None:
+    """test_references.npz with one more member of 64 MiB of zeros (64 KiB compressed), and a
+    manifest whose checksum matches: it declares more than its stated references may take."""
+    path = folder / "test_references.npz"
+    with (zipfile.ZipFile(path, "a", compression=zipfile.ZIP_DEFLATED) as archive,
+          archive.open("bomb.npy", "w", force_zip64=True) as member):
+        for _ in range(64):
+            member.write(bytes(1024 * 1024))
+    manifest = json.loads((folder / "manifest.json").read_text())
+    manifest["files"]["test_references.npz"] = hashlib.sha256(path.read_bytes()).hexdigest()
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+
+
 def _not_json(folder: Path) -> None:
     (folder / "manifest.json").write_text("{ not json")
 
@@ -526,6 +539,9 @@ MORE_CASES: dict[str, tuple[Callable[[Place], list[str]], tuple[str, ...]]] = {
                          ("manifest.json",)),
     "info-data-file-missing": (info_of(lambda folder: (folder / "train.npz").unlink()),
                                ("train.npz",)),
+    "info-archive-declares-too-much": (info_of(_inflating_references),
+                                       ("test_references.npz declares", "bytes uncompressed",
+                                        "MAX_DATASET_BYTES_PER_SAMPLE")),
     "info-not-a-folder": (lambda place: ["data", "info", str(place.write("x.txt", "x"))],
                           ("x.txt",)),
     # stores: a refusal creates none; foreign, broken and read-only stores are refused untouched

@@ -28,6 +28,7 @@ from benchmark.dataset_config import DatasetSettings
 from benchmark.errors import BenchError
 from benchmark.storage import (
     building,
+    check_archive_size,
     check_files,
     hashed_split,
     read_manifest_object,
@@ -243,6 +244,12 @@ def read_manifest(folder: Path, verify: bool = True) -> dict:
     return manifest
 
 
+def _stated(count: Any) -> int:
+    """A manifest's count as a number of rows (0 for one that is none: the counts' own check
+    names it after the load)."""
+    return count if type(count) is int and count >= 0 else 0
+
+
 def _load_block(archive: np.lib.npyio.NpzFile, prefix: str) -> DemoBlock:
     return DemoBlock(**{name: archive[f"{prefix}/{name}"] for name in _ARRAYS})
 
@@ -279,6 +286,10 @@ class CraftDataset:
         manifest = read_manifest(folder, verify)
         folder = Path(folder)
         config = DatasetConfig.from_dict(manifest["config"])
+        counts = manifest["counts"]
+        check_archive_size(folder / "train.npz", _stated(counts.get("samples")))
+        check_archive_size(folder / "test_references.npz", sum(
+            _stated(value) for value in dict(counts.get("test_references") or {}).values()))
         try:
             with np.load(folder / "train.npz", allow_pickle=False) as archive:
                 roles = {role: _load_block(archive, role) for role in ROLES}

@@ -34,6 +34,7 @@ from benchmark.navigation.procedural import procedural_grid
 from benchmark.sampling import SplitSampler, draw_modes, label_times
 from benchmark.storage import (
     building,
+    check_archive_size,
     check_files,
     hashed_split,
     read_manifest_object,
@@ -303,6 +304,8 @@ class NavDataset:
     def load(cls, folder: Path, verify: bool = True) -> NavDataset:
         manifest = read_manifest(folder, verify)
         config = NavDatasetConfig(**manifest["config"])
+        check_archive_size(Path(folder) / DATA_FILE, config.num_samples,
+                           config.num_maps * config.grid_size ** 2)
         try:
             with np.load(Path(folder) / DATA_FILE, allow_pickle=False) as archive:
                 maps, validation = archive["maps"], archive["validation"]
