@@ -217,6 +217,25 @@ def min_skills_first(table: Any) -> None:
                          f"allowed: 1 <= min_skills <= max_skills <= {MAX_SKILL_LIST}")
 
 
+MAP_PIXEL_METRES = 0.05
+"""metres per pixel of a procedural navigation map (a laser SLAM map's 5 cm, procedural.py)"""
+
+
+def nav_world_fits(table: Any) -> None:
+    """A navigation dataset's world is drawn at 5 cm pixels: grid_size x cell_size metres a
+    side must fit MAX_MAP_PIXELS (512 cells of 100 m asked for 977 GiB), and a task's shortest
+    distance at most the grid's cells (min_distance 1024 on 8 x 8 searched for good)."""
+    side = table.grid_size * table.cell_size / MAP_PIXEL_METRES
+    if side * side > limits.MAX_MAP_PIXELS:
+        raise ValueError(f"grid_size {table.grid_size} x cell_size {table.cell_size:g} m is "
+                         f"{side:,.0f} pixels a side at {MAP_PIXEL_METRES:g} m; allowed: at most "
+                         f"{limits.MAX_MAP_PIXELS:,} pixels (limit MAX_MAP_PIXELS)")
+    if table.min_distance >= table.grid_size ** 2:
+        raise ValueError(f"min_distance {table.min_distance} on a {table.grid_size} x "
+                         f"{table.grid_size} grid; allowed: below its {table.grid_size ** 2} "
+                         "cells")
+
+
 def best_needs_validation(table: Any) -> None:
     """[train]: the best checkpoint exists only where validation picks it."""
     if table.eval_checkpoint == "best" and not table.validate_every:

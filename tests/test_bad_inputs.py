@@ -786,6 +786,14 @@ SCHEMA_CASES: dict[str, tuple[Callable[[Place], list[str]], tuple[str, ...]]] = 
     "nav-dataset-grid-beyond-the-limit": (
         suite_file(NAV_SUITE + DATASET + "grid_size = 100_000\n", "--preset", "tiny"),
         ("dataset.grid_size = 100000", "MAX_GRID_CELLS")),
+    "nav-dataset-world-beyond-the-pixel-limit": (
+        suite_file(NAV_SUITE + DATASET + "grid_size = 512\ncell_size = 100.0\n", "--preset",
+                   "tiny"),
+        ("grid_size 512 x cell_size 100 m is 1,024,000 pixels a side", "MAX_MAP_PIXELS")),
+    "nav-dataset-min-distance-beyond-the-grid": (
+        suite_file(NAV_SUITE + DATASET + "grid_size = 8\nmin_distance = 1024\n", "--preset",
+                   "tiny"),
+        ("min_distance 1024 on a 8 x 8 grid; allowed: below its 64 cells",)),
     "nav-dataset-cell-size-nan": (suite_file(NAV_SUITE + DATASET + "cell_size = nan\n",
                                              "--preset", "tiny"), ("dataset.cell_size = nan",)),
     "nav-eval-criterion-is-craftworlds": (

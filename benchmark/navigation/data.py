@@ -71,6 +71,7 @@ class NavDatasetConfig(DatasetSettings):
     seed: int = 0
 
     table_bounds = schema.NAV_DATASET
+    table_rules = (schema.nav_world_fits,)
     label = "navigation dataset config"
     versions: ClassVar[Mapping[str, Any]] = {"format": FORMAT_VERSION,
                                              "generator": GENERATOR_VERSION,

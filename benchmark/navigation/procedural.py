@@ -14,11 +14,12 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from scipy import ndimage
 
+from benchmark import schema
 from benchmark.errors import BenchError
 from benchmark.navigation.grid import GridSettings, NavGrid, quantise
 from benchmark.navigation.maps import FREE, OCCUPIED, UNKNOWN, OccupancyMap
 
-RESOLUTION = 0.05  # metres per pixel, as gmapping's default delta
+RESOLUTION = schema.MAP_PIXEL_METRES  # metres per pixel, as gmapping's default delta
 
 
 @dataclass(frozen=True)
