@@ -24,10 +24,9 @@ from pathlib import Path
 from typing import Any
 
 import pandas as pd
-import torch
 
 from benchmark import schema
-from benchmark.agents import get_agent, load_checkpoint, make_config
+from benchmark.agents import get_agent, load_checkpoint, make_config, read_checkpoint
 from benchmark.errors import BenchError
 from benchmark.runner import environment, git_commit
 from benchmark.storage import scratch_directory
@@ -56,7 +55,10 @@ class EpisodeRequest:
         """From ['N'] and/or ['NAME=N', ...] (a name may hold commas: '1,1=20')."""
         every, named = None, []
         for item in items or ():
-            name, _, count = item.rpartition("=")
+            name, equals, count = item.rpartition("=")
+            if equals and not name.strip():  # '=5' meant every protocol, silently
+                raise BenchError(f"--episodes {item!r:.80}: give N for every protocol or "
+                                 "PROTOCOL=N for one")
             # the bound of a preset's episode counts, and its message, come from the schema
             value = schema.flag(f"--episodes {name}" if name else "--episodes", count,
                                 schema.Episodes)
@@ -147,6 +149,9 @@ def eval_settings(env: Any, params: dict[str, str], protocols: list[Any],
 
 def chosen_protocols(env: Any, names: list[str] | None, params: dict[str, str]) -> list[Any]:
     """The --protocols (default: the run's own), each checked against the run's environment."""
+    repeated = next((name for name in names or () if list(names).count(name) > 1), None)
+    if repeated is not None:  # one evaluation a protocol: a repeat is a typo, not a request
+        raise BenchError(f"--protocols names {repeated!r:.80} more than once; name each once")
     names = names or list(_param_value(params.get("protocols", "[]")))
     if not names:
         raise BenchError("no protocols to evaluate (the run names none; give --protocols)")
@@ -159,13 +164,8 @@ def load_agent(run: Any, checkpoint: Path, device: str) -> Any:
     from benchmark.acceleration import accelerate
 
     name = run.data.tags["agent"]
-    try:
-        state = torch.load(checkpoint, map_location="cpu", weights_only=True)
-        config, shape = state["config"], tuple(state["observation_shape"])
-    except Exception as error:
-        raise BenchError(f"checkpoint {checkpoint.name} of run {run.info.run_id} is unreadable "
-                         f"({str(error).splitlines()[0][:120] if str(error) else error!r})"
-                         ) from None
+    state = read_checkpoint(checkpoint)  # checked whole before an agent is built from it
+    config, shape = dict(state["config"]), tuple(state["observation_shape"])
     agent = get_agent(name)(make_config(name, config), shape, device,
                             int(run.data.tags.get("seed", 0)))
     load_checkpoint(agent, checkpoint)

@@ -171,6 +171,8 @@ def test_eval_on_chosen_protocols_and_counts(craft_unit, capsys):
     (("--episodes", "procedural=3"), "unknown protocol 'procedural'"),
     (("--episodes", "1,1=5", "1,1=6"), "--episodes gives 1,1 twice; give each once"),
     (("--episodes", "5", "6"), "--episodes gives N twice"),
+    (("--episodes", "=5"), "--episodes '=5': give N for every protocol or PROTOCOL=N for one"),
+    (("--protocols", "1,1", "1,1"), "--protocols names '1,1' more than once; name each once"),
     (("--protocols", "1,1", "--episodes", "4-skills=3"),
      "--episodes names protocol '4-skills', which is not evaluated here"),
     (("--checkpoint", "best"), "has no best.pt artifact"),
