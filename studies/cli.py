@@ -16,6 +16,8 @@ from benchmark.cli_values import (
     seed,
     show_progress,
 )
+from benchmark.errors import BenchError
+from benchmark.schema import plain_name
 
 # name -> (default agent, field, low, high, log): the paper's two knobs.
 STUDIES = {
@@ -25,13 +27,31 @@ STUDIES = {
 DEFAULT_PROTOCOLS = "4-skills,1_1,2_2"
 
 
+def _protocols(text: str) -> list[str]:
+    """--protocols: comma-separated, so a composed protocol is written 1_1 ("1,1" read as the
+    protocols '1' and '1' was refused as a repeat)."""
+    if any(item.strip().isdigit() for item in text.split(",")):
+        raise argparse.ArgumentTypeError(
+            f"{text!r:.80}: protocols are comma-separated here, so write a composed protocol "
+            "with '_' (1_1 for 1,1)")
+    return named_csv(text)
+
+
+def _preset(text: str) -> str:
+    """--preset: a plain name, refused as one (it becomes part of the study's name)."""
+    try:
+        return plain_name(text, "--preset")
+    except BenchError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
+
+
 def _common(parser: argparse.ArgumentParser) -> None:
     from studies.storage import DEFAULT_STORAGE
 
-    parser.add_argument("--preset", default="cpu",
+    parser.add_argument("--preset", default="cpu", type=_preset,
                         help="training budget per trial: smoke, cpu, paper or prototype "
                         "(default cpu; the output names the preset used)")
-    parser.add_argument("--protocols", type=named_csv, default=named_csv(DEFAULT_PROTOCOLS),
+    parser.add_argument("--protocols", type=_protocols, default=_protocols(DEFAULT_PROTOCOLS),
                         help="comma-separated protocols of the objective; 1_1 for 1,1 "
                         f"(default {DEFAULT_PROTOCOLS})")
     parser.add_argument("--seeds", type=int_csv, default=[0],

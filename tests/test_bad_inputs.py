@@ -1000,6 +1000,11 @@ KIND_CASES: dict[str, tuple[Callable[[Place], list[str]], tuple[str, ...]]] = {
                        ("argument run: must not be empty",)),
     "study-protocols-only-commas": (study_with("--protocols", ",,"),
                                     ("--protocols", "must name at least one")),
+    "study-protocols-a-composed-one-with-its-comma": (
+        study_with("--protocols", "1,1"), ("'1,1': protocols are comma-separated here",
+                                           "1_1 for 1,1")),
+    "study-preset-not-a-plain-name": (study_with("--preset", "../smoke"),
+                                      ("argument --preset", "'../smoke' is not a plain name")),
     "study-protocols-repeated": (study_with("--protocols", "1_1,1_1"),
                                  ("'1_1' given more than once",)),
     "analyze-on-a-store-that-does-not-exist": (
