@@ -88,8 +88,7 @@ def unit_run(tracker: Tracker, source: str) -> tuple[Any, Path | None]:
 
     path = Path(source)
     if path.suffix == ".pt" or path.is_file():
-        if not path.is_file():
-            raise BenchError(f"checkpoint file {path} does not exist")
+        schema.check_readable_file(path, "checkpoint file")
         return _run_of_key(tracker, path.stem, path), path
     run = tracker.get_run(source)
     if UNIT_KEY_TAG not in run.data.tags or "agent" not in run.data.tags:

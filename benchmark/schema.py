@@ -740,6 +740,24 @@ def refuse_special(path: Path, what: str) -> None:
         raise BenchError(f"{what} {path} is {kind}; allowed: a regular file or a new name")
 
 
+def check_readable_file(path: Path, what: str) -> None:
+    """One line saying why ``path`` is no file to read, by what it is: absent, a folder, a
+    FIFO or device (special_kind), a link that leads nowhere or loops. (A FIFO, a folder and
+    a looping link were all said not to exist.)"""
+    path = Path(path)
+    try:
+        if path.is_file():
+            return
+        kind = special_kind(path) or ("a folder" if path.is_dir() else None)
+    except OSError as error:  # a link that loops, a name too long
+        raise BenchError(f"{what} {path} cannot be read ({error.strerror})") from None
+    if kind:
+        raise BenchError(f"{what} {path} is {kind}; give a file")
+    if path.is_symlink():
+        raise BenchError(f"{what} {path} is a link to nothing (or to itself)")
+    raise BenchError(f"{what} {path} does not exist")
+
+
 def read_bytes(path: Path, what: str, limit: int, limit_name: str) -> bytes:
     """The bytes of a file a user hands in, refused beyond ``limit`` (limits.``limit_name``)
     from its size before a byte is read, and read no further than the limit, so a file that

@@ -117,8 +117,7 @@ def load_suite(name_or_path: str) -> Suite:
             raise BenchError(f"unknown suite {name_or_path!r}; allowed: "
                              f"{', '.join(builtin_suites())} or a path to a .toml file")
         path = _suite_folder() / f"{name_or_path}.toml"
-    if not path.is_file():
-        raise BenchError(f"suite file {path} does not exist")
+    schema.check_readable_file(path, "suite file")
     what = f"suite file {path}"
     data = _read_toml(path)
     table = schema.validated(schema.SuiteTable, data, what)

@@ -894,9 +894,14 @@ def study_with(*extra: str) -> Callable[[Place], list[str]]:
     return lambda place: [*study(place, str(place.root / "j.log")), *extra]
 
 
-def a_fifo(place: Place) -> str:
+def _folder(path: Path) -> Path:
+    path.mkdir(parents=True)
+    return path
+
+
+def a_fifo(place: Place, name: str = "a-fifo") -> str:
     """A FIFO: opening it blocks, and a rename over it would replace it (a device alike)."""
-    path = place.root / "inputs" / "a-fifo"
+    path = place.root / "inputs" / name
     path.parent.mkdir(parents=True, exist_ok=True)
     os.mkfifo(path)
     return str(path)
@@ -1014,6 +1019,10 @@ KIND_CASES: dict[str, tuple[Callable[[Place], list[str]], tuple[str, ...]]] = {
         lambda place: ["maps", "plan", "--map", "m.yaml", "--run", "abc", "--pose", "1,1",
                        "--goal", "1,1", "--tracking-uri", f"sqlite:///{place.root / 'none.db'}"],
         ("no tracking store at",)),
+    "suite-file-a-fifo": (lambda place: place.run(suite=a_fifo(place, "s.toml")),
+                          ("suite file", "s.toml is a FIFO; give a file")),
+    "suite-file-a-folder": (lambda place: place.run(suite=str(_folder(place.root / "d.toml"))),
+                            ("suite file", "d.toml is a folder; give a file")),
     "suite-name-with-terminal-escapes": (command_of("run", "--suite", "\x1b[2J\x1b[31mx.toml"),
                                          ("\\x1b[2J\\x1b[31mx.toml",)),
     "plan-pose-not-finite": (

@@ -96,8 +96,7 @@ def read_source(path: str | Path) -> MapSource:
 def _read_yaml_document(path: Path) -> Any:
     import yaml
 
-    if not path.is_file():
-        raise BenchError(f"map file {path} does not exist")
+    schema.check_readable_file(path, "map file")
     try:
         data = yaml.safe_load(schema.read_text(path, f"map file {path}"))
     except (yaml.YAMLError, UnicodeDecodeError) as error:
@@ -118,8 +117,7 @@ def _settings(path: Path, values: Any) -> dict[str, Any]:
 
 
 def _read_image_bytes(path: Path) -> bytes:
-    if not path.is_file():
-        raise BenchError(f"map image {path} does not exist")
+    schema.check_readable_file(path, "map image")
     return schema.read_bytes(path, f"map image {path}", limits.MAX_MAP_IMAGE_BYTES,
                              "MAX_MAP_IMAGE_BYTES")
 
