@@ -19,6 +19,7 @@ import numpy as np
 import torch
 from scipy import ndimage
 
+from benchmark import schema
 from benchmark.agents import Agent, get_agent, load_checkpoint, make_config, read_checkpoint
 from benchmark.errors import BenchError
 from benchmark.evaluation import choose
@@ -90,13 +91,15 @@ def load_run(run_id: str, tracking_uri: str | None = None) -> Policy:
     from mlflow.exceptions import MlflowException
 
     from benchmark.tracking import open_existing_store
+    from benchmark.tracking.store import quiet_downloads
 
     tracker = open_existing_store(tracking_uri)
     run = tracker.get_run(run_id)
     if run.data.tags.get("environment") != "navigation":
         raise BenchError(f"run {run_id} is not a navigation run")
-    cell_size = float(run.data.params.get("data.cell_size", 0.5))
-    with scratch_directory() as scratch:
+    cell_size = schema.flag(f"run {run_id}: param data.cell_size",
+                            run.data.params.get("data.cell_size", "0.5"), schema.CellSize)
+    with scratch_directory() as scratch, quiet_downloads():  # stderr stays for errors
         try:
             path = tracker.download_artifact(run_id, "checkpoint.pt", scratch)
         except (MlflowException, OSError):
