@@ -99,6 +99,8 @@ def serve(tracking_uri: str | None = None, suite: str | None = None, port: int =
         from studies.storage import check_storage
 
         check_storage(study_storage)
+        if dashboard_port == port:  # both probes bind and release it: the second server fails
+            raise BenchError(f"--dashboard-port {dashboard_port} is --port's too; give another")
         _check_port(dashboard_port)
         dashboard = dashboard_command(study_storage, dashboard_port)
         if dashboard is None:

@@ -107,3 +107,11 @@ def test_ui_without_a_store_is_one_line(tmp_path, capsys):
     error = capsys.readouterr().err
     assert code == 2 and error.count("\n") == 1 and "no tracking store" in error
     assert not (tmp_path / "none.db").exists()
+
+
+def test_ui_refuses_one_port_for_both_servers(tracking_uri, tmp_path, capsys):
+    journal = tmp_path / "journal.log"
+    code = cli.main(["ui", "--tracking-uri", tracking_uri, "--port", "5123", "--study-storage",
+                     str(journal), "--dashboard-port", "5123"])
+    error = capsys.readouterr().err
+    assert code == 2 and error == "error: --dashboard-port 5123 is --port's too; give another\n"
