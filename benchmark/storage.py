@@ -378,7 +378,8 @@ def check_archive_size(path: Path, rows: int, extra_bytes: int = 0) -> None:
             declared = sum(info.file_size for info in archive.infolist())
     except (OSError, zipfile.BadZipFile) as error:
         raise BenchError(f"{path} is not a readable archive ({error})") from None
-    bound = rows * limits.MAX_DATASET_BYTES_PER_SAMPLE + extra_bytes
+    # One row more: the arrays' headers, and an archive whose rows are 0.
+    bound = (rows + 1) * limits.MAX_DATASET_BYTES_PER_SAMPLE + extra_bytes
     if declared > bound:
         raise BenchError(f"{path} declares {declared} bytes uncompressed; allowed: at most "
                          f"{bound} for the {rows} samples its manifest states (limit "
