@@ -196,12 +196,12 @@ def _truncate(folder: Path) -> None:
 
 
 def _inflating_references(folder: Path) -> None:
-    """test_references.npz with one more member of 64 MiB of zeros (64 KiB compressed), and a
+    """test_references.npz with one more member of 96 MiB of zeros (96 KiB compressed), and a
     manifest whose checksum matches: it declares more than its stated references may take."""
     path = folder / "test_references.npz"
     with (zipfile.ZipFile(path, "a", compression=zipfile.ZIP_DEFLATED) as archive,
           archive.open("bomb.npy", "w", force_zip64=True) as member):
-        for _ in range(64):
+        for _ in range(96):  # the smoke dataset's 62 references may take 63 MiB
             member.write(bytes(1024 * 1024))
     manifest = json.loads((folder / "manifest.json").read_text())
     manifest["files"]["test_references.npz"] = hashlib.sha256(path.read_bytes()).hexdigest()
