@@ -387,25 +387,34 @@ def _exit_on_sigterm(signum: int, _frame: object) -> None:
 
 
 def _terminate_again(_signum: int, _frame: object) -> None:
+    if _dropped_interrupts:
+        _dropped_interrupts.clear()
+        raise KeyboardInterrupt
     raise Terminated(signal.SIGTERM)
 
 
 def _redeliver_a_dropped_sigterm(unraisable) -> None:
-    """A SIGTERM that arrives while a finaliser runs (a __del__, a weakref callback: SQLAlchemy
-    has them) raises Terminated there, and Python drops what a finaliser raises (seen in CI:
-    the run then finished, exit 0). It is raised again 10 ms later, outside the finaliser."""
-    if isinstance(unraisable.exc_value, Terminated):
+    """A SIGTERM or Ctrl-C that arrives while a finaliser runs (a __del__, a weakref callback:
+    SQLAlchemy and multiprocessing have them) raises Terminated or KeyboardInterrupt there,
+    and Python drops what a finaliser raises (seen in CI, for both: the run or study then
+    finished, exit 0). It is raised again 10 ms later, outside the finaliser."""
+    if isinstance(unraisable.exc_value, Terminated | KeyboardInterrupt):
+        if isinstance(unraisable.exc_value, KeyboardInterrupt):
+            _dropped_interrupts.append(True)
         signal.setitimer(signal.ITIMER_REAL, 0.01)
         return
     _previous_unraisablehook(unraisable)
+
+
+_dropped_interrupts: list[bool] = []
 
 
 _previous_unraisablehook = sys.__unraisablehook__
 
 
 def install_signal_handlers() -> None:
-    """SIGTERM ends `bench` like Ctrl-C does (see ``_exit_on_sigterm``), even when it lands in
-    a finaliser."""
+    """SIGTERM ends `bench` like Ctrl-C does (see ``_exit_on_sigterm``), and either ends it even
+    when it lands in a finaliser."""
     signal.signal(signal.SIGTERM, _exit_on_sigterm)
     signal.signal(signal.SIGALRM, _terminate_again)
     global _previous_unraisablehook

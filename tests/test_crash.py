@@ -490,7 +490,7 @@ def test_a_checkpoint_scratch_of_a_killed_writer_is_removed_at_the_next_start(
     assert not left.exists() and live.exists()
 
 
-FINALISER_GETS_SIGTERM = """
+FINALISER_GETS_SIGNAL = """
 import os, signal, sys, time
 from benchmark.cli import install_signal_handlers
 from benchmark.errors import Terminated
@@ -500,7 +500,7 @@ install_signal_handlers()
 
 class Finalised:
     def __del__(self):
-        os.kill(os.getpid(), signal.SIGTERM)
+        os.kill(os.getpid(), int(sys.argv[1]))
         for _ in range(1000):  # the handler runs here, inside the finaliser
             pass
 
@@ -511,14 +511,18 @@ try:
     sys.exit(0)
 except Terminated as ended:
     sys.exit(int(ended.code))
+except KeyboardInterrupt:
+    sys.exit(130)
 """
 
 
-def test_a_sigterm_that_lands_in_a_finaliser_still_terminates():
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "Ctrl-C"])
+def test_a_signal_that_lands_in_a_finaliser_still_stops_the_process(signum):
     """Python drops an exception raised in a __del__ or weakref callback: a SIGTERM landing in
-    one (seen in CI, in SQLAlchemy's) let the run finish with exit 0. It is raised again
-    outside the finaliser, so the process ends 143 as for any other SIGTERM."""
-    ended = subprocess.run([sys.executable, "-c", FINALISER_GETS_SIGTERM], cwd=REPO_ROOT,
-                           env={**os.environ, "PYTHONPATH": str(REPO_ROOT)},
+    one (seen in CI, in SQLAlchemy's) let the run finish with exit 0, and so did a Ctrl-C in a
+    study (multiprocessing's Finalize). It is raised again outside the finaliser, so the
+    process ends 143 or 130 as for any other SIGTERM or Ctrl-C."""
+    ended = subprocess.run([sys.executable, "-c", FINALISER_GETS_SIGNAL, str(int(signum))],
+                           cwd=REPO_ROOT, env={**os.environ, "PYTHONPATH": str(REPO_ROOT)},
                            capture_output=True, text=True, timeout=120)
-    assert ended.returncode == 128 + signal.SIGTERM, ended.stderr
+    assert ended.returncode == 128 + signum, ended.stderr
