@@ -4,6 +4,7 @@ process one line and exit code 1; never a traceback."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import errno
 import json
 import os
@@ -448,7 +449,18 @@ def main(argv: list[str] | None = None) -> int:
     except Terminated as ended:
         print("terminated (SIGTERM)", file=sys.stderr)
         return int(ended.code)
+    finally:
+        _cancel_redelivery()
     return 0
+
+
+def _cancel_redelivery() -> None:
+    """No dropped signal is raised again once main has answered: the one it caught (the
+    redelivered one, or another) already ended the command, and a second, raised during the
+    interpreter's exit, would end the process by SIGINT after its one line."""
+    with contextlib.suppress(ValueError):  # not the main thread: no timer was set from here
+        signal.setitimer(signal.ITIMER_REAL, 0)
+    _dropped_interrupts.clear()
 
 
 if __name__ == "__main__":
