@@ -237,7 +237,13 @@ def save_checkpoint(
 
 def load_checkpoint(agent: Agent, path: str | os.PathLike[str]) -> dict[str, Any]:
     """Restore ``agent`` from a ``save_checkpoint`` file (onto its device); returns the extra."""
-    state = read_checkpoint(path, agent.device)
+    return restore_checkpoint(agent, read_checkpoint(path, agent.device), path)
+
+
+def restore_checkpoint(agent: Agent, state: Mapping[str, Any],
+                       path: str | os.PathLike[str]) -> dict[str, Any]:
+    """Restore ``agent`` from the ``read_checkpoint`` state of file ``path`` (for a caller that
+    read it to build the agent: the file is read and checked once); returns the extra."""
     agent.load_state_dict(state)
     return checkpoint_extra(state.get("extra", {}), path)
 
@@ -276,10 +282,9 @@ def checked_state(state: Any, path: str | os.PathLike[str]) -> dict[str, Any]:
     _check_observation_shape(state["observation_shape"], where)
     if not all(isinstance(value, torch.Tensor) for value in state["model"].values()):
         raise BenchError(f"{where}: model holds values that are not tensors")
-    if not all(bool(torch.isfinite(tensor).all()) for tensor in _tensors(state["model"])
-               if tensor.is_floating_point()) or not all(
-            bool(torch.isfinite(tensor).all()) for tensor in _tensors(state["optimizer"])
-            if tensor.is_floating_point()):
+    tensors = [*_tensors(state["model"]), *_tensors(state["optimizer"])]
+    if not all(bool(torch.isfinite(tensor).all()) for tensor in tensors
+               if tensor.is_floating_point()):
         raise BenchError(f"{where}: its weights or optimiser state hold NaN or infinite values")
     return dict(state)
 

@@ -26,7 +26,7 @@ from typing import Any
 import pandas as pd
 
 from benchmark import schema
-from benchmark.agents import get_agent, load_checkpoint, make_config, read_checkpoint
+from benchmark.agents import get_agent, make_config, read_checkpoint, restore_checkpoint
 from benchmark.errors import BenchError
 from benchmark.runner import environment, git_commit
 from benchmark.storage import scratch_directory
@@ -167,7 +167,7 @@ def load_agent(run: Any, checkpoint: Path, device: str) -> Any:
     config, shape = dict(state["config"]), tuple(state["observation_shape"])
     agent = get_agent(name)(make_config(name, config), shape, device,
                             int(run.data.tags.get("seed", 0)))
-    load_checkpoint(agent, checkpoint)
+    restore_checkpoint(agent, state, checkpoint)
     accelerate(agent, run.data.params.get("train.acceleration", "plain"))
     agent.eval_mode()
     return agent

@@ -20,7 +20,7 @@ import torch
 from scipy import ndimage
 
 from benchmark import schema
-from benchmark.agents import Agent, get_agent, load_checkpoint, make_config, read_checkpoint
+from benchmark.agents import Agent, get_agent, make_config, read_checkpoint, restore_checkpoint
 from benchmark.errors import BenchError
 from benchmark.evaluation import choose
 from benchmark.navigation.core import (
@@ -79,10 +79,10 @@ def load_policy(checkpoint: str | Path, cell_size: float = 0.5) -> Policy:
     path = Path(checkpoint)
     state = read_checkpoint(path)
     name, config, shape = state["agent"], dict(state["config"]), tuple(state["observation_shape"])
-    if len(shape) != 3 or shape[0] != 3 or shape[1] != shape[2]:
+    if shape[0] != 3 or shape[1] != shape[2]:  # 3 sizes: read_checkpoint checked
         raise BenchError(f"checkpoint {path} is not a navigation agent (observations {shape})")
     agent = get_agent(name)(make_config(name, config), shape, "cpu")
-    load_checkpoint(agent, path)
+    restore_checkpoint(agent, state, path)
     return Policy(agent, cell_size)
 
 
