@@ -24,6 +24,9 @@ MAX_DATASET_BYTES_PER_SAMPLE = 1024 * 1024
 """uncompressed bytes one stated sample (or test reference) may take in a dataset's archives:
 built datasets take about 1 KB (50 MB for 50,000 CraftWorld samples); checked from the zip
 directory before anything is decompressed (an archive of 2.9 MB declared 3 GB of zeros)"""
+MAX_JOURNAL_LINE = 4 * 1024 * 1024
+"""bytes of one line of an Optuna journal: Optuna writes one operation a line, well under 1 MB;
+a journal of one 1 GB line was read whole (2.4 GB) before its refusal"""
 MAX_WORLD_METRES = 1e6
 """|x| and |y| of a pose or goal given to `bench maps plan`, in metres: a map of 4096 pixels a
 side at MAX_CELL_METRES is 409.6 km across; 1e308 overflowed the cell arithmetic"""

@@ -12,6 +12,7 @@ import re
 import warnings
 from pathlib import Path
 
+from benchmark import limits
 from benchmark.errors import BenchError
 from benchmark.schema import refuse_special
 from benchmark.storage import sqlite_tables
@@ -52,10 +53,6 @@ def check_storage(spec: str) -> str:
     return spec
 
 
-MAX_JOURNAL_LINE = 4 * 1024 * 1024
-"""bytes of one journal record: Optuna writes a trial's operation a line (well under 1 MB)"""
-
-
 def _check_journal(path: Path) -> None:
     """An existing journal holds Optuna's records, one JSON object a line (a last line cut
     short by a killed writer excepted, as Optuna reads it): anything else is refused before
@@ -66,12 +63,12 @@ def _check_journal(path: Path) -> None:
         return
     with path.open("rb") as journal:
         # Bounded lines: a journal of one 1 GB line was read whole (2.4 GB) before its refusal.
-        for number, line in enumerate(iter(lambda: journal.readline(MAX_JOURNAL_LINE + 1),
+        for number, line in enumerate(iter(lambda: journal.readline(limits.MAX_JOURNAL_LINE + 1),
                                            b""), 1):
-            if len(line) > MAX_JOURNAL_LINE:
+            if len(line) > limits.MAX_JOURNAL_LINE:
                 raise BenchError(f"journal storage {path}: line {number} is longer than "
-                                 f"{MAX_JOURNAL_LINE} bytes; name a new file or an Optuna "
-                                 "journal")
+                                 f"{limits.MAX_JOURNAL_LINE} bytes (limit MAX_JOURNAL_LINE); "
+                                 "name a new file or an Optuna journal")
             if not line.endswith(b"\n") and line.startswith(b"{"):
                 return  # a record cut short: Optuna skips it
             try:

@@ -21,8 +21,10 @@ from __future__ import annotations
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
+from pathlib import Path
 
 from benchmark.claims import Heartbeat
+from benchmark.errors import BenchError
 from benchmark.tracking.claiming import UnitClaims
 from benchmark.tracking.layout import (
     EVAL_PREFIX,
@@ -57,10 +59,6 @@ def existing_store_uri(tracking_uri: str | None) -> str:
     """The resolved URI of a store that exists: a command that only reads runs (report, eval,
     analyze, maps plan, ui) never creates an empty SQLite store as a side effect, even when it
     refuses (a refused `bench analyze` left a new 1 MB store behind)."""
-    from pathlib import Path
-
-    from benchmark.errors import BenchError
-
     uri = resolve_tracking_uri(tracking_uri)
     if uri.startswith("sqlite:///") and not Path(uri[len("sqlite:///"):]).expanduser().is_file():
         raise BenchError(f"no tracking store at {uri} (bench run makes one; --tracking-uri "
