@@ -29,7 +29,6 @@ from benchmark.cli_values import (
     csv_items,
     int_csv,
     named_csv,
-    non_empty,
     output_file,
     output_folder,
     seed,
@@ -54,7 +53,7 @@ class _Parser(argparse.ArgumentParser):
     def _get_values(self, action: argparse.Action, arg_strings: list[str]):
         # Every value of every flag and argument, by kind: an empty one is refused, where it
         # would silently mean the default (`report --preset=`, `--tracking-uri=`) or the
-        # current folder (`run --map-set=`).
+        # current folder (`run --map-set=`). The one place: no flag needs a type for it.
         if not isinstance(action, argparse._SubParsersAction) and any(
                 not text.strip() for text in arg_strings):
             name = "/".join(action.option_strings) or action.dest
@@ -67,21 +66,21 @@ def _build_parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     run = commands.add_parser("run", help="train and evaluate a suite, tracked in MLflow")
-    run.add_argument("--suite", required=True, type=non_empty,
+    run.add_argument("--suite", required=True,
                      help="built-in suite name or a .toml file")
-    run.add_argument("--preset", type=non_empty,
+    run.add_argument("--preset",
                      help=f"{_preset_names()} (default: the suite's; a navigation suite may "
                           "carry its own)")
     run.add_argument("--agents", type=named_csv,
                      help="comma-separated subset of the suite's agents")
     run.add_argument("--seeds", type=int_csv, help="comma-separated seeds")
-    run.add_argument("--tracking-uri", type=non_empty,
+    run.add_argument("--tracking-uri",
                      help="MLflow store (default sqlite:///mlflow.db)")
     run.add_argument("--work-dir", type=output_folder,
                      default=".bench", help="datasets and checkpoints (default .bench)")
-    run.add_argument("--device", type=non_empty, help="cpu or cuda (default: the preset's)")
+    run.add_argument("--device", help="cpu or cuda (default: the preset's)")
     run.add_argument("--force", action="store_true", help="rerun units already FINISHED")
-    run.add_argument("--observation", type=non_empty,
+    run.add_argument("--observation",
                      help="image or symbolic (default: suite, then preset)")
     run.add_argument("--threads", type=int,
                      help="torch CPU threads per worker (default: the cores left per worker)")
@@ -127,7 +126,7 @@ def _build_parser() -> argparse.ArgumentParser:
     disentangle = analyses.add_parser(
         "disentanglement", help="probe and decoder tests of a SKILL run's latent parts")
     disentangle.add_argument("--run", required=True, help="MLflow run id of a SKILL unit")
-    disentangle.add_argument("--tracking-uri", type=non_empty, help="MLflow store (default sqlite:///mlflow.db)")
+    disentangle.add_argument("--tracking-uri", help="MLflow store (default sqlite:///mlflow.db)")
     disentangle.add_argument("--demonstrations", type=int, default=2500,
                              help="demonstrations the probes see (default 2500)")
     disentangle.add_argument("--held-out", type=int, default=500,
@@ -183,9 +182,9 @@ def _add_eval_parser(commands: argparse._SubParsersAction) -> None:
                "  bench eval 3f2a... --checkpoint best\n"
                "  bench eval .bench/checkpoints/KEY.pt   # an unfinished unit's checkpoint",
         formatter_class=argparse.RawDescriptionHelpFormatter)
-    evaluate.add_argument("run", type=non_empty,
+    evaluate.add_argument("run",
                           help="MLflow run id of a unit, or a work-folder checkpoint KEY.pt")
-    evaluate.add_argument("--checkpoint", default="last", type=non_empty,
+    evaluate.add_argument("--checkpoint", default="last",
                           help="last (artifact checkpoint.pt, default), best (best.pt, of a "
                                "unit validated during training) or a checkpoint file")
     evaluate.add_argument("--protocols", nargs="+", metavar="PROTOCOL",
@@ -193,12 +192,12 @@ def _add_eval_parser(commands: argparse._SubParsersAction) -> None:
     evaluate.add_argument("--episodes", nargs="+", metavar="N|PROTOCOL=N",
                           help="episodes: N for every protocol, PROTOCOL=N for one (default: "
                                "the run's own counts)")
-    evaluate.add_argument("--tracking-uri", type=non_empty,
+    evaluate.add_argument("--tracking-uri",
                           help="MLflow store (default sqlite:///mlflow.db)")
     evaluate.add_argument("--work-dir", type=output_folder, default=".bench",
                           help="datasets (default .bench; the run's dataset is rebuilt there "
                                "if missing)")
-    evaluate.add_argument("--device", default="cpu", type=non_empty,
+    evaluate.add_argument("--device", default="cpu",
                           help="cpu or cuda (default cpu)")
     evaluate.add_argument("--threads", type=int,
                           help="torch CPU threads (default: as torch sets them; the unit's own "

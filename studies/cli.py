@@ -10,7 +10,6 @@ from benchmark import executors, schema
 from benchmark.cli_values import (
     int_csv,
     named_csv,
-    non_empty,
     of_kind,
     output_folder,
     seed,
@@ -59,7 +58,7 @@ def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--storage", default=DEFAULT_STORAGE,
                         help=f"Optuna storage URL or a journal file path (default "
                         f"{DEFAULT_STORAGE})")
-    parser.add_argument("--study-name", type=non_empty,
+    parser.add_argument("--study-name",
                         help="resume a study by its name (default from the search)")
     parser.add_argument("--n-trials", type=of_kind("--n-trials", schema.Trials), default=10,
                         help="trials in this invocation (default 10)")
