@@ -386,14 +386,14 @@ def _exit_on_sigterm(signum: int, _frame: object) -> None:
     raise Terminated(signum)
 
 
-def _terminate_again(_signum: int, _frame: object) -> None:
+def _raise_the_dropped_signal(_signum: int, _frame: object) -> None:
     if _dropped_interrupts:
         _dropped_interrupts.clear()
         raise KeyboardInterrupt
     raise Terminated(signal.SIGTERM)
 
 
-def _redeliver_a_dropped_sigterm(unraisable) -> None:
+def _redeliver_a_dropped_signal(unraisable) -> None:
     """A SIGTERM or Ctrl-C that arrives while a finaliser runs (a __del__, a weakref callback:
     SQLAlchemy and multiprocessing have them) raises Terminated or KeyboardInterrupt there,
     and Python drops what a finaliser raises (seen in CI, for both: the run or study then
@@ -416,11 +416,11 @@ def install_signal_handlers() -> None:
     """SIGTERM ends `bench` like Ctrl-C does (see ``_exit_on_sigterm``), and either ends it even
     when it lands in a finaliser."""
     signal.signal(signal.SIGTERM, _exit_on_sigterm)
-    signal.signal(signal.SIGALRM, _terminate_again)
+    signal.signal(signal.SIGALRM, _raise_the_dropped_signal)
     global _previous_unraisablehook
-    if sys.unraisablehook is not _redeliver_a_dropped_sigterm:  # main() runs again in tests
+    if sys.unraisablehook is not _redeliver_a_dropped_signal:  # main() runs again in tests
         _previous_unraisablehook = sys.unraisablehook
-        sys.unraisablehook = _redeliver_a_dropped_sigterm
+        sys.unraisablehook = _redeliver_a_dropped_signal
 
 
 def run() -> int:
