@@ -219,8 +219,8 @@ def write_whole(path: Path, write: Callable[[Path], None]) -> Path:
     of one; a SIGKILL's scratch is removed by the next write of ``path``. Its folder is made
     if absent. Every file a command writes where its user said goes through here."""
     path = Path(path)
-    make_folder(path.parent)
-    _write_through_scratch(path, write)
+    with folders_made(path.parent):
+        _write_through_scratch(path, write)
     return path
 
 
@@ -255,7 +255,12 @@ def place_files(files: list[Path], folder: Path, owned: tuple[str, ...] = ()) ->
     held back. So the folder holds the old set or the new one, not a mixture; only a SIGKILL
     in the microseconds of the renames could split them. Other files in ``folder`` are left
     alone. Returns the placed paths."""
-    folder = make_folder(folder)
+    with folders_made(folder):
+        _place(files, Path(folder), owned)
+    return [Path(folder) / Path(path).name for path in files]
+
+
+def _place(files: list[Path], folder: Path, owned: tuple[str, ...]) -> None:
     names = [Path(path).name for path in files]
     check_placeable(folder, (*names, *owned))
     staging = folder / "bench-files"  # the scratch folder's name: .bench-files.tmp~...
@@ -273,7 +278,6 @@ def place_files(files: list[Path], folder: Path, owned: tuple[str, ...] = ()) ->
     finally:
         remove_own_scratch(staging)
     _sync_folder(folder)
-    return [folder / name for name in names]
 
 
 def _umask() -> int:
@@ -288,17 +292,34 @@ def building(folder: Path) -> Iterator[Path]:
     """A scratch folder beside ``folder`` for the block to fill; moved into place as the block
     ends, removed if it raises. Abandoned builds of ``folder`` are removed first."""
     folder = Path(folder)
-    make_folder(folder.parent)
-    _check_replaceable(folder)  # before the build, not after it
-    remove_abandoned(folder.parent, folder.name)
-    try:
-        scratch = Path(tempfile.mkdtemp(prefix=scratch_prefix(folder), dir=folder.parent))
-        yield scratch
-        replace_folder(scratch, folder)
-    except BaseException:
-        remove_own_scratch(folder)
-        raise
+    with folders_made(folder.parent):
+        _check_replaceable(folder)  # before the build, not after it
+        remove_abandoned(folder.parent, folder.name)
+        try:
+            scratch = Path(tempfile.mkdtemp(prefix=scratch_prefix(folder), dir=folder.parent))
+            yield scratch
+            replace_folder(scratch, folder)
+        except BaseException:
+            remove_own_scratch(folder)
+            raise
     _sync_folder(folder.parent)
+
+
+@contextlib.contextmanager
+def folders_made(folder: Path) -> Iterator[Path]:
+    """``folder`` made with its missing parents for the block; if the block raises, the
+    folders this call made are removed again where they are still empty, so that a refused or
+    interrupted write leaves no trace (a folder someone else filled meanwhile stays)."""
+    folder = Path(folder)
+    missing = [path for path in (folder, *folder.parents) if not path.exists()]
+    make_folder(folder)
+    try:
+        yield folder
+    except BaseException:
+        for path in missing:  # deepest first
+            with contextlib.suppress(OSError):
+                path.rmdir()
+        raise
 
 
 def make_folder(folder: Path) -> Path:

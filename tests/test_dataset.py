@@ -343,10 +343,11 @@ def test_interrupted_build_leaves_nothing(tmp_path: Path, monkeypatch: pytest.Mo
     root = tmp_path / "root"
     with pytest.raises(RuntimeError, match="worker died"):
         build_dataset(CONFIG, root / "dataset", workers=1, progress=False)
-    assert list(root.iterdir()) == []
+    assert not root.exists()  # the root it made is gone with the scratch
+    root.mkdir()
     with pytest.raises(RuntimeError, match="worker died"):
         make_dataset(CONFIG, root, workers=1, progress=False)
-    assert list(root.iterdir()) == []
+    assert list(root.iterdir()) == []  # a root that was there stays
 
 
 def test_interrupted_rebuild_keeps_the_old_dataset(

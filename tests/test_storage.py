@@ -14,6 +14,7 @@ import pytest
 from benchmark.claims import machine
 from benchmark.errors import BenchError
 from benchmark.storage import (
+    building,
     check_files,
     confined_name,
     create_once,
@@ -149,6 +150,41 @@ def test_an_interrupt_just_after_the_scratch_is_made_leaves_none(write, tmp_path
             with building(tmp_path / "data"):
                 pass
     assert sorted(path.name for path in tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("write", ["write_whole", "place_files", "building"])
+def test_a_failed_write_removes_the_folders_it_made_and_no_others(write, tmp_path):
+    """A refused or interrupted write leaves no empty folder behind; a folder that was there
+    before, or that another writer filled meanwhile, stays."""
+    source = tmp_path / "source.txt"
+    source.write_text("x")
+    kept = tmp_path / "kept"
+    kept.mkdir()
+
+    def fail_in(folder: Path) -> None:
+        with pytest.raises((RuntimeError, FileNotFoundError)):
+            if write == "write_whole":
+                write_whole(folder / "out.json", lambda scratch: (_ for _ in ()).throw(
+                    RuntimeError("refused")))
+            elif write == "place_files":
+                place_files([source, tmp_path / "absent.txt"], folder)
+            else:
+                with building(folder / "data"):
+                    raise RuntimeError("refused")
+
+    fail_in(kept / "work" / "deeper")
+    assert sorted(path.name for path in tmp_path.iterdir()) == ["kept", "source.txt"]
+    assert list(kept.iterdir()) == []
+    if write == "place_files":
+        return  # its failure comes from the missing file, after the folders are made
+
+    def filled_meanwhile(scratch: Path) -> None:
+        (kept / "work" / "theirs.txt").write_text("someone else's")
+        raise RuntimeError("refused")
+
+    with pytest.raises(RuntimeError):
+        write_whole(kept / "work" / "deeper" / "out.json", filled_meanwhile)
+    assert sorted(path.name for path in (kept / "work").iterdir()) == ["theirs.txt"]
 
 
 # --- files written where the user said ----------------------------------------------------------
