@@ -173,6 +173,23 @@ def load_agent(run: Any, checkpoint: Path, device: str) -> Any:
     return agent
 
 
+def checked_observation(env: Any, run: Any, dataset: Any, trained_on: tuple[int, ...]) -> str:
+    """The run's ``observation`` param, refused in one line unless its environment knows it
+    and its frames have the shape the weights were trained on (a store edited by hand, or
+    weights from another unit, would otherwise fail deep in a convolution or run silently on
+    the wrong frames)."""
+    observation = run.data.params.get("observation", "image")
+    where = f"run {run.info.run_id}: param observation"
+    try:
+        shape = tuple(env.observation_shape(observation, dataset))
+    except BenchError as error:
+        raise BenchError(f"{where}: {error}") from None
+    if shape != tuple(trained_on):
+        raise BenchError(f"{where} = {observation!r} gives frames of shape {shape}; the "
+                         f"weights are for {tuple(trained_on)}")
+    return observation
+
+
 @contextmanager
 def weights(tracker: Tracker, run: Any, checkpoint: str, named_by: Path | None
             ) -> Iterator[tuple[Path, str]]:
@@ -215,24 +232,28 @@ def evaluate_run(source: str, tracking_uri: str | None = None, checkpoint: str =
     env = environment(tags.get("environment", DEFAULT_ENVIRONMENT))
     chosen = chosen_protocols(env, protocols, params)
     settings = eval_settings(env, params, chosen, episodes or EpisodeRequest())
-    observation = params.get("observation", "image")
     with weights(tracker, run, checkpoint, named_by) as (path, described):
         agent = load_agent(run, path, device)
     dataset, _, _ = env.load_dataset(env.data_config(unflatten(params, "data")),
                                      Path(work_dir) / "data", progress)
+    observation = checked_observation(env, run, dataset, agent.observation_shape)
     tables, results = [], {}
     for protocol in chosen:
         table = env.run_protocol(agent, dataset, protocol, settings, observation, progress)
         tables.append(table)
         results[protocol.name] = env.summarise(table)
     episodes_table = pd.concat(tables, ignore_index=True)
-    child = _log_child(tracker, run, env, chosen, settings, described, results, episodes_table)
+    child = _log_child(tracker, run, env, chosen, settings, (described, observation), results,
+                       episodes_table)
     return EvalResult(child, run.info.run_id, results, episodes_table)
 
 
 def _log_child(tracker: Tracker, run: Any, env: Any, protocols: list[Any], settings: Any,
-               described: str, results: dict[str, dict[str, float]],
+               evaluated: tuple[str, str], results: dict[str, dict[str, float]],
                episodes: pd.DataFrame) -> str:
+    """The child run of an evaluation; ``evaluated`` is (the weights, described; the
+    observation they saw)."""
+    described, observation = evaluated
     tags = run.data.tags
     child_tags = {key: tags[key] for key in ("agent", "seed", "suite", "preset", "environment",
                                              "env_version", "device") if key in tags}
@@ -247,7 +268,7 @@ def _log_child(tracker: Tracker, run: Any, env: Any, protocols: list[Any], setti
             **{f"eval.episodes.{protocol.slug}": settings.episodes(protocol)
                for protocol in protocols},
             "protocols": [protocol.name for protocol in protocols],
-            "observation": run.data.params.get("observation", "image")})
+            "observation": observation})
         step = int(_param_value(run.data.params.get("train.steps", "0")))
         tracker.log_metrics(child, {f"eval/{env.get_protocol(name).slug}/{key}": value
                                     for name, summary in results.items()

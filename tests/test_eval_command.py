@@ -7,6 +7,7 @@ in a tmp folder, the run's own checkpoint artifact, the protocols; no mocks.
 from __future__ import annotations
 
 import shutil
+import sqlite3
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -184,6 +185,31 @@ def test_bad_input_is_one_line_and_creates_nothing(craft_unit, capsys, extra, fr
     assert code == 2, (out, err)
     assert err.startswith("error: ") and err.count("\n") == 1 and fragment in err, err
     assert {run.info.run_id for run in craft_unit.runs()} == before
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("value", "fragment"), [
+    ("image", "param observation = 'image' gives frames of shape (3, 33, 30); the weights "
+              "are for (9, 11, 10)"),
+    ("bogus", "param observation: unknown observation 'bogus'; allowed: image, symbolic"),
+])
+def test_a_tampered_observation_param_is_one_line(craft_unit, capsys, tmp_path, value,
+                                                  fragment):
+    """The store edited by hand: the run's observation no longer matches its weights (before,
+    'image' failed in a convolution with a traceback and an unknown name ran on symbolic
+    frames)."""
+    store = tmp_path / "tampered.db"
+    shutil.copyfile(craft_unit.uri.removeprefix("sqlite:///"), store)
+    with sqlite3.connect(store) as connection:
+        edited = connection.execute("UPDATE params SET value = ? WHERE key = 'observation' "
+                                    "AND run_uuid = ?", (value, craft_unit.run_id)).rowcount
+    assert edited == 1
+    tampered = Unit(f"sqlite:///{store}", craft_unit.work, craft_unit.run_id,
+                    craft_unit.experiment_id)
+    before = len(child_runs(tampered))
+    code, _, err = bench_eval(capsys, tampered, "--protocols", "1,1", "--episodes", "1")
+    assert code == 2 and err.count("\n") == 1 and fragment in err, err
+    assert len(child_runs(tampered)) == before
 
 
 def test_unknown_run_and_missing_store_are_one_line(tracking_uri, tmp_path, capsys):

@@ -23,7 +23,7 @@ def observation_space(observation: str) -> gym.spaces.Box:
         return gym.spaces.Box(0, 255, render.IMAGE_SHAPE, dtype=np.uint8)
     if observation == "symbolic":
         return gym.spaces.Box(0, 1, render.SYMBOLIC_SHAPE, dtype=np.uint8)
-    raise BenchError(f"unknown observation {observation!r}; allowed: {', '.join(OBSERVATIONS)}")
+    raise BenchError(f"unknown observation {observation!r:.40}; allowed: {', '.join(OBSERVATIONS)}")
 
 
 class _Task:

@@ -14,6 +14,7 @@ import torch
 
 from benchmark.craftworld import render
 from benchmark.craftworld.core import PACKED_SIZE
+from benchmark.craftworld.env import observation_space
 from benchmark.craftworld.rules import GRID_SIZE, NUM_CELLS, NUM_TYPES
 from benchmark.data.dataset import CraftDataset
 from benchmark.data.generate import ROLES
@@ -38,11 +39,8 @@ MODE_SUFFIXES = ("", "_skill", "_knowledge")
 
 
 def observation_shape(observation: str) -> tuple[int, int, int]:
-    """Channels-first shape of what networks see."""
-    if observation == "image":
-        height, width, channels = render.IMAGE_SHAPE
-    else:
-        height, width, channels = render.SYMBOLIC_SHAPE
+    """Channels-first shape of what networks see; an unknown observation is one line."""
+    height, width, channels = observation_space(observation).shape  # it refuses the unknown
     return channels, height, width
 
 
