@@ -30,7 +30,6 @@ from benchmark.agents import get_agent, make_config, read_checkpoint, restore_ch
 from benchmark.errors import BenchError
 from benchmark.runner import environment, git_commit
 from benchmark.storage import scratch_directory
-from benchmark.suites import DEFAULT_ENVIRONMENT
 from benchmark.tracking import UNIT_KEY_TAG, Tracker, flatten, open_existing_store
 from benchmark.tracking.store import quiet_downloads
 from benchmark.validation import BEST_ARTIFACT
@@ -97,6 +96,18 @@ def unit_run(tracker: Tracker, source: str) -> tuple[Any, Path | None]:
     return run, None
 
 
+def unit_record(run: Any) -> schema.UnitRecord:
+    """The run's tags and params that the evaluation reads, checked (schema.UnitRecord)."""
+    tags, params = run.data.tags, run.data.params
+    values: dict[str, Any] = {key: tags[key] for key in ("agent", "seed", "environment")
+                              if key in tags}
+    values["train"] = {key: _param_value(params[f"train.{key}"])
+                       for key in ("steps", "acceleration") if f"train.{key}" in params}
+    if "protocols" in params:
+        values["protocols"] = _param_value(params["protocols"])
+    return schema.validated(schema.UnitRecord, values, f"run {run.info.run_id}")
+
+
 def _run_of_key(tracker: Tracker, key: str, path: Path) -> Any:
     runs = tracker.runs_tagged(tracker.experiment_ids(), {UNIT_KEY_TAG: key}, max_results=1)
     if not runs:
@@ -146,12 +157,13 @@ def eval_settings(env: Any, params: dict[str, str], protocols: list[Any],
     return env.eval_settings({**values, "episode_counts": counts})
 
 
-def chosen_protocols(env: Any, names: list[str] | None, params: dict[str, str]) -> list[Any]:
+def chosen_protocols(env: Any, names: list[str] | None, record: schema.UnitRecord
+                     ) -> list[Any]:
     """The --protocols (default: the run's own), each checked against the run's environment."""
     repeated = next((name for name in names or () if list(names).count(name) > 1), None)
     if repeated is not None:  # one evaluation a protocol: a repeat is a typo, not a request
         raise BenchError(f"--protocols names {repeated!r:.80} more than once; name each once")
-    names = names or list(_param_value(params.get("protocols", "[]")))
+    names = names or record.protocols
     if not names:
         raise BenchError("no protocols to evaluate (the run names none; give --protocols)")
     return list(dict.fromkeys(env.get_protocol(name) for name in names))
@@ -162,13 +174,13 @@ def load_agent(run: Any, checkpoint: Path, device: str) -> Any:
     evaluation ran so: the same float rounding, the same sampled actions)."""
     from benchmark.acceleration import accelerate
 
-    name = run.data.tags["agent"]
+    record = unit_record(run)
     state = read_checkpoint(checkpoint)  # checked whole before an agent is built from it
     config, shape = dict(state["config"]), tuple(state["observation_shape"])
-    agent = get_agent(name)(make_config(name, config), shape, device,
-                            int(run.data.tags.get("seed", 0)))
+    agent = get_agent(record.agent)(make_config(record.agent, config), shape, device,
+                                    record.seed)
     restore_checkpoint(agent, state, checkpoint)
-    accelerate(agent, run.data.params.get("train.acceleration", "plain"))
+    accelerate(agent, record.train.acceleration)
     agent.eval_mode()
     return agent
 
@@ -228,9 +240,9 @@ def evaluate_run(source: str, tracking_uri: str | None = None, checkpoint: str =
     """Evaluate a unit run's weights (see the module) and log a child run; returns it."""
     tracker = open_existing_store(tracking_uri)
     run, named_by = unit_run(tracker, source)
-    params, tags = run.data.params, run.data.tags
-    env = environment(tags.get("environment", DEFAULT_ENVIRONMENT))
-    chosen = chosen_protocols(env, protocols, params)
+    params, record = run.data.params, unit_record(run)
+    env = environment(record.environment)
+    chosen = chosen_protocols(env, protocols, record)
     settings = eval_settings(env, params, chosen, episodes or EpisodeRequest())
     with weights(tracker, run, checkpoint, named_by) as (path, described):
         agent = load_agent(run, path, device)
@@ -243,23 +255,23 @@ def evaluate_run(source: str, tracking_uri: str | None = None, checkpoint: str =
         tables.append(table)
         results[protocol.name] = env.summarise(table)
     episodes_table = pd.concat(tables, ignore_index=True)
-    child = _log_child(tracker, run, env, chosen, settings, (described, observation), results,
-                       episodes_table)
+    child = _log_child(tracker, (run, record), env, chosen, settings, (described, observation),
+                       results, episodes_table)
     return EvalResult(child, run.info.run_id, results, episodes_table)
 
 
-def _log_child(tracker: Tracker, run: Any, env: Any, protocols: list[Any], settings: Any,
-               evaluated: tuple[str, str], results: dict[str, dict[str, float]],
-               episodes: pd.DataFrame) -> str:
-    """The child run of an evaluation; ``evaluated`` is (the weights, described; the
-    observation they saw)."""
-    described, observation = evaluated
+def _log_child(tracker: Tracker, source: tuple[Any, schema.UnitRecord], env: Any,
+               protocols: list[Any], settings: Any, evaluated: tuple[str, str],
+               results: dict[str, dict[str, float]], episodes: pd.DataFrame) -> str:
+    """The child run of an evaluation of ``source`` (the unit run and its checked record);
+    ``evaluated`` is (the weights, described; the observation they saw)."""
+    (run, record), (described, observation) = source, evaluated
     tags = run.data.tags
     child_tags = {key: tags[key] for key in ("agent", "seed", "suite", "preset", "environment",
                                              "env_version", "device") if key in tags}
     child_tags.update({"skill_bench.kind": EVAL_KIND, EVALUATED_RUN_TAG: run.info.run_id,
                        "git_commit": git_commit()})
-    name = f"eval-{tags['agent']}-seed{tags.get('seed', '0')}"
+    name = f"eval-{record.agent}-seed{record.seed}"
     with tracker.run(run.info.experiment_id, name, child_tags, parent_id=run.info.run_id
                      ) as child:
         tracker.log_params(child, {
@@ -269,13 +281,13 @@ def _log_child(tracker: Tracker, run: Any, env: Any, protocols: list[Any], setti
                for protocol in protocols},
             "protocols": [protocol.name for protocol in protocols],
             "observation": observation})
-        step = int(_param_value(run.data.params.get("train.steps", "0")))
+        step = record.train.steps
         tracker.log_metrics(child, {f"eval/{env.get_protocol(name).slug}/{key}": value
                                     for name, summary in results.items()
                                     for key, value in summary.items()}, step)
         with scratch_directory() as scratch:
             path = Path(scratch) / "episodes.csv"
-            episodes.assign(agent=tags["agent"], seed=int(tags.get("seed", 0))).to_csv(
+            episodes.assign(agent=record.agent, seed=record.seed).to_csv(
                 path, index=False)
             tracker.log_artifact(child, path)
     return child

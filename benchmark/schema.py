@@ -416,6 +416,29 @@ class CheckpointExtra(Table):
     validation_success: number(ge=0, le=1) | None = None
 
 
+class UnitTrainRecord(Table):
+    """The params train.steps and train.acceleration of a unit run."""
+
+    model_config = LAX
+    steps: integer(0, limits.MAX_TRAIN_STEPS, "MAX_TRAIN_STEPS") = 0
+    acceleration: Literal[ACCELERATIONS] = "plain"
+    """runs from before it was logged trained plain"""
+
+
+class UnitRecord(Table):
+    """What ``bench eval`` reads of a unit run besides its [dataset] and [eval] params (their
+    own tables check those): the tags agent, seed and environment and the params train.* and
+    protocols, as MLflow keeps them (text), so that a store edited by hand is refused in one
+    line naming the key as MLflow shows it, rather than failing deep inside the evaluation."""
+
+    model_config = LAX  # MLflow keeps every tag and param as text: "3" is the seed 3
+    agent: Name
+    seed: Seed = 0
+    environment: EnvironmentName = DEFAULT_ENVIRONMENT
+    train: UnitTrainRecord = UnitTrainRecord()
+    protocols: Annotated[list[Name], Field(max_length=1000)] = []
+
+
 @cache
 def checkpoint_model(steps: int | None = None) -> type[BaseModel]:
     """CheckpointExtra, its step at most ``steps`` (a run's preset's) when given."""

@@ -188,26 +188,33 @@ def test_bad_input_is_one_line_and_creates_nothing(craft_unit, capsys, extra, fr
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("value", "fragment"), [
-    ("image", "param observation = 'image' gives frames of shape (3, 33, 30); the weights "
-              "are for (9, 11, 10)"),
-    ("bogus", "param observation: unknown observation 'bogus'; allowed: image, symbolic"),
+@pytest.mark.parametrize(("table", "key", "value", "fragment"), [
+    ("params", "observation", "image", "param observation = 'image' gives frames of shape "
+                                       "(3, 33, 30); the weights are for (9, 11, 10)"),
+    ("params", "observation", "bogus", "param observation: unknown observation 'bogus'; "
+                                       "allowed: image, symbolic"),
+    ("params", "train.steps", "x", "train.steps = 'x'; allowed: an integer in 0..10000000"),
+    ("params", "train.acceleration", "bogus", "train.acceleration = 'bogus'; allowed: one of"),
+    ("params", "protocols", "garbage", "protocols = 'garbage'; allowed: a list of 0..1000"),
+    ("tags", "seed", "abc", "seed = 'abc'; allowed: an integer in 0..9223372036854775807"),
+    ("tags", "seed", "99999999999999999999", "seed = '99999999999999999999'; allowed:"),
+    ("tags", "environment", "mars", "environment: 'mars' is not a registered environment"),
 ])
-def test_a_tampered_observation_param_is_one_line(craft_unit, capsys, tmp_path, value,
-                                                  fragment):
-    """The store edited by hand: the run's observation no longer matches its weights (before,
-    'image' failed in a convolution with a traceback and an unknown name ran on symbolic
-    frames)."""
+def test_a_tampered_run_is_one_line(craft_unit, capsys, tmp_path, table, key, value,
+                                    fragment):
+    """The store edited by hand: every tag and param that the evaluation reads is checked
+    (before, an 'image' observation failed in a convolution and a bad seed or step count in
+    int(), each with a traceback, and an unknown observation ran on symbolic frames)."""
     store = tmp_path / "tampered.db"
     shutil.copyfile(craft_unit.uri.removeprefix("sqlite:///"), store)
     with sqlite3.connect(store) as connection:
-        edited = connection.execute("UPDATE params SET value = ? WHERE key = 'observation' "
-                                    "AND run_uuid = ?", (value, craft_unit.run_id)).rowcount
+        edited = connection.execute(f"UPDATE {table} SET value = ? WHERE key = ? AND "
+                                    "run_uuid = ?", (value, key, craft_unit.run_id)).rowcount
     assert edited == 1
     tampered = Unit(f"sqlite:///{store}", craft_unit.work, craft_unit.run_id,
                     craft_unit.experiment_id)
     before = len(child_runs(tampered))
-    code, _, err = bench_eval(capsys, tampered, "--protocols", "1,1", "--episodes", "1")
+    code, _, err = bench_eval(capsys, tampered, "--episodes", "1")
     assert code == 2 and err.count("\n") == 1 and fragment in err, err
     assert len(child_runs(tampered)) == before
 
