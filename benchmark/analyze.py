@@ -9,10 +9,9 @@ from typing import TYPE_CHECKING, Any
 
 from benchmark.agents import get_agent
 from benchmark.errors import BenchError
-from benchmark.evaluate import load_agent
+from benchmark.evaluate import load_agent, unit_record
 from benchmark.planning import Environment, environment
 from benchmark.storage import scratch_directory
-from benchmark.suites import DEFAULT_ENVIRONMENT
 from benchmark.tracking import Tracker, open_existing_store
 from benchmark.tracking.layout import CHECKPOINT_ARTIFACT
 from benchmark.tracking.store import quiet_downloads
@@ -32,18 +31,16 @@ def analyse_run(run_id: str, tracking_uri: str | None = None,
     dataset) and log it into that run."""
     tracker = open_existing_store(tracking_uri)
     agent, run = load_run_agent(tracker, run_id)
-    env = environment(run.data.tags.get("environment", DEFAULT_ENVIRONMENT))
+    record = unit_record(run)  # checked already by load_run_agent
+    env = environment(record.environment)
     if not env.supports_analysis(agent):
-        raise BenchError(f"run {run_id} is a {run.data.tags['agent']} run; the disentanglement "
+        raise BenchError(f"run {run_id} is a {record.agent} run; the disentanglement "
                          "analysis needs a SKILL run (skill, skill-no-ot, skill-fs, ...)")
-    observation = run.data.params.get("observation", "image")
-    settings = {**(settings or {}), "seed": int(run.data.tags.get("seed", 0))}
+    settings = {**(settings or {}), "seed": record.seed}
     # At the run's last training step, where the unit logged its own analysis: the latest
     # value of each metric is then this one, even after analyses during training.
-    steps = run.data.params.get("train.steps", "0")
-    step = int(steps) if steps.isdigit() else 0
-    metrics = log_analysis(tracker, run_id, agent, observation, settings, env,
-                           run_dataset_config(env, run), step)
+    metrics = log_analysis(tracker, run_id, agent, record.observation, settings, env,
+                           run_dataset_config(env, run), record.train.steps)
     return metrics or {}
 
 
@@ -54,10 +51,9 @@ def load_run_agent(tracker: Tracker, run_id: str) -> tuple[Agent, Run]:
     from mlflow.exceptions import MlflowException
 
     run = tracker.get_run(run_id)
-    name = run.data.tags.get("agent")
-    if name is None:
+    if "agent" not in run.data.tags:
         raise BenchError(f"run {run_id} is not an agent run of a suite (no agent tag)")
-    get_agent(name)  # an unknown agent is its own one-line error, before any download
+    get_agent(unit_record(run).agent)  # bad tags and params are refused before any download
     with scratch_directory() as scratch, quiet_downloads():  # a refusal stays one line
         try:
             path = tracker.download_artifact(run_id, CHECKPOINT_ARTIFACT, scratch)

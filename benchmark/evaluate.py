@@ -103,8 +103,8 @@ def unit_record(run: Any) -> schema.UnitRecord:
                               if key in tags}
     values["train"] = {key: _param_value(params[f"train.{key}"])
                        for key in ("steps", "acceleration") if f"train.{key}" in params}
-    if "protocols" in params:
-        values["protocols"] = _param_value(params["protocols"])
+    values.update({key: _param_value(params[key]) for key in ("protocols", "observation")
+                   if key in params})
     return schema.validated(schema.UnitRecord, values, f"run {run.info.run_id}")
 
 
@@ -186,11 +186,10 @@ def load_agent(run: Any, checkpoint: Path, device: str) -> Any:
 
 
 def checked_observation(env: Any, run: Any, dataset: Any, trained_on: tuple[int, ...]) -> str:
-    """The run's ``observation`` param, refused in one line unless its environment knows it
+    """The run's ``observation`` param, refused in one line unless its environment has it
     and its frames have the shape the weights were trained on (a store edited by hand, or
-    weights from another unit, would otherwise fail deep in a convolution or run silently on
-    the wrong frames)."""
-    observation = run.data.params.get("observation", "image")
+    weights from another unit, would otherwise fail deep in a convolution)."""
+    observation = unit_record(run).observation
     where = f"run {run.info.run_id}: param observation"
     try:
         shape = tuple(env.observation_shape(observation, dataset))

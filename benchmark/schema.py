@@ -426,10 +426,11 @@ class UnitTrainRecord(Table):
 
 
 class UnitRecord(Table):
-    """What ``bench eval`` reads of a unit run besides its [dataset] and [eval] params (their
-    own tables check those): the tags agent, seed and environment and the params train.* and
-    protocols, as MLflow keeps them (text), so that a store edited by hand is refused in one
-    line naming the key as MLflow shows it, rather than failing deep inside the evaluation."""
+    """What ``bench eval`` and ``bench analyze`` read of a unit run besides its [dataset] and
+    [eval] params (their own tables check those): the tags agent, seed and environment and the
+    params train.*, protocols and observation, as MLflow keeps them (text), so that a store
+    edited by hand is refused in one line naming the key as MLflow shows it, rather than
+    failing deep inside the evaluation."""
 
     model_config = LAX  # MLflow keeps every tag and param as text: "3" is the seed 3
     agent: Name
@@ -437,6 +438,9 @@ class UnitRecord(Table):
     environment: EnvironmentName = DEFAULT_ENVIRONMENT
     train: UnitTrainRecord = UnitTrainRecord()
     protocols: Annotated[list[Name], Field(max_length=1000)] = []
+    observation: Literal[OBSERVATIONS] = "image"
+    """the environment checks that it has it, and bench eval that the weights were trained on
+    its frames"""
 
 
 @cache

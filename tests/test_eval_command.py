@@ -191,8 +191,8 @@ def test_bad_input_is_one_line_and_creates_nothing(craft_unit, capsys, extra, fr
 @pytest.mark.parametrize(("table", "key", "value", "fragment"), [
     ("params", "observation", "image", "param observation = 'image' gives frames of shape "
                                        "(3, 33, 30); the weights are for (9, 11, 10)"),
-    ("params", "observation", "bogus", "param observation: unknown observation 'bogus'; "
-                                       "allowed: image, symbolic"),
+    ("params", "observation", "bogus", "observation = 'bogus'; allowed: one of 'image', "
+                                       "'symbolic'"),
     ("params", "train.steps", "x", "train.steps = 'x'; allowed: an integer in 0..10000000"),
     ("params", "train.acceleration", "bogus", "train.acceleration = 'bogus'; allowed: one of"),
     ("params", "protocols", "garbage", "protocols = 'garbage'; allowed: a list of 0..1000"),
