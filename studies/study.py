@@ -31,6 +31,7 @@ from studies.objective import (
     Objective,
     StudySettings,
 )
+from studies.resume import check_recorded, check_resumable, storage_read, study_record
 from studies.search import make_pruner, make_sampler
 from studies.space import SearchSpace
 from studies.storage import check_storage, open_storage, redact
@@ -208,21 +209,21 @@ def _reopened(tracker, run_id: str, heartbeat=None) -> Iterator[str]:
         yield run_id
 
 
-def _create_study(settings: StudySettings, space: SearchSpace):
+def _create_study(settings: StudySettings, record: dict):
+    """The study, made or loaded; checked again once open (another process may have made it
+    since check_resumable ran), then its space and objective recorded."""
     import optuna
 
-    study = optuna.create_study(storage=open_storage(settings.storage),
-                                study_name=settings.study_name, direction="maximize",
-                                load_if_exists=True)
+    with storage_read(settings.storage):
+        study = optuna.create_study(storage=open_storage(settings.storage),
+                                    study_name=settings.study_name, direction="maximize",
+                                    load_if_exists=True)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # set_metric_names is marked experimental in Optuna 5
         study.set_metric_names([OBJECTIVE_NAME])
-    recorded = study.user_attrs.get("space")
-    if recorded is not None and recorded != asdict(space):
-        raise BenchError(f"study {settings.study_name!r} already searches {recorded}; name a "
-                         "new study (--study-name) for another space")
-    study.set_user_attr("space", asdict(space))
-    study.set_user_attr("protocols", list(settings.protocols))
+    check_recorded(study, record)
+    for key, value in record.items():
+        study.set_user_attr(key, value)
     return study
 
 
@@ -360,6 +361,8 @@ def run_study(space: SearchSpace, preset: str, protocols: list[str], seeds: list
                           executor.name if executor is not None else "local", sampler_seed)
     engine = make_executor(executor) if executor is not None else None
     chosen = load_preset(preset)
+    record = study_record(space, preset, names, tuple(seeds))
+    check_resumable(storage, study_name, record)  # before a dataset, a store or a run
     tracker = Tracker(tracking_uri)
     folder, _ = make_dataset(DatasetConfig(**chosen.dataset), Path(work_dir) / "data",
                              progress=progress)
@@ -368,7 +371,7 @@ def run_study(space: SearchSpace, preset: str, protocols: list[str], seeds: list
     settings = StudySettings(space, preset, names, tuple(seeds), storage, study_name,
                              tracker.uri, experiment_id, folder, pruner, sampler_seed, threads,
                              progress)
-    study = _create_study(settings, space)
+    study = _create_study(settings, record)
     trials_before = len(study.trials)
     with (Heartbeat(tracker.set_tag) as heartbeat,
           _parent_run(tracker, settings, space, heartbeat) as parent_id):

@@ -308,3 +308,84 @@ def test_readme_study_example_runs_as_written(tracking_uri, tmp_path, monkeypatc
     summaries = optuna.get_all_study_summaries("sqlite:///optuna.db")
     assert [summary.n_trials for summary in summaries] == [2]
 
+
+
+# --- a study resumed from a storage: its objective and its trials checked --------------------
+LR_SPACE = {"agent": "cpv-full", "field": "learning_rate", "low": 1e-4, "high": 1e-2,
+            "log": True, "integer": False}
+
+
+def stored_study(journal: Path, attrs: dict | None = None, lr: float = 1e-3,
+                 param: str = "learning_rate") -> None:
+    """A journal holding a study as `bench study` records one (or with ``attrs`` changed),
+    with one completed trial, made by Optuna itself."""
+    from studies.resume import study_record
+    from studies.space import SearchSpace
+
+    made = optuna.create_study(storage=optuna.storages.JournalStorage(
+        optuna.storages.journal.JournalFileBackend(str(journal))), study_name="resumed",
+        direction="maximize")
+    record = study_record(SearchSpace(**LR_SPACE), "smoke", ("1,1", "2,2"), (0,))
+    for key, value in {**record, **(attrs or {})}.items():
+        made.set_user_attr(key, value)
+    made.add_trial(optuna.trial.create_trial(
+        params={param: lr}, value=0.5,
+        distributions={param: optuna.distributions.FloatDistribution(1e-4, 1.0, log=True)}))
+
+
+@pytest.mark.parametrize(("change", "fragment"), [
+    ({"attrs": {"protocols": ["1,1"]}}, "study 'resumed' was searched with protocols 1,1; "
+                                        "this run asks for 1,1, 2,2"),
+    ({"attrs": {"preset": "cpu"}}, "was searched with preset 'cpu'; this run asks for 'smoke'"),
+    ({"attrs": {"seeds": [0, 1]}}, "was searched with seeds 0, 1; this run asks for 0"),
+    ({"attrs": {"space": {**LR_SPACE, "high": 0.1}}},
+     "was searched with space cpv-full.learning_rate in 0.0001..0.1, log; this run asks for "
+     "cpv-full.learning_rate in 0.0001..0.01, log"),
+    ({"lr": 0.5}, "trial 0: learning_rate = 0.5 lies outside the study's space 0.0001..0.01"),
+    ({"param": "hidden_dim"}, "trial 0 has parameter 'hidden_dim'; the study searches only "
+                              "'learning_rate'"),
+    ({"edit": ('"value":0.5', '"value":NaN')},
+     "trial 0: its value nan is not a validation success rate (a number in 0..1)"),
+    ({"edit": ('"value":0.5', '"value":7.0')}, "its value 7.0 is not a validation"),
+    ({"edit": ('"state":1,', '"state":9,')},
+     "cannot be read (ValueError: 9 is not a valid TrialState); name a new storage"),
+    ({"edit": ('"study_id":0,"datetime_start"', '"study":0,"datetime_start"')},
+     "cannot be read (KeyError: 'study_id')"),
+])
+def test_a_resume_that_would_mix_objectives_or_read_bad_trials_is_refused(
+        change, fragment, tmp_path, capsys):
+    """Before, a study resumed with other protocols (or preset, or seeds) ranked trials
+    measured differently, a hand-edited trial's parameter outside the space was reported as
+    the best, and an unknown trial state was a traceback. Each is one line now, before
+    anything is written."""
+    journal = tmp_path / "study.log"
+    change = dict(change)
+    edit = change.pop("edit", None)
+    stored_study(journal, **change)
+    if edit is not None:
+        text = journal.read_text()  # the trial's record is the last line
+        head, found, tail = text.rpartition(edit[0])
+        assert found, text
+        journal.write_text(head + edit[1] + tail)
+    before = journal.read_bytes()
+    store, work = tmp_path / "mlflow.db", tmp_path / "work"
+    code = cli.main(_study_args(f"sqlite:///{store}", work, str(journal), "resumed", 1))
+    error = capsys.readouterr().err
+    assert code == 2 and error.startswith("error: ") and error.count("\n") == 1, error
+    assert fragment in error, error
+    assert journal.read_bytes() == before and not store.exists() and not work.exists()
+
+
+def test_a_study_recorded_as_this_run_asks_or_before_its_objective_was_recorded_resumes(
+        tmp_path):
+    from studies.resume import check_resumable, study_record
+    from studies.space import SearchSpace
+
+    record = study_record(SearchSpace(**LR_SPACE), "smoke", ("1,1", "2,2"), (0,))
+    journal = tmp_path / "study.log"
+    stored_study(journal)
+    check_resumable(str(journal), "resumed", record)
+    older = tmp_path / "older.log"  # a study from before preset and seeds were recorded
+    stored_study(older, {"preset": None, "seeds": None})
+    check_resumable(str(older), "resumed", record)
+    check_resumable(str(tmp_path / "new.log"), "resumed", record)  # no study yet
