@@ -425,9 +425,25 @@ def install_signal_handlers() -> None:
 
 def run() -> int:
     """The `bench` command (and `python -m benchmark.cli`): this process's SIGTERM handling, then
-    ``main``. Tests call ``main`` in their own process and keep its signal handlers."""
+    ``main``, whose answer ends the process. Tests call ``main`` in their own process and keep
+    its signal handlers."""
     install_signal_handlers()
+    _answer_ends_the_process.append(True)
     return main()
+
+
+_answer_ends_the_process: list[bool] = []
+"""set by ``run``: once main has answered, the process only exits"""
+
+
+def _ignore_late_signals() -> None:
+    """Once main has answered (its work done or stopped, its line printed), a SIGINT or
+    SIGTERM has nothing left to stop: it is ignored, and the exit code stays the answer's. Left
+    to Python, one landing during the interpreter's exit ended the process by the signal with
+    no line, or (dropped in a finaliser, then redelivered by a timer that outlived its handler)
+    by SIGALRM."""
+    for signum in (signal.SIGINT, signal.SIGTERM, signal.SIGALRM):
+        signal.signal(signum, signal.SIG_IGN)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -449,6 +465,8 @@ def main(argv: list[str] | None = None) -> int:
         print("terminated (SIGTERM)", file=sys.stderr)
         return int(ended.code)
     finally:
+        if _answer_ends_the_process:
+            _ignore_late_signals()
         _cancel_redelivery()
     return 0
 

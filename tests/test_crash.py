@@ -526,3 +526,37 @@ def test_a_signal_that_lands_in_a_finaliser_still_stops_the_process(signum):
                            cwd=REPO_ROOT, env={**os.environ, "PYTHONPATH": str(REPO_ROOT)},
                            capture_output=True, text=True, timeout=120)
     assert ended.returncode == 128 + signum, ended.stderr
+
+
+SIGNAL_AFTER_THE_ANSWER = """
+import os, sys, time
+from benchmark import cli
+
+
+class Finalised:  # a finaliser that runs during the exit, as SQLAlchemy's and Pool's do
+    def __del__(self):
+        os.kill(os.getpid(), SIGNUM)
+        time.sleep(0.05)
+
+
+sys.argv = ["bench", "suites"]
+code = cli.run()
+os.kill(os.getpid(), SIGNUM)
+leftover = Finalised()
+time.sleep(0.05)
+sys.exit(code)
+"""
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "Ctrl-C"])
+def test_a_signal_after_the_answer_changes_nothing(signum):
+    """A signal that lands once `bench` has answered (its work done, its output printed) has
+    nothing left to stop: the exit code stays the answer's and nothing more is written. Before,
+    one landing during the exit ended the process by the signal with no line, or, dropped in a
+    finaliser and redelivered by a timer that outlived its handler, by SIGALRM."""
+    script = SIGNAL_AFTER_THE_ANSWER.replace("SIGNUM", str(int(signum)))
+    ended = subprocess.run([sys.executable, "-c", script],
+                           cwd=REPO_ROOT, env={**os.environ, "PYTHONPATH": str(REPO_ROOT)},
+                           capture_output=True, text=True, timeout=120)
+    assert ended.returncode == 0, (ended.returncode, ended.stderr[-2000:])
+    assert ended.stderr == "" and "sota" in ended.stdout
