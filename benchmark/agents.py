@@ -30,7 +30,8 @@ import torch
 
 from benchmark import limits, schema
 from benchmark.errors import BenchError
-from benchmark.storage import new_scratch_file, remove_own_scratch, signals_deferred
+from benchmark.signals import signals_deferred
+from benchmark.storage import new_scratch_file, remove_own_scratch
 
 ENTRY_POINT_GROUP = "skill_bench.agents"
 NUM_ACTIONS = 6

@@ -23,6 +23,8 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from benchmark.signals import signals_deferred
+
 OWNER_TAG = "skill_bench.owner"
 HEARTBEAT_TAG = "skill_bench.heartbeat"
 STALE_TAG = "skill_bench.stale"
@@ -151,8 +153,9 @@ def run_to_the_end(processes: list) -> list:
     If the caller unwinds meanwhile (SIGTERM, Ctrl-C), the workers still alive are terminated, so
     that they end their own runs KILLED rather than train on as orphans."""
     try:
-        for process in processes:
-            process.start()
+        with signals_deferred():  # a parent stopped mid-start leaves a worker half-unpickled
+            for process in processes:
+                process.start()
         for process in processes:
             process.join()
     finally:

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import multiprocessing
 import os
 import signal
 import subprocess
@@ -33,6 +32,7 @@ from benchmark.machine import (
     env_threads,
 )
 from benchmark.planning import Unit, environment, plan_units
+from benchmark.signals import forkserver_context, hear_ctrl_c
 from benchmark.storage import remove_abandoned, scratch_directory
 from benchmark.suites import Preset, Suite
 from benchmark.tracking import Tracker, UnitSink
@@ -289,8 +289,7 @@ def _run_units(jobs: tuple[UnitJob, ...], sink: UnitSink, first: int = 0,
 
 def _run_in_processes(job: SuiteJob, workers: int, tracker: Tracker) -> None:
     # A fork server, not fork: forking a process whose torch threads hold a lock can hang.
-    context = multiprocessing.get_context("forkserver")
-    context.set_forkserver_preload(["torch", "mlflow", "benchmark.unit"])
+    context = forkserver_context(["torch", "mlflow", "benchmark.unit"])
     me = (os.getpid(), process_token(os.getpid()))
     logs = {f"bench-worker-{index}": job.work_dir / "logs" / f"{job.parent_id}-worker-{index}.log"
             for index in range(workers)}
@@ -315,6 +314,7 @@ def _run_in_processes(job: SuiteJob, workers: int, tracker: Tracker) -> None:
 def _worker(jobs: tuple[UnitJob, ...], first: int, parent: tuple[int, str | None],
             shared: SharedProgress) -> None:
     """One worker process: run units (their dataset reused from the parent's cache)."""
+    hear_ctrl_c()
     signal.signal(signal.SIGTERM, _exit_on_sigterm)
     torch.set_num_threads(jobs[0].threads)
     with UnitSink.opened(jobs[0].tracking_uri, watch=parent) as sink:

@@ -19,7 +19,6 @@ import hashlib
 import json
 import os
 import shutil
-import signal
 import tempfile
 import zipfile
 from collections.abc import Callable, Iterator, Mapping
@@ -31,6 +30,7 @@ import numpy as np
 from benchmark import limits, schema
 from benchmark.claims import machine, process_token
 from benchmark.errors import BenchError
+from benchmark.signals import signals_deferred
 
 MANIFEST = "manifest.json"
 SPLITS = ("train", "validation")
@@ -129,30 +129,6 @@ def new_scratch_file(target: Path, suffix: str = "") -> Path:
                                     dir=target.parent)
     os.close(handle)
     return Path(name)
-
-
-@contextlib.contextmanager
-def signals_deferred() -> Iterator[None]:
-    """SIGINT and SIGTERM held back until the block ends, then delivered: a write that an
-    exception would leave half-done (torch's zip writer) runs to its end first. (Python-level
-    handlers, not a signal mask: a mask is per thread, and a signal taken by another thread
-    would still interrupt this one.) Outside the main thread the block simply runs."""
-    held = (signal.SIGINT, signal.SIGTERM)
-    arrived: list[int] = []
-    try:
-        previous = {signum: signal.signal(signum, lambda got, _: arrived.append(got))
-                    for signum in held}
-    except ValueError:  # not the main thread: signals cannot be handled here
-        yield
-        return
-    try:
-        yield
-    finally:
-        for signum, handler in previous.items():
-            if handler is not None:  # None: a handler not set from Python, left as it was
-                signal.signal(signum, handler)
-        for signum in dict.fromkeys(arrived):
-            signal.raise_signal(signum)  # now handled as it would have been
 
 
 @contextlib.contextmanager

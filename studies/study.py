@@ -9,7 +9,6 @@ workers never race to migrate a fresh database.
 from __future__ import annotations
 
 import contextlib
-import multiprocessing
 import os
 import signal
 import warnings
@@ -23,6 +22,7 @@ import numpy as np
 
 from benchmark import schema
 from benchmark.errors import BenchError
+from benchmark.signals import forkserver_context, hear_ctrl_c
 from benchmark.tracking.layout import KIND_TAG, STUDY_EXPERIMENT
 from studies.objective import (
     FAIL_REASON_ATTR,
@@ -102,6 +102,7 @@ def _worker(settings: StudySettings, parent_id: str, worker: int, workers: int,
     if parent is None:
         optimize(heartbeat)
         return
+    hear_ctrl_c()
     signal.signal(signal.SIGTERM, _exit_on_sigterm)
     with Heartbeat(Tracker(settings.tracking_uri).set_tag, watch=parent) as own:
         optimize(own)
@@ -151,9 +152,8 @@ def _run_workers(settings: StudySettings, parent_id: str, trials: int, workers: 
 
     # A fork server, not fork: forking a process whose torch threads hold a lock can hang.
     # The server imports the heavy modules once; each worker forks from it ready to go.
-    context = multiprocessing.get_context("forkserver")
-    context.set_forkserver_preload(["torch", "mlflow", "optuna", "studies.objective",
-                                    "benchmark.protocols", "benchmark.training"])
+    context = forkserver_context(["torch", "mlflow", "optuna", "studies.objective",
+                                  "benchmark.protocols", "benchmark.training"])
     me = (os.getpid(), process_token(os.getpid()))
     shares = [(f"study-worker-{index}", index, share)
               for index, share in enumerate(_shares(trials, workers)) if share]

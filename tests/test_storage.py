@@ -13,6 +13,7 @@ import pytest
 
 from benchmark.claims import machine
 from benchmark.errors import BenchError
+from benchmark.signals import signals_deferred
 from benchmark.storage import (
     building,
     check_files,
@@ -21,7 +22,6 @@ from benchmark.storage import (
     place_files,
     scratch_directory,
     sha256,
-    signals_deferred,
     write_whole,
 )
 

@@ -26,6 +26,7 @@ from benchmark.data import generate
 from benchmark.data.generate import ROLES, DemoBlock
 from benchmark.dataset_config import DatasetSettings
 from benchmark.errors import BenchError
+from benchmark.signals import forkserver_context, signals_deferred
 from benchmark.storage import (
     building,
     check_archive_size,
@@ -101,9 +102,10 @@ def _parallel(function, jobs: Iterator, workers: int) -> Iterator[Iterator]:
         return
     # Not "fork": forking a process whose torch or BLAS threads hold a lock can deadlock the
     # child (seen here in the test suite). A fork server starts clean and forks from there.
-    method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
-    context = multiprocessing.get_context(method)
-    pool = context.Pool(workers, initializer=_ignore_interrupts)
+    context = (forkserver_context() if "forkserver" in multiprocessing.get_all_start_methods()
+               else multiprocessing.get_context("spawn"))
+    with signals_deferred():  # a parent stopped while a worker unpickles its start: a traceback
+        pool = context.Pool(workers, initializer=_ignore_interrupts)
     try:
         yield pool.imap(function, jobs)
     finally:
