@@ -284,18 +284,36 @@ def building(folder: Path) -> Iterator[Path]:
 @contextlib.contextmanager
 def folders_made(folder: Path) -> Iterator[Path]:
     """``folder`` made with its missing parents for the block; if the block raises, the
-    folders this call made are removed again where they are still empty, so that a refused or
-    interrupted write leaves no trace (a folder someone else filled meanwhile stays)."""
-    folder = Path(folder)
-    missing = [path for path in (folder, *folder.parents) if not path.exists()]
-    make_folder(folder)
+    folders this call's own mkdir made are removed again where they are still empty, so that a
+    refused or interrupted write leaves no trace. A folder that another process made, even in
+    the same instant, is never counted as this call's; one it made and another process filled
+    meanwhile stays. (Another writer that chose an empty folder of ours an instant before the
+    removal can still find it gone.)"""
+    folder, made = Path(folder), []
     try:
+        _make_levels(folder, made)
         yield folder
     except BaseException:
-        for path in missing:  # deepest first
+        for path in reversed(made):  # deepest first
             with contextlib.suppress(OSError):
                 path.rmdir()
         raise
+
+
+def _make_levels(folder: Path, made: list[Path]) -> None:
+    """Make ``folder`` level by level, top first, adding to ``made`` the levels that this
+    call's mkdir made (a FileExistsError: someone else's, or there before)."""
+    for path in (*reversed(folder.parents), folder):
+        if path.is_dir():
+            continue
+        try:
+            path.mkdir()
+            made.append(path)
+        except FileExistsError:
+            pass  # another process made it meanwhile, or a file is in the way: said below
+        except OSError:
+            break  # no permission, say: make_folder names it
+    make_folder(folder)  # the one-line refusals (a file in the way, no permission)
 
 
 def make_folder(folder: Path) -> Path:

@@ -187,6 +187,26 @@ def test_a_failed_write_removes_the_folders_it_made_and_no_others(write, tmp_pat
     assert sorted(path.name for path in (kept / "work").iterdir()) == ["theirs.txt"]
 
 
+def test_a_folder_another_process_made_meanwhile_is_not_removed(tmp_path, monkeypatch):
+    """Another writer makes the folder between this call's look and its mkdir: the folder is
+    not this call's, and this call's failure leaves it."""
+    theirs = tmp_path / "work" / "data"
+    real_is_dir = Path.is_dir
+
+    def made_by_another_just_after_the_look(path: Path) -> bool:
+        found = real_is_dir(path)
+        if path == theirs and not found:
+            theirs.mkdir(parents=True)  # the other process, an instant later
+        return found
+
+    monkeypatch.setattr(Path, "is_dir", made_by_another_just_after_the_look)
+    with pytest.raises(RuntimeError):
+        write_whole(theirs / "out.json", lambda scratch: (_ for _ in ()).throw(
+            RuntimeError("refused")))
+    monkeypatch.undo()
+    assert theirs.is_dir()  # and work/, which this call made, stays: it holds theirs
+
+
 # --- files written where the user said ----------------------------------------------------------
 def test_write_whole_replaces_a_file_and_leaves_no_scratch(tmp_path):
     target = tmp_path / "out" / "perf.json"

@@ -50,6 +50,7 @@ class TorchRenderer:
     The same patch table as the numpy renderer, so both give identical pictures."""
 
     def __init__(self, observation: str, device: torch.device | str = "cpu") -> None:
+        observation_space(observation)  # an unknown name is refused, not drawn as symbolic
         self.observation = observation
         self.device = torch.device(device)
         self.patches = torch.as_tensor(render.PATCHES, device=self.device)
