@@ -15,11 +15,12 @@ import math
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import asdict
+from pathlib import Path
 from typing import Any
 
 from benchmark.errors import BenchError
 from studies.space import SearchSpace
-from studies.storage import open_storage, redact
+from studies.storage import is_journal, open_storage, redact
 
 RECORDED = ("space", "preset", "protocols", "seeds")
 """the study's user attributes that a resume must match"""
@@ -32,38 +33,63 @@ def study_record(space: SearchSpace, preset: str, protocols: tuple[str, ...],
             "seeds": list(seeds)}
 
 
+def _absent_file(storage: str) -> bool:
+    """Whether ``storage`` is a journal file or SQLite database that does not exist yet."""
+    path = storage.removeprefix("sqlite:///") if storage.startswith("sqlite:///") else (
+        storage if is_journal(storage) else None)
+    return path is not None and not Path(path).expanduser().exists()
+
+
 @contextmanager
 def storage_read(storage: str) -> Iterator[None]:
-    """Optuna's reading of a storage, its failures one line: a journal edited by hand fails
-    in Optuna's replay with whatever the bad record raises (a ValueError for an unknown trial
-    state, a KeyError for a missing field)."""
+    """Optuna's opening of a storage, its failures one line. A journal edited by hand fails in
+    Optuna's replay with whatever the bad record raises (a ValueError for an unknown trial
+    state, a KeyError for a missing field); other failures (a locked database, a storage that
+    needs `optuna storage upgrade`) keep Optuna's whole first line."""
     try:
         yield
     except BenchError:
         raise
-    except Exception as error:  # the third party's replay of a file we did not write
-        reason = (str(error).strip().splitlines() or [""])[0][:160]
-        raise BenchError(f"study storage {redact(storage)!r} cannot be read "
-                         f"({type(error).__name__}: {reason}); name a new storage") from None
+    except (ValueError, KeyError, TypeError, IndexError) as error:
+        raise BenchError(f"study storage {redact(storage)!r}: a record cannot be read "
+                         f"({type(error).__name__}: {_first_line(error)}); name a new "
+                         "storage") from None
+    except Exception as error:  # the third party's own failure, said as it says it
+        raise BenchError(f"study storage {redact(storage)!r}: {type(error).__name__}: "
+                         f"{_first_line(error)}") from None
+
+
+def _first_line(error: BaseException) -> str:
+    return (str(error).strip().splitlines() or [""])[0][:400]
 
 
 def check_resumable(storage: str, study_name: str, record: dict[str, Any]) -> None:
     """Refuse, before anything is written, to resume a study of ``study_name`` whose recorded
     space or objective differs from ``record`` or whose trials do not fit them; a study not
-    yet in the storage passes."""
+    yet in the storage passes (a storage file not yet there is not made here)."""
     import optuna
 
+    if _absent_file(storage):
+        return
     with storage_read(storage):
         opened = open_storage(storage)
         if study_name not in optuna.get_all_study_names(storage=opened):
             return
         study = optuna.load_study(study_name=study_name, storage=opened)
-        check_recorded(study, record)
+    check_recorded(study, record)
 
 
 def check_recorded(study: Any, record: dict[str, Any]) -> None:
     """``study``'s recorded attributes equal ``record``'s where it has them (studies from
     before an attribute was recorded lack it), and its trials fit the space."""
+    import optuna
+
+    if study.directions != [optuna.study.StudyDirection.MAXIMIZE]:
+        # made by other means under this name: Optuna keeps the stored direction, so the
+        # search would minimise success, or fail on a study of several objectives
+        shown = ", ".join(direction.name.lower() for direction in study.directions)
+        raise BenchError(f"study {study.study_name!r} {shown}s its objective; bench study "
+                         "maximises one (validation success): name a new study (--study-name)")
     for key in RECORDED:
         recorded = study.user_attrs.get(key)
         if recorded is not None and recorded != record[key]:
@@ -84,6 +110,11 @@ def _check_trial(study_name: str, trial: Any, space: SearchSpace) -> None:
     if stray:
         raise BenchError(f"{where} has parameter {stray[0]!r:.80}; the study searches only "
                          f"{space.field!r}")
+    drawn = trial.distributions.get(space.field)
+    if drawn is not None and drawn != space.distribution():
+        # another kind (int, float), scale or range: every new suggestion would then raise
+        raise BenchError(f"{where}: {space.field} was drawn from {drawn!r:.200}; the study's "
+                         f"space is {space.distribution()!r:.200}")
     value = trial.params.get(space.field)
     if value is not None and not (isinstance(value, int | float)
                                   and space.low <= value <= space.high):
@@ -100,8 +131,8 @@ def _success_rate(value: Any) -> bool:
 
 def _shown(value: Any) -> str:
     if isinstance(value, dict) and {"agent", "field", "low", "high"} <= set(value):
-        scale = ", log" if value.get("log") else ""
-        return f"{value['agent']}.{value['field']} in {value['low']}..{value['high']}{scale}"
-    if isinstance(value, list):
-        return ", ".join(str(item) for item in value)[:200] or "none"
-    return repr(value)[:200]
+        kind = "integers" if value.get("integer") else "numbers"
+        scale = ", log scale" if value.get("log") else ""
+        return (f"{value['agent']}.{value['field']}: {kind} in {value['low']}..{value['high']}"
+                f"{scale}")
+    return repr(value)[:200]  # lists as lists: ['1,1', '2,2'], their order matters

@@ -19,6 +19,16 @@ class SearchSpace:
     log: bool = False
     integer: bool = False
 
+    def distribution(self):
+        """The Optuna distribution that ``suggest`` draws from (a stored trial's is compared
+        with it)."""
+        import optuna
+
+        if self.integer:
+            return optuna.distributions.IntDistribution(int(self.low), int(self.high),
+                                                        log=self.log)
+        return optuna.distributions.FloatDistribution(self.low, self.high, log=self.log)
+
     def suggest(self, trial) -> int | float:
         if self.integer:
             return trial.suggest_int(self.field, int(self.low), int(self.high), log=self.log)

@@ -359,10 +359,10 @@ def run_study(space: SearchSpace, preset: str, protocols: list[str], seeds: list
     names = _check_inputs(protocols, seeds, storage, study_name, n_trials, timeout, workers,
                           pruner, threads, tracking_uri,
                           executor.name if executor is not None else "local", sampler_seed)
+    record = study_record(space, preset, names, tuple(seeds))
+    check_resumable(storage, study_name, record)  # before an engine, a dataset, a store, a run
     engine = make_executor(executor) if executor is not None else None
     chosen = load_preset(preset)
-    record = study_record(space, preset, names, tuple(seeds))
-    check_resumable(storage, study_name, record)  # before a dataset, a store or a run
     tracker = Tracker(tracking_uri)
     folder, _ = make_dataset(DatasetConfig(**chosen.dataset), Path(work_dir) / "data",
                              progress=progress)

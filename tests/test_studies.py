@@ -316,7 +316,8 @@ LR_SPACE = {"agent": "cpv-full", "field": "learning_rate", "low": 1e-4, "high": 
 
 
 def stored_study(journal: Path, attrs: dict | None = None, lr: float = 1e-3,
-                 param: str = "learning_rate") -> None:
+                 param: str = "learning_rate", direction: str = "maximize",
+                 distribution: str = "float") -> None:
     """A journal holding a study as `bench study` records one (or with ``attrs`` changed),
     with one completed trial, made by Optuna itself."""
     from studies.resume import study_record
@@ -324,33 +325,46 @@ def stored_study(journal: Path, attrs: dict | None = None, lr: float = 1e-3,
 
     made = optuna.create_study(storage=optuna.storages.JournalStorage(
         optuna.storages.journal.JournalFileBackend(str(journal))), study_name="resumed",
-        direction="maximize")
+        direction=direction)
     record = study_record(SearchSpace(**LR_SPACE), "smoke", ("1,1", "2,2"), (0,))
     for key, value in {**record, **(attrs or {})}.items():
-        made.set_user_attr(key, value)
-    made.add_trial(optuna.trial.create_trial(
-        params={param: lr}, value=0.5,
-        distributions={param: optuna.distributions.FloatDistribution(1e-4, 1.0, log=True)}))
+        if value is not None:  # None: an attribute the study lacks (made by an older version)
+            made.set_user_attr(key, value)
+    drawn = optuna.distributions.FloatDistribution(1e-4, 1e-2, log=True)  # the space's
+    if distribution == "wide":
+        drawn = optuna.distributions.FloatDistribution(1e-4, 1.0, log=True)
+    if distribution == "int":
+        drawn, lr = optuna.distributions.IntDistribution(0, 1), 0
+    made.add_trial(optuna.trial.create_trial(params={param: lr}, value=0.5,
+                                             distributions={param: drawn}))
 
 
 @pytest.mark.parametrize(("change", "fragment"), [
-    ({"attrs": {"protocols": ["1,1"]}}, "study 'resumed' was searched with protocols 1,1; "
-                                        "this run asks for 1,1, 2,2"),
+    ({"attrs": {"protocols": ["1,1"]}}, "study 'resumed' was searched with protocols ['1,1']; "
+                                        "this run asks for ['1,1', '2,2']"),
+    ({"attrs": {"protocols": ["2,2", "1,1"]}}, "searched with protocols ['2,2', '1,1']"),
     ({"attrs": {"preset": "cpu"}}, "was searched with preset 'cpu'; this run asks for 'smoke'"),
-    ({"attrs": {"seeds": [0, 1]}}, "was searched with seeds 0, 1; this run asks for 0"),
+    ({"attrs": {"seeds": [0, 1]}}, "was searched with seeds [0, 1]; this run asks for [0]"),
     ({"attrs": {"space": {**LR_SPACE, "high": 0.1}}},
-     "was searched with space cpv-full.learning_rate in 0.0001..0.1, log; this run asks for "
-     "cpv-full.learning_rate in 0.0001..0.01, log"),
-    ({"lr": 0.5}, "trial 0: learning_rate = 0.5 lies outside the study's space 0.0001..0.01"),
+     "was searched with space cpv-full.learning_rate: numbers in 0.0001..0.1, log scale; this "
+     "run asks for cpv-full.learning_rate: numbers in 0.0001..0.01, log scale"),
+    ({"direction": "minimize"}, "study 'resumed' minimizes its objective; bench study "
+                                "maximises one"),
+    ({"distribution": "int"}, "trial 0: learning_rate was drawn from IntDistribution"),
+    ({"edit": ('"learning_rate":0.001}', '"learning_rate":0.5}')},
+     "trial 0: learning_rate = 0.5 lies outside the study's space 0.0001..0.01"),
+    ({"distribution": "wide", "lr": 0.5}, "learning_rate was drawn from FloatDistribution(high="
+                                          "1.0, log=True, low=0.0001, step=None); the study's "
+                                          "space is FloatDistribution(high=0.01"),
     ({"param": "hidden_dim"}, "trial 0 has parameter 'hidden_dim'; the study searches only "
                               "'learning_rate'"),
     ({"edit": ('"value":0.5', '"value":NaN')},
      "trial 0: its value nan is not a validation success rate (a number in 0..1)"),
     ({"edit": ('"value":0.5', '"value":7.0')}, "its value 7.0 is not a validation"),
     ({"edit": ('"state":1,', '"state":9,')},
-     "cannot be read (ValueError: 9 is not a valid TrialState); name a new storage"),
+     "a record cannot be read (ValueError: 9 is not a valid TrialState); name a new storage"),
     ({"edit": ('"study_id":0,"datetime_start"', '"study":0,"datetime_start"')},
-     "cannot be read (KeyError: 'study_id')"),
+     "a record cannot be read (KeyError: 'study_id')"),
 ])
 def test_a_resume_that_would_mix_objectives_or_read_bad_trials_is_refused(
         change, fragment, tmp_path, capsys):
@@ -389,3 +403,15 @@ def test_a_study_recorded_as_this_run_asks_or_before_its_objective_was_recorded_
     stored_study(older, {"preset": None, "seeds": None})
     check_resumable(str(older), "resumed", record)
     check_resumable(str(tmp_path / "new.log"), "resumed", record)  # no study yet
+
+
+def test_a_refused_study_leaves_no_storage_file(tmp_path, monkeypatch, capsys):
+    """The resume check reads a storage only where one exists: a journal or SQLite file is
+    first made when the study is, after every refusal."""
+    monkeypatch.chdir(tmp_path)
+    for storage in ("study.log", f"sqlite:///{tmp_path / 'optuna.db'}"):
+        code = cli.main(["study", "epsilon", "--preset", "nosuch", "--storage", storage,
+                         "--no-progress"])
+        error = capsys.readouterr().err
+        assert code == 2 and "nosuch" in error and error.count("\n") == 1, error
+        assert list(tmp_path.iterdir()) == []
