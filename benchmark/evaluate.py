@@ -240,6 +240,7 @@ def evaluate_run(source: str, tracking_uri: str | None = None, checkpoint: str =
     tracker = open_existing_store(tracking_uri)
     run, named_by = unit_run(tracker, source)
     params, record = run.data.params, unit_record(run)
+    tracker.fail_stale_runs(run.info.experiment_id)  # an eval a SIGKILL left RUNNING, say
     env = environment(record.environment)
     chosen = chosen_protocols(env, protocols, record)
     settings = eval_settings(env, params, chosen, episodes or EpisodeRequest())

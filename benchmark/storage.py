@@ -273,6 +273,7 @@ def building(folder: Path) -> Iterator[Path]:
         remove_abandoned(folder.parent, folder.name)
         try:
             scratch = Path(tempfile.mkdtemp(prefix=scratch_prefix(folder), dir=folder.parent))
+            os.chmod(scratch, 0o777 & ~_umask())  # mkdtemp's 0700 would stay the dataset's
             yield scratch
             replace_folder(scratch, folder)
         except BaseException:

@@ -133,6 +133,26 @@ def _fail_if_running(study, numbers: list[int]) -> None:
                 study.tell(trial.number, state=optuna.trial.TrialState.FAIL)
 
 
+def _fail_orphaned_trials(study, tracker) -> int:
+    """Mark FAIL each RUNNING trial whose MLflow run is no longer RUNNING (its process was
+    killed by SIGKILL: ``fail_stale_runs`` has just failed the run); returns how many. A
+    journal storage has no heartbeat of Optuna's, so such a trial stayed RUNNING for good and
+    every resume counted it. A trial killed before its run was opened cannot be told from a
+    live one and stays."""
+    import optuna
+
+    from studies.objective import MLFLOW_RUN_ATTR
+
+    orphaned = []
+    for trial in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)):
+        run = tracker.find_run(trial.user_attrs.get(MLFLOW_RUN_ATTR) or "")
+        if run is not None and run.info.status != "RUNNING":
+            orphaned.append(trial.number)
+    for number in orphaned:
+        study.tell(number, state=optuna.trial.TrialState.FAIL)
+    return len(orphaned)
+
+
 def _shares(trials: int, workers: int) -> list[int]:
     """Trials per worker, summing to ``trials`` exactly."""
     return [trials // workers + (index < trials % workers) for index in range(workers)]
@@ -372,6 +392,7 @@ def run_study(space: SearchSpace, preset: str, protocols: list[str], seeds: list
                              tracker.uri, experiment_id, folder, pruner, sampler_seed, threads,
                              progress)
     study = _create_study(settings, record)
+    _fail_orphaned_trials(study, tracker)
     trials_before = len(study.trials)
     with (Heartbeat(tracker.set_tag) as heartbeat,
           _parent_run(tracker, settings, space, heartbeat) as parent_id):

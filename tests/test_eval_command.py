@@ -17,6 +17,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from benchmark import cli
+from benchmark.claims import OWNER_TAG, machine
 from benchmark.errors import BenchError
 from benchmark.evaluate import EVAL_KIND, EVALUATED_RUN_TAG, EpisodeRequest
 from benchmark.tracking import UNIT_KEY_TAG
@@ -217,6 +218,19 @@ def test_a_tampered_run_is_one_line(craft_unit, capsys, tmp_path, table, key, va
     code, _, err = bench_eval(capsys, tampered, "--episodes", "1")
     assert code == 2 and err.count("\n") == 1 and fragment in err, err
     assert len(child_runs(tampered)) == before
+
+
+@pytest.mark.slow
+def test_an_eval_a_kill_left_running_is_failed_by_the_next(craft_unit, capsys, tmp_path):
+    store = tmp_path / "killed.db"
+    shutil.copyfile(craft_unit.uri.removeprefix("sqlite:///"), store)
+    copy = Unit(f"sqlite:///{store}", craft_unit.work, craft_unit.run_id,
+                craft_unit.experiment_id)
+    killed = copy.client.create_run(copy.experiment_id, tags={
+        OWNER_TAG: f"{machine()}/999999999/1", "skill_bench.kind": EVAL_KIND})
+    code, _, err = bench_eval(capsys, copy, "--protocols", "1,1", "--episodes", "1")
+    assert code == 0, err
+    assert copy.client.get_run(killed.info.run_id).info.status == "FAILED"
 
 
 def test_unknown_run_and_missing_store_are_one_line(tracking_uri, tmp_path, capsys):

@@ -207,6 +207,15 @@ def test_a_folder_another_process_made_meanwhile_is_not_removed(tmp_path, monkey
     assert theirs.is_dir()  # and work/, which this call made, stays: it holds theirs
 
 
+def test_a_built_folder_has_the_mode_a_plain_mkdir_gives(tmp_path):
+    """Not mkdtemp's 0700: a dataset is for every user the umask lets read it."""
+    with building(tmp_path / "data") as scratch:
+        (scratch / "manifest.json").write_text("{}")
+    mask = os.umask(0o022)
+    os.umask(mask)
+    assert (tmp_path / "data").stat().st_mode & 0o777 == 0o777 & ~mask
+
+
 # --- files written where the user said ----------------------------------------------------------
 def test_write_whole_replaces_a_file_and_leaves_no_scratch(tmp_path):
     target = tmp_path / "out" / "perf.json"

@@ -11,7 +11,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from benchmark import cli
-from benchmark.claims import HEARTBEAT_TAG, OWNER_TAG, machine
+from benchmark.claims import HEARTBEAT_TAG, OWNER_TAG, machine, owner_tags
 from benchmark.data.dataset import CraftDataset
 from benchmark.errors import BenchError, WorkerFailed
 from benchmark.tracking import Tracker
@@ -415,3 +415,25 @@ def test_a_refused_study_leaves_no_storage_file(tmp_path, monkeypatch, capsys):
         error = capsys.readouterr().err
         assert code == 2 and "nosuch" in error and error.count("\n") == 1, error
         assert list(tmp_path.iterdir()) == []
+
+
+def test_a_trial_whose_run_a_kill_left_behind_is_failed_at_the_next_start(tracking_uri,
+                                                                           tmp_path):
+    """A SIGKILL leaves the trial RUNNING in a journal (no Optuna heartbeat there) and its
+    run RUNNING in MLflow; the next start fails the run as stale, then the trial. A trial
+    whose run is live stays RUNNING, and so does one killed before its run was opened."""
+    from studies.objective import MLFLOW_RUN_ATTR
+    from studies.study import _fail_orphaned_trials
+
+    tracker = Tracker(tracking_uri)
+    experiment = tracker.experiment(EXPERIMENT)
+    dead = tracker.client.create_run(experiment, tags={OWNER_TAG: f"{machine()}/999999999/1"})
+    live = tracker.client.create_run(experiment, tags=owner_tags())  # this process: alive
+    made = optuna.create_study(storage=optuna.storages.JournalStorage(
+        optuna.storages.journal.JournalFileBackend(str(tmp_path / "study.log"))))
+    trials = [made.ask() for _ in range(3)]
+    trials[0].set_user_attr(MLFLOW_RUN_ATTR, dead.info.run_id)
+    trials[1].set_user_attr(MLFLOW_RUN_ATTR, live.info.run_id)
+    tracker.fail_stale_runs(experiment)
+    assert _fail_orphaned_trials(made, tracker) == 1
+    assert [trial.state.name for trial in made.trials] == ["FAIL", "RUNNING", "RUNNING"]
