@@ -44,7 +44,13 @@ from benchmark.tracking.records import (
     source_tags,
 )
 from benchmark.training import TrainSettings, resolve_precision
-from benchmark.unit import UnitJob, check_checkpoint, run_unit, torch_threads
+from benchmark.unit import (
+    UnitJob,
+    check_checkpoint,
+    keep_checkpoint_once,
+    run_unit,
+    torch_threads,
+)
 from benchmark.unit_evaluation import check_rollout_protocol
 
 __all__ = ["AUTO", "Unit", "environment", "plan_units", "run_suite", "torch_threads"]
@@ -116,6 +122,9 @@ def run_suite(suite: Suite, preset: Preset, tracking_uri: str | None = None,
     keys = {u.key(suite, preset, digest) for u in units + plan_units(suite, None, None)}
     todo = [(u, key) for u in units if (key := u.key(suite, preset, digest)) not in done]
     remove_abandoned(Path(work_dir) / "checkpoints")  # scratch of writers SIGKILLed
+    for key in {unit.key(suite, preset, digest) for unit in units} & done.keys():
+        # a kill between the run's FINISHED and the pointer left the full copy: swap it now
+        keep_checkpoint_once(Path(work_dir) / "checkpoints" / f"{key}.pt", done[key])
     if not force:
         shape = env.observation_shape(preset.observation, dataset)
         for unit, key in todo:

@@ -252,7 +252,7 @@ def _run(job: UnitJob, sink: UnitSink, inputs: Prepared) -> UnitResult:
         log_analysis(tracker, run_id, agent, preset.observation, analysis_settings, env,
                      dataset.config, settings.steps)
         extras.log(tracker, run_id, evaluated, dataset)
-    _keep_checkpoint_once(checkpoint, run_id)
+    keep_checkpoint_once(checkpoint, run_id)
     extras.finished(run_id)
     return UnitResult(job.key, run_id, metrics)
 
@@ -285,7 +285,7 @@ def checkpoint_step(path: Path) -> int:
         return 0
 
 
-def _keep_checkpoint_once(checkpoint: Path, run_id: str) -> None:
+def keep_checkpoint_once(checkpoint: Path, run_id: str) -> None:
     """Once a unit's run is FINISHED its checkpoint lives in the artifact store only (the run's
     checkpoint.pt): the work-folder copy, kept until then for resuming, becomes a one-line
     pointer. A finished unit is never resumed (a rerun skips it, --force trains afresh), so

@@ -204,6 +204,24 @@ def test_finished_units_keep_their_checkpoint_once(smoke_store):
         load_checkpoint(agent, path)  # the one copy loads
 
 
+def test_a_full_copy_a_kill_left_beside_a_finished_unit_gives_way_at_the_next_run(
+        smoke_store):
+    """SIGKILL between the unit's FINISHED and its pointer leaves the work-folder copy of
+    the weights; the next `bench run` skips the unit and swaps that copy for the pointer."""
+    from benchmark.unit import CHECKPOINT_POINTER
+
+    uri, folder = smoke_store
+    checkpoints = folder / ".bench" / "checkpoints"
+    pointer = next(path for path in sorted(checkpoints.glob(f"*{CHECKPOINT_POINTER}"))
+                   if ".best." not in path.name)
+    left = Path(str(pointer).removesuffix(CHECKPOINT_POINTER) + ".pt")
+    pointer.unlink()
+    left.write_bytes(b"weights a kill left behind")
+    run_suite(load_suite("sota"), load_preset("smoke"), uri, agents=["cpv-naive"],
+              seeds=[0, 1], work_dir=folder / ".bench", progress=False)
+    assert not left.exists() and pointer.is_file()
+
+
 def test_an_interrupted_unit_keeps_its_checkpoint_and_resumes_from_it(
         smoke_store, monkeypatch):
     """Only a FINISHED unit gives its work-folder checkpoint up: one interrupted mid-training
