@@ -88,9 +88,15 @@ def _worker(settings: StudySettings, parent_id: str, worker: int, workers: int,
                 raise _Interrupted from interrupt
 
         try:
-            study.optimize(trial_of_this_worker, n_trials=trials, timeout=timeout,
-                           show_progress_bar=settings.progress and workers == 1,
-                           callbacks=[objective.record_state])
+            try:
+                study.optimize(trial_of_this_worker, n_trials=trials, timeout=timeout,
+                               show_progress_bar=settings.progress and workers == 1,
+                               callbacks=[objective.record_state])
+            except Exception as error:
+                stopped = _stopping_signal(error)
+                if stopped is None:
+                    raise
+                raise stopped from None
         except (_Interrupted, KeyboardInterrupt, SystemExit) as stopped:
             # SystemExit: SIGTERM; a bare KeyboardInterrupt: Ctrl-C between Optuna's asking
             # for a trial and calling the objective
@@ -110,6 +116,18 @@ def _worker(settings: StudySettings, parent_id: str, worker: int, workers: int,
 
 def _exit_on_sigterm(signum: int, _frame: object) -> None:
     raise SystemExit(128 + signum)  # unwinds like Ctrl-C: the trial's run ends KILLED
+
+
+def _stopping_signal(error: Exception) -> BaseException | None:
+    """The Ctrl-C or SIGTERM that ``error`` was raised while handling, if any. A Ctrl-C while
+    Optuna records a trial's result ends its bookkeeping in an UnboundLocalError (Optuna 5's
+    _run_trial reads a state its interrupted tell never set): that error is the interrupt."""
+    seen = error.__context__
+    for _ in range(20):  # a chain is short; a cycle must not hold us
+        if seen is None or isinstance(seen, KeyboardInterrupt | SystemExit):
+            return seen
+        seen = seen.__context__
+    return None
 
 
 class _Interrupted(BaseException):

@@ -437,3 +437,28 @@ def test_a_trial_whose_run_a_kill_left_behind_is_failed_at_the_next_start(tracki
     tracker.fail_stale_runs(experiment)
     assert _fail_orphaned_trials(made, tracker) == 1
     assert [trial.state.name for trial in made.trials] == ["FAIL", "RUNNING", "RUNNING"]
+
+
+@pytest.mark.slow
+def test_ctrl_c_while_optuna_records_a_result_is_one_line(tracking_uri, work_dir, tmp_path,
+                                                         monkeypatch, capsys):
+    """A Ctrl-C inside Optuna's tell of a finished trial: Optuna 5 then raises an
+    UnboundLocalError from its own bookkeeping (a traceback and exit 1 before). It is the
+    interrupt: one line, exit 130, the trial FAIL rather than RUNNING."""
+    import optuna.study._optimize as optimize
+
+    real_tell = optimize._tell_with_warning
+
+    def interrupted_tell(*args, **kwargs):
+        if kwargs.get("state") is None:  # the tell of a value, not of a failure
+            raise KeyboardInterrupt
+        return real_tell(*args, **kwargs)
+
+    monkeypatch.setattr(optimize, "_tell_with_warning", interrupted_tell)
+    storage = f"sqlite:///{tmp_path / 'optuna.db'}"
+    code = cli.main(_study_args(tracking_uri, work_dir, storage, "told", 1))
+    err = capsys.readouterr().err
+    assert code == 130 and err.strip().splitlines()[-1] == "interrupted", err
+    assert "Traceback" not in err and "UnboundLocalError" not in err, err
+    states = [t.state.name for t in optuna.load_study(study_name="told", storage=storage).trials]
+    assert states == ["FAIL"], states
