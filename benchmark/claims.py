@@ -11,6 +11,7 @@ runs again, resuming from its checkpoint.
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 import signal
 import socket
@@ -109,7 +110,7 @@ class Heartbeat:
         self._runs: set[str] = set()
         self._lock = threading.Lock()
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._loop, name="heartbeat", daemon=True)
+        self._thread = threading.Thread(target=self._loop, name=HEARTBEAT_THREAD, daemon=True)
 
     def __enter__(self) -> Heartbeat:
         self._thread.start()
@@ -145,6 +146,19 @@ class Heartbeat:
             # A missed beat (store busy, network down) is simply tried again at the next one.
             with contextlib.suppress(Exception):
                 self._set_tag(run_id, HEARTBEAT_TAG, f"{time.time():.0f}")
+
+
+class _MissedBeatsUnlogged(logging.Filter):
+    """MLflow logs a store error with its traceback before raising it; a heartbeat's missed
+    beat is retried, not reported (a store locked while a Ctrl-C ends the runs wrote dozens of
+    tracebacks under the one line)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return record.threadName != HEARTBEAT_THREAD
+
+
+HEARTBEAT_THREAD = "heartbeat"
+logging.getLogger("mlflow.store.db.utils").addFilter(_MissedBeatsUnlogged())
 
 
 def run_to_the_end(processes: list) -> list:

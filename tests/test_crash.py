@@ -560,3 +560,46 @@ def test_a_signal_after_the_answer_changes_nothing(signum):
                            capture_output=True, text=True, timeout=120)
     assert ended.returncode == 0, (ended.returncode, ended.stderr[-2000:])
     assert ended.stderr == "" and "sota" in ended.stdout
+
+
+@pytest.mark.parametrize("raised", [KeyboardInterrupt, RuntimeError])
+def test_a_second_ctrl_c_waits_for_the_runs_end_to_be_written(raised, tracking_uri,
+                                                              monkeypatch):
+    """The first Ctrl-C (or an error) ends the run; a second one that lands while its status
+    is written comes once it is written (cut there, the run stayed RUNNING and the store
+    locked)."""
+    from benchmark.tracking import Tracker
+
+    tracker = Tracker(tracking_uri)
+    run_id = tracker.client.create_run(tracker.experiment("crash")).info.run_id
+    real = tracker.client.set_terminated
+
+    def second_ctrl_c_meanwhile(*args, **kwargs):
+        signal.raise_signal(signal.SIGINT)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(tracker.client, "set_terminated", second_ctrl_c_meanwhile)
+    with pytest.raises(KeyboardInterrupt), tracker.ending(run_id, None):
+        raise raised
+    assert tracker.client.get_run(run_id).info.status == (
+        "KILLED" if raised is KeyboardInterrupt else "FAILED")
+
+
+def test_a_heartbeats_missed_beat_is_not_logged(caplog):
+    """MLflow logs a store error with its traceback; from the heartbeat thread (which tries
+    again at its next beat) nothing reaches the terminal, from any other thread it does."""
+    import logging
+    import threading
+
+    from benchmark.claims import HEARTBEAT_THREAD
+
+    logger = logging.getLogger("mlflow.store.db.utils")
+
+    def log_an_error() -> None:
+        logger.error("SQLAlchemy database error")
+
+    for name in (HEARTBEAT_THREAD, "other"):
+        thread = threading.Thread(target=log_an_error, name=name)
+        thread.start()
+        thread.join()
+    assert [record.threadName for record in caplog.records] == ["other"]

@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from benchmark.claims import Heartbeat, owner_tags
+from benchmark.signals import signals_deferred
 from benchmark.storage import confined_name, inside
 from benchmark.tracking.layout import PARENT_TAG
 from benchmark.tracking.query import RunQuery
@@ -72,15 +73,18 @@ class RunWriter(RunQuery):
         try:
             yield
         except (KeyboardInterrupt, SystemExit):
-            self.client.set_terminated(run_id, "KILLED")
+            with signals_deferred():  # a second Ctrl-C waits for the status to be written:
+                self.client.set_terminated(run_id, "KILLED")  # cut, the run stayed RUNNING
             raise
         except BaseException:
-            self.client.set_terminated(run_id, "FAILED")
+            with signals_deferred():
+                self.client.set_terminated(run_id, "FAILED")
             raise
         finally:
             if heartbeat is not None:
                 heartbeat.discard(run_id)
-        self.client.set_terminated(run_id, "FINISHED")
+        with signals_deferred():
+            self.client.set_terminated(run_id, "FINISHED")
 
     def reopen(self, run_id: str) -> None:
         """An ended run RUNNING again under this process (its owner and heartbeat tags, as a
