@@ -292,8 +292,13 @@ def _run_units(jobs: tuple[UnitJob, ...], sink: UnitSink, first: int = 0,
             print(progress_line(index, len(jobs), job.unit, time.monotonic() - started),
                   file=sys.stderr, flush=True)
         unit_started = time.monotonic()
-        if run_unit(job, sink).ran and shared is not None:
+        ran = run_unit(job, sink).ran
+        if ran and shared is not None:
             shared.unit_finished(job.unit, time.monotonic() - unit_started)
+        elif not ran and shared is None:  # (a worker skips what its sibling workers hold)
+            print(f"unit {index + 1}/{len(jobs)}: {job.unit.agent} seed {job.unit.seed} is "
+                  "finished or being run by another bench process meanwhile; left to it",
+                  file=sys.stderr, flush=True)
 
 
 def _run_in_processes(job: SuiteJob, workers: int, tracker: Tracker) -> None:

@@ -384,3 +384,22 @@ def test_heartbeat_refreshes_its_runs(tracking_uri):
                 break
             time.sleep(0.1)
     assert time.time() - beat < 30
+
+
+def test_a_unit_another_process_holds_is_said_to_be_left_to_it(tracking_uri, tmp_path,
+                                                                smoke_dataset, monkeypatch,
+                                                                capsys):
+    """Two identical `bench run`s at once: the one that finds the unit held says so (it
+    printed only "no finished runs" before, as if nothing had been asked of it)."""
+    from benchmark import runner
+    from benchmark.suites import load_preset, load_suite
+    from benchmark.unit import UnitResult
+
+    work = tmp_path / "work"
+    shutil.copytree(smoke_dataset, work / "data" / smoke_dataset.name)
+    # The other process's claim, as Tracker.unit_run answers a unit held by a live run.
+    monkeypatch.setattr(runner, "run_unit", lambda job, sink: UnitResult(job.key, None))
+    runner.run_suite(load_suite("sota"), load_preset("smoke"), tracking_uri,
+                     agents=["cpv-full"], seeds=[0], work_dir=work, progress=False)
+    assert ("unit 1/1: cpv-full seed 0 is finished or being run by another bench process "
+            "meanwhile; left to it") in capsys.readouterr().err
