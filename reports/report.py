@@ -7,6 +7,7 @@ from __future__ import annotations
 import os
 import platform
 import shutil
+from collections.abc import Callable
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -144,7 +145,11 @@ def write_report(report: Report, folder: Path) -> list[Path]:
     return [folder / name for name in (MARKDOWN, LATEX, CELLS, AGGREGATES)]
 
 
-def _log_report_run(tracker: Tracker, report: Report, folder: Path, parents: list) -> str:
+def _log_report_run(tracker: Tracker, report: Report, folder: Path, parents: list,
+                    place: Callable[[], list[Path]]) -> tuple[str, list[Path]]:
+    """The report's run, ended once ``place`` has put the files in the output folder: a kill
+    while they are placed leaves the run RUNNING (the next report fails it), not FINISHED
+    beside a folder that may not hold them all."""
     experiment = tracker.experiment(report_experiment_name(report.spec.suite))
     tracker.fail_stale_runs(experiment)  # a report killed by SIGKILL: FAILED, not RUNNING
     tags = {"skill_bench.kind": REPORT_KIND, "suite": report.spec.suite,
@@ -158,8 +163,9 @@ def _log_report_run(tracker: Tracker, report: Report, folder: Path, parents: lis
                 cell.success.estimate for (agent, _), cell in report.cells.items()})
         for path in sorted(folder.iterdir()):
             tracker.log_artifact(run_id, path)
+        written = place()
     _link_suite_runs(tracker, parents, run_id, folder)
-    return run_id
+    return run_id, written
 
 
 def _link_suite_runs(tracker: Tracker, parents: list, report_run: str, folder: Path) -> None:
@@ -198,7 +204,9 @@ def make_report(suite: str, out: Path, tracking_uri: str | None = None,
         folder = Path(scratch)
         report.figures = _save_figures(report, tracker, results, folder)
         write_report(report, folder)
-        run_id = (_log_report_run(tracker, report, folder, results.parents)
-                  if log_run else None)
-        written = place_files(sorted(folder.iterdir()), out, OUTPUTS)
+        def place() -> list[Path]:
+            return place_files(sorted(folder.iterdir()), out, OUTPUTS)
+
+        run_id, written = (_log_report_run(tracker, report, folder, results.parents, place)
+                           if log_run else (None, place()))
     return report, written, run_id
