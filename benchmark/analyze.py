@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, Any
 
 from benchmark.agents import get_agent
 from benchmark.errors import BenchError
-from benchmark.evaluate import load_agent, unit_record
+from benchmark.evaluate import checked_observation, load_agent, unit_record
 from benchmark.planning import Environment, environment
 from benchmark.storage import scratch_directory
 from benchmark.tracking import Tracker, open_existing_store
@@ -39,8 +39,10 @@ def analyse_run(run_id: str, tracking_uri: str | None = None,
     settings = {**(settings or {}), "seed": record.seed}
     # At the run's last training step, where the unit logged its own analysis: the latest
     # value of each metric is then this one, even after analyses during training.
-    metrics = log_analysis(tracker, run_id, agent, record.observation, settings, env,
-                           run_dataset_config(env, run), record.train.steps)
+    data_config = run_dataset_config(env, run)
+    observation = checked_observation(env, run, data_config, agent.observation_shape)
+    metrics = log_analysis(tracker, run_id, agent, observation, settings, env, data_config,
+                           record.train.steps)
     return metrics or {}
 
 

@@ -119,6 +119,11 @@ class Environment(Protocol[ConfigT, DatasetT, ProtocolT, SettingsT]):
         """Channels-first shape of what the agents see."""
         ...
 
+    def frame_shape(self, observation: str, config: ConfigT) -> tuple[int, int, int]:
+        """The same shape, from the dataset's config alone (before any dataset is built):
+        an unknown observation is a one-line error."""
+        ...
+
     def eval_settings(self, values: Mapping[str, Any]) -> SettingsT:
         """The eval settings of a preset's [eval] table."""
         ...

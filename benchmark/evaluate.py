@@ -185,14 +185,15 @@ def load_agent(run: Any, checkpoint: Path, device: str) -> Any:
     return agent
 
 
-def checked_observation(env: Any, run: Any, dataset: Any, trained_on: tuple[int, ...]) -> str:
+def checked_observation(env: Any, run: Any, data_config: Any, trained_on: tuple[int, ...]
+                        ) -> str:
     """The run's ``observation`` param, refused in one line unless its environment has it
     and its frames have the shape the weights were trained on (a store edited by hand, or
     weights from another unit, would otherwise fail deep in a convolution)."""
     observation = unit_record(run).observation
     where = f"run {run.info.run_id}: param observation"
     try:
-        shape = tuple(env.observation_shape(observation, dataset))
+        shape = tuple(env.frame_shape(observation, data_config))
     except BenchError as error:
         raise BenchError(f"{where}: {error}") from None
     if shape != tuple(trained_on):
@@ -246,9 +247,9 @@ def evaluate_run(source: str, tracking_uri: str | None = None, checkpoint: str =
     settings = eval_settings(env, params, chosen, episodes or EpisodeRequest())
     with weights(tracker, run, checkpoint, named_by) as (path, described):
         agent = load_agent(run, path, device)
-    dataset, _, _ = env.load_dataset(env.data_config(unflatten(params, "data")),
-                                     Path(work_dir) / "data", progress)
-    observation = checked_observation(env, run, dataset, agent.observation_shape)
+    data_config = env.data_config(unflatten(params, "data"))
+    observation = checked_observation(env, run, data_config, agent.observation_shape)
+    dataset, _, _ = env.load_dataset(data_config, Path(work_dir) / "data", progress)
     tables, results = [], {}
     for protocol in chosen:
         table = env.run_protocol(agent, dataset, protocol, settings, observation, progress)

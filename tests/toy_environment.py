@@ -193,6 +193,9 @@ class Line:
     def observation_shape(self, observation: str, dataset: LineDataset) -> tuple[int, int, int]:
         return SHAPE
 
+    def frame_shape(self, observation: str, config: Any) -> tuple[int, int, int]:
+        return SHAPE
+
     def eval_settings(self, values: Mapping[str, Any]) -> LineSettings:
         return LineSettings.from_mapping(values)
 

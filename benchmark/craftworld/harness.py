@@ -60,6 +60,9 @@ class CraftWorld:
                           ) -> tuple[int, int, int]:
         return observation_shape(observation)
 
+    def frame_shape(self, observation: str, config: DatasetConfig) -> tuple[int, int, int]:
+        return observation_shape(observation)
+
     def eval_settings(self, values: Mapping[str, Any]) -> EvalSettings:
         return EvalSettings.from_mapping(values)
 

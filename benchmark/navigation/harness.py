@@ -45,8 +45,11 @@ class Navigation:
         return NavBatchSampler(dataset, split, observation, device, partners=partners)
 
     def observation_shape(self, observation: str, dataset: NavDataset) -> tuple[int, int, int]:
+        return self.frame_shape(observation, dataset.config)
+
+    def frame_shape(self, observation: str, config: NavDatasetConfig) -> tuple[int, int, int]:
         _check_observation(observation)
-        return (3, dataset.config.grid_size, dataset.config.grid_size)
+        return (3, config.grid_size, config.grid_size)
 
     def get_protocol(self, name: str) -> nav_protocols.NavProtocol:
         return nav_protocols.get_protocol(name)
