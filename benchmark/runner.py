@@ -32,7 +32,7 @@ from benchmark.machine import (
     env_threads,
 )
 from benchmark.planning import Unit, environment, plan_units
-from benchmark.signals import forkserver_context, hear_ctrl_c
+from benchmark.signals import forkserver_context
 from benchmark.storage import remove_abandoned, scratch_directory
 from benchmark.suites import Preset, Suite
 from benchmark.tracking import Tracker, UnitSink
@@ -328,7 +328,6 @@ def _run_in_processes(job: SuiteJob, workers: int, tracker: Tracker) -> None:
 def _worker(jobs: tuple[UnitJob, ...], first: int, parent: tuple[int, str | None],
             shared: SharedProgress) -> None:
     """One worker process: run units (their dataset reused from the parent's cache)."""
-    hear_ctrl_c()
     signal.signal(signal.SIGTERM, _exit_on_sigterm)
     torch.set_num_threads(jobs[0].threads)
     with UnitSink.opened(jobs[0].tracking_uri, watch=parent) as sink:

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing
-import multiprocessing.forkserver
 import signal
 from collections.abc import Iterator
 from multiprocessing.context import BaseContext
@@ -37,27 +36,13 @@ def signals_deferred() -> Iterator[None]:
 
 
 def forkserver_context(preload: list[str] | None = None) -> BaseContext:
-    """The fork-server context, its server started with SIGINT ignored. A worker forked from
-    it keeps the server's SIGINT disposition while it unpickles its arguments, where a Ctrl-C
-    to the process group printed a traceback from the worker (a KeyboardInterrupt in
-    forkserver's recvfds or SemLock._rebuild, before any handler of its own is set); a worker
-    that should answer Ctrl-C sets ``hear_ctrl_c`` first thing. (An ignored disposition, not
-    a handler, because only that survives the exec that starts the server.)"""
+    """The fork-server context (its server imports ``preload`` if this call's user starts it).
+    Its processes are started with signals held (``signals_deferred`` around ``Pool()`` and
+    ``Process.start``): a parent interrupted mid-start left the server or a worker half-way
+    through the hand-over, which printed a traceback. (Starting the server with SIGINT ignored,
+    so that its children would ignore a terminal's Ctrl-C through their own bootstrap too, lost
+    a Ctrl-C that came in that instant: the run then went on to exit 0. Not done.)"""
     context = multiprocessing.get_context("forkserver")
-    if preload is not None:  # the modules the server imports if this call starts it
+    if preload is not None:
         context.set_forkserver_preload(preload)
-    try:
-        previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
-    except ValueError:  # not the main thread: the server starts as Python starts it
-        multiprocessing.forkserver.ensure_running()
-        return context
-    try:
-        multiprocessing.forkserver.ensure_running()  # a no-op once the server runs
-    finally:
-        signal.signal(signal.SIGINT, previous)
     return context
-
-
-def hear_ctrl_c() -> None:
-    """Ctrl-C raises KeyboardInterrupt in this worker again, as in any Python process."""
-    signal.signal(signal.SIGINT, signal.default_int_handler)

@@ -22,7 +22,7 @@ import numpy as np
 
 from benchmark import schema
 from benchmark.errors import BenchError
-from benchmark.signals import forkserver_context, hear_ctrl_c
+from benchmark.signals import forkserver_context
 from benchmark.tracking.layout import KIND_TAG, STUDY_EXPERIMENT
 from studies.objective import (
     FAIL_REASON_ATTR,
@@ -108,7 +108,6 @@ def _worker(settings: StudySettings, parent_id: str, worker: int, workers: int,
     if parent is None:
         optimize(heartbeat)
         return
-    hear_ctrl_c()
     signal.signal(signal.SIGTERM, _exit_on_sigterm)
     with Heartbeat(Tracker(settings.tracking_uri).set_tag, watch=parent) as own:
         optimize(own)
