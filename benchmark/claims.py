@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import os
 import signal
 import socket
@@ -94,6 +95,8 @@ def is_live(tags: Mapping[str, str], now: float | None = None) -> bool:
         beat = float(tags.get(HEARTBEAT_TAG, "0"))
     except ValueError:
         return False
+    if not math.isfinite(beat):
+        return False  # an edited tag ("inf") must not keep a run live for good
     return (now if now is not None else time.time()) - beat < GRACE_SECONDS
 
 

@@ -187,10 +187,11 @@ def load_agent(run: Any, checkpoint: Path, device: str) -> Any:
 
 def checked_observation(env: Any, run: Any, data_config: Any, trained_on: tuple[int, ...]
                         ) -> str:
-    """The run's ``observation`` param, refused in one line unless its environment has it
-    and its frames have the shape the weights were trained on (a store edited by hand, or
-    weights from another unit, would otherwise fail deep in a convolution)."""
-    observation = unit_record(run).observation
+    """The run's ``observation`` param (read by ``unit_record``), refused in one line unless
+    its environment has it and its frames have the shape the weights were trained on (a store
+    edited by hand, or weights from another unit, would otherwise fail deep in a
+    convolution)."""
+    observation = run.data.params.get("observation", "image")  # unit_record checked its name
     where = f"run {run.info.run_id}: param observation"
     try:
         shape = tuple(env.frame_shape(observation, data_config))
@@ -256,17 +257,28 @@ def evaluate_run(source: str, tracking_uri: str | None = None, checkpoint: str =
         tables.append(table)
         results[protocol.name] = env.summarise(table)
     episodes_table = pd.concat(tables, ignore_index=True)
-    child = _log_child(tracker, (run, record), env, chosen, settings, (described, observation),
-                       results, episodes_table)
+    child = _log_child(tracker, env, Evaluation(run, record, chosen, settings, described,
+                                                observation, results, episodes_table))
     return EvalResult(child, run.info.run_id, results, episodes_table)
 
 
-def _log_child(tracker: Tracker, source: tuple[Any, schema.UnitRecord], env: Any,
-               protocols: list[Any], settings: Any, evaluated: tuple[str, str],
-               results: dict[str, dict[str, float]], episodes: pd.DataFrame) -> str:
-    """The child run of an evaluation of ``source`` (the unit run and its checked record);
-    ``evaluated`` is (the weights, described; the observation they saw)."""
-    (run, record), (described, observation) = source, evaluated
+@dataclass(frozen=True)
+class Evaluation:
+    """One evaluation of a unit run's weights, as its child run records it."""
+
+    run: Any
+    record: schema.UnitRecord
+    protocols: list[Any]
+    settings: Any
+    weights: str
+    """the weights evaluated, described (an artifact of the run, or a file)"""
+    observation: str
+    results: dict[str, dict[str, float]]
+    episodes: pd.DataFrame
+
+
+def _log_child(tracker: Tracker, env: Any, evaluation: Evaluation) -> str:
+    run, record, settings = evaluation.run, evaluation.record, evaluation.settings
     tags = run.data.tags
     child_tags = {key: tags[key] for key in ("agent", "seed", "suite", "preset", "environment",
                                              "env_version", "device") if key in tags}
@@ -277,18 +289,17 @@ def _log_child(tracker: Tracker, source: tuple[Any, schema.UnitRecord], env: Any
                      ) as child:
         tracker.log_params(child, {
             **flatten("eval", settings.to_dict()), "eval.source_run": run.info.run_id,
-            "eval.checkpoint": described,
+            "eval.checkpoint": evaluation.weights,
             **{f"eval.episodes.{protocol.slug}": settings.episodes(protocol)
-               for protocol in protocols},
-            "protocols": [protocol.name for protocol in protocols],
-            "observation": observation})
-        step = record.train.steps
+               for protocol in evaluation.protocols},
+            "protocols": [protocol.name for protocol in evaluation.protocols],
+            "observation": evaluation.observation})
         tracker.log_metrics(child, {f"eval/{env.get_protocol(name).slug}/{key}": value
-                                    for name, summary in results.items()
-                                    for key, value in summary.items()}, step)
+                                    for name, summary in evaluation.results.items()
+                                    for key, value in summary.items()}, record.train.steps)
         with scratch_directory() as scratch:
             path = Path(scratch) / "episodes.csv"
-            episodes.assign(agent=record.agent, seed=record.seed).to_csv(
+            evaluation.episodes.assign(agent=record.agent, seed=record.seed).to_csv(
                 path, index=False)
             tracker.log_artifact(child, path)
     return child

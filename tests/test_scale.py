@@ -294,6 +294,8 @@ def test_liveness_of_owners():
     assert not is_live({OWNER_TAG: "elsewhere/1/1",
                         HEARTBEAT_TAG: f"{now - GRACE_SECONDS - 1}"}, now)
     assert not is_live({})  # no owner: opened by a harness that had none
+    for edited in ("inf", "nan", "-inf"):  # a tag edited by hand keeps no run live for good
+        assert not is_live({OWNER_TAG: "elsewhere/1/1", HEARTBEAT_TAG: edited}, now)
 
 
 def test_stale_runs_are_failed_and_live_ones_kept(tracking_uri):
