@@ -22,6 +22,7 @@ if TYPE_CHECKING:
 
     from benchmark.agents import Agent
     from benchmark.environments import DataConfig
+    from benchmark.schema import UnitRecord
 
 
 def analyse_run(run_id: str, tracking_uri: str | None = None,
@@ -30,8 +31,7 @@ def analyse_run(run_id: str, tracking_uri: str | None = None,
     artifact, run its environment's analysis of it (on worlds drawn like those of the run's
     dataset) and log it into that run."""
     tracker = open_existing_store(tracking_uri)
-    agent, run = load_run_agent(tracker, run_id)
-    record = unit_record(run)  # checked already by load_run_agent
+    agent, run, record = _load_run_agent(tracker, run_id)
     env = environment(record.environment)
     if not env.supports_analysis(agent):
         raise BenchError(f"run {run_id} is a {record.agent} run; the disentanglement "
@@ -50,19 +50,26 @@ def load_run_agent(tracker: Tracker, run_id: str) -> tuple[Agent, Run]:
     """A tracked unit run's agent on the CPU, holding its checkpoint artifact's weights and
     accelerated as the unit's was (its own analysis embedded so: the same float rounding), and
     the run."""
+    agent, run, _ = _load_run_agent(tracker, run_id)
+    return agent, run
+
+
+def _load_run_agent(tracker: Tracker, run_id: str) -> tuple[Agent, Run, UnitRecord]:
+    """``load_run_agent``, with the run's checked record (read once)."""
     from mlflow.exceptions import MlflowException
 
     run = tracker.get_run(run_id)
     if "agent" not in run.data.tags:
         raise BenchError(f"run {run_id} is not an agent run of a suite (no agent tag)")
-    get_agent(unit_record(run).agent)  # bad tags and params are refused before any download
+    record = unit_record(run)  # bad tags and params are refused before any download
+    get_agent(record.agent)
     with scratch_directory() as scratch, quiet_downloads():  # a refusal stays one line
         try:
             path = tracker.download_artifact(run_id, CHECKPOINT_ARTIFACT, scratch)
         except (MlflowException, OSError):
             raise BenchError(f"run {run_id} has no {CHECKPOINT_ARTIFACT} artifact") from None
-        agent = load_agent(run, Path(path), "cpu")
-    return agent, run
+        agent = load_agent(record, Path(path), "cpu")
+    return agent, run, record
 
 
 def run_dataset_config(env: Environment, run: Run) -> DataConfig:

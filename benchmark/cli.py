@@ -428,12 +428,7 @@ def run() -> int:
     ``main``, whose answer ends the process. Tests call ``main`` in their own process and keep
     its signal handlers."""
     install_signal_handlers()
-    _answer_ends_the_process.append(True)
-    return main()
-
-
-_answer_ends_the_process: list[bool] = []
-"""set by ``run``: once main has answered, the process only exits"""
+    return main(answer_ends_the_process=True)
 
 
 def _ignore_late_signals() -> None:
@@ -446,7 +441,9 @@ def _ignore_late_signals() -> None:
         signal.signal(signum, signal.SIG_IGN)
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, answer_ends_the_process: bool = False) -> int:
+    """The command ``argv`` (default: this process's); its exit code. ``run`` says that the
+    process only exits once main has answered (late signals are then ignored)."""
     try:
         args = _build_parser().parse_args(argv)
         handler = getattr(args, "handler", None) or COMMANDS[args.command]
@@ -465,7 +462,7 @@ def main(argv: list[str] | None = None) -> int:
         print("terminated (SIGTERM)", file=sys.stderr)
         return int(ended.code)
     finally:
-        if _answer_ends_the_process:
+        if answer_ends_the_process:
             _ignore_late_signals()
         _cancel_redelivery()
     return 0

@@ -169,12 +169,12 @@ def chosen_protocols(env: Any, names: list[str] | None, record: schema.UnitRecor
     return list(dict.fromkeys(env.get_protocol(name) for name in names))
 
 
-def load_agent(run: Any, checkpoint: Path, device: str) -> Any:
-    """The run's agent holding the checkpoint's weights, accelerated as the unit's was (its
-    evaluation ran so: the same float rounding, the same sampled actions)."""
+def load_agent(record: schema.UnitRecord, checkpoint: Path, device: str) -> Any:
+    """The agent of the run whose checked ``record`` is given, holding the checkpoint's
+    weights, accelerated as the unit's was (its evaluation ran so: the same float rounding,
+    the same sampled actions)."""
     from benchmark.acceleration import accelerate
 
-    record = unit_record(run)
     state = read_checkpoint(checkpoint)  # checked whole before an agent is built from it
     config, shape = dict(state["config"]), tuple(state["observation_shape"])
     agent = get_agent(record.agent)(make_config(record.agent, config), shape, device,
@@ -247,7 +247,7 @@ def evaluate_run(source: str, tracking_uri: str | None = None, checkpoint: str =
     chosen = chosen_protocols(env, protocols, record)
     settings = eval_settings(env, params, chosen, episodes or EpisodeRequest())
     with weights(tracker, run, checkpoint, named_by) as (path, described):
-        agent = load_agent(run, path, device)
+        agent = load_agent(record, path, device)
     data_config = env.data_config(unflatten(params, "data"))
     observation = checked_observation(env, run, data_config, agent.observation_shape)
     dataset, _, _ = env.load_dataset(data_config, Path(work_dir) / "data", progress)

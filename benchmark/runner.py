@@ -120,9 +120,10 @@ def run_suite(suite: Suite, preset: Preset, tracking_uri: str | None = None,
     # and nothing of other presets or configs that share the experiment.
     digest = data_config.digest()
     keys = {u.key(suite, preset, digest) for u in units + plan_units(suite, None, None)}
-    todo = [(u, key) for u in units if (key := u.key(suite, preset, digest)) not in done]
+    unit_keys = [(unit, unit.key(suite, preset, digest)) for unit in units]
+    todo = [(unit, key) for unit, key in unit_keys if key not in done]
     remove_abandoned(Path(work_dir) / "checkpoints")  # scratch of writers SIGKILLed
-    for key in {unit.key(suite, preset, digest) for unit in units} & done.keys():
+    for key in {key for _, key in unit_keys} & done.keys():
         # a kill between the run's FINISHED and the pointer left the full copy: swap it now
         keep_checkpoint_once(Path(work_dir) / "checkpoints" / f"{key}.pt", done[key])
     if not force:

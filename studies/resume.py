@@ -15,12 +15,11 @@ import math
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import asdict
-from pathlib import Path
 from typing import Any
 
 from benchmark.errors import BenchError
 from studies.space import SearchSpace
-from studies.storage import is_journal, open_storage, redact
+from studies.storage import open_storage, redact, storage_file
 
 RECORDED = ("space", "preset", "protocols", "seeds")
 """the study's user attributes that a resume must match"""
@@ -31,13 +30,6 @@ def study_record(space: SearchSpace, preset: str, protocols: tuple[str, ...],
     """What defines a study's objective and space, as its user attributes keep it."""
     return {"space": asdict(space), "preset": preset, "protocols": list(protocols),
             "seeds": list(seeds)}
-
-
-def _absent_file(storage: str) -> bool:
-    """Whether ``storage`` is a journal file or SQLite database that does not exist yet."""
-    path = storage.removeprefix("sqlite:///") if storage.startswith("sqlite:///") else (
-        storage if is_journal(storage) else None)
-    return path is not None and not Path(path).expanduser().exists()
 
 
 @contextmanager
@@ -69,7 +61,8 @@ def check_resumable(storage: str, study_name: str, record: dict[str, Any]) -> No
     yet in the storage passes (a storage file not yet there is not made here)."""
     import optuna
 
-    if _absent_file(storage):
+    path = storage_file(storage)
+    if path is not None and not path.exists():  # not made here: the study makes it
         return
     with storage_read(storage):
         opened = open_storage(storage)

@@ -43,11 +43,11 @@ def check_storage(spec: str) -> str:
         raise BenchError(f"unknown storage scheme {scheme!r} in {redact(spec)!r}; allowed: "
                          f"{', '.join(RDB_SCHEMES)} URLs, or a journal file path")
     if scheme == "sqlite":
-        path = spec[len("sqlite:///"):] if spec.startswith("sqlite:///") else ""
-        if not path or not Path(path).expanduser().resolve().parent.is_dir():
+        path = storage_file(spec)
+        if path is None or not path.resolve().parent.is_dir():
             raise BenchError(f"bad SQLite storage {spec!r}; expected sqlite:///PATH in an "
                              "existing folder")
-        _check_optuna_database(Path(path).expanduser())
+        _check_optuna_database(path)
     else:
         _check_reachable(spec, scheme)
     return spec
@@ -106,6 +106,15 @@ def _check_reachable(spec: str, scheme: str) -> None:
         reason = str(getattr(error, "orig", None) or error).strip().splitlines()
         raise BenchError(f"cannot open study storage {redact(spec)!r}: "
                          f"{(reason or [type(error).__name__])[0][:200]}") from None
+
+
+def storage_file(spec: str) -> Path | None:
+    """The local file a journal or SQLite storage lives in; None for a database server (or
+    an SQLite URL without a path)."""
+    if is_journal(spec):
+        return Path(spec).expanduser()
+    path = spec.removeprefix("sqlite:///") if spec.startswith("sqlite:///") else ""
+    return Path(path).expanduser() if path else None
 
 
 def is_journal(spec: str) -> bool:

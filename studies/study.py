@@ -12,7 +12,7 @@ import contextlib
 import os
 import signal
 import warnings
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -139,15 +139,21 @@ def _fail_if_running(study, numbers: list[int]) -> None:
     """Mark the trials ``numbers`` FAIL if they are still RUNNING: Optuna finishes a trial
     only when its objective returns or raises an Exception, so a trial stopped by SIGTERM or
     Ctrl-C would stay RUNNING in the storage for good and be counted by every resume."""
-    import optuna
-
-    running = optuna.trial.TrialState.RUNNING
     # A storage that fails now must not turn the one-line ending into a traceback: the trial
     # then stays RUNNING, as before this mend.
     with contextlib.suppress(Exception):
-        for trial in study.get_trials(deepcopy=False, states=(running,)):
-            if trial.number in numbers:
-                study.tell(trial.number, state=optuna.trial.TrialState.FAIL)
+        _fail_running_trials(study, lambda trial: trial.number in numbers)
+
+
+def _fail_running_trials(study, chosen: Callable[[object], bool]) -> int:
+    """Tell Optuna that the RUNNING trials ``chosen`` picks failed; returns how many."""
+    import optuna
+
+    picked = [trial.number for trial in study.get_trials(
+        deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)) if chosen(trial)]
+    for number in picked:
+        study.tell(number, state=optuna.trial.TrialState.FAIL)
+    return len(picked)
 
 
 def _fail_orphaned_trials(study, tracker) -> int:
@@ -156,18 +162,13 @@ def _fail_orphaned_trials(study, tracker) -> int:
     journal storage has no heartbeat of Optuna's, so such a trial stayed RUNNING for good and
     every resume counted it. A trial killed before its run was opened cannot be told from a
     live one and stays."""
-    import optuna
-
     from studies.objective import MLFLOW_RUN_ATTR
 
-    orphaned = []
-    for trial in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)):
+    def orphaned(trial) -> bool:
         run = tracker.find_run(trial.user_attrs.get(MLFLOW_RUN_ATTR) or "")
-        if run is not None and run.info.status != "RUNNING":
-            orphaned.append(trial.number)
-    for number in orphaned:
-        study.tell(number, state=optuna.trial.TrialState.FAIL)
-    return len(orphaned)
+        return run is not None and run.info.status != "RUNNING"
+
+    return _fail_running_trials(study, orphaned)
 
 
 def _shares(trials: int, workers: int) -> list[int]:

@@ -70,21 +70,19 @@ class RunWriter(RunQuery):
         any other exception; the heartbeat (if any) beats for it meanwhile."""
         if heartbeat is not None:
             heartbeat.add(run_id)
+        status = "FAILED"  # any exception but the two below
         try:
             yield
+            status = "FINISHED"
         except (KeyboardInterrupt, SystemExit):
-            with signals_deferred():  # a second Ctrl-C waits for the status to be written:
-                self.client.set_terminated(run_id, "KILLED")  # cut, the run stayed RUNNING
-            raise
-        except BaseException:
-            with signals_deferred():
-                self.client.set_terminated(run_id, "FAILED")
+            status = "KILLED"
             raise
         finally:
             if heartbeat is not None:
                 heartbeat.discard(run_id)
-        with signals_deferred():
-            self.client.set_terminated(run_id, "FINISHED")
+            # A second Ctrl-C waits for the status to be written: cut, the run stayed RUNNING.
+            with signals_deferred():
+                self.client.set_terminated(run_id, status)
 
     def reopen(self, run_id: str) -> None:
         """An ended run RUNNING again under this process (its owner and heartbeat tags, as a
