@@ -428,7 +428,20 @@ def run() -> int:
     ``main``, whose answer ends the process. Tests call ``main`` in their own process and keep
     its signal handlers."""
     install_signal_handlers()
-    return main(answer_ends_the_process=True)
+    code = main(answer_ends_the_process=True)
+    _forget_the_caught_interrupt()
+    return code
+
+
+def _forget_the_caught_interrupt() -> None:
+    """A KeyboardInterrupt that passed through code Python ran from a string (dataclasses,
+    namedtuple and the like build their functions so; a Ctrl-C landing in a lazy import meets
+    one) leaves the interpreter marked as interrupted, even though ``main`` caught it. Python
+    then ends the process by SIGINT after its exit instead of with main's code (seen in CI:
+    exit -2 after "interrupted", in 2 of the last 6 runs). Each run of a string resets
+    that mark, so running an empty one clears it; nothing can raise it again afterwards,
+    since late signals are ignored by then."""
+    exec("")  # an empty string: only its reset of the mark is wanted
 
 
 def _ignore_late_signals() -> None:

@@ -603,3 +603,31 @@ def test_a_heartbeats_missed_beat_is_not_logged(caplog):
         thread.start()
         thread.join()
     assert [record.threadName for record in caplog.records] == ["other"]
+
+
+INTERRUPT_IN_CODE_RUN_FROM_A_STRING = """
+import sys
+from benchmark import cli
+
+
+def interrupted_in_a_dataclass_being_made(_args):
+    exec("raise KeyboardInterrupt")  # as a Ctrl-C landing while dataclasses builds a function
+
+
+cli.COMMANDS["suites"] = interrupted_in_a_dataclass_being_made
+sys.argv = ["bench", "suites"]
+sys.exit(cli.run())
+"""
+
+
+def test_a_ctrl_c_caught_inside_code_run_from_a_string_still_exits_130(tmp_path):
+    """Run as ``python -m`` (as the tests and job scripts run `bench`), Python marks a
+    KeyboardInterrupt that passed through code it ran from a string as unhandled, caught or
+    not, and ends the process by SIGINT after its exit (CI saw exit -2 after "interrupted" from
+    `bench study`). `bench` answers 130, its one line, and exits with that code."""
+    (tmp_path / "interrupted_bench.py").write_text(INTERRUPT_IN_CODE_RUN_FROM_A_STRING)
+    ended = subprocess.run([sys.executable, "-m", "interrupted_bench"], cwd=REPO_ROOT,
+                           env={**os.environ, "PYTHONPATH": f"{REPO_ROOT}:{tmp_path}"},
+                           capture_output=True, text=True, timeout=120)
+    assert ended.returncode == 130, (ended.returncode, ended.stderr[-2000:])
+    assert ended.stderr == "interrupted\n"
