@@ -87,10 +87,9 @@ def is_live(tags: Mapping[str, str], now: float | None = None) -> bool:
     recorded = tags.get(OWNER_TAG)
     if recorded is None or recorded.count("/") != 2:
         return False  # opened by a harness without owners: nobody can still be beating for it
-    host, pid, token = recorded.split("/")
+    host, pid, _ = recorded.split("/")
     if host == machine() and pid.isdigit():
-        found = process_token(int(pid))
-        return found is not None and (found == token or "" in (found, token))
+        return not gone_from_this_machine(recorded)
     try:
         beat = float(tags.get(HEARTBEAT_TAG, "0"))
     except ValueError:
@@ -98,6 +97,17 @@ def is_live(tags: Mapping[str, str], now: float | None = None) -> bool:
     if not math.isfinite(beat):
         return False  # an edited tag ("inf") must not keep a run live for good
     return (now if now is not None else time.time()) - beat < GRACE_SECONDS
+
+
+def gone_from_this_machine(recorded: str) -> bool:
+    """Whether ``recorded`` (an ``owner()``) names a process of this machine that has ended
+    (its pid is free, or reused by a later process). An owner of another machine, or a value
+    of another form, cannot be judged from here: False."""
+    parts = recorded.split("/")
+    if len(parts) != 3 or parts[0] != machine() or not parts[1].isdigit():
+        return False
+    found = process_token(int(parts[1]))
+    return found is None or (found != parts[2] and "" not in (found, parts[2]))
 
 
 class Heartbeat:

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmark.claims import owner
 from benchmark.errors import BenchError
 from benchmark.storage import scratch_directory
 from benchmark.suites import DEFAULT_ENVIRONMENT
@@ -31,6 +32,9 @@ OBJECTIVE_NAME = "mean validation success"
 """the objective's name in Optuna (study.set_metric_names): the dashboard's axis label"""
 STUDY_NAME_TAG, TRIAL_NUMBER_TAG, TRIAL_STATE_TAG = (
     "optuna.study_name", "optuna.trial_number", "optuna.trial_state")
+OWNER_ATTR = "bench_owner"
+"""the user attribute naming the process that runs the trial (``claims.owner``), set before
+anything else: a trial killed before its MLflow run was opened is known dead by it"""
 FAIL_REASON_ATTR = "fail_reason"
 """the user attribute (and MLflow tag optuna.fail_reason) of a trial failed for its value"""
 RUN_STATUS_OF_STATE = {"COMPLETE": "FINISHED", "PRUNED": "KILLED", "FAIL": "FAILED"}
@@ -126,6 +130,7 @@ class Objective:
         return self._loaded
 
     def __call__(self, trial) -> float:
+        trial.set_user_attr(OWNER_ATTR, owner())
         preset, validation, protocols, sampler, eval_settings, tracker = self._load()
         value = self.settings.space.suggest(trial)
         try:

@@ -3,6 +3,8 @@ real MLflow store; real smoke training and validation rollouts in every trial.""
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -420,23 +422,53 @@ def test_a_refused_study_leaves_no_storage_file(tmp_path, monkeypatch, capsys):
 def test_a_trial_whose_run_a_kill_left_behind_is_failed_at_the_next_start(tracking_uri,
                                                                            tmp_path):
     """A SIGKILL leaves the trial RUNNING in a journal (no Optuna heartbeat there) and its
-    run RUNNING in MLflow; the next start fails the run as stale, then the trial. A trial
-    whose run is live stays RUNNING, and so does one killed before its run was opened."""
-    from studies.objective import MLFLOW_RUN_ATTR
+    run RUNNING in MLflow; the next start fails the run as stale, then the trial. Killed
+    before its run was opened (the first trial loads the dataset first), the trial is failed
+    by its recorded owner, a process of this machine that has ended. A trial whose run or
+    owner is live stays RUNNING, and so does one with another machine's owner and no run yet
+    or with no owner recorded (killed before it wrote one)."""
+    from studies.objective import MLFLOW_RUN_ATTR, OWNER_ATTR
     from studies.study import _fail_orphaned_trials
 
     tracker = Tracker(tracking_uri)
     experiment = tracker.experiment(EXPERIMENT)
-    dead = tracker.client.create_run(experiment, tags={OWNER_TAG: f"{machine()}/999999999/1"})
+    ended = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                           capture_output=True, text=True, check=True)
+    gone = f"{machine()}/{int(ended.stdout)}/1"
+    dead = tracker.client.create_run(experiment, tags={OWNER_TAG: gone})
     live = tracker.client.create_run(experiment, tags=owner_tags())  # this process: alive
     made = optuna.create_study(storage=optuna.storages.JournalStorage(
         optuna.storages.journal.JournalFileBackend(str(tmp_path / "study.log"))))
-    trials = [made.ask() for _ in range(3)]
+    trials = [made.ask() for _ in range(6)]
     trials[0].set_user_attr(MLFLOW_RUN_ATTR, dead.info.run_id)
     trials[1].set_user_attr(MLFLOW_RUN_ATTR, live.info.run_id)
+    trials[2].set_user_attr(OWNER_ATTR, gone)
+    trials[3].set_user_attr(OWNER_ATTR, owner_tags()[OWNER_TAG])
+    trials[4].set_user_attr(OWNER_ATTR, "elsewhere@0/1/1")
     tracker.fail_stale_runs(experiment)
-    assert _fail_orphaned_trials(made, tracker) == 1
-    assert [trial.state.name for trial in made.trials] == ["FAIL", "RUNNING", "RUNNING"]
+    assert _fail_orphaned_trials(made, tracker) == 2
+    assert [trial.state.name for trial in made.trials] == [
+        "FAIL", "RUNNING", "FAIL", "RUNNING", "RUNNING", "RUNNING"]
+
+
+def test_a_trial_records_its_owner_before_it_loads_anything(tmp_path, monkeypatch):
+    """The owner is the first thing a trial writes: a kill while the first trial loads its
+    dataset (before its MLflow run opens) leaves a trial the next start can judge."""
+    from studies.objective import OWNER_ATTR
+
+    study = optuna.create_study(storage=f"sqlite:///{tmp_path / 'optuna.db'}")
+    settings = StudySettings(search_space("cpv-full", "learning_rate", 1e-4, 1e-2, log=True),
+                             "smoke", ("1,1",), (0,), "unused", "unused", "unused", "0",
+                             tmp_path)
+
+    def killed_while_loading(_objective):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(Objective, "_load", killed_while_loading)
+    trial = study.ask()
+    with pytest.raises(KeyboardInterrupt):
+        Objective(settings, "no-parent")(trial)
+    assert study.trials[0].user_attrs[OWNER_ATTR] == owner_tags()[OWNER_TAG]
 
 
 @pytest.mark.slow
