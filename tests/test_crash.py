@@ -631,3 +631,25 @@ def test_a_ctrl_c_caught_inside_code_run_from_a_string_still_exits_130(tmp_path)
                            capture_output=True, text=True, timeout=120)
     assert ended.returncode == 130, (ended.returncode, ended.stderr[-2000:])
     assert ended.stderr == "interrupted\n"
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "Ctrl-C"])
+def test_a_signal_while_bench_imports_is_one_line(signum):
+    """The `bench` command takes signals before it imports its package (0.3-0.5 s): a signal
+    then ends it with one line and 128+N, as later. Before, Ctrl-C there printed a
+    KeyboardInterrupt traceback and SIGTERM killed it silently. Sent at several moments of the
+    import; one that lands after the answer leaves exit 0 and the answer."""
+    bench = Path(sys.executable).with_name("bench")
+    assert bench.exists(), "the console script is installed by `make setup`"
+    line = "interrupted" if signum == signal.SIGINT else "terminated (SIGTERM)"
+    for delay in (0.1, 0.2, 0.3):
+        process = subprocess.Popen([str(bench), "suites"], cwd=REPO_ROOT, text=True,
+                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                   env={**os.environ, "MLFLOW_DISABLE_TELEMETRY": "true"})
+        time.sleep(delay)
+        process.send_signal(signum)
+        out, err = process.communicate(timeout=120)
+        if process.returncode == 0:
+            assert "sota" in out and err == "", err[-2000:]
+        else:
+            assert (process.returncode, err) == (128 + signum, line + "\n"), err[-2000:]
