@@ -8,6 +8,7 @@ import contextlib
 import errno
 import json
 import os
+import select
 import signal
 import sys
 from pathlib import Path
@@ -40,7 +41,8 @@ from benchmark.errors import BenchError, Terminated, one_line
 # (BenchError); 1 the input was accepted but a worker process of --workers N raised or was
 # killed (WorkerFailed), as argparse and most tools keep 2 for usage errors and 1 for any other
 # failure, so a script can tell "fix the command" from "look at the worker's log, rerun";
-# 130 interrupted (Ctrl-C); 128+N ended by signal N (SIGTERM: 143). An OSError that reaches
+# 130 interrupted (Ctrl-C); 128+N ended by signal N (SIGTERM: 143); 141 quietly, the reader of
+# the output gone (`bench agents | head`: a shell's code for SIGPIPE). An OSError that reaches
 # main is a path the system refused: 2 where the path given cannot name a file here (too
 # long, a loop, a file where a folder must be), else 1 (the disk full, permission lost mid-run).
 PATH_REFUSALS = frozenset({errno.ENAMETOOLONG, errno.ELOOP, errno.ENOTDIR, errno.EISDIR})
@@ -465,6 +467,8 @@ def main(argv: list[str] | None = None, answer_ends_the_process: bool = False) -
         print(f"error: {one_line(str(error))}", file=sys.stderr)
         return error.exit_code
     except OSError as error:  # a path flag or file of any kind: one line, not a traceback
+        if _output_reader_gone(error):
+            return 141
         where = f"{error.filename}: " if error.filename else ""
         print(f"error: {one_line(where + (error.strerror or str(error)))}", file=sys.stderr)
         return 2 if error.errno in PATH_REFUSALS else 1
@@ -479,6 +483,27 @@ def main(argv: list[str] | None = None, answer_ends_the_process: bool = False) -
             _ignore_late_signals()
         _cancel_redelivery()
     return 0
+
+
+def _output_reader_gone(error: OSError) -> bool:
+    """Whether ``error`` is the reader of our output having closed it (`bench agents | head`):
+    no one is left to tell, so bench stops quietly, as other commands in a pipe do. What is
+    still held for the output is dropped, so that Python's exit does not report it again. A
+    broken pipe elsewhere (to a worker) leaves the output writable, and is reported."""
+    if not isinstance(error, BrokenPipeError):
+        return False
+    try:
+        output = sys.stdout.fileno()
+    except (AttributeError, ValueError, OSError):  # replaced by a stream without a file
+        return False
+    poller = select.poll()
+    poller.register(output, select.POLLOUT)
+    if not any(events & select.POLLERR for _, events in poller.poll(0)):
+        return False  # POLLERR: a pipe whose reader has closed it
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, output)
+    os.close(devnull)
+    return True
 
 
 def _cancel_redelivery() -> None:

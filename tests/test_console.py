@@ -4,6 +4,9 @@ the suite-level progress line, help text on every option of every subcommand, an
 from __future__ import annotations
 
 import argparse
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pandas as pd
@@ -115,3 +118,35 @@ def test_suites_lists_the_protocols_of_both_environments(capsys):
     out = capsys.readouterr().out
     assert "protocols (craftworld): 1-skills, 2-skills, 4-skills" in out
     assert "protocols (navigation): procedural, real-maps" in out
+
+
+BROKEN_PIPE_TO_A_WORKER = """
+import sys
+from benchmark import cli
+
+
+def a_worker_gone(_args):
+    raise BrokenPipeError(32, "Broken pipe")
+
+
+cli.COMMANDS["agents"] = a_worker_gone
+sys.argv = ["bench", "agents"]
+sys.exit(cli.run())
+"""
+
+
+def test_a_reader_that_closes_the_output_stops_bench_quietly():
+    """`bench agents | head -1`: once the reader has gone there is no one to tell, so bench
+    exits 141 (a shell's code for SIGPIPE) with nothing on stderr, as other commands in a
+    pipe do (it said "error: Broken pipe"). A broken pipe that is not the output is still one
+    error line."""
+    env = {**os.environ, "MLFLOW_DISABLE_TELEMETRY": "true",
+           "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    process = subprocess.Popen([sys.executable, "-m", "benchmark.cli", "agents"], env=env,
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    process.stdout.close()  # the reader leaves before bench writes
+    err = process.stderr.read()
+    assert (process.wait(timeout=120), err) == (141, "")
+    elsewhere = subprocess.run([sys.executable, "-c", BROKEN_PIPE_TO_A_WORKER], env=env,
+                               capture_output=True, text=True, timeout=120)
+    assert (elsewhere.returncode, elsewhere.stderr) == (1, "error: Broken pipe\n")
