@@ -55,9 +55,10 @@ def check_storage(spec: str) -> str:
 
 def _check_journal(path: Path) -> None:
     """An existing journal holds Optuna's records, one JSON object a line (a last line cut
-    short by a killed writer excepted, as Optuna reads it): anything else is refused before
-    Optuna appends to it or fails on it with a traceback; a FIFO or device is refused (Optuna's
-    reader would wait on a FIFO for good)."""
+    short by a killed writer or a full disk excepted: Optuna skips it and the next append cuts
+    it off, see ``studies.journal``): anything else is refused before Optuna appends to it or
+    fails on it with a traceback; a FIFO or device is refused (Optuna's reader would wait on a
+    FIFO for good)."""
     refuse_special(path, "journal storage")
     if not path.is_file():
         return
@@ -125,10 +126,11 @@ def open_storage(spec: str):
     """The Optuna storage object of a checked spec."""
     import optuna
     from optuna.storages import JournalStorage
-    from optuna.storages.journal import JournalFileBackend
+
+    from studies.journal import WholeRecordsJournal
 
     if is_journal(spec):
-        return JournalStorage(JournalFileBackend(str(Path(spec).expanduser())))
+        return JournalStorage(WholeRecordsJournal(str(Path(spec).expanduser())))
     # A worker that dies mid-trial stops its heartbeat: after the grace period the trial is
     # marked FAIL and queued again once, instead of staying RUNNING for ever.
     with warnings.catch_warnings():
