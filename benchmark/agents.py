@@ -31,7 +31,12 @@ import torch
 from benchmark import limits, schema
 from benchmark.errors import BenchError
 from benchmark.signals import signals_deferred
-from benchmark.storage import new_scratch_file, remove_own_scratch
+from benchmark.storage import (
+    failed_writes_named,
+    folders_made,
+    new_scratch_file,
+    remove_own_scratch,
+)
 
 ENTRY_POINT_GROUP = "skill_bench.agents"
 NUM_ACTIONS = 6
@@ -217,8 +222,11 @@ def save_checkpoint(
     returns it.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    state = {**agent.state_dict(), "extra": dict(extra or {})}
+    with folders_made(path.parent):  # a failed first write leaves no empty folder
+        _save_through_scratch({**agent.state_dict(), "extra": dict(extra or {})}, path)
+
+
+def _save_through_scratch(state: dict[str, Any], path: Path) -> None:
     # The scratch name says who writes it: one left by a writer killed with SIGKILL is removed
     # by the next write (or run). Ctrl-C and SIGTERM wait for the write to end: an exception
     # inside torch.save leaves its zip writer broken and replaces the interrupt with its error.
@@ -226,7 +234,7 @@ def save_checkpoint(
     # the cleanup removes this process's scratch of `path` by its prefix, not by that name.
     try:
         temporary = new_scratch_file(path, suffix=".tmp")
-        with signals_deferred(), open(temporary, "wb") as file:
+        with failed_writes_named(path), signals_deferred(), open(temporary, "wb") as file:
             torch.save(state, file)
             file.flush()
             os.fsync(file.fileno())

@@ -11,7 +11,6 @@ runs again, resuming from its checkpoint.
 from __future__ import annotations
 
 import contextlib
-import logging
 import math
 import os
 import signal
@@ -161,17 +160,7 @@ class Heartbeat:
                 self._set_tag(run_id, HEARTBEAT_TAG, f"{time.time():.0f}")
 
 
-class _MissedBeatsUnlogged(logging.Filter):
-    """MLflow logs a store error with its traceback before raising it; a heartbeat's missed
-    beat is retried, not reported (a store locked while a Ctrl-C ends the runs wrote dozens of
-    tracebacks under the one line)."""
-
-    def filter(self, record: logging.LogRecord) -> bool:
-        return record.threadName != HEARTBEAT_THREAD
-
-
 HEARTBEAT_THREAD = "heartbeat"
-logging.getLogger("mlflow.store.db.utils").addFilter(_MissedBeatsUnlogged())
 
 
 def run_to_the_end(processes: list) -> list:

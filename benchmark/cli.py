@@ -35,7 +35,7 @@ from benchmark.cli_values import (
     seed,
     show_progress,
 )
-from benchmark.errors import BenchError, Terminated, one_line
+from benchmark.errors import DISK_FULL, BenchError, Terminated, one_line
 
 # Exit codes (a BenchError carries its own): 0 done; 2 bad input or a broken artefact, refused
 # (BenchError); 1 the input was accepted but a worker process of --workers N raised or was
@@ -469,7 +469,10 @@ def main(argv: list[str] | None = None, answer_ends_the_process: bool = False) -
     except OSError as error:  # a path flag or file of any kind: one line, not a traceback
         if _output_reader_gone(error):
             return 141
-        where = f"{error.filename}: " if error.filename else ""
+        # A copy names its source first; the disk that is full is its destination's.
+        named = error.filename2 if error.filename2 and error.errno in DISK_FULL else (
+            error.filename)
+        where = f"{named}: " if named else ""
         print(f"error: {one_line(where + (error.strerror or str(error)))}", file=sys.stderr)
         return 2 if error.errno in PATH_REFUSALS else 1
     except KeyboardInterrupt:

@@ -1,6 +1,10 @@
 """The exception types the command line turns into a one-line message and an exit code."""
 
+import errno
 import re
+
+DISK_FULL = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG})
+"""the OSErrors of a write that say the disk (or a quota, or a file-size limit) is full"""
 
 LONGEST_SHOWN = 200
 """characters of one word of an error line shown whole; a longer one (a value pasted or

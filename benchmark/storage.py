@@ -132,6 +132,40 @@ def new_scratch_file(target: Path, suffix: str = "") -> Path:
 
 
 @contextlib.contextmanager
+def failed_writes_named(path: Path | str) -> Iterator[None]:
+    """An OSError raised while the block writes ``path`` (a file, or the folder it writes
+    in) names it where the writer did not: numpy's savez, json, pandas and MLflow's artifact
+    copies raise a full disk's error without a file name, and torch.save wraps its file's
+    error in a RuntimeError of its own ("unexpected pos"). One line then says which disk is
+    full. An error that names its file already keeps that name."""
+    try:
+        yield
+    except OSError as error:
+        if error.filename is not None:
+            raise
+        raise _named(error, path) from error
+    except RuntimeError as error:
+        cause = _os_error_within(error)
+        if cause is None:
+            raise
+        raise _named(cause, cause.filename or path) from error
+
+
+def _named(error: OSError, path: Path | str) -> OSError:
+    return OSError(error.errno, error.strerror or str(error), str(path))
+
+
+def _os_error_within(error: BaseException) -> OSError | None:
+    """The OSError that ``error`` was raised from or while handling, if any."""
+    seen = error.__cause__ or error.__context__
+    for _ in range(10):  # a chain is short; a cycle must not hold us
+        if seen is None or isinstance(seen, OSError):
+            return seen
+        seen = seen.__cause__ or seen.__context__
+    return None
+
+
+@contextlib.contextmanager
 def scratch_directory(folder: Path | None = None) -> Iterator[Path]:
     """A scratch folder (in ``folder``, by default the system's temporary folder) removed as
     the block ends. Unlike tempfile.TemporaryDirectory, one that a SIGKILL left behind (a
@@ -142,7 +176,8 @@ def scratch_directory(folder: Path | None = None) -> Iterator[Path]:
     remove_abandoned(folder, target.name)
     path = Path(tempfile.mkdtemp(prefix=scratch_prefix(target), dir=folder))
     try:
-        yield path
+        with failed_writes_named(path):
+            yield path
     finally:
         shutil.rmtree(path, ignore_errors=True)
 
@@ -205,7 +240,8 @@ def _write_through_scratch(path: Path, write: Callable[[Path], None]) -> None:
     try:
         scratch = new_scratch_file(path, path.suffix)
         os.chmod(scratch, 0o666 & ~_umask())  # as a plain open() would have made it
-        write(scratch)
+        with failed_writes_named(path):
+            write(scratch)
         os.replace(scratch, path)
     finally:
         # On a failure the scratch and its journal (companions share the prefix); after
@@ -274,7 +310,8 @@ def building(folder: Path) -> Iterator[Path]:
         try:
             scratch = Path(tempfile.mkdtemp(prefix=scratch_prefix(folder), dir=folder.parent))
             os.chmod(scratch, 0o777 & ~_umask())  # mkdtemp's 0700 would stay the dataset's
-            yield scratch
+            with failed_writes_named(folder):
+                yield scratch
             replace_folder(scratch, folder)
         except BaseException:
             remove_own_scratch(folder)

@@ -8,6 +8,8 @@ from typing import Any, BinaryIO
 
 from optuna.storages.journal import JournalFileBackend, JournalFileSymlinkLock
 
+from benchmark.storage import failed_writes_named
+
 
 class WholeRecordsJournal(JournalFileBackend):
     """Optuna's journal file, appended to whole or not at all. Optuna writes its records
@@ -33,8 +35,9 @@ class WholeRecordsJournal(JournalFileBackend):
                 whole = _end_of_whole_records(journal)
                 journal.truncate(whole)
                 try:
-                    _write_all(journal, whole, records.encode("utf-8"))
-                    os.fsync(journal.fileno())
+                    with failed_writes_named(self._journal_path):
+                        _write_all(journal, whole, records.encode("utf-8"))
+                        os.fsync(journal.fileno())
                 except OSError:
                     journal.truncate(whole)
                     raise

@@ -40,7 +40,7 @@ def storage_read(storage: str) -> Iterator[None]:
     needs `optuna storage upgrade`) keep Optuna's whole first line."""
     try:
         yield
-    except BenchError:
+    except (BenchError, OSError):  # an OSError is the system's (a full disk): said as such
         raise
     except (ValueError, KeyError, TypeError, IndexError) as error:
         raise BenchError(f"study storage {redact(storage)!r}: a record cannot be read "

@@ -585,24 +585,30 @@ def test_a_second_ctrl_c_waits_for_the_runs_end_to_be_written(raised, tracking_u
         "KILLED" if raised is KeyboardInterrupt else "FAILED")
 
 
-def test_a_heartbeats_missed_beat_is_not_logged(caplog):
-    """MLflow logs a store error with its traceback; from the heartbeat thread (which tries
-    again at its next beat) nothing reaches the terminal, from any other thread it does."""
+def test_a_store_error_is_not_logged_beside_the_one_raised(caplog):
+    """MLflow logs a store error with its traceback before it raises it; bench handles the
+    raised one (retried, said in one line), so the logged copy, from the heartbeat thread or
+    any other, does not reach the terminal. Other records of that logger still do."""
     import logging
     import threading
 
+    import benchmark.tracking.store  # noqa: F401 - its import installs the filter
     from benchmark.claims import HEARTBEAT_THREAD
 
     logger = logging.getLogger("mlflow.store.db.utils")
+    caplog.set_level(logging.INFO, logger=logger.name)
 
     def log_an_error() -> None:
-        logger.error("SQLAlchemy database error")
+        logger.error("SQLAlchemy database error. The following exception is caught.\n%s",
+                     "(sqlite3.OperationalError) database or disk is full")
 
     for name in (HEARTBEAT_THREAD, "other"):
         thread = threading.Thread(target=log_an_error, name=name)
         thread.start()
         thread.join()
-    assert [record.threadName for record in caplog.records] == ["other"]
+    logger.info("Creating initial MLflow database tables...")
+    assert [record.getMessage() for record in caplog.records] == [
+        "Creating initial MLflow database tables..."]
 
 
 INTERRUPT_IN_CODE_RUN_FROM_A_STRING = """

@@ -13,7 +13,7 @@ from typing import Any
 
 from benchmark.claims import Heartbeat, owner_tags
 from benchmark.signals import signals_deferred
-from benchmark.storage import confined_name, inside
+from benchmark.storage import confined_name, failed_writes_named, inside
 from benchmark.tracking.layout import PARENT_TAG
 from benchmark.tracking.query import RunQuery
 from benchmark.tracking.store import _artifact_root
@@ -125,7 +125,9 @@ class RunWriter(RunQuery):
         if folder is not None:
             for part in folder.split("/"):
                 confined_name(part, "artifact folder")
-        self.client.log_artifact(run_id, str(path), artifact_path=folder)
+        where = self.client.get_run(run_id).info.artifact_uri
+        with failed_writes_named(where if folder is None else f"{where}/{folder}"):
+            self.client.log_artifact(run_id, str(path), artifact_path=folder)
 
 
     def log_inputs(self, run_id: str, datasets: list) -> None:

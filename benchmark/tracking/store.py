@@ -5,7 +5,9 @@ retried while the store is briefly unavailable."""
 from __future__ import annotations
 
 import contextlib
+import errno
 import functools
+import logging
 import os
 import re
 import time
@@ -123,11 +125,42 @@ def _migrate(scratch: Path) -> None:
 
     uri = f"sqlite:///{scratch}"
     try:
-        SqlAlchemyStore(uri, DEFAULT_LOCAL_FILE_AND_ARTIFACT_PATH)
+        with _full_store_said(None):  # named as the store by create_once, not its scratch
+            SqlAlchemyStore(uri, DEFAULT_LOCAL_FILE_AND_ARTIFACT_PATH)
     finally:
         engine = SqlAlchemyStore._engine_map.pop(uri, None)
         if engine is not None:
             engine.dispose()
+
+
+@contextlib.contextmanager
+def _full_store_said(where: Path | str | None) -> Iterator[None]:
+    """SQLite's "database or disk is full" (raised through SQLAlchemy, or MLflow's exception
+    around it) as the OSError of a full disk naming the store: one line, exit 1. MLflow reads
+    it as a lock (TEMPORARILY_UNAVAILABLE), and it was retried for 40 s, then a traceback."""
+    try:
+        yield
+    except Exception as error:
+        if _SQLITE_FULL not in str(error):
+            raise
+        full = (errno.ENOSPC, os.strerror(errno.ENOSPC))
+        raise (OSError(*full) if where is None else OSError(*full, str(where))) from error
+
+
+_SQLITE_FULL = "database or disk is full"
+
+
+class _RaisedErrorsUnlogged(logging.Filter):
+    """MLflow logs each store error with its traceback, then raises it to its caller, and the
+    raised error is what bench handles: retried (a locked store, a heartbeat's missed beat),
+    said in one line (a full disk) or shown. The logged copies were dozens of tracebacks
+    under that one line."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not record.getMessage().startswith("SQLAlchemy database error")
+
+
+logging.getLogger("mlflow.store.db.utils").addFilter(_RaisedErrorsUnlogged())
 
 
 def _redact(uri: str) -> str:
@@ -175,7 +208,8 @@ class StoreConnection:
             prepare_sqlite_store(self._sqlite)
         mlflow.set_tracking_uri(self.uri)
         try:
-            client = _Retrying(MlflowClient(tracking_uri=self.uri))
+            client = _Retrying(MlflowClient(tracking_uri=self.uri),
+                               self._sqlite or _redact(self.uri))
             client.search_experiments(max_results=1)
         except Exception as error:  # any backend failure is the URI's fault at this point
             raise BenchError(f"cannot open tracking store {_redact(self.uri)!r}: "
@@ -193,15 +227,16 @@ class _Retrying:
     (MLflow's TEMPORARILY_UNAVAILABLE: a locked SQLite file, a dropped database connection).
     Such a failure rolled its transaction back, so trying again writes nothing twice."""
 
-    def __init__(self, client: Any) -> None:
+    def __init__(self, client: Any, where: Path | str) -> None:
         self._client = client
+        self._where = where  # the store, as a full disk's error names it
 
     def __getattr__(self, name: str) -> Any:
         attribute = getattr(self._client, name)
-        return _retried(attribute) if callable(attribute) else attribute
+        return _retried(attribute, self._where) if callable(attribute) else attribute
 
 
-def _retried(call: Callable) -> Callable:
+def _retried(call: Callable, where: Path | str) -> Callable:
     from mlflow.exceptions import MlflowException
 
     @functools.wraps(call)
@@ -209,7 +244,8 @@ def _retried(call: Callable) -> Callable:
         pause = _FIRST_PAUSE
         for attempt in range(_RETRIES + 1):
             try:
-                return call(*args, **kwargs)
+                with _full_store_said(where):  # a full disk stays full: not retried
+                    return call(*args, **kwargs)
             except MlflowException as error:
                 if (error.error_code != "TEMPORARILY_UNAVAILABLE" or attempt == _RETRIES
                         or "readonly" in str(error)):  # read-only stays read-only
