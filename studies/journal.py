@@ -18,11 +18,13 @@ class WholeRecordsJournal(JournalFileBackend):
     JSONDecodeError, then every later run refused the file). Here a failed write is cut back
     off, and a tail that a killed writer left is cut before the next append. Both happen
     under Optuna's own lock, so no other writer is mid-record; readers skip a tail without
-    its newline, so no one has read what is cut."""
+    its newline, so no one has read what is cut. A journal this object made (Optuna makes
+    the file as it opens it) whose first append fails is removed, not left empty."""
 
     def __init__(self, file_path: str) -> None:
         self._append_lock = JournalFileSymlinkLock(file_path)
         self._journal_path = file_path
+        self._made_here = not os.path.exists(file_path)
         super().__init__(file_path, lock_obj=self._append_lock)
 
     def append_logs(self, logs: list[dict[str, Any]]) -> None:
@@ -40,6 +42,8 @@ class WholeRecordsJournal(JournalFileBackend):
                         os.fsync(journal.fileno())
                 except OSError:
                     journal.truncate(whole)
+                    if self._made_here and whole == 0:
+                        os.unlink(self._journal_path)
                     raise
         finally:
             self._append_lock.release()

@@ -23,15 +23,20 @@ import optuna
 from studies.storage import open_storage
 
 journal = sys.argv[1]
-study = optuna.load_study(study_name="s", storage=open_storage(journal))
-size = __import__("os").path.getsize(journal)
-resource.setrlimit(resource.RLIMIT_FSIZE, (size + 40, resource.RLIM_INFINITY))
+resource.setrlimit(resource.RLIMIT_FSIZE, (int(sys.argv[2]), resource.RLIM_INFINITY))
 try:
-    study.ask()
+    optuna.create_study(study_name="s", storage=open_storage(journal),
+                        load_if_exists=True).ask()
 except OSError as error:
-    sys.exit(0 if error.errno == errno.EFBIG else 1)
+    sys.exit(0 if error.errno == errno.EFBIG and error.filename == journal else 1)
 sys.exit(2)
 """
+
+
+def _append_past(journal: Path, limit: int) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", APPEND_PAST_THE_LIMIT, str(journal), str(limit)],
+                          cwd=REPO_ROOT, env={**os.environ, "PYTHONPATH": str(REPO_ROOT)},
+                          capture_output=True, text=True, timeout=120)
 
 
 def _study(journal: Path) -> optuna.Study:
@@ -44,9 +49,7 @@ def test_a_write_cut_part_way_is_cut_back_off(tmp_path):
     study = _study(journal)
     study.tell(study.ask(), 1.0)
     before = journal.read_bytes()
-    cut = subprocess.run([sys.executable, "-c", APPEND_PAST_THE_LIMIT, str(journal)],
-                         cwd=REPO_ROOT, env={**os.environ, "PYTHONPATH": str(REPO_ROOT)},
-                         capture_output=True, text=True, timeout=120)
+    cut = _append_past(journal, len(before) + 40)
     assert cut.returncode == 0, cut.stderr[-2000:]  # the append failed, as on a full disk
     assert journal.read_bytes() == before
     resumed = _study(journal)
@@ -66,3 +69,10 @@ def test_half_a_record_left_by_a_killed_writer_is_cut_before_the_next_append(tmp
     resumed.tell(resumed.ask(), 2.0)
     assert [trial.value for trial in _study(journal).trials] == [1.0, 2.0]
     assert journal.read_bytes().endswith(b"\n") and b'"use{' not in journal.read_bytes()
+
+
+def test_a_new_journal_whose_first_write_fails_is_not_left_empty(tmp_path):
+    journal = tmp_path / "study.log"
+    cut = _append_past(journal, 40)
+    assert cut.returncode == 0, cut.stderr[-2000:]
+    assert list(tmp_path.iterdir()) == []
