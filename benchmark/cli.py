@@ -463,6 +463,7 @@ def main(argv: list[str] | None = None, answer_ends_the_process: bool = False) -
         args = _build_parser().parse_args(argv)
         handler = getattr(args, "handler", None) or COMMANDS[args.command]
         handler(args)
+        sys.stdout.flush()  # here, not at the exit: a reader gone is then seen below
     except BenchError as error:
         print(f"error: {one_line(str(error))}", file=sys.stderr)
         return error.exit_code

@@ -29,7 +29,7 @@ import numpy as np
 
 from benchmark import limits, schema
 from benchmark.claims import machine, process_token
-from benchmark.errors import BenchError
+from benchmark.errors import DISK_FULL, BenchError
 from benchmark.signals import signals_deferred
 
 MANIFEST = "manifest.json"
@@ -133,35 +133,39 @@ def new_scratch_file(target: Path, suffix: str = "") -> Path:
 
 @contextlib.contextmanager
 def failed_writes_named(path: Path | str) -> Iterator[None]:
-    """An OSError raised while the block writes ``path`` (a file, or the folder it writes
-    in) names it where the writer did not: numpy's savez, json, pandas and MLflow's artifact
-    copies raise a full disk's error without a file name, and torch.save wraps its file's
-    error in a RuntimeError of its own ("unexpected pos"). One line then says which disk is
-    full. An error that names its file already keeps that name."""
+    """A full disk's error raised while the block writes ``path`` (a file, or the folder it
+    writes in) names it where the writer did not: numpy's savez, json, pandas and MLflow's
+    artifact copies raise it without a file name, and torch.save wraps it in a RuntimeError
+    of its own ("unexpected pos"). One line then says which disk is full. Only a full disk's
+    errors are named (the block may do more than write, and another failure without a name
+    is not this path's); an error that names its file keeps that name."""
     try:
         yield
     except OSError as error:
-        if error.filename is not None:
-            raise
-        raise _named(error, path) from error
+        name_if_unnamed(error, path)
+        raise
     except RuntimeError as error:
         cause = _os_error_within(error)
-        if cause is None:
+        if cause is None or cause.errno not in DISK_FULL:
             raise
-        raise _named(cause, cause.filename or path) from error
+        full = type(cause)(cause.errno, cause.strerror, cause.filename or str(path))
+        raise full from error
 
 
-def _named(error: OSError, path: Path | str) -> OSError:
-    return OSError(error.errno, error.strerror or str(error), str(path))
+def name_if_unnamed(error: OSError, path: Path | str) -> None:
+    """Give a full disk's ``error`` the name ``path`` if it has none (see above)."""
+    if error.filename is None and error.errno in DISK_FULL:
+        error.filename = str(path)
 
 
 def _os_error_within(error: BaseException) -> OSError | None:
-    """The OSError that ``error`` was raised from or while handling, if any."""
-    seen = error.__cause__ or error.__context__
+    """The OSError that ``error`` was raised from or while handling (as its traceback would
+    show it), if any."""
+    seen = error.__cause__ or (None if error.__suppress_context__ else error.__context__)
     for _ in range(10):  # a chain is short; a cycle must not hold us
         if seen is None or isinstance(seen, OSError):
             return seen
-        seen = seen.__cause__ or seen.__context__
+        seen = seen.__cause__ or (None if seen.__suppress_context__ else seen.__context__)
     return None
 
 

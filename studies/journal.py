@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from typing import Any, BinaryIO
@@ -17,9 +18,10 @@ class WholeRecordsJournal(JournalFileBackend):
     Optuna's next append went onto that half, so the journal never read again (seen: a
     JSONDecodeError, then every later run refused the file). Here a failed write is cut back
     off, and a tail that a killed writer left is cut before the next append. Both happen
-    under Optuna's own lock, so no other writer is mid-record; readers skip a tail without
-    its newline, so no one has read what is cut. A journal this object made (Optuna makes
-    the file as it opens it) whose first append fails is removed, not left empty."""
+    under Optuna's own lock, so no other writer is mid-record, and only while nothing follows
+    the cut; readers skip a tail without its newline, so no one has read what is cut. A
+    journal this object made (Optuna makes the file as it opens it) whose first append fails
+    is removed, not left empty."""
 
     def __init__(self, file_path: str) -> None:
         self._append_lock = JournalFileSymlinkLock(file_path)
@@ -31,30 +33,39 @@ class WholeRecordsJournal(JournalFileBackend):
         records = "".join(json.dumps(log, separators=(",", ":")) + "\n" for log in logs)
         self._append_lock.acquire()
         try:
-            # Unbuffered: a buffered file retries its held bytes on every later call
-            # (truncate, close), and so could never cut a failed write back off.
-            with open(self._journal_path, "r+b", buffering=0) as journal:
-                whole = _end_of_whole_records(journal)
+            self._append_whole(records.encode("utf-8"))
+        except BaseException:
+            # Releasing renames the lock, which a full disk can refuse as well; Optuna's
+            # RuntimeError would then hide the error on its way. The lock is left to
+            # Optuna's grace period instead.
+            with contextlib.suppress(Exception):
+                self._append_lock.release()
+            raise
+        self._append_lock.release()
+
+    def _append_whole(self, records: bytes) -> None:
+        # Unbuffered (a buffered file retries its held bytes on every later call, truncate
+        # and close included) and appending (a writer whose lock Optuna's grace period broke
+        # still writes at the end, not over another's records).
+        with open(self._journal_path, "a+b", buffering=0) as journal:
+            whole = _end_of_whole_records(journal)
+            if whole != journal.seek(0, os.SEEK_END):
                 journal.truncate(whole)
-                try:
-                    with failed_writes_named(self._journal_path):
-                        _write_all(journal, whole, records.encode("utf-8"))
-                        os.fsync(journal.fileno())
-                except OSError:
+            written = 0
+            try:
+                with failed_writes_named(self._journal_path):
+                    while written < len(records):
+                        written += journal.write(memoryview(records)[written:])
+            except OSError:
+                if os.fstat(journal.fileno()).st_size == whole + written:  # nothing after it
                     journal.truncate(whole)
                     if self._made_here and whole == 0:
                         os.unlink(self._journal_path)
-                    raise
-        finally:
-            self._append_lock.release()
-
-
-def _write_all(journal: BinaryIO, at: int, data: bytes) -> None:
-    """``data`` written at offset ``at``; a raw write may take only part of it."""
-    journal.seek(at)
-    view = memoryview(data)
-    while view:
-        view = view[journal.write(view):]
+                raise
+            # A sync that fails after the record was written whole leaves it: a reader may
+            # have read it already.
+            with failed_writes_named(self._journal_path):
+                os.fsync(journal.fileno())
 
 
 def _end_of_whole_records(journal: BinaryIO, chunk: int = 1 << 16) -> int:

@@ -159,18 +159,22 @@ def _fail_running_trials(study, chosen: Callable[[object], bool]) -> int:
 def _fail_orphaned_trials(study, tracker) -> int:
     """Mark FAIL each RUNNING trial whose process was killed by SIGKILL; returns how many. A
     journal storage has no heartbeat of Optuna's, so such a trial stayed RUNNING for good and
-    every resume counted it. Known dead: a trial whose MLflow run is no longer RUNNING
-    (``fail_stale_runs`` has just failed it), or, before its run was opened (while the first
-    trial loads its dataset), one whose recorded owner has ended on this machine. A trial of
-    another machine with no run yet, or killed before it recorded its owner, stays."""
-    from benchmark.claims import gone_from_this_machine
+    every resume counted it. The owner the trial recorded first decides where it is of this
+    machine: dead once that process has ended (even before its MLflow run was opened, while
+    the first trial loads its dataset), live while it runs (a trial that Optuna retries keeps
+    its first try's run id until its own run opens). Otherwise a trial is dead once its MLflow
+    run is no longer RUNNING (``fail_stale_runs`` has just failed it). A trial of another
+    machine with no run yet, or killed before it recorded its owner, stays."""
+    from benchmark.claims import gone_from_this_machine, machine
     from studies.objective import MLFLOW_RUN_ATTR, OWNER_ATTR
 
     def orphaned(trial) -> bool:
-        run_id = trial.user_attrs.get(MLFLOW_RUN_ATTR)
-        if run_id is None:
-            return gone_from_this_machine(str(trial.user_attrs.get(OWNER_ATTR, "")))
-        run = tracker.find_run(str(run_id))
+        owner = str(trial.user_attrs.get(OWNER_ATTR, ""))
+        if gone_from_this_machine(owner):
+            return True
+        if owner.startswith(f"{machine()}/"):
+            return False  # its process is alive
+        run = tracker.find_run(str(trial.user_attrs.get(MLFLOW_RUN_ATTR) or ""))
         return run is not None and run.info.status != "RUNNING"
 
     return _fail_running_trials(study, orphaned)

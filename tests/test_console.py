@@ -142,6 +142,7 @@ def test_a_reader_that_closes_the_output_stops_bench_quietly():
     error line."""
     env = {**os.environ, "MLFLOW_DISABLE_TELEMETRY": "true",
            "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    env.pop("PYTHONUNBUFFERED", None)  # buffered, as a pipe is: the write comes at the end
     process = subprocess.Popen([sys.executable, "-m", "benchmark.cli", "agents"], env=env,
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     process.stdout.close()  # the reader leaves before bench writes

@@ -648,7 +648,7 @@ def test_a_signal_while_bench_imports_is_one_line(signum):
     bench = Path(sys.executable).with_name("bench")
     assert bench.exists(), "the console script is installed by `make setup`"
     line = "interrupted" if signum == signal.SIGINT else "terminated (SIGTERM)"
-    for delay in (0.1, 0.2, 0.3):
+    for delay in (0.25, 0.35):  # after Python's own start (tens of ms), inside the import
         process = subprocess.Popen([str(bench), "suites"], cwd=REPO_ROOT, text=True,
                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                    env={**os.environ, "MLFLOW_DISABLE_TELEMETRY": "true"})

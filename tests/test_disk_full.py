@@ -95,22 +95,30 @@ def test_a_full_tracking_store_is_one_line_at_once(tmp_path, migrated_store):
     assert time.monotonic() - started < 20  # not retried as a lock (8 pauses: about 40 s)
 
 
-def test_a_write_names_its_file_where_the_writer_did_not(tmp_path):
+def test_a_full_disk_names_the_file_where_the_writer_did_not(tmp_path):
+    """Only a full disk's errors are named: the block may do more than write (a timeout
+    without a name is not this path's), and an error that names its file keeps it."""
     target = tmp_path / "out.json"
     with pytest.raises(OSError) as unnamed, failed_writes_named(target):
         raise OSError(errno.ENOSPC, "No space left on device")
     assert (unnamed.value.errno, unnamed.value.filename) == (errno.ENOSPC, str(target))
+    with pytest.raises(TimeoutError) as other, failed_writes_named(target):
+        raise TimeoutError(errno.ETIMEDOUT, "timed out")
+    assert other.value.filename is None
     with pytest.raises(OSError) as named, failed_writes_named(target):
-        raise OSError(errno.EACCES, "Permission denied", "/elsewhere")
+        raise OSError(errno.ENOSPC, "No space left on device", "/elsewhere")
     assert named.value.filename == "/elsewhere"
     with pytest.raises(OSError) as wrapped, failed_writes_named(target):
         try:
             raise OSError(errno.ENOSPC, "No space left on device")
-        except OSError:
-            raise RuntimeError("[enforce fail at inline_container.cc] unexpected pos") from None
+        except OSError as error:
+            raise RuntimeError("[enforce fail at inline_container.cc] unexpected pos") from error
     assert (wrapped.value.errno, wrapped.value.filename) == (errno.ENOSPC, str(target))
     with pytest.raises(RuntimeError), failed_writes_named(target):
-        raise RuntimeError("not a write")
+        try:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        except OSError:
+            raise RuntimeError("an error of its own, its context hidden") from None
 
 
 def test_a_full_disk_under_a_copy_names_the_destination(monkeypatch, capsys):

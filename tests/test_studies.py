@@ -439,16 +439,20 @@ def test_a_trial_whose_run_a_kill_left_behind_is_failed_at_the_next_start(tracki
     live = tracker.client.create_run(experiment, tags=owner_tags())  # this process: alive
     made = optuna.create_study(storage=optuna.storages.JournalStorage(
         optuna.storages.journal.JournalFileBackend(str(tmp_path / "study.log"))))
-    trials = [made.ask() for _ in range(6)]
+    trials = [made.ask() for _ in range(7)]
     trials[0].set_user_attr(MLFLOW_RUN_ATTR, dead.info.run_id)
     trials[1].set_user_attr(MLFLOW_RUN_ATTR, live.info.run_id)
     trials[2].set_user_attr(OWNER_ATTR, gone)
     trials[3].set_user_attr(OWNER_ATTR, owner_tags()[OWNER_TAG])
     trials[4].set_user_attr(OWNER_ATTR, "elsewhere@0/1/1")
+    # retried by Optuna (an RDB storage's stale-trial callback copies the attributes): the
+    # first try's run is over, its new owner lives and has not opened its own run yet
+    trials[6].set_user_attr(MLFLOW_RUN_ATTR, dead.info.run_id)
+    trials[6].set_user_attr(OWNER_ATTR, owner_tags()[OWNER_TAG])
     tracker.fail_stale_runs(experiment)
     assert _fail_orphaned_trials(made, tracker) == 2
     assert [trial.state.name for trial in made.trials] == [
-        "FAIL", "RUNNING", "FAIL", "RUNNING", "RUNNING", "RUNNING"]
+        "FAIL", "RUNNING", "FAIL", "RUNNING", "RUNNING", "RUNNING", "RUNNING"]
 
 
 def test_a_trial_records_its_owner_before_it_loads_anything(tmp_path, monkeypatch):

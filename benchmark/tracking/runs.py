@@ -13,7 +13,7 @@ from typing import Any
 
 from benchmark.claims import Heartbeat, owner_tags
 from benchmark.signals import signals_deferred
-from benchmark.storage import confined_name, failed_writes_named, inside
+from benchmark.storage import confined_name, inside, name_if_unnamed
 from benchmark.tracking.layout import PARENT_TAG
 from benchmark.tracking.query import RunQuery
 from benchmark.tracking.store import _artifact_root
@@ -125,9 +125,12 @@ class RunWriter(RunQuery):
         if folder is not None:
             for part in folder.split("/"):
                 confined_name(part, "artifact folder")
-        where = self.client.get_run(run_id).info.artifact_uri
-        with failed_writes_named(where if folder is None else f"{where}/{folder}"):
+        try:
             self.client.log_artifact(run_id, str(path), artifact_path=folder)
+        except OSError as error:  # MLflow's copy names no file: name the run's artifacts
+            where = self.client.get_run(run_id).info.artifact_uri.removeprefix("file://")
+            name_if_unnamed(error, where if folder is None else f"{where}/{folder}")
+            raise
 
 
     def log_inputs(self, run_id: str, datasets: list) -> None:

@@ -211,6 +211,8 @@ class StoreConnection:
             client = _Retrying(MlflowClient(tracking_uri=self.uri),
                                self._sqlite or _redact(self.uri))
             client.search_experiments(max_results=1)
+        except OSError:
+            raise  # a full disk (see _full_store_said) is the system's, not the URI's
         except Exception as error:  # any backend failure is the URI's fault at this point
             raise BenchError(f"cannot open tracking store {_redact(self.uri)!r}: "
                              f"{str(error).splitlines()[0][:200]}") from None
