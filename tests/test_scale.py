@@ -218,7 +218,7 @@ def test_a_unit_that_raises_in_a_worker_is_one_line_naming_it_and_its_log(tmp_pa
     line = check_failed_workers_line(done, tracking_uri, 2)
     for index, seed in ((0, 0), (1, 1)):
         assert f"bench-worker-{index} (exit code 1) in cpv-full-seed{seed} (run " in line
-    assert "FileExistsError" in line
+    assert "a file of that name is in the way" in line  # the first checkpoint's folder
     logs = sorted((work_dir / "logs").glob("*-worker-*.log"))
     assert len(logs) == 2 and all(f"traceback in {log}" in line for log in logs)
     assert all("Traceback (most recent call last)" in log.read_text() for log in logs)
