@@ -29,7 +29,7 @@ import numpy as np
 
 from benchmark import limits, schema
 from benchmark.claims import machine, process_token
-from benchmark.errors import DISK_FULL, BenchError
+from benchmark.errors import DISK_FULL, BenchError, raised_while
 from benchmark.signals import signals_deferred
 
 MANIFEST = "manifest.json"
@@ -145,7 +145,7 @@ def failed_writes_named(path: Path | str) -> Iterator[None]:
         name_if_unnamed(error, path)
         raise
     except RuntimeError as error:
-        cause = _os_error_within(error)
+        cause = raised_while(error, OSError)
         if cause is None or cause.errno not in DISK_FULL:
             raise
         full = type(cause)(cause.errno, cause.strerror, cause.filename or str(path))
@@ -156,17 +156,6 @@ def name_if_unnamed(error: OSError, path: Path | str) -> None:
     """Give a full disk's ``error`` the name ``path`` if it has none (see above)."""
     if error.filename is None and error.errno in DISK_FULL:
         error.filename = str(path)
-
-
-def _os_error_within(error: BaseException) -> OSError | None:
-    """The OSError that ``error`` was raised from or while handling (as its traceback would
-    show it), if any."""
-    seen = error.__cause__ or (None if error.__suppress_context__ else error.__context__)
-    for _ in range(10):  # a chain is short; a cycle must not hold us
-        if seen is None or isinstance(seen, OSError):
-            return seen
-        seen = seen.__cause__ or (None if seen.__suppress_context__ else seen.__context__)
-    return None
 
 
 @contextlib.contextmanager

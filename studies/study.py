@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from benchmark import schema
-from benchmark.errors import BenchError
+from benchmark.errors import BenchError, raised_while
 from benchmark.signals import forkserver_context
 from benchmark.tracking.layout import KIND_TAG, STUDY_EXPERIMENT
 from studies.objective import (
@@ -121,12 +121,7 @@ def _stopping_signal(error: Exception) -> BaseException | None:
     """The Ctrl-C or SIGTERM that ``error`` was raised while handling, if any. A Ctrl-C while
     Optuna records a trial's result ends its bookkeeping in an UnboundLocalError (Optuna 5's
     _run_trial reads a state its interrupted tell never set): that error is the interrupt."""
-    seen = error.__context__
-    for _ in range(20):  # a chain is short; a cycle must not hold us
-        if seen is None or isinstance(seen, KeyboardInterrupt | SystemExit):
-            return seen
-        seen = seen.__context__
-    return None
+    return raised_while(error, (KeyboardInterrupt, SystemExit))
 
 
 class _Interrupted(BaseException):

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from benchmark.errors import BenchError
-from benchmark.storage import create_once, sqlite_tables
+from benchmark.storage import create_once, name_if_unnamed, sqlite_tables
 
 DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
 KNOWN_SCHEMES = ("sqlite", "postgresql", "mysql", "mssql", "http", "https", "databricks")
@@ -143,8 +143,10 @@ def _full_store_said(where: Path | str | None) -> Iterator[None]:
     except Exception as error:
         if _SQLITE_FULL not in str(error):
             raise
-        full = (errno.ENOSPC, os.strerror(errno.ENOSPC))
-        raise (OSError(*full) if where is None else OSError(*full, str(where))) from error
+        full = OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        if where is not None:
+            name_if_unnamed(full, where)
+        raise full from error
 
 
 _SQLITE_FULL = "database or disk is full"
