@@ -227,8 +227,10 @@ def test_sota_smoke_run_is_tracked(sota_run):
             protocol = get_protocol(name)
             rows = episodes[episodes["protocol"] == name]
             assert len(rows) == eval_settings.episodes(protocol)
-            assert set(rows["step_cap"]) == {STEP_CAPS[protocol.total_skills]}
-            assert rows["length"].between(1, STEP_CAPS[protocol.total_skills]).all()
+            cap = eval_settings.cap(protocol.total_skills)  # the preset's caps, recorded
+            assert cap < STEP_CAPS[protocol.total_skills]
+            assert set(rows["step_cap"]) == {cap}
+            assert rows["length"].between(1, cap).all()
             prefix = f"metrics.eval/{protocol.slug}"
             rate, low, high = (child[f"{prefix}/{key}"]
                                for key in ("success_rate", "success_low", "success_high"))
