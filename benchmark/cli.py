@@ -159,7 +159,7 @@ def _build_parser() -> argparse.ArgumentParser:
                                   "default plain,channels-last: before and after)")
             sub.add_argument("--batch-sizes", type=batch_size_csv,
                              help="comma-separated batch sizes to time each step at (default "
-                                  "256, 64 with --quick), the same samples per repeat")
+                                  "256, 32 with --quick), the same samples per repeat")
     contention = perf_commands.add_parser(
         "contention", help="two `bench run` side by side against one alone, per wait policy")
     contention.add_argument("--output", type=output_file,

@@ -40,8 +40,11 @@ def _median_rate(work, units: int, repeats: int) -> float:
     return statistics.median(rates)
 
 
-def _small_dataset(root: Path, samples: int) -> CraftDataset:
-    folder, _ = make_dataset(DatasetConfig(num_samples=samples), root, progress=False)
+def _small_dataset(root: Path, samples: int, test_references_per_skill: int = 20
+                   ) -> CraftDataset:
+    config = DatasetConfig(num_samples=samples,
+                           test_references_per_skill=test_references_per_skill)
+    folder, _ = make_dataset(config, root, progress=False)
     return CraftDataset.load(folder)
 
 
@@ -146,13 +149,16 @@ def perf_train(output: Path | None, quick: bool = False, agents: list[str] | Non
     ``quick``): inside the harness vs a bare torch loop, and the bare loop's GFLOP/s against
     this machine's GEMM peak in the same precision."""
     precisions, left_out = measured_precisions(precision)
-    base_batch, base_steps, repeats = (64, 5, 3) if quick else (256, 20, 5)
+    base_batch, base_steps, repeats = (32, 5, 3) if quick else (256, 20, 5)
     batch_sizes = batch_sizes or (base_batch,)
     # The peak is a ceiling: measured before and after the steps, the higher one counts.
     peak_runs = {name: [gemm_peak_gflops(getattr(torch, name))] for name in precisions}
     results = []
     with scratch_directory() as scratch:
-        dataset = _small_dataset(Path(scratch), 2000 if quick else 10_000)
+        # Training reads no test references (evaluation does): one per skill count, not 20,
+        # which were two thirds of the quick run's dataset time.
+        dataset = _small_dataset(Path(scratch), 2000 if quick else 10_000,
+                                 test_references_per_skill=1)
         for observation in ("symbolic", "image"):
             samplers = {partners: BatchSampler(dataset, "train", observation, partners=partners)
                         for partners in (False, True)}
