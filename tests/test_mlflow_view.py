@@ -128,19 +128,21 @@ def _chromium(args: list[str], timeout: float) -> str | None:
 
 def _rendered_page(url: str, seconds: int = 25) -> tuple[str, bool]:
     """The page's DOM after Chromium has run its scripts for ``seconds`` (virtual time), and
-    whether a screenshot of it was written at SCREENSHOT."""
+    whether a screenshot of it was written at SCREENSHOT: one Chromium run does both."""
     profile = tempfile.mkdtemp(prefix="chromium-")
     try:
         common = [CHROMIUM, *CHROMIUM_FLAGS, f"--user-data-dir={profile}",
-                  "--window-size=1920,1080", f"--virtual-time-budget={seconds * 1000}"]
+                  "--window-size=1920,1080", f"--virtual-time-budget={seconds * 1000}",
+                  "--dump-dom", f"--screenshot={SCREENSHOT}"]
+        SCREENSHOT.unlink(missing_ok=True)
         # Chromium's first start on a machine (fonts, profile) has taken over 100 s of wall
         # clock on top of the virtual time (seen on a fresh AMD machine; the next took 3 s).
-        dom = _chromium([*common, "--dump-dom", url], seconds + 300)
-        assert dom is not None, f"Chromium did not render {url} in {seconds + 300} s"
         # One retry: a screenshot has hung once in CI after the DOM was read.
-        shot = any(_chromium([*common, f"--screenshot={SCREENSHOT}", url], seconds + 120)
-                   is not None for _ in range(2))
-        return dom, shot
+        for _ in range(2):
+            dom = _chromium([*common, url], seconds + 300)
+            if dom is not None:
+                return dom, SCREENSHOT.is_file()
+        raise AssertionError(f"Chromium did not render {url} in two tries of {seconds + 300} s")
     finally:
         shutil.rmtree(profile, ignore_errors=True)
 
@@ -167,7 +169,7 @@ def test_printed_link_opens_the_runs_table_in_a_browser(smoke_store, tmp_path):
     assert "Send your first trace" not in page  # not the GenAI page
     assert "shared view state" not in page  # the stored view was found and read
     assert "mean/cpv-naive/4-skills/success_rate" in page  # a key column, shown at once
-    assert screenshot, "Chromium did not write its screenshot in two tries"
+    assert screenshot, "Chromium read the page but wrote no screenshot"
     assert SCREENSHOT.stat().st_size > 10_000
 
 
