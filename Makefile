@@ -28,7 +28,8 @@ test: setup
 # xdist workers, a test file each at a time: the slow tests wait on processes they start (about
 # 40 % of 2 cores busy when run one by one). Not more: 4 workers on this 2-core machine took
 # 17 min 29 s of tests in a clean clone against 13 min 38 s with 2 (each slow test about twice as
-# long; the waits are for CPU-bound processes, not for the clock).
+# long; the waits are for CPU-bound processes, not for the clock). 3 workers, session 23, every
+# extra installed: 948 s against 867 s with 2, back to back on one quiet machine.
 check: setup
 	MLFLOW_DISABLE_TELEMETRY=true $(BIN)/python -m pytest -n 2 --dist loadfile --durations=30
 
