@@ -145,7 +145,7 @@ def perf_train(output: Path | None, quick: bool = False, agents: list[str] | Non
                accelerations: tuple[str, ...] = ("plain", "channels-last"),
                batch_sizes: tuple[int, ...] | None = None) -> dict:
     """Training samples/s of every agent (or the listed ones) in each precision (see
-    ``measured_precisions``), each acceleration and each batch size (default: 256, 64 when
+    ``measured_precisions``), each acceleration and each batch size (default: 256, 32 when
     ``quick``): inside the harness vs a bare torch loop, and the bare loop's GFLOP/s against
     this machine's GEMM peak in the same precision."""
     precisions, left_out = measured_precisions(precision)
