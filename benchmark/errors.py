@@ -7,20 +7,24 @@ DISK_FULL = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG})
 """the OSErrors of a write that say the disk (or a quota, or a file-size limit) is full"""
 
 def raised_while(error: BaseException,
-                 kinds: type[BaseException] | tuple[type[BaseException], ...]
-                 ) -> BaseException | None:
+                 kinds: type[BaseException] | tuple[type[BaseException], ...],
+                 hidden_too: bool = False) -> BaseException | None:
     """The exception of ``kinds`` that ``error`` was raised from or while handling, if any,
     following the chain as its traceback shows it (an explicit cause, else a context that
-    ``from None`` did not hide)."""
-    seen = _shown_before(error)
+    ``from None`` did not hide). ``hidden_too`` follows the handling alone: every exception
+    being handled when the next was raised, also one that a cause or ``from None`` hides from
+    the traceback (a Ctrl-C stays the reason whatever a library re-raised on its way out)."""
+    seen = _before(error, hidden_too)
     for _ in range(20):  # a chain is short; a cycle must not hold us
         if seen is None or isinstance(seen, kinds):
             return seen
-        seen = _shown_before(seen)
+        seen = _before(seen, hidden_too)
     return None
 
 
-def _shown_before(error: BaseException) -> BaseException | None:
+def _before(error: BaseException, hidden_too: bool) -> BaseException | None:
+    if hidden_too:
+        return error.__context__
     return error.__cause__ or (None if error.__suppress_context__ else error.__context__)
 
 

@@ -121,7 +121,7 @@ def _stopping_signal(error: Exception) -> BaseException | None:
     """The Ctrl-C or SIGTERM that ``error`` was raised while handling, if any. A Ctrl-C while
     Optuna records a trial's result ends its bookkeeping in an UnboundLocalError (Optuna 5's
     _run_trial reads a state its interrupted tell never set): that error is the interrupt."""
-    return raised_while(error, (KeyboardInterrupt, SystemExit))
+    return raised_while(error, (KeyboardInterrupt, SystemExit), hidden_too=True)
 
 
 class _Interrupted(BaseException):

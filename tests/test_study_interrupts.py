@@ -81,3 +81,36 @@ def test_a_stopped_study_fails_its_trial_in_one_line(signum, tmp_path, migrated_
     states = [trial.state for trial in trials(journal)]
     assert states and optuna.trial.TrialState.RUNNING not in states, states
     assert states[-1] == optuna.trial.TrialState.FAIL, states
+
+
+def _raised_while_handling(interrupt: BaseException, how: str) -> Exception:
+    """The error a library raises on its way out of a Ctrl-C: plainly, from None, or from
+    another error."""
+    try:
+        try:
+            raise interrupt
+        except BaseException:
+            if how == "plain":
+                raise UnboundLocalError("state")  # noqa: B904 (as Optuna 5 raises it)
+            if how == "from None":
+                raise RuntimeError("cleaned up") from None
+            raise RuntimeError("wrapped") from ValueError("another")
+    except Exception as error:
+        return error
+    raise AssertionError("nothing was raised")
+
+
+@pytest.mark.parametrize("how", ["plain", "from None", "from another error"])
+@pytest.mark.parametrize("interrupt", [KeyboardInterrupt(), SystemExit(143)])
+def test_a_stop_is_found_behind_what_was_raised_while_handling_it(how, interrupt):
+    """A study stopped by Ctrl-C or SIGTERM is reported as stopped even when the error that
+    reached it hides the interrupt from its traceback (a cause, or `from None`); a failed
+    write's OSError is looked for only where the traceback shows it."""
+    from benchmark.errors import raised_while
+    from studies.study import _stopping_signal
+
+    error = _raised_while_handling(interrupt, how)
+    assert _stopping_signal(error) is interrupt
+    shown = raised_while(error, (KeyboardInterrupt, SystemExit))
+    assert shown is (interrupt if how == "plain" else None)
+    assert _stopping_signal(RuntimeError("no signal")) is None
