@@ -40,10 +40,7 @@ def _median_rate(work, units: int, repeats: int) -> float:
     return statistics.median(rates)
 
 
-def _small_dataset(root: Path, samples: int, test_references_per_skill: int = 20
-                   ) -> CraftDataset:
-    config = DatasetConfig(num_samples=samples,
-                           test_references_per_skill=test_references_per_skill)
+def _small_dataset(root: Path, config: DatasetConfig) -> CraftDataset:
     folder, _ = make_dataset(config, root, progress=False)
     return CraftDataset.load(folder)
 
@@ -157,8 +154,8 @@ def perf_train(output: Path | None, quick: bool = False, agents: list[str] | Non
     with scratch_directory() as scratch:
         # Training reads no test references (evaluation does): one per skill count, not 20,
         # which were two thirds of the quick run's dataset time.
-        dataset = _small_dataset(Path(scratch), 2000 if quick else 10_000,
-                                 test_references_per_skill=1)
+        dataset = _small_dataset(Path(scratch), DatasetConfig(
+            num_samples=2000 if quick else 10_000, test_references_per_skill=1))
         for observation in ("symbolic", "image"):
             samplers = {partners: BatchSampler(dataset, "train", observation, partners=partners)
                         for partners in (False, True)}
@@ -259,7 +256,7 @@ def perf_eval(output: Path | None, quick: bool = False,
     checks) and its GFLOP/s."""
     results = []
     with scratch_directory() as scratch:
-        dataset = _small_dataset(Path(scratch), 300)
+        dataset = _small_dataset(Path(scratch), DatasetConfig(num_samples=300))
         for observation in ("symbolic",) if quick else ("symbolic", "image"):
             for acceleration in accelerations:
                 results += _eval_rows(dataset, observation, acceleration, quick)
