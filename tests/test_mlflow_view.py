@@ -134,11 +134,11 @@ def _rendered_page(url: str, seconds: int = 25) -> tuple[str, bool]:
         common = [CHROMIUM, *CHROMIUM_FLAGS, f"--user-data-dir={profile}",
                   "--window-size=1920,1080", f"--virtual-time-budget={seconds * 1000}",
                   "--dump-dom", f"--screenshot={SCREENSHOT}"]
-        SCREENSHOT.unlink(missing_ok=True)
         # Chromium's first start on a machine (fonts, profile) has taken over 100 s of wall
         # clock on top of the virtual time (seen on a fresh AMD machine; the next took 3 s).
         # One retry: a screenshot has hung once in CI after the DOM was read.
         for _ in range(2):
+            SCREENSHOT.unlink(missing_ok=True)  # a failed try's shot must not count for the next
             dom = _chromium([*common, url], seconds + 300)
             if dom is not None:
                 return dom, SCREENSHOT.is_file()
