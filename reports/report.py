@@ -63,13 +63,30 @@ def _duration(seconds: float) -> str:
     return f"{minutes} min {rest:02d} s"
 
 
+def rerun_command(results: SuiteResults) -> str:
+    """The `bench run` line that trains the reported units again: the suite and preset, and
+    the agents and seeds where the runs are not the suite's own (a run of some seeds, or a
+    suite file changed since), so that rerunning it gives the same table."""
+    from benchmark.suites import has_definition, load_suite
+
+    command = f"bench run --suite {results.suite} --preset {results.preset}"
+    agents = list(dict.fromkeys(results.runs_table["agent"]))
+    seeds = sorted({int(seed) for seed in results.runs_table["seed"]})
+    definition = load_suite(results.suite) if has_definition(results.suite) else None
+    if definition is None or set(agents) != set(definition.agents):
+        command += f" --agents {','.join(agents)}"
+    if definition is None or set(seeds) != set(definition.seeds):
+        command += f" --seeds {','.join(map(str, seeds))}"
+    return command
+
+
 def provenance(results: SuiteResults) -> dict[str, str]:
     """What the scoreboard states beside its numbers: command, commit, machine, wall time."""
     runs = results.runs_table
     wall = sum((parent.info.end_time - parent.info.start_time) / 1000
                for parent in results.parents if parent.info.end_time)
     return {
-        "command": f"bench run --suite {results.suite} --preset {results.preset}",
+        "command": rerun_command(results),
         "commit": ", ".join(sorted(set(runs["git_commit"]) - {""})) or "unknown",
         "runs": f"{len(runs)} (agent, seed) units, latest FINISHED run of each",
         "device": ", ".join(sorted(set(runs["device"]) - {""})) or "unknown",

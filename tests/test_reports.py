@@ -71,6 +71,9 @@ def test_report_from_a_smoke_suite(smoke_store, tmp_path):
     markdown = (out / "report.md").read_text()
     assert "| paper: CPV-FULL | - | 71.8 / 83.3 | 37.3 / 142.8 |" in markdown
     assert "(2 seeds, " in markdown
+    # The store holds two of sota's agents and seeds: the command says so, to rerun this table.
+    assert ("- command: bench run --suite sota --preset smoke --agents cpv-naive,cpv-full "
+            "--seeds 0,1\n") in markdown
     cells = pd.read_csv(out / "cells.csv")
     assert len(cells) == 12
     full = cells[(cells["agent"] == "cpv-full") & (cells["protocol"] == "2,2")].iloc[0]
