@@ -10,6 +10,7 @@ import shutil
 from collections.abc import Callable
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import matplotlib.pyplot as plt
 
@@ -40,6 +41,9 @@ from reports.tables import (
     to_markdown,
 )
 
+if TYPE_CHECKING:
+    from benchmark.suites import Suite
+
 REPORT_KIND = "report"
 MARKDOWN, LATEX, CELLS, AGGREGATES = "report.md", "table.tex", "cells.csv", "aggregates.csv"
 RECONSTRUCTION = "reconstruction.png"
@@ -50,12 +54,12 @@ PLOTS = ("success-vs-skills.png", "success.png", "episode-length.png", "training
 OUTPUTS = (MARKDOWN, LATEX, CELLS, AGGREGATES, *PLOTS, RECONSTRUCTION)
 
 
-def _suite_agents(suite: str) -> list[str]:
-    """The suite file's agent order when the suite is built in or given as a file (a store may
-    hold others)."""
+def _suite_definition(suite: str) -> Suite | None:
+    """The suite's definition when it is built in or given as a file; None for a suite known
+    only from its runs in the store."""
     from benchmark.suites import has_definition, load_suite
 
-    return list(load_suite(suite).agents) if has_definition(suite) else []
+    return load_suite(suite) if has_definition(suite) else None
 
 
 def _duration(seconds: float) -> str:
@@ -63,16 +67,13 @@ def _duration(seconds: float) -> str:
     return f"{minutes} min {rest:02d} s"
 
 
-def rerun_command(results: SuiteResults) -> str:
+def rerun_command(results: SuiteResults, definition: Suite | None) -> str:
     """The `bench run` line that trains the reported units again: the suite and preset, and
-    the agents and seeds where the runs are not the suite's own (a run of some seeds, or a
-    suite file changed since), so that rerunning it gives the same table."""
-    from benchmark.suites import has_definition, load_suite
-
+    the agents and seeds where the runs are not those of the suite's ``definition`` (a run of
+    some seeds, or a suite file changed since), so that rerunning it gives the same table."""
     command = f"bench run --suite {results.suite} --preset {results.preset}"
     agents = list(dict.fromkeys(results.runs_table["agent"]))
     seeds = sorted({int(seed) for seed in results.runs_table["seed"]})
-    definition = load_suite(results.suite) if has_definition(results.suite) else None
     if definition is None or set(agents) != set(definition.agents):
         command += f" --agents {','.join(agents)}"
     if definition is None or set(seeds) != set(definition.seeds):
@@ -80,13 +81,13 @@ def rerun_command(results: SuiteResults) -> str:
     return command
 
 
-def provenance(results: SuiteResults) -> dict[str, str]:
+def provenance(results: SuiteResults, definition: Suite | None) -> dict[str, str]:
     """What the scoreboard states beside its numbers: command, commit, machine, wall time."""
     runs = results.runs_table
     wall = sum((parent.info.end_time - parent.info.start_time) / 1000
                for parent in results.parents if parent.info.end_time)
     return {
-        "command": rerun_command(results),
+        "command": rerun_command(results, definition),
         "commit": ", ".join(sorted(set(runs["git_commit"]) - {""})) or "unknown",
         "runs": f"{len(runs)} (agent, seed) units, latest FINISHED run of each",
         "device": ", ".join(sorted(set(runs["device"]) - {""})) or "unknown",
@@ -207,13 +208,16 @@ def make_report(suite: str, out: Path, tracking_uri: str | None = None,
         raise BenchError(f"--out {out} cannot be written: {reason}")
     check_placeable(Path(out), OUTPUTS)
     tracker = open_store(tracking_uri)
-    results = load_results(tracker, suite, preset, _suite_agents(suite), progress)
+    definition = _suite_definition(suite)
+    # The suite file's agent order when it has one (a store may hold others).
+    order = list(definition.agents) if definition else []
+    results = load_results(tracker, suite, preset, order, progress)
     agents = list(dict.fromkeys(results.runs_table["agent"]))
     from benchmark.suites import suite_name
 
     report = build_report(spec_for(suite_name(suite)), results.preset, results.episodes,
                           results.runs_table, agents, reps, seed)
-    report.provenance = provenance(results)
+    report.provenance = provenance(results, definition)
     out = Path(out)
     # Built in a scratch folder and placed at the end as one set: a failure or a kill leaves
     # the folder as it was, and a finished report leaves no file of an older one beside it.
