@@ -69,16 +69,39 @@ def _duration(seconds: float) -> str:
 
 def rerun_command(results: SuiteResults, definition: Suite | None) -> str:
     """The `bench run` line that trains the reported units again: the suite and preset, and
-    the agents and seeds where the runs are not those of the suite's ``definition`` (a run of
-    some seeds, or a suite file changed since), so that rerunning it gives the same table."""
+    the agents, seeds, observation and device where the runs' are not those of the suite's
+    ``definition`` (a run of some seeds, a command-line override, or a suite file changed
+    since), so that rerunning it gives the same table."""
     command = f"bench run --suite {results.suite} --preset {results.preset}"
-    agents = list(dict.fromkeys(results.runs_table["agent"]))
-    seeds = sorted({int(seed) for seed in results.runs_table["seed"]})
+    runs = results.runs_table
+    agents = list(dict.fromkeys(runs["agent"]))
+    seeds = sorted({int(seed) for seed in runs["seed"]})
     if definition is None or set(agents) != set(definition.agents):
         command += f" --agents {','.join(agents)}"
     if definition is None or set(seeds) != set(definition.seeds):
         command += f" --seeds {','.join(map(str, seeds))}"
+    defaults = _preset_defaults(definition, results.preset)
+    for flag in ("observation", "device"):
+        # One value for all runs is one flag; runs that differ need more than one command,
+        # and the provenance's device and runs lines show them.
+        used = set(runs[flag]) - {""}
+        if len(used) == 1 and used != {defaults.get(flag)}:
+            command += f" --{flag} {used.pop()}"
     return command
+
+
+def _preset_defaults(definition: Suite | None, preset: str) -> dict[str, str]:
+    """The observation and device a run of ``definition`` at ``preset`` gets without flags;
+    empty where that cannot be known (no definition, or a preset since removed)."""
+    from benchmark.suites import preset_for
+
+    if definition is None:
+        return {}
+    try:
+        chosen = preset_for(definition, preset)
+    except BenchError:
+        return {}
+    return {"observation": chosen.observation, "device": chosen.device}
 
 
 def provenance(results: SuiteResults, definition: Suite | None) -> dict[str, str]:

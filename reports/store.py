@@ -46,7 +46,8 @@ class SuiteResults:
     episodes: pd.DataFrame
     """every episode: agent, seed, protocol, success, length (and what else the table holds)"""
     runs_table: pd.DataFrame
-    """one row per run: agent, seed, run_id, imitation_accuracy, train/eval seconds, samples/s"""
+    """one row per run: agent, seed, run_id, device, precision, observation, imitation_accuracy,
+    train/eval seconds, samples/s"""
     parents: list
     """the suite runs (``bench run`` invocations) that the reported runs belong to"""
 
@@ -197,6 +198,7 @@ def _run_row(run) -> dict:
             "run_id": run.info.run_id, "git_commit": run.data.tags.get("git_commit", ""),
             "device": run.data.tags.get("device", ""),
             "precision": run.data.tags.get("precision", ""),
+            "observation": run.data.params.get("observation", ""),
             **{column: metrics.get(key, float("nan")) for column, key in METRIC_COLUMNS.items()}}
 
 

@@ -22,8 +22,8 @@ from benchmark.data.dataset import DatasetConfig
 from benchmark.runner import plan_units, run_suite
 from benchmark.suites import load_preset, load_suite
 from benchmark.tracking import UNIT_KEY_TAG, Tracker
-from reports.report import make_report
-from reports.store import load_results
+from reports.report import make_report, rerun_command
+from reports.store import SuiteResults, load_results
 from reports.tables import (
     aggregates_frame,
     build_report,
@@ -82,6 +82,32 @@ def test_report_from_a_smoke_suite(smoke_store, tmp_path):
     assert logged.data.tags["skill_bench.kind"] == "report"
     artifacts = {item.path for item in MlflowClient(smoke_store).list_artifacts(run_id)}
     assert names <= artifacts
+
+
+def _runs_of(suite, observations: list[str], device: str = "cpu") -> SuiteResults:
+    """Results holding one run per agent and seed of ``suite``, with the given observations."""
+    units = [(agent, seed) for agent in suite.agents for seed in suite.seeds]
+    table = pd.DataFrame({"agent": [agent for agent, _ in units],
+                          "seed": [seed for _, seed in units],
+                          "observation": (observations * len(units))[:len(units)],
+                          "device": device})
+    return SuiteResults(suite.name, "smoke", [], pd.DataFrame(), table, [])
+
+
+def test_the_rerun_command_names_the_overrides_the_runs_used():
+    sota = load_suite("sota")
+    # The suite's own agents, seeds, observation and device: no flag to add.
+    assert rerun_command(_runs_of(sota, ["symbolic"]), sota) == \
+        "bench run --suite sota --preset smoke"
+    assert rerun_command(_runs_of(sota, ["image"], "cuda:0"), sota) == \
+        "bench run --suite sota --preset smoke --observation image --device cuda:0"
+    # Runs that used both observations are not one command: no flag claims one of them.
+    assert "--observation" not in rerun_command(_runs_of(sota, ["image", "symbolic"]), sota)
+    # A suite known only from its runs: every value is spelled out.
+    assert rerun_command(_runs_of(sota, ["symbolic"]), None) == (
+        "bench run --suite sota --preset smoke --agents "
+        f"{','.join(sota.agents)} --seeds {','.join(map(str, sota.seeds))} "
+        "--observation symbolic --device cpu")
 
 
 @pytest.mark.slow
