@@ -185,6 +185,10 @@ def run_protocol(agent: Agent, dataset: CraftDataset, protocol: Protocol,
         "success": ever_inclusion if settings.criterion == "inclusion" else ever_ordered,
         "success_inclusion": ever_inclusion,
         "success_ordered": ever_ordered,
+        # How far the episode got through its skill list, in order (the ordered criterion's
+        # count at its end): what a report reads to say where the failed episodes stopped.
+        "skills_done": ordered.done.astype(np.int32),
+        "skills_total": ordered.lengths.astype(np.int32),
         "length": length,
         "step_cap": cap,
     })

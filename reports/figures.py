@@ -1,8 +1,8 @@
 """The report's figures: success against the number of skills (interval bands, the paper's
 figures as markers), success per protocol (any environment: navigation has no skill counts),
-episode length per protocol, per-term training loss curves, and the reconstruction grid with
-its run named. Each function returns a matplotlib figure or None when the data has nothing to
-draw."""
+episode length per protocol, per-term training loss curves, the reconstruction grid with its
+run named, and how far the episodes got through their skill lists. Each function returns a
+matplotlib figure or None when the data has nothing to draw."""
 
 from __future__ import annotations
 
@@ -195,6 +195,37 @@ def _curve_panels(curves: dict[str, pd.DataFrame], terms: list[str], agents: lis
     for axis in list(axes.flat)[len(terms):]:
         axis.set_visible(False)
     figure.suptitle(title)
+    figure.tight_layout()
+    return figure
+
+
+def skill_progress(report: Report):
+    """One panel per protocol whose episodes recorded their progress: the share of all
+    episodes that completed at least k skills of their list in order, a line per agent.
+    None when no cell recorded it (runs stored before it, navigation)."""
+    protocols = [p for p in report.protocols
+                 if any((agent, p) in report.progress for agent in report.agents)]
+    if not protocols:
+        return None
+    columns = min(3, len(protocols))
+    rows = -(-len(protocols) // columns)
+    figure, axes = plt.subplots(rows, columns, figsize=(4.2 * columns, 3.2 * rows),
+                                squeeze=False)
+    colours = _colours(report.agents)
+    for axis, protocol in zip(axes.flat, protocols, strict=False):
+        for agent in report.agents:
+            cell = report.progress.get((agent, protocol))
+            if cell is not None:
+                axis.plot(range(len(cell.reached)), 100 * np.array(cell.reached), marker="o",
+                          markersize=3, color=colours[agent], label=agent)
+        axis.set_title(protocol, fontsize=9)
+        axis.set_xlabel("skills completed in order, at least")
+        axis.set_ylabel("% of episodes")
+        axis.set_ylim(0, 105)
+        axis.legend(fontsize=7)
+    for axis in list(axes.flat)[len(protocols):]:
+        axis.set_visible(False)
+    figure.suptitle(f"{report.spec.suite}: how far the episodes got (seeds pooled)")
     figure.tight_layout()
     return figure
 

@@ -99,6 +99,29 @@ class Improvement:
     probability: Interval
 
 
+@dataclass(frozen=True)
+class SkillProgress:
+    """How far one agent's episodes of one protocol got through their skill lists, in order
+    (episodes.csv's skills_done of skills_total), pooled over seeds."""
+
+    agent: str
+    protocol: str
+    reached: tuple[float, ...]
+    """share of all episodes that completed at least k skills in order, k = 0 .. the list's
+    length (the last is the ordered criterion's success rate)"""
+    failed: int
+    """episodes that failed by the run's success criterion"""
+    failed_share_done: float
+    """mean share of their skill list that the failed episodes completed in order (NaN: none
+    failed)"""
+    failed_none_done: float
+    """share of the failed episodes that did not complete their first skill (NaN: none failed)"""
+
+
+PROGRESS_COLUMNS = ("skills_done", "skills_total")
+"""episodes.csv's progress columns (CraftWorld runs; absent from runs stored before them)"""
+
+
 @dataclass
 class Report:
     spec: ReportSpec
@@ -112,6 +135,8 @@ class Report:
     figures: list[str] = field(default_factory=list)
     reps: int = DEFAULT_REPS
     seed: int = 0
+    progress: dict[tuple[str, str], SkillProgress] = field(default_factory=dict)
+    """(agent, protocol) -> how far its episodes got, where every episode recorded it"""
 
     @property
     def primary_protocol(self) -> str:
@@ -146,6 +171,32 @@ def build_cells(episodes: pd.DataFrame, agents: list[str], protocols: list[str],
                 cells[agent, protocol] = _cell(agent, protocol, groups[agent, protocol], reps,
                                                [seed, a, p])
     return cells
+
+
+def _progress(agent: str, protocol: str, episodes: pd.DataFrame) -> SkillProgress:
+    done = episodes["skills_done"].to_numpy(int)
+    total = episodes["skills_total"].to_numpy(int)
+    reached = tuple(float((done >= k).mean()) for k in range(int(total.max()) + 1))
+    failed = ~episodes["success"].to_numpy(bool)
+    if not failed.any():
+        return SkillProgress(agent, protocol, reached, 0, math.nan, math.nan)
+    share = done[failed] / np.maximum(total[failed], 1)
+    return SkillProgress(agent, protocol, reached, int(failed.sum()), float(share.mean()),
+                         float((done[failed] == 0).mean()))
+
+
+def build_progress(episodes: pd.DataFrame, agents: list[str], protocols: list[str]
+                   ) -> dict[tuple[str, str], SkillProgress]:
+    """How far each (agent, protocol)'s episodes got, for the cells whose episodes all
+    recorded it (none for runs stored before the columns, or for navigation)."""
+    if not set(PROGRESS_COLUMNS) <= set(episodes):
+        return {}
+    progress = {}
+    for (agent, protocol), group in episodes.groupby(["agent", "protocol"], sort=False):
+        if agent in agents and protocol in protocols and \
+                not group[list(PROGRESS_COLUMNS)].isna().any().any():
+            progress[agent, protocol] = _progress(agent, protocol, group)
+    return progress
 
 
 def success_matrix(episodes: pd.DataFrame, agent: str, protocols: list[str]) -> np.ndarray:
@@ -196,7 +247,8 @@ def build_report(spec: ReportSpec, preset: str, episodes: pd.DataFrame, runs: pd
         for i, agent in enumerate(agents) if agent != baseline]
     return Report(spec, preset, agents, protocols,
                   build_cells(episodes, agents, protocols, reps, seed), summaries,
-                  improvements, reps=reps, seed=seed)
+                  improvements, reps=reps, seed=seed,
+                  progress=build_progress(episodes, agents, protocols))
 
 
 # --- formatting ----------------------------------------------------------------------------
@@ -333,6 +385,29 @@ def separation_rows(report: Report) -> tuple[list[str], list[list[str]]]:
     return header, rows
 
 
+def progress_rows(report: Report) -> tuple[list[str], list[list[str]]]:
+    """(header, rows) of the failed episodes' progress: per agent, per protocol that recorded
+    it, the mean share of the skill list done in order and the share stuck on the first."""
+    protocols = [p for p in report.protocols
+                 if any((agent, p) in report.progress for agent in report.agents)]
+    rows = []
+    for agent in report.agents:
+        cells = [report.progress.get((agent, p)) for p in protocols]
+        if not any(cells):
+            continue
+        rows.append([agent, *(_progress_text(cell) for cell in cells)])
+    return ["agent", *protocols], rows
+
+
+def _progress_text(cell: SkillProgress | None) -> str:
+    if cell is None:
+        return "-"
+    if not cell.failed:
+        return "none failed"
+    return (f"{_number(cell.failed_share_done, 100)} / {_number(cell.failed_none_done, 100)} "
+            f"({cell.failed})")
+
+
 def _markdown_table(header: list[str], rows: list[list[str]]) -> list[str]:
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     return lines + ["| " + " | ".join(row) + " |" for row in rows]
@@ -385,6 +460,15 @@ def to_markdown(report: Report) -> str:
                   "to the partner over its distance to a random sample, 32 samples: 1 is no "
                   "closer than a stranger; a split has each part near its own partner).", ""]
         lines += _markdown_table(separation_header, separation)
+    progress_header, progress = progress_rows(report)
+    if progress:
+        lines += ["", "## How far the failed episodes got", "",
+                  "Each cell: of the episodes that failed, the mean share of their skill list "
+                  "completed in order % / the share that did not complete the first skill % "
+                  "(failed episodes, seeds pooled). Low shares say an agent fails early in a "
+                  "task, high ones that it gets lost late; skill-progress.png draws, per "
+                  "protocol, the share of all episodes that completed at least k skills.", ""]
+        lines += _markdown_table(progress_header, progress)
     if report.provenance:
         lines += ["", "## Provenance", ""]
         lines += [f"- {key}: {value}" for key, value in report.provenance.items()]
@@ -433,8 +517,16 @@ def cells_frame(report: Report) -> pd.DataFrame:
             "length_low": cell.length.low, "length_high": cell.length.high,
             "seeds": cell.seeds, "episodes": cell.episodes,
             "paper_success_percent": paper[0], "paper_length": paper[1],
+            **_progress_columns(report.progress.get((agent, protocol))),
         })
     return pd.DataFrame(rows)
+
+
+def _progress_columns(cell: SkillProgress | None) -> dict[str, float]:
+    if cell is None:
+        return {"failed_share_done": math.nan, "failed_none_done": math.nan}
+    return {"failed_share_done": cell.failed_share_done,
+            "failed_none_done": cell.failed_none_done}
 
 
 def aggregates_frame(report: Report) -> pd.DataFrame:

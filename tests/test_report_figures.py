@@ -15,7 +15,7 @@ import pytest
 from benchmark.protocols import wilson_interval
 from reports import figures
 from reports.aggregates import episode_interval, success_interval
-from reports.tables import build_report, spec_for
+from reports.tables import build_report, cells_frame, spec_for, to_markdown
 from tests.test_reports import golden_report, synthetic
 
 
@@ -122,3 +122,45 @@ def test_reconstruction_names_agent_seed_and_rows():
     plt.close(figure)
     assert "skill, seed 2 (run abcdef012345)" in texts
     assert "knowledge part only" in texts and "skill part only" in texts
+
+
+def _progress_report():
+    """cpv-naive's 4-skills episodes with known progress (one success, four failures), and
+    1,1 episodes stored before the progress columns existed (NaN)."""
+    episodes = pd.DataFrame({
+        "agent": "cpv-naive", "seed": [0, 0, 0, 0, 0, 1, 1],
+        "protocol": ["4-skills"] * 5 + ["1,1"] * 2,
+        "episode": [0, 1, 2, 3, 4, 0, 1],
+        "success": [True, False, False, False, False, True, False],
+        "length": [40, 120, 120, 120, 120, 30, 90],
+        "skills_done": [4, 0, 1, 2, 0, np.nan, np.nan],
+        "skills_total": [4, 4, 4, 4, 4, np.nan, np.nan]})
+    runs = pd.DataFrame({"agent": ["cpv-naive"] * 2, "seed": [0, 1],
+                         "imitation_accuracy": 0.6, "train_seconds": 1.0, "eval_seconds": 1.0,
+                         "samples_per_second": 1.0})
+    return build_report(spec_for("sota"), "smoke", episodes, runs, reps=50, seed=0)
+
+
+def test_failed_episodes_progress_is_counted_from_the_episodes():
+    report = _progress_report()
+    assert set(report.progress) == {("cpv-naive", "4-skills")}  # 1,1 recorded none
+    cell = report.progress["cpv-naive", "4-skills"]
+    assert cell.reached == pytest.approx((1.0, 0.6, 0.4, 0.2, 0.2))
+    assert cell.failed == 4
+    assert cell.failed_share_done == pytest.approx((0 + 0.25 + 0.5 + 0) / 4)
+    assert cell.failed_none_done == pytest.approx(0.5)
+    markdown = to_markdown(report)
+    assert "## How far the failed episodes got" in markdown
+    assert "| cpv-naive | 18.8 / 50.0 (4) |" in markdown
+    cells = cells_frame(report).set_index("protocol")
+    assert cells.loc["4-skills", "failed_share_done"] == pytest.approx(0.1875)
+    assert np.isnan(cells.loc["1,1", "failed_none_done"])
+    figure = figures.skill_progress(report)
+    line = figure.axes[0].get_lines()[0]
+    plt.close(figure)
+    assert list(line.get_ydata()) == pytest.approx([100, 60, 40, 20, 20])
+
+
+def test_no_progress_figure_without_the_columns():
+    assert figures.skill_progress(golden_report()) is None
+    assert "How far the failed" not in to_markdown(golden_report())
