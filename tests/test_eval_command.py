@@ -21,6 +21,7 @@ from benchmark.claims import OWNER_TAG, machine
 from benchmark.errors import BenchError
 from benchmark.evaluate import EVAL_KIND, EVALUATED_RUN_TAG, EpisodeRequest
 from benchmark.tracking import UNIT_KEY_TAG
+from tests.script_loader import load_script
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread", "isolated_mlflow")
 
@@ -254,3 +255,33 @@ def test_episode_requests_parse():
     with pytest.raises(BenchError, match=r"^--episodes 1,1 = '-2'; allowed: an integer in "
                                          r"1\.\.100000 \(limit MAX_EPISODES\)$"):
         EpisodeRequest.parse(["1,1=-2"])
+
+
+@pytest.mark.slow
+def test_failure_progress_takes_the_progress_of_a_replaying_eval(tmp_path, migrated_store,
+                                                                 smoke_dataset, capsys):
+    """scripts/failure_progress.py: a unit's progress columns from its newest eval child,
+    refused when there is none or when that child did not replay the unit's episodes."""
+    unit = run_unit(tmp_path / "unit", migrated_store, "sota", smoke_dataset)
+    script = load_script("failure_progress")
+    out = tmp_path / "out"
+    arguments = [unit.uri, "--suite", "sota", "--out", str(out)]
+    assert script.main(arguments) == 2
+    assert "has no finished `bench eval` child" in capsys.readouterr().err
+    assert bench_eval(capsys, unit)[0] == 0
+    assert script.main(arguments) == 0
+    capsys.readouterr()
+    # This unit's own episodes.csv has the columns too: the table must be what they say.
+    own = unit.episodes(unit.run_id, tmp_path / "own")
+    four = own[own["protocol"] == "4-skills"]
+    failed = four[~four["success"]]
+    share = (failed["skills_done"] / failed["skills_total"]).mean()
+    none = (failed["skills_done"] == 0).mean()
+    row = (out / "progress.md").read_text().splitlines()[2].split(" | ")
+    header = (out / "progress.md").read_text().splitlines()[0].split(" | ")
+    assert row[header.index("4-skills")] == f"{100 * share:.1f} / {100 * none:.1f} ({len(failed)})"
+    assert (out / "skill-progress.png").stat().st_size > 0
+    # A newer eval of other episode counts does not replay the unit: refused, not mixed in.
+    assert bench_eval(capsys, unit, "--episodes", "1")[0] == 0
+    assert script.main(arguments) == 2
+    assert "did not replay its episodes" in capsys.readouterr().err
