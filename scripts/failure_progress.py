@@ -8,8 +8,10 @@ otherwise.
     bench eval RUN_ID --threads 1          # for each unit run of the suite, then:
     .venv/bin/python scripts/failure_progress.py sqlite:///mlflow.db --suite sota --out DIR
 
-Writes DIR/progress.md (the table `bench report` prints for newer runs) and
-DIR/skill-progress.png. Used for docs/cpu-default.md's failure modes of the committed
+Writes DIR/progress.md: the table `bench report` prints for newer runs, and below it each
+skill's completion rate (of the times an episode had it next in its list, in order, the share
+that completed it; pooled over protocols and seeds), which says which skill stops the agents.
+And DIR/skill-progress.png. Used for docs/cpu-default.md's failure modes of the committed
 scoreboard.
 """
 
@@ -26,6 +28,7 @@ os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
 import matplotlib.pyplot as plt
 import pandas as pd
 
+from benchmark.craftworld.rules import SKILL_NAMES
 from benchmark.errors import BenchError
 from benchmark.evaluate import EVAL_KIND, EVALUATED_RUN_TAG
 from benchmark.tracking.layout import EPISODES_ARTIFACT
@@ -60,10 +63,41 @@ def replayed_episodes(tracker, run, folder: Path) -> pd.DataFrame:
                      f"{run.info.run_id} --threads 1")
 
 
+def skill_completion(episodes: pd.DataFrame) -> pd.DataFrame:
+    """agent x skill name: the share of attempts that completed the skill, and the attempts.
+    An attempt is a skill an episode had next in its list: those it completed (positions
+    before skills_done) and, where the episode failed, the one it stopped at."""
+    counts: dict[tuple[str, int], list[int]] = {}
+    for row in episodes.itertuples():
+        skills = [int(s) for s in str(row.skills).split()]
+        done = int(row.skills_done)
+        attempted = skills[:done] + ([] if row.success or done >= len(skills)
+                                     else [skills[done]])
+        for position, skill in enumerate(attempted):
+            tally = counts.setdefault((row.agent, skill), [0, 0])
+            tally[0] += position < done
+            tally[1] += 1
+    table = pd.DataFrame([{"agent": agent, "skill": SKILL_NAMES[skill], "completed": done,
+                           "attempts": tries} for (agent, skill), (done, tries) in counts.items()])
+    return table.assign(rate=table["completed"] / table["attempts"])
+
+
+def completion_lines(table: pd.DataFrame, agents: list[str]) -> list[str]:
+    skills = [name for name in SKILL_NAMES if name in set(table["skill"])]
+    lines = ["| agent | " + " | ".join(skills) + " |", "|" + "---|" * (len(skills) + 1)]
+    for agent in agents:
+        own = table[table["agent"] == agent].set_index("skill")
+        cells = [f"{100 * own.loc[name, 'rate']:.1f} ({own.loc[name, 'attempts']})"
+                 if name in own.index else "-" for name in skills]
+        lines.append(f"| {agent} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def read_episodes(tracker, run_id: str, folder: Path) -> pd.DataFrame:
     with quiet_downloads():
         path = tracker.download_artifact(run_id, EPISODES_ARTIFACT, folder)
-    table = pd.read_csv(path, dtype={"protocol": str, "references": str})
+    table = pd.read_csv(path, dtype={"protocol": str, "references": str,
+                                            "skills": str})
     table["success"] = table["success"].astype(str).str.lower().isin(("true", "1"))
     return table
 
@@ -85,12 +119,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {error}", file=sys.stderr)
         return 2
     agents = list(dict.fromkeys(results.runs_table["agent"]))
-    report = build_report(spec_for(results.suite), results.preset,
-                          pd.concat(tables, ignore_index=True), results.runs_table, agents)
+    episodes = pd.concat(tables, ignore_index=True)
+    report = build_report(spec_for(results.suite), results.preset, episodes,
+                          results.runs_table, agents)
     header, rows = progress_rows(report)
     args.out.mkdir(parents=True, exist_ok=True)
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header),
              *("| " + " | ".join(row) + " |" for row in rows)]
+    lines += ["", "Each skill's completion: % of the attempts (attempts), pooled over "
+              "protocols and seeds.", "", *completion_lines(skill_completion(episodes), agents)]
     (args.out / "progress.md").write_text("\n".join(lines) + "\n")
     figure = figures.skill_progress(report)
     figure.savefig(args.out / "skill-progress.png", dpi=120)

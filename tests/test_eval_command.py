@@ -285,3 +285,18 @@ def test_failure_progress_takes_the_progress_of_a_replaying_eval(tmp_path, migra
     assert bench_eval(capsys, unit, "--episodes", "1")[0] == 0
     assert script.main(arguments) == 2
     assert "did not replay its episodes" in capsys.readouterr().err
+
+
+def test_skill_completion_counts_attempts_in_list_order():
+    script = load_script("failure_progress")
+    # Skills 0 ChopTree, 1 ChopRock, 2 BuildHouse. Episode 0 failed at its third skill;
+    # episode 1 succeeded with two of three in order (the inclusion criterion): its third is
+    # no attempt; episode 2 failed at its first.
+    episodes = pd.DataFrame({"agent": "a", "skills": ["0 1 2", "0 2 1", "1 0"],
+                             "skills_done": [2, 2, 0], "success": [False, True, False]})
+    table = script.skill_completion(episodes).set_index("skill")
+    assert table.loc["ChopTree", ["completed", "attempts"]].tolist() == [2, 2]
+    assert table.loc["ChopRock", ["completed", "attempts"]].tolist() == [1, 2]
+    assert table.loc["BuildHouse", ["completed", "attempts"]].tolist() == [1, 2]
+    assert script.completion_lines(script.skill_completion(episodes), ["a"])[2] == \
+        "| a | 100.0 (2) | 50.0 (2) | 50.0 (2) |"
