@@ -15,7 +15,7 @@ import numpy as np
 import pandas as pd
 
 from benchmark.protocols import PROTOCOLS
-from reports.tables import Report
+from reports.tables import Report, progress_protocols
 
 LOSS_TERMS = ("losses/action", "losses/pair", "losses/composition", "losses/reconstruction",
               "losses/kl", "losses/similarity")
@@ -166,14 +166,22 @@ def separation_curves(curves: dict[str, pd.DataFrame], agents: list[str],
                          "dashed: the hand-built encoder's value)")
 
 
+def _panel_grid(count: int):
+    """A figure of ``count`` panels, three to a row; the grid's spare panels hidden."""
+    columns = min(3, count)
+    rows = -(-count // columns)
+    figure, axes = plt.subplots(rows, columns, figsize=(4.2 * columns, 3.2 * rows),
+                                squeeze=False)
+    for axis in list(axes.flat)[count:]:
+        axis.set_visible(False)
+    return figure, axes
+
+
 def _curve_panels(curves: dict[str, pd.DataFrame], terms: list[str], agents: list[str],
                   references: dict[str, float], title: str):
     if not terms:
         return None
-    columns = min(3, len(terms))
-    rows = -(-len(terms) // columns)
-    figure, axes = plt.subplots(rows, columns, figsize=(4.2 * columns, 3.2 * rows),
-                                squeeze=False)
+    figure, axes = _panel_grid(len(terms))
     colours = _colours(agents)
     for axis, term in zip(axes.flat, terms, strict=False):
         table = curves[term]
@@ -192,8 +200,6 @@ def _curve_panels(curves: dict[str, pd.DataFrame], terms: list[str], agents: lis
         axis.set_title(term, fontsize=9)
         axis.set_xlabel("training step")
         axis.legend(fontsize=7)
-    for axis in list(axes.flat)[len(terms):]:
-        axis.set_visible(False)
     figure.suptitle(title)
     figure.tight_layout()
     return figure
@@ -203,14 +209,10 @@ def skill_progress(report: Report):
     """One panel per protocol whose episodes recorded their progress: the share of all
     episodes that completed at least k skills of their list in order, a line per agent.
     None when no cell recorded it (runs stored before it, navigation)."""
-    protocols = [p for p in report.protocols
-                 if any((agent, p) in report.progress for agent in report.agents)]
+    protocols = progress_protocols(report)
     if not protocols:
         return None
-    columns = min(3, len(protocols))
-    rows = -(-len(protocols) // columns)
-    figure, axes = plt.subplots(rows, columns, figsize=(4.2 * columns, 3.2 * rows),
-                                squeeze=False)
+    figure, axes = _panel_grid(len(protocols))
     colours = _colours(report.agents)
     for axis, protocol in zip(axes.flat, protocols, strict=False):
         for agent in report.agents:
@@ -223,8 +225,6 @@ def skill_progress(report: Report):
         axis.set_ylabel("% of episodes")
         axis.set_ylim(0, 105)
         axis.legend(fontsize=7)
-    for axis in list(axes.flat)[len(protocols):]:
-        axis.set_visible(False)
     figure.suptitle(f"{report.spec.suite}: how far the episodes got (seeds pooled)")
     figure.tight_layout()
     return figure

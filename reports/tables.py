@@ -385,11 +385,16 @@ def separation_rows(report: Report) -> tuple[list[str], list[list[str]]]:
     return header, rows
 
 
+def progress_protocols(report: Report) -> list[str]:
+    """The report's protocols in which some agent's episodes recorded their progress."""
+    return [p for p in report.protocols
+            if any((agent, p) in report.progress for agent in report.agents)]
+
+
 def progress_rows(report: Report) -> tuple[list[str], list[list[str]]]:
     """(header, rows) of the failed episodes' progress: per agent, per protocol that recorded
     it, the mean share of the skill list done in order and the share stuck on the first."""
-    protocols = [p for p in report.protocols
-                 if any((agent, p) in report.progress for agent in report.agents)]
+    protocols = progress_protocols(report)
     rows = []
     for agent in report.agents:
         cells = [report.progress.get((agent, p)) for p in protocols]
