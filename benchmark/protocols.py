@@ -185,8 +185,12 @@ def run_protocol(agent: Agent, dataset: CraftDataset, protocol: Protocol,
         "success": ever_inclusion if settings.criterion == "inclusion" else ever_ordered,
         "success_inclusion": ever_inclusion,
         "success_ordered": ever_ordered,
-        # How far the episode got through its skill list, in order (the ordered criterion's
-        # count at its end): what a report reads to say where the failed episodes stopped.
+        # How far the episode got, by each criterion, at its end: the reference's events
+        # matched (order-free, as the task's frames are) and the skills done in list order.
+        # What a report reads to say where the failed episodes stopped.
+        "events_matched": inclusion.matched().sum(axis=1).astype(np.int32),
+        "events_required": inclusion.required.sum(axis=1).astype(np.int32),
+        "events_missed": inclusion.missed(),
         "skills_done": ordered.done.astype(np.int32),
         "skills_total": ordered.lengths.astype(np.int32),
         "length": length,

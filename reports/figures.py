@@ -1,8 +1,8 @@
 """The report's figures: success against the number of skills (interval bands, the paper's
 figures as markers), success per protocol (any environment: navigation has no skill counts),
 episode length per protocol, per-term training loss curves, the reconstruction grid with its
-run named, and how far the episodes got through their skill lists. Each function returns a
-matplotlib figure or None when the data has nothing to draw."""
+run named, and how far the episodes got toward their reference's events. Each function
+returns a matplotlib figure or None when the data has nothing to draw."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ import numpy as np
 import pandas as pd
 
 from benchmark.protocols import PROTOCOLS
-from reports.tables import Report, progress_protocols
+from reports.tables import PROGRESS_THRESHOLDS, Report, progress_protocols
 
 LOSS_TERMS = ("losses/action", "losses/pair", "losses/composition", "losses/reconstruction",
               "losses/kl", "losses/similarity")
@@ -207,21 +207,23 @@ def _curve_panels(curves: dict[str, pd.DataFrame], terms: list[str], agents: lis
 
 def skill_progress(report: Report):
     """One panel per protocol whose episodes recorded their progress: the share of all
-    episodes that completed at least k skills of their list in order, a line per agent.
-    None when no cell recorded it (runs stored before it, navigation)."""
+    episodes that matched at least each share of their reference's events, a line per agent
+    (the right end is the success rate). None when no cell recorded it (runs stored before
+    it, navigation)."""
     protocols = progress_protocols(report)
     if not protocols:
         return None
     figure, axes = _panel_grid(len(protocols))
     colours = _colours(report.agents)
+    levels = 100 * np.array(PROGRESS_THRESHOLDS)
     for axis, protocol in zip(axes.flat, protocols, strict=False):
         for agent in report.agents:
             cell = report.progress.get((agent, protocol))
             if cell is not None:
-                axis.plot(range(len(cell.reached)), 100 * np.array(cell.reached), marker="o",
-                          markersize=3, color=colours[agent], label=agent)
+                axis.plot(levels, 100 * np.array(cell.reached), marker="o", markersize=3,
+                          color=colours[agent], label=agent)
         axis.set_title(protocol, fontsize=9)
-        axis.set_xlabel("skills completed in order, at least")
+        axis.set_xlabel("reference's events matched, at least (%)")
         axis.set_ylabel("% of episodes")
         axis.set_ylim(0, 105)
         axis.legend(fontsize=7)

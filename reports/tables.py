@@ -99,26 +99,30 @@ class Improvement:
     probability: Interval
 
 
+PROGRESS_THRESHOLDS = tuple(k / 10 for k in range(11))
+"""shares of the reference's events at which the progress curve is read"""
+
+
 @dataclass(frozen=True)
-class SkillProgress:
-    """How far one agent's episodes of one protocol got through their skill lists, in order
-    (episodes.csv's skills_done of skills_total), pooled over seeds."""
+class EpisodeProgress:
+    """How far one agent's episodes of one protocol got toward success, pooled over seeds:
+    the share of its reference's events each episode matched (episodes.csv's events_matched
+    of events_required: the inclusion criterion's own count, order-free as the task is)."""
 
     agent: str
     protocol: str
     reached: tuple[float, ...]
-    """share of all episodes that completed at least k skills in order, k = 0 .. the list's
-    length (the last is the ordered criterion's success rate)"""
+    """share of all episodes that matched at least PROGRESS_THRESHOLDS[i] of their events"""
     failed: int
     """episodes that failed by the run's success criterion"""
-    failed_share_done: float
-    """mean share of their skill list that the failed episodes completed in order (NaN: none
+    failed_share_matched: float
+    """mean share of their reference's events that the failed episodes matched (NaN: none
     failed)"""
-    failed_none_done: float
-    """share of the failed episodes that did not complete their first skill (NaN: none failed)"""
+    failed_none_matched: float
+    """share of the failed episodes that matched none of their events (NaN: none failed)"""
 
 
-PROGRESS_COLUMNS = ("skills_done", "skills_total")
+PROGRESS_COLUMNS = ("events_matched", "events_required")
 """episodes.csv's progress columns (CraftWorld runs; absent from runs stored before them)"""
 
 
@@ -135,7 +139,7 @@ class Report:
     figures: list[str] = field(default_factory=list)
     reps: int = DEFAULT_REPS
     seed: int = 0
-    progress: dict[tuple[str, str], SkillProgress] = field(default_factory=dict)
+    progress: dict[tuple[str, str], EpisodeProgress] = field(default_factory=dict)
     """(agent, protocol) -> how far its episodes got, where every episode recorded it"""
 
     @property
@@ -173,20 +177,19 @@ def build_cells(episodes: pd.DataFrame, agents: list[str], protocols: list[str],
     return cells
 
 
-def _progress(agent: str, protocol: str, episodes: pd.DataFrame) -> SkillProgress:
-    done = episodes["skills_done"].to_numpy(int)
-    total = episodes["skills_total"].to_numpy(int)
-    reached = tuple(float((done >= k).mean()) for k in range(int(total.max()) + 1))
+def _progress(agent: str, protocol: str, episodes: pd.DataFrame) -> EpisodeProgress:
+    share = (episodes["events_matched"].to_numpy(float)
+             / np.maximum(episodes["events_required"].to_numpy(float), 1))
+    reached = tuple(float((share >= level).mean()) for level in PROGRESS_THRESHOLDS)
     failed = ~episodes["success"].to_numpy(bool)
     if not failed.any():
-        return SkillProgress(agent, protocol, reached, 0, math.nan, math.nan)
-    share = done[failed] / np.maximum(total[failed], 1)
-    return SkillProgress(agent, protocol, reached, int(failed.sum()), float(share.mean()),
-                         float((done[failed] == 0).mean()))
+        return EpisodeProgress(agent, protocol, reached, 0, math.nan, math.nan)
+    return EpisodeProgress(agent, protocol, reached, int(failed.sum()),
+                           float(share[failed].mean()), float((share[failed] == 0).mean()))
 
 
 def build_progress(episodes: pd.DataFrame, agents: list[str], protocols: list[str]
-                   ) -> dict[tuple[str, str], SkillProgress]:
+                   ) -> dict[tuple[str, str], EpisodeProgress]:
     """How far each (agent, protocol)'s episodes got, for the cells whose episodes all
     recorded it (none for runs stored before the columns, or for navigation)."""
     if not set(PROGRESS_COLUMNS) <= set(episodes):
@@ -393,7 +396,7 @@ def progress_protocols(report: Report) -> list[str]:
 
 def progress_rows(report: Report) -> tuple[list[str], list[list[str]]]:
     """(header, rows) of the failed episodes' progress: per agent, per protocol that recorded
-    it, the mean share of the skill list done in order and the share stuck on the first."""
+    it, the mean share of the reference's events matched and the share that matched none."""
     protocols = progress_protocols(report)
     rows = []
     for agent in report.agents:
@@ -404,12 +407,13 @@ def progress_rows(report: Report) -> tuple[list[str], list[list[str]]]:
     return ["agent", *protocols], rows
 
 
-def _progress_text(cell: SkillProgress | None) -> str:
+def _progress_text(cell: EpisodeProgress | None) -> str:
     if cell is None:
         return "-"
     if not cell.failed:
         return "none failed"
-    return (f"{_number(cell.failed_share_done, 100)} / {_number(cell.failed_none_done, 100)} "
+    return (f"{_number(cell.failed_share_matched, 100)} / "
+            f"{_number(cell.failed_none_matched, 100)} "
             f"({cell.failed})")
 
 
@@ -468,11 +472,13 @@ def to_markdown(report: Report) -> str:
     progress_header, progress = progress_rows(report)
     if progress:
         lines += ["", "## How far the failed episodes got", "",
-                  "Each cell: of the episodes that failed, the mean share of their skill list "
-                  "completed in order % / the share that did not complete the first skill % "
-                  "(failed episodes, seeds pooled). Low shares say an agent fails early in a "
-                  "task, high ones that it gets lost late; skill-progress.png draws, per "
-                  "protocol, the share of all episodes that completed at least k skills.", ""]
+                  "Each cell: of the episodes that failed, the mean share of their reference's "
+                  "events matched % / the share that matched none % (failed episodes, seeds "
+                  "pooled). An event is one count change of the reference (tree -1, sticks "
+                  "+1); success matches them all, in any order. Low shares say an agent fails "
+                  "early in a task, high ones that it misses a part; skill-progress.png draws, "
+                  "per protocol, the share of all episodes that matched at least each share "
+                  "of their events.", ""]
         lines += _markdown_table(progress_header, progress)
     if report.provenance:
         lines += ["", "## Provenance", ""]
@@ -527,11 +533,11 @@ def cells_frame(report: Report) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def _progress_columns(cell: SkillProgress | None) -> dict[str, float]:
+def _progress_columns(cell: EpisodeProgress | None) -> dict[str, float]:
     if cell is None:
-        return {"failed_share_done": math.nan, "failed_none_done": math.nan}
-    return {"failed_share_done": cell.failed_share_done,
-            "failed_none_done": cell.failed_none_done}
+        return {"failed_share_matched": math.nan, "failed_none_matched": math.nan}
+    return {"failed_share_matched": cell.failed_share_matched,
+            "failed_none_matched": cell.failed_none_matched}
 
 
 def aggregates_frame(report: Report) -> pd.DataFrame:

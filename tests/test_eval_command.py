@@ -275,8 +275,8 @@ def test_failure_progress_takes_the_progress_of_a_replaying_eval(tmp_path, migra
     own = unit.episodes(unit.run_id, tmp_path / "own")
     four = own[own["protocol"] == "4-skills"]
     failed = four[~four["success"]]
-    share = (failed["skills_done"] / failed["skills_total"]).mean()
-    none = (failed["skills_done"] == 0).mean()
+    share = (failed["events_matched"] / failed["events_required"]).mean()
+    none = (failed["events_matched"] == 0).mean()
     row = (out / "progress.md").read_text().splitlines()[2].split(" | ")
     header = (out / "progress.md").read_text().splitlines()[0].split(" | ")
     assert row[header.index("4-skills")] == f"{100 * share:.1f} / {100 * none:.1f} ({len(failed)})"
@@ -287,16 +287,13 @@ def test_failure_progress_takes_the_progress_of_a_replaying_eval(tmp_path, migra
     assert "did not replay its episodes" in capsys.readouterr().err
 
 
-def test_skill_completion_counts_attempts_in_list_order():
+def test_missed_events_are_counted_over_failed_episodes():
     script = load_script("failure_progress")
-    # Skills 0 ChopTree, 1 ChopRock, 2 BuildHouse. Episode 0 failed at its third skill;
-    # episode 1 succeeded with two of three in order (the inclusion criterion): its third is
-    # no attempt; episode 2 failed at its first.
-    episodes = pd.DataFrame({"agent": "a", "skills": ["0 1 2", "0 2 1", "1 0"],
-                             "skills_done": [2, 2, 0], "success": [False, True, False]})
-    table = script.skill_completion(episodes).set_index("skill")
-    assert table.loc["ChopTree", ["completed", "attempts"]].tolist() == [2, 2]
-    assert table.loc["ChopRock", ["completed", "attempts"]].tolist() == [1, 2]
-    assert table.loc["BuildHouse", ["completed", "attempts"]].tolist() == [1, 2]
-    assert script.completion_lines(script.skill_completion(episodes), ["a"])[2] == \
-        "| a | 100.0 (2) | 50.0 (2) | 50.0 (2) |"
+    episodes = pd.DataFrame({"agent": "a", "success": [False, False, True, False],
+                             "events_missed": ["tree-1 sticks+1", "tree-1 tree-1", "", None]})
+    table = script.missed_events(episodes).set_index("event")
+    # Three failed episodes: two missed a tree, one the sticks, one (None: '') nothing.
+    assert table.loc["tree-1", "share"] == pytest.approx(2 / 3)
+    assert table.loc["sticks+1", "share"] == pytest.approx(1 / 3)
+    assert script.missed_lines(script.missed_events(episodes), ["a"])[2] == \
+        "| a (3) | 66.7 | 33.3 |"

@@ -427,9 +427,16 @@ def test_every_agent_trains_and_evaluates(name, observation, dataset, tmp_path):
     assert table["success"].dtype == bool
     assert (table["success"] == table["success_inclusion"]).all()
     assert all(len(skills.split()) == 2 for skills in table["skills"])
-    # Progress through the list: all of it exactly where the ordered criterion succeeded.
+    # Progress by each criterion: complete exactly where that criterion succeeded, and the
+    # missed events are the ones not matched.
     assert (table["skills_total"] == 2).all() and table["skills_done"].between(0, 2).all()
     assert ((table["skills_done"] == 2) == table["success_ordered"]).all()
+    assert (table["events_required"] > 0).all()
+    assert table["events_matched"].between(0, table["events_required"]).all()
+    assert ((table["events_matched"] == table["events_required"])
+            == table["success_inclusion"]).all()
+    missed = table["events_missed"].fillna("").str.split().str.len()
+    assert (missed == table["events_required"] - table["events_matched"]).all()
     available = len(dataset.test_references[1].initial)
     for refs in table["references"]:
         parts = [int(r) for r in refs.split(",")]

@@ -133,8 +133,8 @@ def _progress_report():
         "episode": [0, 1, 2, 3, 4, 0, 1],
         "success": [True, False, False, False, False, True, False],
         "length": [40, 120, 120, 120, 120, 30, 90],
-        "skills_done": [4, 0, 1, 2, 0, np.nan, np.nan],
-        "skills_total": [4, 4, 4, 4, 4, np.nan, np.nan]})
+        "events_matched": [8, 0, 2, 5, 0, np.nan, np.nan],
+        "events_required": [8, 8, 8, 10, 4, np.nan, np.nan]})
     runs = pd.DataFrame({"agent": ["cpv-naive"] * 2, "seed": [0, 1],
                          "imitation_accuracy": 0.6, "train_seconds": 1.0, "eval_seconds": 1.0,
                          "samples_per_second": 1.0})
@@ -145,20 +145,23 @@ def test_failed_episodes_progress_is_counted_from_the_episodes():
     report = _progress_report()
     assert set(report.progress) == {("cpv-naive", "4-skills")}  # 1,1 recorded none
     cell = report.progress["cpv-naive", "4-skills"]
-    assert cell.reached == pytest.approx((1.0, 0.6, 0.4, 0.2, 0.2))
+    # Shares matched: 1, 0, 0.25, 0.5, 0.
+    expected = [1.0, 0.6, 0.6, 0.4, 0.4, 0.4, 0.2, 0.2, 0.2, 0.2, 0.2]
+    assert cell.reached == pytest.approx(expected)
     assert cell.failed == 4
-    assert cell.failed_share_done == pytest.approx((0 + 0.25 + 0.5 + 0) / 4)
-    assert cell.failed_none_done == pytest.approx(0.5)
+    assert cell.failed_share_matched == pytest.approx((0 + 0.25 + 0.5 + 0) / 4)
+    assert cell.failed_none_matched == pytest.approx(0.5)
     markdown = to_markdown(report)
     assert "## How far the failed episodes got" in markdown
     assert "| cpv-naive | 18.8 / 50.0 (4) |" in markdown
     cells = cells_frame(report).set_index("protocol")
-    assert cells.loc["4-skills", "failed_share_done"] == pytest.approx(0.1875)
-    assert np.isnan(cells.loc["1,1", "failed_none_done"])
+    assert cells.loc["4-skills", "failed_share_matched"] == pytest.approx(0.1875)
+    assert np.isnan(cells.loc["1,1", "failed_none_matched"])
     figure = figures.skill_progress(report)
     line = figure.axes[0].get_lines()[0]
     plt.close(figure)
-    assert list(line.get_ydata()) == pytest.approx([100, 60, 40, 20, 20])
+    assert list(line.get_xdata()) == pytest.approx([10 * k for k in range(11)])
+    assert list(line.get_ydata()) == pytest.approx([100 * v for v in expected])
 
 
 def test_no_progress_figure_without_the_columns():

@@ -239,3 +239,17 @@ def test_ordered_check_on_a_real_world() -> None:
     world.step(np.array([3]))  # onto the sticks at (1,0) with the hammer: a house
     assert world.grid[0, 10] == rules.HOUSE
     assert check.update(world.counts())[0]
+
+
+def test_inclusion_counts_the_matched_events_and_names_the_missed():
+    # Reference: tree -1 twice and sticks +1 (kinds 4 and 11); the rollout chops one tree and
+    # breaks a rock (kind 0), an extra event that matches nothing.
+    required = np.zeros((1, 16), dtype=np.int32)
+    required[0, 4], required[0, 11] = 2, 1
+    check = EventInclusionCheck(required)
+    changes = np.zeros((1, 8), dtype=np.int16)
+    changes[0, 2], changes[0, 0] = -1, -1  # tree -1, rock -1
+    check.update(changes)
+    assert check.matched().sum() == 1 and check.matched()[0, 4] == 1
+    assert check.missed() == ["tree-1 sticks+1"]  # one of the two trees is matched
+    assert not check.succeeded()[0]

@@ -54,6 +54,18 @@ class EventInclusionCheck:
     def succeeded(self) -> np.ndarray:
         return np.all(self.achieved >= self.required, axis=1)
 
+    def matched(self) -> np.ndarray:
+        """(B, 16): the reference's events matched so far, per kind (extra events not counted)."""
+        return np.minimum(self.achieved, self.required)
+
+    def missed(self) -> list[str]:
+        """Per episode, the reference's events not matched yet, named as ``tree-1`` and
+        space-separated (a name repeated for each missing copy); '' when none is missing."""
+        missing = self.required - self.matched()
+        return [" ".join(event_name(kind).replace(" ", "")
+                         for kind in np.repeat(np.arange(NUM_EVENT_KINDS), row))
+                for row in missing]
+
 
 class OrderedSkillCheck:
     """The strict criterion: the skills of the list satisfied one after another, in order."""
