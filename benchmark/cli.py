@@ -182,6 +182,7 @@ def _add_eval_parser(commands: argparse._SubParsersAction) -> None:
         epilog="examples:\n  bench eval 3f2a... --episodes 100\n"
                "  bench eval 3f2a... --protocols 4-skills 1,1 --episodes 4-skills=200 1,1=50\n"
                "  bench eval 3f2a... --checkpoint best\n"
+               "  bench eval 3f2a... --set step_caps.16=1100   # a longer step cap\n"
                "  bench eval .bench/checkpoints/KEY.pt   # an unfinished unit's checkpoint",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     evaluate.add_argument("run",
@@ -194,6 +195,10 @@ def _add_eval_parser(commands: argparse._SubParsersAction) -> None:
     evaluate.add_argument("--episodes", nargs="+", metavar="N|PROTOCOL=N",
                           help="episodes: N for every protocol, PROTOCOL=N for one (default: "
                                "the run's own counts)")
+    evaluate.add_argument("--set", nargs="+", metavar="KEY=VALUE", dest="overrides",
+                          help="evaluation settings replacing the run's, as a preset's [eval] "
+                               "names them: step_caps.16=1100, greedy=true, "
+                               "criterion=ordered, seed=3")
     evaluate.add_argument("--tracking-uri",
                           help="MLflow store (default sqlite:///mlflow.db)")
     evaluate.add_argument("--work-dir", type=output_folder, default=".bench",
@@ -362,11 +367,12 @@ def _command_analyze(args: argparse.Namespace) -> None:
 
 
 def _command_eval(args: argparse.Namespace) -> None:
-    from benchmark.evaluate import EpisodeRequest, evaluate_run, summary_lines
+    from benchmark.evaluate import EpisodeRequest, SettingOverrides, evaluate_run, summary_lines
     from benchmark.machine import check_counts
     from benchmark.runner import resolve_device, torch_threads
 
     request = EpisodeRequest.parse(args.episodes)
+    overrides = SettingOverrides.parse(args.overrides)
     device = str(resolve_device(args.device))
     check_counts(threads=args.threads)
     import torch
@@ -374,7 +380,7 @@ def _command_eval(args: argparse.Namespace) -> None:
     with torch_threads(args.threads or torch.get_num_threads()):
         result = evaluate_run(args.run, args.tracking_uri, args.checkpoint, args.protocols,
                               request, args.work_dir, device,
-                              progress=show_progress(args))
+                              progress=show_progress(args), overrides=overrides)
     print("\n".join(summary_lines(result)))
 
 

@@ -17,6 +17,7 @@ a bad count) is one line and exit code 2, before anything is written.
 from __future__ import annotations
 
 import json
+import tomllib
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -69,6 +70,60 @@ class EpisodeRequest:
             else:
                 every = value
         return cls(every, tuple(named))
+
+
+MAX_OVERRIDES = 100
+"""--set items at most (the schema bounds each value; this bounds their number)"""
+
+
+@dataclass(frozen=True)
+class SettingOverrides:
+    """--set: evaluation settings that replace the run's own, KEY=VALUE (an entry of a table as
+    KEY.NAME=VALUE: step_caps.16=1100). VALUE is read as a TOML value (true, 3, 0.5), else as
+    text (ordered); the result is checked by the environment's [eval] schema, as a preset is."""
+
+    items: tuple[tuple[tuple[str, ...], Any], ...] = ()
+
+    @classmethod
+    def parse(cls, items: list[str] | None) -> SettingOverrides:
+        items = list(items or ())
+        if len(items) > MAX_OVERRIDES:
+            raise BenchError(f"--set gives {len(items)} settings; allowed: at most "
+                             f"{MAX_OVERRIDES}")
+        parsed: list[tuple[tuple[str, ...], Any]] = []
+        for item in items:
+            key, equals, text = item.partition("=")
+            path = tuple(part.strip() for part in key.split("."))
+            if not equals or not all(path):
+                raise BenchError(f"--set {item!r:.80}: give KEY=VALUE (an entry of a table as "
+                                 "KEY.NAME=VALUE, as step_caps.16=1100)")
+            if path[0] == "episode_counts":  # two ways to one setting: --episodes is the one
+                raise BenchError("--set episode_counts: give episode counts with --episodes")
+            if any(path == known for known, _ in parsed):
+                raise BenchError(f"--set gives {key!r:.80} twice; give each once")
+            parsed.append((path, _setting_value(text)))
+        return cls(tuple(parsed))
+
+    def apply(self, values: dict[str, Any]) -> dict[str, Any]:
+        """``values`` (the run's [eval] table, as a fresh dict) with the overrides set."""
+        for path, value in self.items:
+            table = values
+            for part in path[:-1]:
+                table = table.setdefault(part, {})
+                if not isinstance(table, dict):
+                    raise BenchError(f"--set {'.'.join(path)!r:.80}: {part!r:.40} is not a "
+                                     "table of the eval settings")
+            table[path[-1]] = value
+        return values
+
+
+def _setting_value(text: str) -> Any:
+    """A --set value: TOML's reading of it where it has one (true, 3, 0.5, "a b"), else the
+    text as it is (so that criterion=ordered needs no quotes)."""
+    try:
+        return tomllib.loads(f"value = {text}")["value"]
+    except tomllib.TOMLDecodeError:
+        return text.strip()
 
 
 @dataclass(frozen=True)
@@ -140,9 +195,10 @@ def unflatten(params: dict[str, str], prefix: str) -> dict[str, Any]:
 
 
 def eval_settings(env: Any, params: dict[str, str], protocols: list[Any],
-                  request: EpisodeRequest) -> Any:
-    """The run's evaluation settings with the requested episode counts."""
+                  request: EpisodeRequest, overrides: SettingOverrides | None = None) -> Any:
+    """The run's evaluation settings with the requested episode counts and overrides."""
     values = {k: v for k, v in unflatten(params, "eval").items() if k not in NOT_SETTINGS}
+    values = (overrides or SettingOverrides()).apply(values)
     counts = {env.get_protocol(name).name: count
               for name, count in (values.get("episode_counts") or {}).items()}
     if request.every is not None:
@@ -237,7 +293,8 @@ def weights(tracker: Tracker, run: Any, checkpoint: str, named_by: Path | None
 def evaluate_run(source: str, tracking_uri: str | None = None, checkpoint: str = "last",
                  protocols: list[str] | None = None, episodes: EpisodeRequest | None = None,
                  work_dir: Path = Path(".bench"), device: str = "cpu",
-                 progress: bool = False) -> EvalResult:
+                 progress: bool = False, overrides: SettingOverrides | None = None
+                 ) -> EvalResult:
     """Evaluate a unit run's weights (see the module) and log a child run; returns it."""
     tracker = open_existing_store(tracking_uri)
     run, named_by = unit_run(tracker, source)
@@ -245,7 +302,7 @@ def evaluate_run(source: str, tracking_uri: str | None = None, checkpoint: str =
     tracker.fail_stale_runs(run.info.experiment_id)  # an eval a SIGKILL left RUNNING, say
     env = environment(record.environment)
     chosen = chosen_protocols(env, protocols, record)
-    settings = eval_settings(env, params, chosen, episodes or EpisodeRequest())
+    settings = eval_settings(env, params, chosen, episodes or EpisodeRequest(), overrides)
     with weights(tracker, run, checkpoint, named_by) as (path, described):
         agent = load_agent(record, path, device)
     data_config = env.data_config(unflatten(params, "data"))

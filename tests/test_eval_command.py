@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import shutil
 import sqlite3
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,7 +20,7 @@ from mlflow.tracking import MlflowClient
 from benchmark import cli
 from benchmark.claims import OWNER_TAG, machine
 from benchmark.errors import BenchError
-from benchmark.evaluate import EVAL_KIND, EVALUATED_RUN_TAG, EpisodeRequest
+from benchmark.evaluate import EVAL_KIND, EVALUATED_RUN_TAG, EpisodeRequest, SettingOverrides
 from benchmark.tracking import UNIT_KEY_TAG
 from tests.script_loader import load_script
 
@@ -165,6 +166,31 @@ def test_eval_on_chosen_protocols_and_counts(craft_unit, capsys):
 
 
 @pytest.mark.slow
+def test_eval_with_other_settings_logs_and_obeys_them(craft_unit, capsys):
+    """--set step_caps.4=3 greedy=true: the child runs 4-skills episodes of at most 3 steps
+    with argmax actions, and its params say so; the unit's own settings stay as they were."""
+    code, _, err = bench_eval(capsys, craft_unit, "--protocols", "4-skills", "--set",
+                              "step_caps.4=3", "greedy=true")
+    assert code == 0, err
+    child = max(child_runs(craft_unit), key=lambda run: run.info.start_time)
+    params = child.data.params
+    assert params["eval.step_caps.4"] == "3" and params["eval.greedy"] == "true"
+    assert params["eval.step_caps.16"] == craft_unit.client.get_run(
+        craft_unit.run_id).data.params["eval.step_caps.16"]
+    with tempfile.TemporaryDirectory() as folder:
+        episodes = craft_unit.episodes(child.info.run_id, Path(folder))
+    assert (episodes["step_cap"] == 3).all() and (episodes["length"] <= 3).all()
+
+
+def test_setting_overrides_read_toml_values_and_plain_words():
+    overrides = SettingOverrides.parse(["step_caps.16=1100", "greedy=true",
+                                        "criterion=ordered", "seed = 3"])
+    values = overrides.apply({"step_caps": {"16": 550, "4": 160}, "greedy": False})
+    assert values == {"step_caps": {"16": 1100, "4": 160}, "greedy": True,
+                      "criterion": "ordered", "seed": 3}
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize(("extra", "fragment"), [
     (("--protocols", "5-skills"), "unknown protocol '5-skills'"),
     (("--episodes", "0"), "--episodes = '0'; allowed: an integer in 1..100000 (limit "
@@ -179,6 +205,19 @@ def test_eval_on_chosen_protocols_and_counts(craft_unit, capsys):
     (("--protocols", "1,1", "--episodes", "4-skills=3"),
      "--episodes names protocol '4-skills', which is not evaluated here"),
     (("--checkpoint", "best"), "has no best.pt artifact"),
+    (("--set", "step_caps.16"), "--set 'step_caps.16': give KEY=VALUE"),
+    (("--set", ".16=5"), "--set '.16=5': give KEY=VALUE"),
+    (("--set", "step_caps.16=0"), "eval settings: step_caps.16 = 0; allowed: an integer in "
+                                  "1..100000 (limit MAX_EPISODE_STEPS)"),
+    (("--set", "step_caps=5"), "step_caps = 5; allowed: a table"),
+    (("--set", "colour=1"), "eval settings: unknown key 'colour'; allowed: episodes_scale"),
+    (("--set", "greedy.x=1"), "--set 'greedy.x': 'greedy' is not a table"),
+    (("--set", "criterion=fast"), "criterion = 'fast'; allowed: one of 'inclusion', 'ordered'"),
+    (("--set", "seed=-1"), "seed = -1; allowed: an integer in 0.."),
+    (("--set", "episode_counts.1,1=5"), "give episode counts with --episodes"),
+    (("--set", "greedy=true", "greedy=false"), "--set gives 'greedy' twice"),
+    (("--set", *[f"step_caps.{n}=9" for n in range(1, 102)]), "--set gives 101 settings; "
+                                                               "allowed: at most 100"),
     (("--checkpoint", "nowhere.pt"), "--checkpoint 'nowhere.pt': no such file"),
 ])
 def test_bad_input_is_one_line_and_creates_nothing(craft_unit, capsys, extra, fragment):
