@@ -35,7 +35,13 @@ from benchmark.tracking.layout import EPISODES_ARTIFACT
 from benchmark.tracking.store import quiet_downloads
 from reports import figures
 from reports.store import load_results, open_store
-from reports.tables import PROGRESS_COLUMNS, build_report, progress_rows, spec_for
+from reports.tables import (
+    PROGRESS_COLUMNS,
+    build_report,
+    progress_protocols,
+    progress_rows,
+    spec_for,
+)
 
 SAME_EPISODE = ["protocol", "episode", "references", "success"]
 """what an eval child's episode must share with the unit's for its progress to be the unit's"""
@@ -94,6 +100,21 @@ def missed_lines(table: pd.DataFrame, agents: list[str]) -> list[str]:
     return lines
 
 
+REACHED_SHOWN = (5, 8, 9, 10)
+"""the PROGRESS_THRESHOLDS shown in the reached table: 50, 80, 90 and 100 %"""
+
+
+def reached_lines(report) -> list[str]:
+    protocols = progress_protocols(report)
+    lines = ["| agent | " + " | ".join(protocols) + " |", "|" + "---|" * (len(protocols) + 1)]
+    for agent in report.agents:
+        cells = [report.progress.get((agent, protocol)) for protocol in protocols]
+        lines.append(f"| {agent} | " + " | ".join(
+            " / ".join(f"{100 * cell.reached[i]:.1f}" for i in REACHED_SHOWN) if cell else "-"
+            for cell in cells) + " |")
+    return lines
+
+
 def read_episodes(tracker, run_id: str, folder: Path) -> pd.DataFrame:
     with quiet_downloads():
         path = tracker.download_artifact(run_id, EPISODES_ARTIFACT, folder)
@@ -133,6 +154,9 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header),
              *("| " + " | ".join(row) + " |" for row in rows)]
+    lines += ["", "All episodes: % that matched at least 50 / 80 / 90 / 100 % of their "
+              "reference's events (the last is the success rate).", "",
+              *reached_lines(report)]
     lines += ["", "Events the failed episodes missed: % of an agent's failed episodes that "
               "missed at least one such event of their reference (protocols and seeds "
               "pooled), most missed first.", "", *missed_lines(missed_events(episodes), agents)]
