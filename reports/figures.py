@@ -205,7 +205,7 @@ def _curve_panels(curves: dict[str, pd.DataFrame], terms: list[str], agents: lis
     return figure
 
 
-def skill_progress(report: Report):
+def episode_progress(report: Report):
     """One panel per protocol whose episodes recorded their progress: the share of all
     episodes that matched at least each share of their reference's events, a line per agent
     (the right end is the success rate). None when no cell recorded it (runs stored before

@@ -48,7 +48,7 @@ REPORT_KIND = "report"
 MARKDOWN, LATEX, CELLS, AGGREGATES = "report.md", "table.tex", "cells.csv", "aggregates.csv"
 RECONSTRUCTION = "reconstruction.png"
 PLOTS = ("success-vs-skills.png", "success.png", "episode-length.png", "training-curves.png",
-         "separation-curves.png", "skill-progress.png")
+         "separation-curves.png", "episode-progress.png")
 # Every name a report may write: a new report removes those it does not write, so that no
 # figure of an older report stays beside the new tables.
 OUTPUTS = (MARKDOWN, LATEX, CELLS, AGGREGATES, *PLOTS, RECONSTRUCTION)
@@ -145,7 +145,7 @@ def _save_figures(report: Report, tracker: Tracker, results: SuiteResults,
                              figures.training_curves(curves, report.agents),
                              figures.separation_curves(split, report.agents,
                                                        separation_references(results)),
-                             figures.skill_progress(report)),
+                             figures.episode_progress(report)),
                      strict=True))
     names = []
     for name, figure in drawn.items():

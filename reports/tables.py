@@ -476,7 +476,7 @@ def to_markdown(report: Report) -> str:
                   "events matched % / the share that matched none % (failed episodes, seeds "
                   "pooled). An event is one count change of the reference (tree -1, sticks "
                   "+1); success matches them all, in any order. Low shares say an agent fails "
-                  "early in a task, high ones that it misses a part; skill-progress.png draws, "
+                  "early in a task, high ones that it misses a part; episode-progress.png draws, "
                   "per protocol, the share of all episodes that matched at least each share "
                   "of their events.", ""]
         lines += _markdown_table(progress_header, progress)

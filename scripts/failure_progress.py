@@ -11,7 +11,7 @@ and refuses otherwise.
 Writes DIR/progress.md: the table `bench report` prints for newer runs, and below it which
 of the reference's events the failed episodes missed (per event kind, the share of failed
 episodes that missed at least one; pooled over protocols and seeds), which says what part of
-the tasks stops the agents. And DIR/skill-progress.png. Used for docs/cpu-default.md's
+the tasks stops the agents. And DIR/episode-progress.png. Used for docs/cpu-default.md's
 failure modes of the committed scoreboard.
 """
 
@@ -161,8 +161,8 @@ def main(argv: list[str] | None = None) -> int:
               "missed at least one such event of their reference (protocols and seeds "
               "pooled), most missed first.", "", *missed_lines(missed_events(episodes), agents)]
     (args.out / "progress.md").write_text("\n".join(lines) + "\n")
-    figure = figures.skill_progress(report)
-    figure.savefig(args.out / "skill-progress.png", dpi=120)
+    figure = figures.episode_progress(report)
+    figure.savefig(args.out / "episode-progress.png", dpi=120)
     plt.close(figure)
     print("\n".join(lines))
     return 0

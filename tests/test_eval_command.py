@@ -319,7 +319,7 @@ def test_failure_progress_takes_the_progress_of_a_replaying_eval(tmp_path, migra
     row = (out / "progress.md").read_text().splitlines()[2].split(" | ")
     header = (out / "progress.md").read_text().splitlines()[0].split(" | ")
     assert row[header.index("4-skills")] == f"{100 * share:.1f} / {100 * none:.1f} ({len(failed)})"
-    assert (out / "skill-progress.png").stat().st_size > 0
+    assert (out / "episode-progress.png").stat().st_size > 0
     # A newer eval of other episode counts does not replay the unit: refused, not mixed in.
     assert bench_eval(capsys, unit, "--episodes", "1")[0] == 0
     assert script.main(arguments) == 2

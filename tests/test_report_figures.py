@@ -157,7 +157,7 @@ def test_failed_episodes_progress_is_counted_from_the_episodes():
     cells = cells_frame(report).set_index("protocol")
     assert cells.loc["4-skills", "failed_share_matched"] == pytest.approx(0.1875)
     assert np.isnan(cells.loc["1,1", "failed_none_matched"])
-    figure = figures.skill_progress(report)
+    figure = figures.episode_progress(report)
     line = figure.axes[0].get_lines()[0]
     plt.close(figure)
     assert list(line.get_xdata()) == pytest.approx([10 * k for k in range(11)])
@@ -165,5 +165,5 @@ def test_failed_episodes_progress_is_counted_from_the_episodes():
 
 
 def test_no_progress_figure_without_the_columns():
-    assert figures.skill_progress(golden_report()) is None
+    assert figures.episode_progress(golden_report()) is None
     assert "How far the failed" not in to_markdown(golden_report())
