@@ -336,3 +336,24 @@ def test_missed_events_are_counted_over_failed_episodes():
     assert table.loc["sticks+1", "share"] == pytest.approx(1 / 3)
     assert script.missed_lines(script.missed_events(episodes), ["a"])[2] == \
         "| a (3) | 66.7 | 33.3 |"
+
+
+@pytest.mark.slow
+def test_eval_table_sets_a_unit_beside_its_child_of_other_settings(craft_unit, capsys):
+    """scripts/eval_table.py: the unit's success and its matching eval child's, per protocol."""
+    code, _, err = bench_eval(capsys, craft_unit, "--protocols", "4-skills", "--set",
+                              "step_caps.4=7")
+    assert code == 0, err
+    child = max(child_runs(craft_unit), key=lambda run: run.info.start_time)
+    script = load_script("eval_table")
+    assert script.main([craft_unit.uri, "--suite", "sota", "--where",
+                        "eval.step_caps.4=7"]) == 0
+    out = capsys.readouterr().out
+    own = craft_unit.client.get_run(craft_unit.run_id).data.metrics
+    theirs = child.data.metrics
+    assert out.splitlines()[0] == "| agent (seeds) | 4-skills |"
+    expected = (f"{100 * own['eval/4-skills/success_rate']:.1f} -> "
+                f"{100 * theirs['eval/4-skills/success_rate']:.1f}")
+    assert out.splitlines()[2].startswith(f"| cpv-full (1) | {expected} (")
+    assert script.main([craft_unit.uri, "--suite", "sota", "--where",
+                        "eval.step_caps.4=8"]) == 2  # no child of that setting

@@ -1,0 +1,99 @@
+"""A suite's units against their `bench eval` children of other settings: success per protocol
+(mean over seeds) at the unit's own evaluation and at its newest FINISHED eval child whose
+params match every --where, with that child's mean episode length of successes.
+
+    bench eval RUN_ID --set step_caps.16=1100 ...       # for each unit run, then:
+    .venv/bin/python scripts/eval_table.py sqlite:///mlflow.db --suite sota \
+        --where eval.step_caps.16=1100
+
+Used for docs/cpu-default.md's step-cap measurement. Units without such a child are left out
+and counted on the last line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
+
+import pandas as pd
+
+from benchmark.evaluate import EVAL_KIND, EVALUATED_RUN_TAG
+from benchmark.evaluation import slug
+from benchmark.tracking.layout import eval_metric_key, experiment_name
+from benchmark.tracking.query import RunQuery
+
+PROTOCOLS = ("4-skills", "8-skills", "16-skills", "1,1", "2,2", "4,4")
+
+
+def matching_child(query: RunQuery, unit, where: dict[str, str]):
+    """The unit's newest FINISHED eval child whose params hold every ``where`` value."""
+    children = query.runs_tagged(unit.info.experiment_id, {
+        EVALUATED_RUN_TAG: unit.info.run_id, "skill_bench.kind": EVAL_KIND})
+    return next((child for child in children if child.info.status == "FINISHED"
+                 and all(child.data.params.get(k) == v for k, v in where.items())), None)
+
+
+def rows(tracking_uri: str, suite: str, where: dict[str, str]) -> tuple[pd.DataFrame, int]:
+    """One row per (unit, protocol): the unit's success %, the child's, the child's mean
+    length of successes; and the number of units without a matching child."""
+    query = RunQuery(tracking_uri)
+    experiment_id = query.find_experiment(experiment_name(suite))
+    if experiment_id is None:
+        raise SystemExit(f"error: no experiment {experiment_name(suite)!r} in {tracking_uri}")
+    table, missing = [], 0
+    for unit in query.finished_unit_runs(experiment_id):
+        child = matching_child(query, unit, where)
+        if child is None:
+            missing += 1
+            continue
+        for protocol in PROTOCOLS:
+            success = eval_metric_key(slug(protocol), "success_rate")
+            if success not in unit.data.metrics or success not in child.data.metrics:
+                continue
+            table.append({"agent": unit.data.tags["agent"], "seed": unit.data.tags["seed"],
+                          "protocol": protocol, "own": 100 * unit.data.metrics[success],
+                          "child": 100 * child.data.metrics[success],
+                          "child_length": child.data.metrics.get(
+                              eval_metric_key(slug(protocol), "episode_length"))})
+    return pd.DataFrame(table), missing
+
+
+def markdown(table: pd.DataFrame) -> list[str]:
+    """Per agent and protocol: own success -> the child's (its mean length), seeds."""
+    protocols = [p for p in PROTOCOLS if p in set(table["protocol"])]
+    lines = ["| agent (seeds) | " + " | ".join(protocols) + " |",
+             "|" + "---|" * (len(protocols) + 1)]
+    means = table.groupby(["agent", "protocol"], sort=False)[["own", "child", "child_length"]]
+    for agent, own in table.groupby("agent", sort=False):
+        cells = []
+        for protocol in protocols:
+            if (agent, protocol) not in means.groups:
+                cells.append("-")
+                continue
+            row = means.get_group((agent, protocol)).mean()
+            cells.append(f"{row['own']:.1f} -> {row['child']:.1f} ({row['child_length']:.0f})")
+        lines.append(f"| {agent} ({own['seed'].nunique()}) | " + " | ".join(cells) + " |")
+    return lines
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("tracking_uri")
+    parser.add_argument("--suite", required=True)
+    parser.add_argument("--where", nargs="+", required=True, metavar="PARAM=VALUE")
+    args = parser.parse_args(argv)
+    where = dict(item.partition("=")[::2] for item in args.where)
+    table, missing = rows(args.tracking_uri, args.suite, where)
+    if table.empty:
+        print(f"error: no unit has a finished eval child with {args.where}", file=sys.stderr)
+        return 2
+    print("\n".join(markdown(table)))
+    print(f"\nunits without a matching eval child: {missing}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
