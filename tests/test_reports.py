@@ -68,9 +68,11 @@ def test_report_from_a_smoke_suite(smoke_store, tmp_path):
     assert {"report.md", "table.tex", "cells.csv", "aggregates.csv", "success-vs-skills.png",
             "episode-length.png", "training-curves.png"} <= names
     assert "separation-curves.png" not in names  # no SKILL run: no split to draw
+    assert "episode-progress.png" in names  # the episodes recorded how far they got
     markdown = (out / "report.md").read_text()
     assert "| paper: CPV-FULL | - | 71.8 / 83.3 | 37.3 / 142.8 |" in markdown
     assert "(2 seeds, " in markdown
+    assert "## How far the failed episodes got" in markdown
     # The store holds two of sota's agents and seeds: the command says so, to rerun this table.
     assert ("- command: bench run --suite sota --preset smoke --agents cpv-naive,cpv-full "
             "--seeds 0,1\n") in markdown
