@@ -22,6 +22,7 @@ import pandas as pd
 
 from benchmark.evaluate import EVAL_KIND, EVALUATED_RUN_TAG
 from benchmark.evaluation import slug
+from benchmark.suites import has_definition, load_suite
 from benchmark.tracking.layout import eval_metric_key, experiment_name
 from benchmark.tracking.query import RunQuery
 
@@ -61,8 +62,12 @@ def rows(tracking_uri: str, suite: str, where: dict[str, str]) -> tuple[pd.DataF
     return pd.DataFrame(table), missing
 
 
-def markdown(table: pd.DataFrame) -> list[str]:
-    """Per agent and protocol: own success -> the child's (its mean length), seeds."""
+def markdown(table: pd.DataFrame, agent_order: list[str]) -> list[str]:
+    """Per agent (``agent_order`` first, then the rest by name) and protocol: own success ->
+    the child's (its mean length), seeds."""
+    rank = {agent: index for index, agent in enumerate(agent_order)}
+    table = table.sort_values("agent", key=lambda names: names.map(
+        lambda name: (rank.get(name, len(rank)), name)), kind="stable")
     protocols = [p for p in PROTOCOLS if p in set(table["protocol"])]
     lines = ["| agent (seeds) | " + " | ".join(protocols) + " |",
              "|" + "---|" * (len(protocols) + 1)]
@@ -90,7 +95,8 @@ def main(argv: list[str] | None = None) -> int:
     if table.empty:
         print(f"error: no unit has a finished eval child with {args.where}", file=sys.stderr)
         return 2
-    print("\n".join(markdown(table)))
+    order = list(load_suite(args.suite).agents) if has_definition(args.suite) else []
+    print("\n".join(markdown(table, order)))
     print(f"\nunits without a matching eval child: {missing}")
     return 0
 
