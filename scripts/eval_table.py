@@ -22,7 +22,7 @@ import pandas as pd
 
 from benchmark.evaluate import EVAL_KIND, EVALUATED_RUN_TAG
 from benchmark.evaluation import slug
-from benchmark.suites import has_definition, load_suite
+from benchmark.suites import has_definition, load_suite, suite_name
 from benchmark.tracking.layout import eval_metric_key, experiment_name
 from benchmark.tracking.query import RunQuery
 
@@ -41,9 +41,10 @@ def rows(tracking_uri: str, suite: str, where: dict[str, str]) -> tuple[pd.DataF
     """One row per (unit, protocol): the unit's success %, the child's, the child's mean
     length of successes; and the number of units without a matching child."""
     query = RunQuery(tracking_uri)
-    experiment_id = query.find_experiment(experiment_name(suite))
+    name = experiment_name(suite_name(suite))  # a suite file's runs are under its name
+    experiment_id = query.find_experiment(name)
     if experiment_id is None:
-        raise SystemExit(f"error: no experiment {experiment_name(suite)!r} in {tracking_uri}")
+        raise SystemExit(f"error: no experiment {name!r} in {tracking_uri}")
     table, missing = [], 0
     for unit in query.finished_unit_runs(experiment_id):
         child = matching_child(query, unit, where)
