@@ -32,6 +32,7 @@ from benchmark.errors import BenchError
 from benchmark.runner import environment, git_commit
 from benchmark.storage import scratch_directory
 from benchmark.tracking import UNIT_KEY_TAG, Tracker, flatten, open_existing_store
+from benchmark.tracking.layout import KIND_TAG
 from benchmark.tracking.store import quiet_downloads
 from benchmark.validation import BEST_ARTIFACT
 
@@ -339,7 +340,7 @@ def _log_child(tracker: Tracker, env: Any, evaluation: Evaluation) -> str:
     tags = run.data.tags
     child_tags = {key: tags[key] for key in ("agent", "seed", "suite", "preset", "environment",
                                              "env_version", "device") if key in tags}
-    child_tags.update({"skill_bench.kind": EVAL_KIND, EVALUATED_RUN_TAG: run.info.run_id,
+    child_tags.update({KIND_TAG: EVAL_KIND, EVALUATED_RUN_TAG: run.info.run_id,
                        "git_commit": git_commit()})
     name = f"eval-{record.agent}-seed{record.seed}"
     with tracker.run(run.info.experiment_id, name, child_tags, parent_id=run.info.run_id
@@ -360,6 +361,14 @@ def _log_child(tracker: Tracker, env: Any, evaluation: Evaluation) -> str:
                 path, index=False)
             tracker.log_artifact(child, path)
     return child
+
+
+def finished_eval_children(query: Any, run: Any) -> list:
+    """The FINISHED `bench eval` children of the unit ``run`` (newest first): what a reader
+    of other evaluations of a unit starts from."""
+    children = query.runs_tagged(run.info.experiment_id, {
+        EVALUATED_RUN_TAG: run.info.run_id, KIND_TAG: EVAL_KIND})
+    return [child for child in children if child.info.status == "FINISHED"]
 
 
 def summary_lines(result: EvalResult) -> list[str]:

@@ -143,7 +143,9 @@ def _latest_per_unit(runs: list, preset: str, key_sets: list[set[str]] | None = 
 
 
 
-def _read_episodes(tracker: Tracker, run, scratch: Path) -> pd.DataFrame:
+def read_episodes(tracker: Tracker, run, scratch: Path) -> pd.DataFrame:
+    """The run's episodes.csv (downloaded into ``scratch``), checked, with its agent and
+    seed."""
     run_id = run.info.run_id
     try:
         path = tracker.download_artifact(run_id, EPISODES_ARTIFACT, scratch / run_id)
@@ -202,6 +204,14 @@ def _run_row(run) -> dict:
             **{column: metrics.get(key, float("nan")) for column, key in METRIC_COLUMNS.items()}}
 
 
+def suite_agents(suite: str) -> list[str]:
+    """The suite's agents in its own order (a report's rows) where it is built in or given as
+    a file; empty for a suite known only from its runs."""
+    from benchmark.suites import has_definition, load_suite
+
+    return list(load_suite(suite).agents) if has_definition(suite) else []
+
+
 def load_results(tracker: Tracker, suite: str, preset: str | None = None,
                  agent_order: list[str] | None = None, progress: bool = True) -> SuiteResults:
     """The suite's results at ``preset`` (default: the preset of its newest finished run);
@@ -229,7 +239,7 @@ def load_results(tracker: Tracker, suite: str, preset: str | None = None,
     picked.sort(key=lambda run: (order.get(run.data.tags["agent"], len(order)),
                                  run.data.tags["agent"], int(run.data.tags["seed"])))
     with scratch_directory() as scratch, quiet_downloads():
-        tables = [_read_episodes(tracker, run, Path(scratch))
+        tables = [read_episodes(tracker, run, Path(scratch))
                   for run in tqdm(picked, desc="episode tables", disable=not progress)]
     parent_ids = dict.fromkeys(run.data.tags.get(PARENT_TAG) for run in picked)
     parents = [tracker.get_run(run_id) for run_id in parent_ids if run_id]

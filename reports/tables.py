@@ -417,7 +417,8 @@ def _progress_text(cell: EpisodeProgress | None) -> str:
             f"({cell.failed})")
 
 
-def _markdown_table(header: list[str], rows: list[list[str]]) -> list[str]:
+def markdown_table(header: list[str], rows: list[list[str]]) -> list[str]:
+    """A Markdown table's lines: the header, its rule, a line per row."""
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     return lines + ["| " + " | ".join(row) + " |" for row in rows]
 
@@ -437,7 +438,7 @@ def to_markdown(report: Report) -> str:
         "the last of training. Imitation accuracy: mean over seeds [bootstrap over seeds].", ""]
     if spec.note:
         lines += [spec.note, ""]
-    lines += _markdown_table(*table_rows(report))
+    lines += markdown_table(*table_rows(report))
     notes = beyond_paper_notes(report)
     if notes:
         lines += ["", *notes]
@@ -445,12 +446,12 @@ def to_markdown(report: Report) -> str:
               "IQM and optimality gap of per-seed success rates over the protocols "
               f"{', '.join(report.protocols)}, with stratified-bootstrap intervals (seeds "
               "redrawn within each protocol). Times are means over seeds.", ""]
-    lines += _markdown_table(*aggregate_rows(report))
+    lines += markdown_table(*aggregate_rows(report))
     if report.improvements:
         lines += ["", "## Probability of improvement", "",
                   "P(X > Y): the chance that a seed of X beats a seed of Y on a protocol drawn "
                   "at random (ties count half), with a stratified-bootstrap interval.", ""]
-        lines += _markdown_table(*improvement_rows(report))
+        lines += markdown_table(*improvement_rows(report))
     analysis_header, analysis_rows = disentanglement_rows(report)
     if analysis_rows:
         lines += ["", "## Disentanglement", "",
@@ -461,14 +462,14 @@ def to_markdown(report: Report) -> str:
                   "the skill part. The ceiling: the same probes and decoders on a hand-built, "
                   "perfectly split encoder of the same frames (the largest ratio this analysis "
                   "can show). Mean over seeds [bootstrap over seeds].", ""]
-        lines += _markdown_table(analysis_header, analysis_rows)
+        lines += markdown_table(analysis_header, analysis_rows)
     separation_header, separation = separation_rows(report)
     if separation:
         lines += ["", "The same runs: the probes without per-dimension standardisation, and "
                   "the partner distances at the last logged train step (a part's distance "
                   "to the partner over its distance to a random sample, 32 samples: 1 is no "
                   "closer than a stranger; a split has each part near its own partner).", ""]
-        lines += _markdown_table(separation_header, separation)
+        lines += markdown_table(separation_header, separation)
     progress_header, progress = progress_rows(report)
     if progress:
         lines += ["", "## How far the failed episodes got", "",
@@ -479,7 +480,7 @@ def to_markdown(report: Report) -> str:
                   "early in a task, high ones that it misses a part; episode-progress.png draws, "
                   "per protocol, the share of all episodes that matched at least each share "
                   "of their events.", ""]
-        lines += _markdown_table(progress_header, progress)
+        lines += markdown_table(progress_header, progress)
     if report.provenance:
         lines += ["", "## Provenance", ""]
         lines += [f"- {key}: {value}" for key, value in report.provenance.items()]

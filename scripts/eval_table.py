@@ -20,21 +20,21 @@ os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
 
 import pandas as pd
 
-from benchmark.evaluate import EVAL_KIND, EVALUATED_RUN_TAG
+from benchmark.evaluate import finished_eval_children
 from benchmark.evaluation import slug
-from benchmark.suites import has_definition, load_suite, suite_name
+from benchmark.suites import suite_name
 from benchmark.tracking.layout import eval_metric_key, experiment_name
 from benchmark.tracking.query import RunQuery
+from reports.store import suite_agents
+from reports.tables import markdown_table
 
 PROTOCOLS = ("4-skills", "8-skills", "16-skills", "1,1", "2,2", "4,4")
 
 
 def matching_child(query: RunQuery, unit, where: dict[str, str]):
     """The unit's newest FINISHED eval child whose params hold every ``where`` value."""
-    children = query.runs_tagged(unit.info.experiment_id, {
-        EVALUATED_RUN_TAG: unit.info.run_id, "skill_bench.kind": EVAL_KIND})
-    return next((child for child in children if child.info.status == "FINISHED"
-                 and all(child.data.params.get(k) == v for k, v in where.items())), None)
+    return next((child for child in finished_eval_children(query, unit)
+                 if all(child.data.params.get(k) == v for k, v in where.items())), None)
 
 
 def rows(tracking_uri: str, suite: str, where: dict[str, str]) -> tuple[pd.DataFrame, int]:
@@ -70,8 +70,7 @@ def markdown(table: pd.DataFrame, agent_order: list[str]) -> list[str]:
     table = table.sort_values("agent", key=lambda names: names.map(
         lambda name: (rank.get(name, len(rank)), name)), kind="stable")
     protocols = [p for p in PROTOCOLS if p in set(table["protocol"])]
-    lines = ["| agent (seeds) | " + " | ".join(protocols) + " |",
-             "|" + "---|" * (len(protocols) + 1)]
+    rows = []
     means = table.groupby(["agent", "protocol"], sort=False)[["own", "child", "child_length"]]
     for agent, own in table.groupby("agent", sort=False):
         cells = []
@@ -81,8 +80,8 @@ def markdown(table: pd.DataFrame, agent_order: list[str]) -> list[str]:
                 continue
             row = means.get_group((agent, protocol)).mean()
             cells.append(f"{row['own']:.1f} -> {row['child']:.1f} ({row['child_length']:.0f})")
-        lines.append(f"| {agent} ({own['seed'].nunique()}) | " + " | ".join(cells) + " |")
-    return lines
+        rows.append([f"{agent} ({own['seed'].nunique()})", *cells])
+    return markdown_table(["agent (seeds)", *protocols], rows)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -96,8 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     if table.empty:
         print(f"error: no unit has a finished eval child with {args.where}", file=sys.stderr)
         return 2
-    order = list(load_suite(args.suite).agents) if has_definition(args.suite) else []
-    print("\n".join(markdown(table, order)))
+    print("\n".join(markdown(table, suite_agents(args.suite))))
     print(f"\nunits without a matching eval child: {missing}")
     return 0
 

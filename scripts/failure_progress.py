@@ -29,15 +29,14 @@ import matplotlib.pyplot as plt
 import pandas as pd
 
 from benchmark.errors import BenchError
-from benchmark.evaluate import EVAL_KIND, EVALUATED_RUN_TAG
-from benchmark.suites import has_definition, load_suite
-from benchmark.tracking.layout import EPISODES_ARTIFACT
+from benchmark.evaluate import finished_eval_children
 from benchmark.tracking.store import quiet_downloads
 from reports import figures
-from reports.store import load_results, open_store
+from reports.store import load_results, open_store, read_episodes, suite_agents
 from reports.tables import (
     PROGRESS_COLUMNS,
     build_report,
+    markdown_table,
     progress_protocols,
     progress_rows,
     spec_for,
@@ -49,21 +48,18 @@ SAME_EPISODE = ["protocol", "episode", "references", "success"]
 
 def replayed_episodes(tracker, run, folder: Path) -> pd.DataFrame:
     """The unit run's episodes with the progress columns of its newest eval child."""
-    own = read_episodes(tracker, run.info.run_id, folder / "own")
-    children = tracker.runs_tagged(run.info.experiment_id, {
-        EVALUATED_RUN_TAG: run.info.run_id, "skill_bench.kind": EVAL_KIND})
-    for child in children:
-        if child.info.status != "FINISHED":
-            continue
-        replay = read_episodes(tracker, child.info.run_id, folder / child.info.run_id)
-        if not {*PROGRESS_COLUMNS, MISSED} <= set(replay):
-            continue
-        if not own[SAME_EPISODE].equals(replay[SAME_EPISODE]):
-            raise BenchError(f"eval run {child.info.run_id} of {run.info.run_name} did not "
-                             "replay its episodes (protocols, counts or threads differ)")
-        # A unit newer than the columns has its own: the replay's are the same numbers.
-        columns = [*PROGRESS_COLUMNS, MISSED]
-        return own.drop(columns=columns, errors="ignore").join(replay[columns])
+    with quiet_downloads():
+        own = read_episodes(tracker, run, folder / "own")
+        for child in finished_eval_children(tracker, run):
+            replay = read_episodes(tracker, child, folder / child.info.run_id)
+            if not {*PROGRESS_COLUMNS, MISSED} <= set(replay):
+                continue
+            if not own[SAME_EPISODE].equals(replay[SAME_EPISODE]):
+                raise BenchError(f"eval run {child.info.run_id} of {run.info.run_name} did "
+                                 "not replay its episodes (protocols, counts or threads differ)")
+            # A unit newer than the columns has its own: the replay's are the same numbers.
+            columns = [*PROGRESS_COLUMNS, MISSED]
+            return own.drop(columns=columns, errors="ignore").join(replay[columns])
     raise BenchError(f"unit run {run.info.run_name} ({run.info.run_id}) has no finished "
                      f"`bench eval` child with progress columns; run bench eval "
                      f"{run.info.run_id} --threads 1")
@@ -88,16 +84,15 @@ def missed_events(episodes: pd.DataFrame) -> pd.DataFrame:
 def missed_lines(table: pd.DataFrame, agents: list[str]) -> list[str]:
     events = sorted(set(table["event"]), key=lambda name: -table[table["event"] == name]
                     ["share"].mean())
-    lines = ["| agent (failed episodes) | " + " | ".join(events) + " |",
-             "|" + "---|" * (len(events) + 1)]
+    rows = []
     for agent in agents:
         own = table[table["agent"] == agent].set_index("event")
         if own.empty:
             continue
         cells = [f"{100 * own.loc[name, 'share']:.1f}" if name in own.index else "0.0"
                  for name in events]
-        lines.append(f"| {agent} ({own['failed'].iloc[0]}) | " + " | ".join(cells) + " |")
-    return lines
+        rows.append([f"{agent} ({own['failed'].iloc[0]})", *cells])
+    return markdown_table(["agent (failed episodes)", *events], rows)
 
 
 REACHED_SHOWN = (5, 8, 9, 10)
@@ -106,27 +101,11 @@ REACHED_SHOWN = (5, 8, 9, 10)
 
 def reached_lines(report) -> list[str]:
     protocols = progress_protocols(report)
-    lines = ["| agent | " + " | ".join(protocols) + " |", "|" + "---|" * (len(protocols) + 1)]
-    for agent in report.agents:
-        cells = [report.progress.get((agent, protocol)) for protocol in protocols]
-        lines.append(f"| {agent} | " + " | ".join(
-            " / ".join(f"{100 * cell.reached[i]:.1f}" for i in REACHED_SHOWN) if cell else "-"
-            for cell in cells) + " |")
-    return lines
-
-
-def read_episodes(tracker, run_id: str, folder: Path) -> pd.DataFrame:
-    with quiet_downloads():
-        path = tracker.download_artifact(run_id, EPISODES_ARTIFACT, folder)
-    table = pd.read_csv(path, dtype={"protocol": str, "references": str,
-                                            "skills": str, MISSED: str})
-    table["success"] = table["success"].astype(str).str.lower().isin(("true", "1"))
-    return table
-
-
-def suite_agents(suite: str) -> list[str]:
-    """The suite's agents in its own order (the report's rows), where it is defined here."""
-    return list(load_suite(suite).agents) if has_definition(suite) else []
+    rows = [[agent, *(" / ".join(f"{100 * cell.reached[i]:.1f}" for i in REACHED_SHOWN)
+                      if cell else "-"
+                      for cell in (report.progress.get((agent, p)) for p in protocols))]
+            for agent in report.agents]
+    return markdown_table(["agent", *protocols], rows)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -141,7 +120,6 @@ def main(argv: list[str] | None = None) -> int:
                                agent_order=suite_agents(args.suite))
         with tempfile.TemporaryDirectory() as scratch:
             tables = [replayed_episodes(tracker, run, Path(scratch) / run.info.run_id)
-                      .assign(agent=run.data.tags["agent"], seed=int(run.data.tags["seed"]))
                       for run in results.runs]
     except BenchError as error:
         print(f"error: {error}", file=sys.stderr)
@@ -150,10 +128,8 @@ def main(argv: list[str] | None = None) -> int:
     episodes = pd.concat(tables, ignore_index=True)
     report = build_report(spec_for(results.suite), results.preset, episodes,
                           results.runs_table, agents)
-    header, rows = progress_rows(report)
     args.out.mkdir(parents=True, exist_ok=True)
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header),
-             *("| " + " | ".join(row) + " |" for row in rows)]
+    lines = markdown_table(*progress_rows(report))
     lines += ["", "All episodes: % that matched at least 50 / 80 / 90 / 100 % of their "
               "reference's events (the last is the success rate).", "",
               *reached_lines(report)]
