@@ -82,8 +82,10 @@ def missed_events(episodes: pd.DataFrame) -> pd.DataFrame:
 
 
 def missed_lines(table: pd.DataFrame, agents: list[str]) -> list[str]:
-    events = sorted(set(table["event"]), key=lambda name: -table[table["event"] == name]
-                    ["share"].mean())
+    # Most missed first; ties by name, so that the order does not follow set iteration
+    # (which string hashing changes from one process to the next).
+    events = sorted(set(table["event"]), key=lambda name: (
+        -table[table["event"] == name]["share"].mean(), name))
     rows = []
     for agent in agents:
         own = table[table["agent"] == agent].set_index("event")
