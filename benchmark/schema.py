@@ -157,6 +157,7 @@ class Table(BaseModel):
 TRAIN = {  # [train]: benchmark.training.TrainSettings
     "steps": Steps, "batch_size": BatchSize, "checkpoint_every": Steps, "log_every": Steps,
     "seed": Seed, "lr_schedule": Literal[LR_SCHEDULES], "precision": Literal[PRECISIONS],
+    "warmup_steps": integer(0, limits.MAX_TRAIN_STEPS, "MAX_TRAIN_STEPS"),
     "acceleration": Literal[ACCELERATIONS],
     "validate_every": integer(0, limits.MAX_TRAIN_STEPS, "MAX_TRAIN_STEPS"),
     "validation_episodes": Episodes, "eval_checkpoint": Literal["last", "best"],
@@ -241,6 +242,13 @@ def best_needs_validation(table: Any) -> None:
     if table.eval_checkpoint == "best" and not table.validate_every:
         raise ValueError("eval_checkpoint 'best' needs validation during training "
                          "(validate_every > 0)")
+
+
+def warmup_within_steps(table: Any) -> None:
+    """[train]: a warm-up longer than the training would never reach the configured rate."""
+    if table.warmup_steps >= table.steps:
+        raise ValueError(f"warmup_steps {table.warmup_steps} must be below steps "
+                         f"{table.steps}")
 
 
 def held_out_below_demonstrations(table: Any) -> None:

@@ -45,6 +45,10 @@ class TrainSettings(schema.Settings):
     lr_schedule: str = "constant"
     """'constant': the agent's learning rate throughout; 'cosine': decayed along a half cosine
     to 0 at ``steps`` (a fixed short budget ends on small, low-noise updates)"""
+    warmup_steps: int = 0
+    """steps over which the rate rises linearly to the schedule's (step s trains at (s + 1) /
+    warmup_steps of it); 0: none. A warm-up is meant to let early updates be large without
+    upsetting the freshly initialised network"""
 
     precision: str = "auto"
     """'float32', 'bfloat16' (each train step under torch.autocast in bfloat16; weights and
@@ -73,7 +77,7 @@ class TrainSettings(schema.Settings):
     # What each field may hold and the rule between eval_checkpoint and validate_every:
     # benchmark.schema's [train] table, checked whenever settings are made (schema.Settings).
     table_bounds = schema.TRAIN
-    table_rules = (schema.best_needs_validation,)
+    table_rules = (schema.best_needs_validation, schema.warmup_within_steps)
     label = "train settings"
 
 
@@ -145,10 +149,14 @@ def step_in_precision(agent: Agent, batch: dict[str, torch.Tensor],
         return agent.train_step(batch)
 
 
-def learning_rate_factor(schedule: str, step: int, steps: int) -> float:
+def learning_rate_factor(schedule: str, step: int, steps: int, warmup_steps: int = 0) -> float:
     """The rate of ``step`` as a factor of the agent's configured rate, from the step alone (so
-    a resumed run repeats an uninterrupted one)."""
-    return 1.0 if schedule == "constant" else 0.5 * (1.0 + math.cos(math.pi * step / steps))
+    a resumed run repeats an uninterrupted one): the schedule's factor, times the linear
+    warm-up's during the first ``warmup_steps`` steps."""
+    factor = 1.0 if schedule == "constant" else 0.5 * (1.0 + math.cos(math.pi * step / steps))
+    if step < warmup_steps:
+        factor *= (step + 1) / warmup_steps
+    return factor
 
 
 def step_rng(seed: int, step: int) -> np.random.Generator:
@@ -251,7 +259,8 @@ def train(agent: Agent, sampler: BatchSampler, settings: TrainSettings,
         for step in range(start_step, end_step):
             rng = step_rng(settings.seed, step)
             agent.scale_learning_rate(learning_rate_factor(settings.lr_schedule, step,
-                                                           settings.steps))
+                                                           settings.steps,
+                                                           settings.warmup_steps))
             metrics = step_in_precision(agent, sampler.batch(rng, settings.batch_size),
                                         precision)
             window_samples += settings.batch_size

@@ -49,6 +49,10 @@ def continued_checkpoint(tracking_uri: str, run_id: str, suite_path: str, seed: 
     if {params.get("train.lr_schedule"), settings.lr_schedule} != {"constant"}:
         raise BenchError("both units need lr_schedule 'constant': another schedule makes the "
                          "first steps depend on the budget")
+    if int(params.get("train.warmup_steps", "0")) != settings.warmup_steps:
+        raise BenchError(f"the run warmed up over {params.get('train.warmup_steps', '0')} "
+                         f"steps, the suite's preset over {settings.warmup_steps}: the first "
+                         "steps would differ")
     if not done < settings.steps:
         raise BenchError(f"the run trained {done} steps; the suite's preset asks for "
                          f"{settings.steps}: nothing to continue")

@@ -644,6 +644,11 @@ MORE_CASES: dict[str, tuple[Callable[[Place], list[str]], tuple[str, ...]]] = {
                                  ("train.batch_size = {'a': 1}", "MAX_BATCH_SIZE")),
     "train-lr-schedule-a-number": (suite_preset(TINY + TRAIN + "lr_schedule = 3\n"),
                                    ("train.lr_schedule = 3", "'cosine'")),
+    "train-warmup-as-long-as-training": (
+        suite_preset(TINY + TRAIN + "steps = 40\nwarmup_steps = 40\n"),
+        ("warmup_steps 40 must be below steps 40",)),
+    "train-warmup-a-fraction": (suite_preset(TINY + TRAIN + "warmup_steps = 0.1\n"),
+                                ("train.warmup_steps = 0.1", "an integer")),
     "train-checkpoint-every-a-boolean": (suite_preset(TINY + TRAIN + "checkpoint_every = true\n"),
                                          ("train.checkpoint_every = True", "an integer")),
     # preset [dataset] values: types, ranges and the limits of benchmark/limits.py

@@ -18,13 +18,15 @@ from tests.tiny_suites import tiny_suite
 pytestmark = pytest.mark.usefixtures("torch_one_thread", "isolated_mlflow")
 
 
-def suite_file(folder: Path, steps: int, schedule: str = "constant", more: str = "") -> Path:
+def suite_file(folder: Path, steps: int, schedule: str = "constant", more: str = "",
+               warmup: int = 0) -> Path:
     """cpv-full, seed 0, at the smoke preset's sizes and ``steps`` steps; ``more``: further
     tables of the suite file."""
-    path = folder / f"steps{steps}-{schedule}{len(more)}.toml"
+    path = folder / f"steps{steps}-{schedule}{len(more)}-{warmup}.toml"
     path.write_text(tiny_suite(f"longer{steps}{schedule}", "cpv-full",
                                f"steps = {steps}\nbatch_size = 32\ncheckpoint_every = 5\n"
-                               f'log_every = 5\nlr_schedule = "{schedule}"\n', more))
+                               f'log_every = 5\nlr_schedule = "{schedule}"\n'
+                               f"warmup_steps = {warmup}\n", more))
     return path
 
 
@@ -76,6 +78,8 @@ def test_a_continued_unit_ends_where_an_uninterrupted_one_does(tmp_path, migrate
             (["--seed", "0", "--suite", str(short)], "nothing to continue"),
             (["--seed", "0", "--suite", str(suite_file(tmp_path, 20, "cosine"))],
              "lr_schedule 'constant'"),
+            (["--seed", "0", "--suite", str(suite_file(tmp_path, 20, warmup=5))],
+             "warmed up over 0 steps, the suite's preset over 5"),
             (["--seed", "0", "--suite", str(suite_file(tmp_path, 20, more=wider))],
              "differs in hidden_dim")):
         before = sorted((work / "checkpoints").iterdir())

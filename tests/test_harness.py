@@ -15,7 +15,7 @@ import json
 import math
 import re
 import shutil
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from itertools import product
 from pathlib import Path
 
@@ -49,7 +49,7 @@ from benchmark.protocols import (
 )
 from benchmark.suites import load_preset, load_suite
 from benchmark.tracking import UNIT_KEY_TAG
-from benchmark.training import TrainSettings, train
+from benchmark.training import TrainSettings, learning_rate_factor, train
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread", "isolated_mlflow")
 
@@ -341,12 +341,25 @@ def test_summary_after_force_counts_each_seed_once(reruns):
 
 
 # 3. Exact resume ----------------------------------------------------------------------------------
-@pytest.mark.parametrize("schedule", schema.LR_SCHEDULES)
+def test_a_warm_up_rises_linearly_to_the_schedule_and_then_leaves_it_alone():
+    constant = [learning_rate_factor("constant", step, 10, 4) for step in range(10)]
+    assert constant == [0.25, 0.5, 0.75, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]
+    cosine = [learning_rate_factor("cosine", step, 10) for step in range(10)]
+    warmed = [learning_rate_factor("cosine", step, 10, 4) for step in range(10)]
+    expected = [rate * warm for rate, warm in zip(cosine, constant, strict=True)]
+    assert warmed == pytest.approx(expected)
+    assert warmed[4:] == cosine[4:]
+    assert [learning_rate_factor("constant", step, 10, 0) for step in range(10)] == [1.0] * 10
+
+
+# A warm-up of 15 steps is still rising when the first call stops at step 10.
+@pytest.mark.parametrize("schedule, warmup", [*((name, 0) for name in schema.LR_SCHEDULES),
+                                               ("constant", 15)])
 @pytest.mark.slow
-def test_interrupted_training_resumes_exactly(schedule, dataset, tmp_path):
+def test_interrupted_training_resumes_exactly(schedule, warmup, dataset, tmp_path):
     sampler = BatchSampler(dataset, "train", "symbolic")
     settings = TrainSettings(steps=20, batch_size=32, checkpoint_every=5, log_every=5, seed=3,
-                             lr_schedule=schedule)
+                             lr_schedule=schedule, warmup_steps=warmup)
 
     whole_log: list[tuple[int, float]] = []
     whole = new_agent(seed=3)
@@ -368,6 +381,11 @@ def test_interrupted_training_resumes_exactly(schedule, dataset, tmp_path):
     assert resumed_log == whole_log[-2:]
     assert_same_state(resumed.state_dict(), whole.state_dict())
     assert load_checkpoint(new_agent(seed=3), checkpoint)["step"] == 20
+    if warmup:  # and the warm-up reached the optimiser: without it the run ends elsewhere
+        cold = new_agent(seed=3)
+        train(cold, sampler, replace(settings, warmup_steps=0),
+              tmp_path / "cold.pt", progress=False)
+        assert not model_tensors_equal(cold, whole)
 
     settings_eval = EvalSettings(episodes_scale=0.1, greedy=False, seed=5)
     for name in ("4-skills", "2,2"):

@@ -32,6 +32,10 @@ SETTINGS = (TrainSettings, EvalSettings, NavEvalSettings, DatasetConfig, NavData
      "train settings: acceleration = 'fast'; allowed: one of 'plain', 'channels-last'"),
     (TrainSettings, {"batch_size": 2.5}, "train settings: batch_size = 2.5; allowed: an "
      "integer in 1..16384 (limit MAX_BATCH_SIZE)"),
+    (TrainSettings, {"steps": 100, "warmup_steps": 100},
+     "train settings: warmup_steps 100 must be below steps 100"),
+    (TrainSettings, {"warmup_steps": -1}, "train settings: warmup_steps = -1; allowed: an "
+     "integer in 0..10000000 (limit MAX_TRAIN_STEPS)"),
     (TrainSettings, {"eval_checkpoint": "best"}, "train settings: eval_checkpoint 'best' "
      "needs validation during training (validate_every > 0)"),
     (EvalSettings, {"episodes_scale": 0.0}, "eval settings: episodes_scale = 0.0; allowed: a "
