@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import os
 import platform
+import shlex
 import shutil
 from collections.abc import Callable
 from datetime import UTC, datetime
@@ -69,7 +70,7 @@ def _duration(seconds: float) -> str:
 
 def rerun_command(results: SuiteResults, definition: Suite | None) -> str:
     """The `bench run` line that trains the reported units again: the suite and preset, and
-    the agents, seeds, observation and device where the runs' are not those of the suite's
+    the agents, seeds, observation, device and map set where the runs' are not those of the suite's
     ``definition`` (a run of some seeds, a command-line override, or a suite file changed
     since), so that rerunning it gives the same table."""
     command = f"bench run --suite {results.suite} --preset {results.preset}"
@@ -81,18 +82,19 @@ def rerun_command(results: SuiteResults, definition: Suite | None) -> str:
     if definition is None or set(seeds) != set(definition.seeds):
         command += f" --seeds {','.join(map(str, seeds))}"
     defaults = _preset_defaults(definition, results.preset)
-    for flag in ("observation", "device"):
+    for column in ("observation", "device", "map_set"):
         # One value for all runs is one flag; runs that differ need more than one command,
         # and the provenance's device and runs lines show them.
-        used = set(runs[flag]) - {""}
-        if len(used) == 1 and used != {defaults.get(flag)}:
-            command += f" --{flag} {used.pop()}"
+        used = set(runs[column]) - {""}
+        if len(used) == 1 and used != {defaults.get(column)}:
+            command += f" --{column.replace('_', '-')} {shlex.quote(used.pop())}"
     return command
 
 
 def _preset_defaults(definition: Suite | None, preset: str) -> dict[str, str]:
-    """The observation and device a run of ``definition`` at ``preset`` gets without flags;
-    empty where that cannot be known (no definition, or a preset since removed)."""
+    """The observation, device and map set a run of ``definition`` at ``preset`` gets without
+    flags; empty where that cannot be known (no definition, or a preset since removed)."""
+    from benchmark.environments import get_environment
     from benchmark.suites import preset_for
 
     if definition is None:
@@ -101,7 +103,11 @@ def _preset_defaults(definition: Suite | None, preset: str) -> dict[str, str]:
         chosen = preset_for(definition, preset)
     except BenchError:
         return {}
-    return {"observation": chosen.observation, "device": chosen.device}
+    # The map set as the runs' param names it: the preset's eval settings' (navigation's
+    # default folder where the preset names none; no key where the environment reads none).
+    evaluation = get_environment(definition.environment).eval_settings(chosen.eval).to_dict()
+    return {"observation": chosen.observation, "device": chosen.device,
+            "map_set": evaluation.get("map_set")}
 
 
 def provenance(results: SuiteResults, definition: Suite | None) -> dict[str, str]:

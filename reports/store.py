@@ -98,6 +98,8 @@ def current_key_sets(suite: str, preset: str, runs: list) -> list[set[str]] | No
             agents.append(name)
     seeds = sorted({*definition.seeds, *(int(run.data.tags["seed"]) for run in runs)})
     units = plan_units(definition, agents, seeds)
+    map_sets = [value for value in dict.fromkeys(run.data.params.get(MAP_SET_PARAM)
+                                                 for run in runs) if value]
     key_sets = []
     for observation in dict.fromkeys((None, *OBSERVATIONS)):
         try:
@@ -105,10 +107,29 @@ def current_key_sets(suite: str, preset: str, runs: list) -> list[set[str]] | No
         except BenchError:  # a preset since removed: no current config to compare with
             return None
         digest = env.data_config(chosen.dataset).digest()
-        keys = {unit.key(definition, chosen, digest) for unit in units}
-        if keys not in key_sets:
-            key_sets.append(keys)
+        for variant in _map_set_variants(env, chosen, map_sets):
+            keys = {unit.key(definition, variant, digest) for unit in units}
+            if keys not in key_sets:
+                key_sets.append(keys)
     return key_sets
+
+
+MAP_SET_PARAM = "eval.map_set"
+"""the param of the map set a unit was evaluated on (navigation; `bench run --map-set`)"""
+
+
+def _map_set_variants(env, preset, map_sets: list[str]) -> list:
+    """``preset``, and for each of ``map_sets`` that it does not read already, the preset
+    evaluating on it, as `bench run --map-set` makes it: a run on another map set has that
+    map set in its unit key."""
+    import dataclasses
+
+    variants = [preset]
+    for map_set in map_sets:
+        table = env.with_map_set(preset.eval, Path(map_set))
+        if table is not None and table != preset.eval:
+            variants.append(dataclasses.replace(preset, eval=table))
+    return variants
 
 
 def _newest_key_set(runs: list) -> set[str]:
@@ -201,6 +222,7 @@ def _run_row(run) -> dict:
             "device": run.data.tags.get("device", ""),
             "precision": run.data.tags.get("precision", ""),
             "observation": run.data.params.get("observation", ""),
+            "map_set": run.data.params.get(MAP_SET_PARAM, ""),
             **{column: metrics.get(key, float("nan")) for column, key in METRIC_COLUMNS.items()}}
 
 

@@ -97,6 +97,31 @@ def test_nav_suite_smoke_end_to_end(tmp_path, tracking_uri, monkeypatch, capsys,
     assert code == 0 and len(client.search_runs([experiment.experiment_id])) == len(runs)
 
 
+@pytest.mark.slow
+def test_a_run_on_another_map_set_is_reported_with_its_map_set(tmp_path, tracking_uri,
+                                                              monkeypatch, capsys,
+                                                              torch_one_thread) -> None:
+    """`bench run --map-set` puts the map set in the unit keys; `bench report` (the command the
+    run prints next) finds those runs, and its rerun command names the map set. Before, it
+    said the suite had no runs of its current config."""
+    monkeypatch.chdir(tmp_path)
+    other = tmp_path / "other maps"
+    code, _, err = _bench(capsys, "maps", "import", str(write_procedural_map(tmp_path)),
+                          "--map-set", str(other))
+    assert code == 0, err
+    code, _, err = _bench(capsys, "run", "--suite", "nav", "--preset", "smoke", "--seeds", "0",
+                          "--agents", "cpv-full", "--map-set", str(other), "--tracking-uri",
+                          tracking_uri, "--no-progress", "--workers", "1", "--threads", "1")
+    assert code == 0, err
+    code, _, err = _bench(capsys, "report", "--suite", "nav", "--preset", "smoke",
+                          "--tracking-uri", tracking_uri, "--out", str(tmp_path / "report"),
+                          "--no-mlflow", "--no-progress")
+    assert code == 0, err
+    command = next(line for line in (tmp_path / "report" / "report.md").read_text().splitlines()
+                   if line.startswith("- command:"))
+    assert command.endswith(f"--agents cpv-full --seeds 0 --map-set '{other}'"), command
+
+
 def _analyse_again(units: list, tracking_uri: str) -> None:
     """`bench analyze` asks the registry for a navigation run's analysis: on maps drawn like its
     dataset's (read back from the run), it repeats the metrics the run logged; a CPV run has

@@ -86,13 +86,14 @@ def test_report_from_a_smoke_suite(smoke_store, tmp_path):
     assert names <= artifacts
 
 
-def _runs_of(suite, observations: list[str], device: str = "cpu") -> SuiteResults:
+def _runs_of(suite, observations: list[str], device: str = "cpu",
+             map_set: str = "") -> SuiteResults:
     """Results holding one run per agent and seed of ``suite``, with the given observations."""
     units = [(agent, seed) for agent in suite.agents for seed in suite.seeds]
     table = pd.DataFrame({"agent": [agent for agent, _ in units],
                           "seed": [seed for _, seed in units],
                           "observation": (observations * len(units))[:len(units)],
-                          "device": device})
+                          "device": device, "map_set": map_set})
     return SuiteResults(suite.name, "smoke", [], pd.DataFrame(), table, [])
 
 
@@ -110,6 +111,14 @@ def test_the_rerun_command_names_the_overrides_the_runs_used():
         "bench run --suite sota --preset smoke --agents "
         f"{','.join(sota.agents)} --seeds {','.join(map(str, sota.seeds))} "
         "--observation symbolic --device cpu")
+
+
+def test_the_rerun_command_names_a_map_set_other_than_the_presets():
+    nav = load_suite("nav")
+    image = nav.observation or "image"
+    assert "--map-set" not in rerun_command(_runs_of(nav, [image], map_set=".bench/maps"), nav)
+    assert rerun_command(_runs_of(nav, [image], map_set="/data/other maps"), nav).endswith(
+        " --map-set '/data/other maps'")  # quoted: the line runs as it reads
 
 
 @pytest.mark.slow
