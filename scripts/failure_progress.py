@@ -1,9 +1,9 @@
 """How far a suite's episodes got toward success, for a store whose unit runs were made
 before episodes.csv recorded it (columns events_matched, events_required, events_missed):
-each reported unit's newest FINISHED `bench eval` child supplies the columns. Such a child,
-with the unit's own protocols, episode counts and thread count, replays the unit's episodes;
-this script checks that it did, episode by episode (protocol, episode, references, success),
-and refuses otherwise.
+each reported unit's newest FINISHED `bench eval` child that replayed its episodes supplies
+the columns. A child with the unit's own protocols, episode counts, settings and thread count
+replays them; this script checks which did, episode by episode (protocol, episode,
+references, success, length), passes over the others and refuses a unit that has none.
 
     bench eval RUN_ID --threads 1          # for each unit run of the suite, then:
     .venv/bin/python scripts/failure_progress.py sqlite:///mlflow.db --suite sota --out DIR
@@ -42,27 +42,32 @@ from reports.tables import (
     spec_for,
 )
 
-SAME_EPISODE = ["protocol", "episode", "references", "success"]
+SAME_EPISODE = ["protocol", "episode", "references", "success", "length"]
 """what an eval child's episode must share with the unit's for its progress to be the unit's"""
 
 
 def replayed_episodes(tracker, run, folder: Path) -> pd.DataFrame:
-    """The unit run's episodes with the progress columns of its newest eval child."""
+    """The unit run's episodes with the progress columns of its newest eval child that
+    replayed them: evaluations at other settings (``--set``, ``--episodes``) are passed over,
+    whenever they ran."""
     with quiet_downloads():
         own = read_episodes(tracker, run, folder / "own")
+        others = 0
         for child in finished_eval_children(tracker, run):
             replay = read_episodes(tracker, child, folder / child.info.run_id)
             if not {*PROGRESS_COLUMNS, MISSED} <= set(replay):
                 continue
             if not own[SAME_EPISODE].equals(replay[SAME_EPISODE]):
-                raise BenchError(f"eval run {child.info.run_id} of {run.info.run_name} did "
-                                 "not replay its episodes (protocols, counts or threads differ)")
+                others += 1
+                continue
             # A unit newer than the columns has its own: the replay's are the same numbers.
             columns = [*PROGRESS_COLUMNS, MISSED]
             return own.drop(columns=columns, errors="ignore").join(replay[columns])
+    did_not = (f"; its {others} with them did not replay its episodes (other protocols, "
+               "counts, settings or threads)" if others else "")
     raise BenchError(f"unit run {run.info.run_name} ({run.info.run_id}) has no finished "
-                     f"`bench eval` child with progress columns; run bench eval "
-                     f"{run.info.run_id} --threads 1")
+                     f"`bench eval` child that replayed it with progress columns{did_not}; "
+                     f"run bench eval {run.info.run_id} --threads 1")
 
 
 MISSED = "events_missed"

@@ -299,14 +299,19 @@ def test_episode_requests_parse():
 @pytest.mark.slow
 def test_failure_progress_takes_the_progress_of_a_replaying_eval(tmp_path, migrated_store,
                                                                  smoke_dataset, capsys):
-    """scripts/failure_progress.py: a unit's progress columns from its newest eval child,
-    refused when there is none or when that child did not replay the unit's episodes."""
+    """scripts/failure_progress.py: a unit's progress columns from its newest eval child that
+    replayed its episodes; evaluations at other settings are passed over whenever they ran,
+    and a unit with no replay is refused."""
     unit = run_unit(tmp_path / "unit", migrated_store, "sota", smoke_dataset)
     script = load_script("failure_progress")
     out = tmp_path / "out"
     arguments = [unit.uri, "--suite", "sota", "--out", str(out)]
     assert script.main(arguments) == 2
     assert "has no finished `bench eval` child" in capsys.readouterr().err
+    # An eval of other episode counts does not replay the unit: refused, not mixed in.
+    assert bench_eval(capsys, unit, "--episodes", "1")[0] == 0
+    assert script.main(arguments) == 2
+    assert "its 1 with them did not replay its episodes" in capsys.readouterr().err
     assert bench_eval(capsys, unit)[0] == 0
     assert script.main(arguments) == 0
     capsys.readouterr()
@@ -316,14 +321,17 @@ def test_failure_progress_takes_the_progress_of_a_replaying_eval(tmp_path, migra
     failed = four[~four["success"]]
     share = (failed["events_matched"] / failed["events_required"]).mean()
     none = (failed["events_matched"] == 0).mean()
-    row = (out / "progress.md").read_text().splitlines()[2].split(" | ")
-    header = (out / "progress.md").read_text().splitlines()[0].split(" | ")
+    table = (out / "progress.md").read_text()
+    row, header = table.splitlines()[2].split(" | "), table.splitlines()[0].split(" | ")
     assert row[header.index("4-skills")] == f"{100 * share:.1f} / {100 * none:.1f} ({len(failed)})"
     assert (out / "episode-progress.png").stat().st_size > 0
-    # A newer eval of other episode counts does not replay the unit: refused, not mixed in.
-    assert bench_eval(capsys, unit, "--episodes", "1")[0] == 0
-    assert script.main(arguments) == 2
-    assert "did not replay its episodes" in capsys.readouterr().err
+    # A newer eval at other step caps is passed over: the replay's table again.
+    assert bench_eval(capsys, unit, "--set", "step_caps.4=50")[0] == 0
+    newest = max(child_runs(unit), key=lambda run: run.info.start_time)
+    longer = unit.episodes(newest.info.run_id, tmp_path / "longer")
+    assert not longer["length"].equals(own["length"])  # a different evaluation, really
+    assert script.main(arguments) == 0
+    assert (out / "progress.md").read_text() == table
 
 
 def test_missed_events_are_counted_over_failed_episodes():
