@@ -73,7 +73,7 @@ def rerun_command(results: SuiteResults, definition: Suite | None) -> str:
     the agents, seeds, observation, device and map set where the runs' are not those of the suite's
     ``definition`` (a run of some seeds, a command-line override, or a suite file changed
     since), so that rerunning it gives the same table."""
-    command = f"bench run --suite {results.suite} --preset {results.preset}"
+    command = f"bench run --suite {shlex.quote(results.suite)} --preset {results.preset}"
     runs = results.runs_table
     agents = list(dict.fromkeys(runs["agent"]))
     seeds = sorted({int(seed) for seed in runs["seed"]})
