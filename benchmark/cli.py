@@ -237,14 +237,13 @@ def _preset_names() -> str:
 def _with_map_set(suite, preset, map_set: Path | None):
     """The preset with --map-set as its evaluation's map set, for suites of an environment
     whose protocols read one (``Environment.with_map_set``: navigation's real maps)."""
-    import dataclasses
-
     from benchmark.environments import environment_names, get_environment
+    from benchmark.suites import preset_on_map_set
 
     if map_set is None:
         return preset
-    table = get_environment(suite.environment).with_map_set(preset.eval, map_set)
-    if table is None:
+    chosen = preset_on_map_set(suite.environment, preset, map_set)
+    if chosen is None:
         readers = [name for name in environment_names()
                    if get_environment(name).with_map_set({}, map_set) is not None]
         raise BenchError(f"--map-set is for {' or '.join(readers) or 'no'} suites; suite "
@@ -252,9 +251,7 @@ def _with_map_set(suite, preset, map_set: Path | None):
     if not map_set.is_dir():
         raise BenchError(f"--map-set {map_set}: no such folder (bench maps import --map-set "
                          f"{map_set} FILE.yaml makes one)")
-    if table == preset.eval:
-        return preset  # the map set the preset reads already: unit keys stay the same
-    return dataclasses.replace(preset, eval=table)
+    return chosen
 
 
 def _command_run(args: argparse.Namespace) -> None:

@@ -215,3 +215,14 @@ def preset_for(suite: Suite, preset_name: str | None = None,
     if chosen not in OBSERVATIONS:
         raise BenchError(f"unknown observation {chosen!r}; allowed: {', '.join(OBSERVATIONS)}")
     return dataclasses.replace(preset, observation=chosen)
+
+
+def preset_on_map_set(environment: str, preset: Preset, map_set: Path) -> Preset | None:
+    """``preset`` evaluating on the maps of ``map_set`` (`bench run --map-set`): the same
+    preset where it reads that folder already (unit keys unchanged), None for an environment
+    whose protocols read no map set. A run on another map set has it in its unit key, so
+    `bench run` and the report's key sets both make the preset here."""
+    table = get_environment(environment).with_map_set(preset.eval, map_set)
+    if table is None:
+        return None
+    return preset if table == preset.eval else dataclasses.replace(preset, eval=table)

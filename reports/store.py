@@ -81,7 +81,13 @@ def current_key_sets(suite: str, preset: str, runs: list) -> list[set[str]] | No
     keys are computed as ``bench run`` computes them; no dataset is built (only its digest)."""
     from benchmark.agents import get_agent
     from benchmark.planning import environment, plan_units
-    from benchmark.suites import OBSERVATIONS, has_definition, load_suite, preset_for
+    from benchmark.suites import (
+        OBSERVATIONS,
+        has_definition,
+        load_suite,
+        preset_for,
+        preset_on_map_set,
+    )
 
     if not has_definition(suite):
         return None
@@ -107,7 +113,11 @@ def current_key_sets(suite: str, preset: str, runs: list) -> list[set[str]] | No
         except BenchError:  # a preset since removed: no current config to compare with
             return None
         digest = env.data_config(chosen.dataset).digest()
-        for variant in _map_set_variants(env, chosen, map_sets):
+        # A run on another map set (bench run --map-set) has that map set in its unit key;
+        # an environment that reads none keeps the preset.
+        variants = [chosen, *(preset_on_map_set(definition.environment, chosen, Path(map_set))
+                              or chosen for map_set in map_sets)]
+        for variant in variants:
             keys = {unit.key(definition, variant, digest) for unit in units}
             if keys not in key_sets:
                 key_sets.append(keys)
@@ -116,20 +126,6 @@ def current_key_sets(suite: str, preset: str, runs: list) -> list[set[str]] | No
 
 MAP_SET_PARAM = "eval.map_set"
 """the param of the map set a unit was evaluated on (navigation; `bench run --map-set`)"""
-
-
-def _map_set_variants(env, preset, map_sets: list[str]) -> list:
-    """``preset``, and for each of ``map_sets`` that it does not read already, the preset
-    evaluating on it, as `bench run --map-set` makes it: a run on another map set has that
-    map set in its unit key."""
-    import dataclasses
-
-    variants = [preset]
-    for map_set in map_sets:
-        table = env.with_map_set(preset.eval, Path(map_set))
-        if table is not None and table != preset.eval:
-            variants.append(dataclasses.replace(preset, eval=table))
-    return variants
 
 
 def _newest_key_set(runs: list) -> set[str]:
