@@ -23,12 +23,11 @@ from benchmark.acceleration import ACTING_METHODS, accelerate
 from benchmark.agents import Agent, available_agents, get_agent, make_config
 from benchmark.data.batches import BatchSampler, observation_shape
 from benchmark.data.dataset import CraftDataset, DatasetConfig, make_dataset
-from benchmark.protocols import PROTOCOLS, EvalSettings, run_protocol
+from benchmark.protocols import PAPER_PROTOCOL_NAMES, PROTOCOLS, EvalSettings, run_protocol
 from benchmark.storage import scratch_directory, write_whole
 from benchmark.training import resolve_precision, step_in_precision, step_rng
 
-PAPER_PROTOCOLS = [PROTOCOLS[name] for name in ("4-skills", "8-skills", "16-skills", "1,1", "2,2",
-                                               "4,4")]
+PAPER_PROTOCOLS = [PROTOCOLS[name] for name in PAPER_PROTOCOL_NAMES]
 
 
 def _median_rate(work, units: int, repeats: int) -> float:

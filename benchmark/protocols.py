@@ -67,6 +67,10 @@ PROTOCOLS: dict[str, Protocol] = {
 }
 
 
+PAPER_PROTOCOL_NAMES = ("4-skills", "8-skills", "16-skills", "1,1", "2,2", "4,4")
+"""the protocols of the paper's CraftWorld tables (Tables I and III), in their column order"""
+
+
 def get_protocol(name: str) -> Protocol:
     """A protocol by name ('4-skills', '1,1') or by metric slug ('1_1')."""
     return lookup_protocol(PROTOCOLS, name, "protocol")

@@ -259,7 +259,8 @@ def _number(value: float | None, scale: float = 1.0, digits: int = 1) -> str:
     return "-" if value is None or math.isnan(value) else f"{scale * value:.{digits}f}"
 
 
-def _interval(interval: Interval, scale: float = 1.0, digits: int = 1) -> str:
+def interval_text(interval: Interval, scale: float = 1.0, digits: int = 1) -> str:
+    """"estimate [low, high]" at ``scale`` (100: per cent); "-" where there is no estimate."""
     if math.isnan(interval.estimate):
         return "-"
     return (f"{_number(interval.estimate, scale, digits)} [{_number(interval.low, scale, digits)}, "
@@ -269,7 +270,7 @@ def _interval(interval: Interval, scale: float = 1.0, digits: int = 1) -> str:
 def cell_text(cell: Cell | None) -> str:
     if cell is None:
         return "-"
-    return (f"{_interval(cell.success, 100)} / {_interval(cell.length)} "
+    return (f"{interval_text(cell.success, 100)} / {interval_text(cell.length)} "
             f"({cell.seeds} seeds, {cell.episodes} ep.)")
 
 
@@ -322,7 +323,7 @@ def table_rows(report: Report) -> tuple[list[str], list[list[str]]]:
     for agent in report.agents:
         summary = report.summaries[agent]
         rows.append([agent_label(agent),
-                     f"{_interval(summary.imitation_accuracy, 100)} ({summary.seeds} seeds)",
+                     f"{interval_text(summary.imitation_accuracy, 100)} ({summary.seeds} seeds)",
                      *(cell_text(report.cells.get((agent, p))) for p in report.protocols)])
     for row in report.spec.paper.rows if report.spec.paper else ():
         rows.append([_paper_label(row), _published(row.imitation_accuracy),
@@ -334,7 +335,7 @@ def table_rows(report: Report) -> tuple[list[str], list[list[str]]]:
 def aggregate_rows(report: Report) -> tuple[list[str], list[list[str]]]:
     header = ["agent", "seeds", "IQM success %", "optimality gap %", "train s / seed",
               "eval s / seed", "samples/s"]
-    rows = [[s.agent, str(s.seeds), _interval(s.iqm, 100), _interval(s.optimality_gap, 100),
+    rows = [[s.agent, str(s.seeds), interval_text(s.iqm, 100), interval_text(s.optimality_gap, 100),
              f"{s.train_seconds:.1f}", f"{s.eval_seconds:.1f}", f"{s.samples_per_second:.0f}"]
             for s in report.summaries.values()]
     return header, rows
@@ -342,7 +343,7 @@ def aggregate_rows(report: Report) -> tuple[list[str], list[list[str]]]:
 
 def improvement_rows(report: Report) -> tuple[list[str], list[list[str]]]:
     header = ["agent X", "agent Y", "P(X > Y) %"]
-    return header, [[i.better, i.than, _interval(i.probability, 100)]
+    return header, [[i.better, i.than, interval_text(i.probability, 100)]
                     for i in report.improvements]
 
 
@@ -356,9 +357,9 @@ def disentanglement_rows(report: Report) -> tuple[list[str], list[list[str]]]:
             continue
         part = s.analysis.get
         rows.append([s.agent, str(s.seeds),
-                     *(_interval(part(column, NAN_INTERVAL), 100)
+                     *(interval_text(part(column, NAN_INTERVAL), 100)
                        for column in ("probe_skill", "probe_knowledge", "probe_chance")),
-                     *(_interval(part(column, NAN_INTERVAL), 1, digits=2)
+                     *(interval_text(part(column, NAN_INTERVAL), 1, digits=2)
                        for column in ("reconstruction_ratio", "ratio_ceiling"))])
     paper = report.spec.paper.disentanglement if report.spec.paper else None
     if rows and paper:
@@ -382,8 +383,9 @@ def separation_rows(report: Report) -> tuple[list[str], list[list[str]]]:
         if not any(column in s.analysis for column in (*probes, *distances)):
             continue
         part = s.analysis.get
-        rows.append([s.agent, *(_interval(part(column, NAN_INTERVAL), 100) for column in probes),
-                     *(_interval(part(column, NAN_INTERVAL), 1, digits=2)
+        rows.append([s.agent,
+                     *(interval_text(part(column, NAN_INTERVAL), 100) for column in probes),
+                     *(interval_text(part(column, NAN_INTERVAL), 1, digits=2)
                        for column in distances)])
     return header, rows
 

@@ -22,13 +22,12 @@ import pandas as pd
 
 from benchmark.evaluate import finished_eval_children
 from benchmark.evaluation import slug
+from benchmark.protocols import PAPER_PROTOCOL_NAMES
 from benchmark.suites import suite_name
 from benchmark.tracking.layout import eval_metric_key, experiment_name
 from benchmark.tracking.query import RunQuery
 from reports.store import suite_agents
 from reports.tables import markdown_table
-
-PROTOCOLS = ("4-skills", "8-skills", "16-skills", "1,1", "2,2", "4,4")
 
 
 def matching_child(query: RunQuery, unit, where: dict[str, str]):
@@ -51,7 +50,7 @@ def rows(tracking_uri: str, suite: str, where: dict[str, str]) -> tuple[pd.DataF
         if child is None:
             missing += 1
             continue
-        for protocol in PROTOCOLS:
+        for protocol in PAPER_PROTOCOL_NAMES:
             success = eval_metric_key(slug(protocol), "success_rate")
             if success not in unit.data.metrics or success not in child.data.metrics:
                 continue
@@ -69,7 +68,7 @@ def markdown(table: pd.DataFrame, agent_order: list[str]) -> list[str]:
     rank = {agent: index for index, agent in enumerate(agent_order)}
     table = table.sort_values("agent", key=lambda names: names.map(
         lambda name: (rank.get(name, len(rank)), name)), kind="stable")
-    protocols = [p for p in PROTOCOLS if p in set(table["protocol"])]
+    protocols = [p for p in PAPER_PROTOCOL_NAMES if p in set(table["protocol"])]
     rows = []
     means = table.groupby(["agent", "protocol"], sort=False)[["own", "child", "child_length"]]
     for agent, own in table.groupby("agent", sort=False):

@@ -25,12 +25,11 @@ import numpy as np
 
 from benchmark.errors import BenchError
 from benchmark.evaluation import slug
+from benchmark.protocols import PAPER_PROTOCOL_NAMES
 from benchmark.tracking.layout import IMITATION_ACCURACY, eval_metric_key, experiment_name
 from benchmark.tracking.query import RunQuery
 from reports.aggregates import interquartile_mean, probability_of_improvement, stratified_interval
-from reports.tables import markdown_table
-
-PROTOCOLS = ("4-skills", "8-skills", "16-skills", "1,1", "2,2", "4,4")
+from reports.tables import interval_text, markdown_table
 
 
 def arm_scores(sources: list[tuple[str, str]], agent: str) -> tuple[np.ndarray, list[float],
@@ -48,7 +47,7 @@ def arm_scores(sources: list[tuple[str, str]], agent: str) -> tuple[np.ndarray, 
                 raise BenchError(f"seed {seed} of {agent} twice in one arm ({uri}, {suite})")
             metrics = run.data.metrics
             rows.append([metrics[eval_metric_key(slug(name), "success_rate")]
-                         for name in PROTOCOLS])
+                         for name in PAPER_PROTOCOL_NAMES])
             imitation.append(metrics[IMITATION_ACCURACY])
             seeds.append(seed)
     if not rows:
@@ -78,17 +77,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {error}", file=sys.stderr)
         return 2
     first = next(iter(scores.values()))[0]
-    header = ["arm", "seeds", *PROTOCOLS, "imitation", "IQM [95 %]", "P(arm > first) [95 %]"]
+    header = ["arm", "seeds", *PAPER_PROTOCOL_NAMES, "imitation", "IQM [95 %]",
+              "P(arm > first) [95 %]"]
     rows = []
     for name, (matrix, imitation, seeds) in scores.items():
-        iqm = stratified_interval(matrix, interquartile_mean)
-        better = probability_of_improvement(matrix, first)
         rows.append([name, ",".join(map(str, sorted(seeds))),
                      *(f"{100 * value:.1f}" for value in matrix.mean(axis=0)),
                      f"{100 * np.mean(imitation):.1f}",
-                     f"{100 * iqm.estimate:.1f} [{100 * iqm.low:.1f}, {100 * iqm.high:.1f}]",
-                     f"{100 * better.estimate:.1f} [{100 * better.low:.1f}, "
-                     f"{100 * better.high:.1f}]"])
+                     interval_text(stratified_interval(matrix, interquartile_mean), 100),
+                     interval_text(probability_of_improvement(matrix, first), 100)])
     print("\n".join(markdown_table(header, rows)))
     return 0
 

@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING
 os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
 
 from benchmark.evaluation import slug
+from benchmark.protocols import PAPER_PROTOCOL_NAMES
 from benchmark.tracking.layout import (
     IMITATION_ACCURACY,
     TRAIN_SECONDS,
@@ -36,7 +37,6 @@ if TYPE_CHECKING:
 
 ANALYSIS = "analysis/"
 KNOWLEDGE_PROBE = ANALYSIS + "probe_accuracy_knowledge"
-PROTOCOLS = ("4-skills", "8-skills", "16-skills", "1,1", "2,2", "4,4")
 PERCENT, PLAIN = 100.0, 1.0
 # (column, metric key, scale): percentages are printed to one decimal, the rest to two.
 COLUMNS = [
@@ -50,7 +50,7 @@ COLUMNS = [
       for part in ("skill", "knowledge") for partner in ("skill", "knowledge")),
     ("imitation %", IMITATION_ACCURACY, PERCENT),
     *((protocol, eval_metric_key(slug(protocol), "success_rate"), PERCENT)
-      for protocol in PROTOCOLS),
+      for protocol in PAPER_PROTOCOL_NAMES),
     ("train s", TRAIN_SECONDS, PLAIN),
 ]
 
